@@ -1,0 +1,1 @@
+//! Converters from upstream checkpoints to scoreflow model files.

@@ -1,0 +1,3 @@
+//! Schedules, preconditioning, samplers and guidance.
+
+pub mod schedule;

@@ -1,0 +1,1 @@
+//! Noise schedules (helper fills this in).

@@ -1,0 +1,62 @@
+//! One error type for everything a caller can get wrong (or a device can lose).
+
+use std::path::PathBuf;
+
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    #[error("cannot read {path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{path}: not a valid safetensors file: {reason}")]
+    BadFile { path: PathBuf, reason: String },
+    #[error("{path}: model metadata: {reason}")]
+    BadMetadata { path: PathBuf, reason: String },
+    /// Every tensor problem found in a model file, one line each.
+    #[error("{path}: the model's tensors do not match its metadata:\n  {}", problems.join("\n  "))]
+    Tensors {
+        path: PathBuf,
+        problems: Vec<String>,
+    },
+    #[error("unsupported architecture {found:?}: expected one of {expected}")]
+    UnknownArchitecture { found: String, expected: String },
+    #[error("input `{name}`: {reason}")]
+    BadInput { name: String, reason: String },
+    #[error("unknown sampler {found:?}: expected one of {expected}")]
+    UnknownSampler { found: String, expected: String },
+    #[error("unknown schedule {found:?}: expected one of {expected}")]
+    UnknownSchedule { found: String, expected: String },
+    #[error("invalid sampling option `{name}`: {reason}")]
+    BadOption { name: String, reason: String },
+    #[error("checkpoint {path}: {reason}")]
+    Checkpoint { path: PathBuf, reason: String },
+    #[error("no GPU adapter found ({0}); install a Vulkan driver (e.g. `apt-get install mesa-vulkan-drivers`) or Mesa's EGL for the GL fallback")]
+    NoAdapter(String),
+    #[error("SCOREFLOW_ADAPTER={wanted:?} matches no adapter; available: {available}")]
+    AdapterNotFound { wanted: String, available: String },
+    #[error("GPU device request failed: {0}")]
+    Device(String),
+    #[error("the model does not fit this device: {0}")]
+    TooLarge(String),
+    #[error("GPU error during {during}: {reason}")]
+    Gpu { during: String, reason: String },
+}
+
+pub type Result<T> = std::result::Result<T, Error>;
+
+impl Error {
+    pub fn input(name: &str, reason: impl Into<String>) -> Self {
+        Error::BadInput {
+            name: name.to_string(),
+            reason: reason.into(),
+        }
+    }
+    pub fn option(name: &str, reason: impl Into<String>) -> Self {
+        Error::BadOption {
+            name: name.to_string(),
+            reason: reason.into(),
+        }
+    }
+}

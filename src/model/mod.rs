@@ -1,0 +1,3 @@
+//! Network architectures, one file each.
+
+pub mod beso_gpt;

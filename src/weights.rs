@@ -1,0 +1,338 @@
+//! Model files: one safetensors file, tensors under their upstream state_dict
+//! names, and a `__metadata__["scoreflow"]` JSON object describing the model.
+
+use crate::error::{Error, Result};
+use serde::{Deserialize, Serialize};
+use std::collections::{BTreeMap, HashMap};
+use std::path::{Path, PathBuf};
+
+/// Key of the JSON object inside the safetensors `__metadata__` map.
+pub const METADATA_KEY: &str = "scoreflow";
+pub const FORMAT_VERSION: u32 = 1;
+
+/// What `__metadata__["scoreflow"]` holds.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ModelMeta {
+    pub format_version: u32,
+    /// `beso_gpt` (more architectures slot in here).
+    pub architecture: String,
+    /// Architecture-specific dimensions, parsed by the model file.
+    pub config: serde_json::Value,
+    pub diffusion: DiffusionDefaults,
+    #[serde(default)]
+    pub normalizer: NormalizerMeta,
+    /// Free text: where the weights came from.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub source: Option<String>,
+}
+
+/// The sampling settings the model was trained/evaluated with; every one can
+/// be overridden per call.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct DiffusionDefaults {
+    pub sigma_data: f32,
+    pub sigma_min: f32,
+    pub sigma_max: f32,
+    #[serde(default = "default_rho")]
+    pub rho: f32,
+    pub sampler: String,
+    pub schedule: String,
+    pub steps: usize,
+    #[serde(default = "default_guidance")]
+    pub guidance: f32,
+}
+
+fn default_rho() -> f32 {
+    7.0
+}
+fn default_guidance() -> f32 {
+    1.0
+}
+
+/// Upstream BESO's scalers. Statistics live in the file as tensors:
+/// `normalizer.obs_mean`, `normalizer.obs_std` (standard, minmax: inputs are
+/// `(x - mean) / (std + 1e-12)`), `normalizer.action_mean`,
+/// `normalizer.action_std` (standard: output `y * (std + 1e-12) + mean`),
+/// `normalizer.action_min`, `normalizer.action_max` (minmax: output
+/// `(y + 1) / 2 * (max - min) + min`), and optionally `normalizer.clip_low`,
+/// `normalizer.clip_high` (model-space clamp bounds, already `bound * 1.1`
+/// rounded from f64 as upstream's `clip_action`).
+#[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct NormalizerMeta {
+    /// `identity` (upstream `Scaler` with scale_data false), `standard`
+    /// (`Scaler`, scale_data true) or `minmax` (`MinMaxScaler`, scale_data true).
+    #[serde(default = "identity")]
+    pub kind: String,
+    /// Goal feature indices zeroed after scaling (upstream block push).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub goal_zero_dims: Vec<usize>,
+}
+
+fn identity() -> String {
+    "identity".to_string()
+}
+
+pub const NORMALIZER_TENSORS: &[&str] = &[
+    "normalizer.obs_mean",
+    "normalizer.obs_std",
+    "normalizer.action_mean",
+    "normalizer.action_std",
+    "normalizer.action_min",
+    "normalizer.action_max",
+    "normalizer.clip_low",
+    "normalizer.clip_high",
+];
+
+/// A tensor read from the file, always converted to f32 row-major.
+#[derive(Clone, Debug)]
+pub struct Tensor {
+    pub shape: Vec<usize>,
+    pub data: Vec<f32>,
+}
+
+/// One expectation an architecture has of the file.
+pub struct Expected {
+    pub name: String,
+    pub shape: Vec<usize>,
+    pub required: bool,
+}
+
+impl Expected {
+    pub fn required(name: impl Into<String>, shape: &[usize]) -> Self {
+        Expected {
+            name: name.into(),
+            shape: shape.to_vec(),
+            required: true,
+        }
+    }
+    pub fn optional(name: impl Into<String>, shape: &[usize]) -> Self {
+        Expected {
+            name: name.into(),
+            shape: shape.to_vec(),
+            required: false,
+        }
+    }
+}
+
+/// A parsed model file: metadata plus every tensor as f32.
+pub struct ModelFile {
+    pub path: PathBuf,
+    pub meta: ModelMeta,
+    pub tensors: HashMap<String, Tensor>,
+}
+
+impl ModelFile {
+    pub fn open(path: impl AsRef<Path>) -> Result<Self> {
+        let path = path.as_ref().to_path_buf();
+        let bytes = std::fs::read(&path).map_err(|source| Error::Io {
+            path: path.clone(),
+            source,
+        })?;
+        Self::from_bytes(path, &bytes)
+    }
+
+    /// Parses a model file held in memory (`path` only names it in errors).
+    pub fn from_bytes(path: PathBuf, bytes: &[u8]) -> Result<Self> {
+        let (tensors, metadata) = read_safetensors(&path, bytes)?;
+        let meta_json = metadata.get(METADATA_KEY).ok_or_else(|| Error::BadMetadata {
+            path: path.clone(),
+            reason: format!(
+                "no `{METADATA_KEY}` entry in __metadata__ (is this a raw state_dict? convert it with `scoreflow convert beso`)"
+            ),
+        })?;
+        let meta: ModelMeta = serde_json::from_str(meta_json).map_err(|e| Error::BadMetadata {
+            path: path.clone(),
+            reason: e.to_string(),
+        })?;
+        if meta.format_version != FORMAT_VERSION {
+            return Err(Error::BadMetadata {
+                path,
+                reason: format!(
+                    "format_version {} is not supported (expected {FORMAT_VERSION})",
+                    meta.format_version
+                ),
+            });
+        }
+        Ok(ModelFile {
+            path,
+            meta,
+            tensors,
+        })
+    }
+
+    /// Checks presence and shape of every expected tensor and flags any
+    /// tensor nobody expects; all problems are reported together.
+    pub fn check(&self, expected: &[Expected]) -> Result<()> {
+        let mut problems = Vec::new();
+        let mut known: BTreeMap<&str, ()> = BTreeMap::new();
+        for e in expected {
+            known.insert(&e.name, ());
+            match self.tensors.get(&e.name) {
+                None if e.required => {
+                    problems.push(format!("missing tensor `{}` (expected shape {:?})", e.name, e.shape))
+                }
+                None => {}
+                Some(t) if t.shape != e.shape => problems.push(format!(
+                    "tensor `{}` has shape {:?}, expected {:?}",
+                    e.name, t.shape, e.shape
+                )),
+                Some(_) => {}
+            }
+        }
+        let mut unexpected: Vec<&String> = self
+            .tensors
+            .keys()
+            .filter(|k| !known.contains_key(k.as_str()))
+            .collect();
+        unexpected.sort();
+        for k in unexpected {
+            problems.push(format!(
+                "unexpected tensor `{k}` (shape {:?})",
+                self.tensors[k].shape
+            ));
+        }
+        for (name, t) in &self.tensors {
+            if let Some(i) = t.data.iter().position(|v| !v.is_finite()) {
+                problems.push(format!("tensor `{name}` has a non-finite value at flat index {i}"));
+            }
+        }
+        if problems.is_empty() {
+            Ok(())
+        } else {
+            problems.sort();
+            Err(Error::Tensors {
+                path: self.path.clone(),
+                problems,
+            })
+        }
+    }
+
+    /// A tensor the caller has already checked is present.
+    pub fn get(&self, name: &str) -> Result<&Tensor> {
+        self.tensors.get(name).ok_or_else(|| Error::Tensors {
+            path: self.path.clone(),
+            problems: vec![format!("missing tensor `{name}`")],
+        })
+    }
+}
+
+/// Reads every tensor of a safetensors buffer as f32 (f16, bf16 and f64 are
+/// widened or rounded), with the raw `__metadata__` map.
+pub fn read_safetensors(
+    path: &Path,
+    bytes: &[u8],
+) -> Result<(HashMap<String, Tensor>, HashMap<String, String>)> {
+    let bad = |reason: String| Error::BadFile {
+        path: path.to_path_buf(),
+        reason,
+    };
+    let (_, header) = safetensors::SafeTensors::read_metadata(bytes).map_err(|e| bad(e.to_string()))?;
+    let st = safetensors::SafeTensors::deserialize(bytes).map_err(|e| bad(e.to_string()))?;
+    let mut out = HashMap::new();
+    for (name, view) in st.tensors() {
+        let data = to_f32(view.dtype(), view.data()).ok_or_else(|| {
+            bad(format!(
+                "tensor `{name}` has dtype {:?}; expected a floating-point dtype (F32, F16, BF16 or F64)",
+                view.dtype()
+            ))
+        })?;
+        out.insert(
+            name,
+            Tensor {
+                shape: view.shape().to_vec(),
+                data,
+            },
+        );
+    }
+    let metadata = header.metadata().clone().unwrap_or_default();
+    Ok((out, metadata))
+}
+
+fn to_f32(dtype: safetensors::Dtype, raw: &[u8]) -> Option<Vec<f32>> {
+    use safetensors::Dtype;
+    Some(match dtype {
+        Dtype::F32 => raw
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect(),
+        Dtype::F64 => raw
+            .chunks_exact(8)
+            .map(|c| f64::from_le_bytes(c.try_into().unwrap()) as f32)
+            .collect(),
+        Dtype::F16 => raw
+            .chunks_exact(2)
+            .map(|c| f16_to_f32(u16::from_le_bytes([c[0], c[1]])))
+            .collect(),
+        Dtype::BF16 => raw
+            .chunks_exact(2)
+            .map(|c| f32::from_bits((u16::from_le_bytes([c[0], c[1]]) as u32) << 16))
+            .collect(),
+        _ => return None,
+    })
+}
+
+fn f16_to_f32(h: u16) -> f32 {
+    let sign = ((h >> 15) as u32) << 31;
+    let exp = ((h >> 10) & 0x1f) as u32;
+    let frac = (h & 0x3ff) as u32;
+    let bits = match (exp, frac) {
+        (0, 0) => sign,
+        (0, f) => {
+            // Subnormal: value = f * 2^-24.
+            let v = f as f32 * 2f32.powi(-24);
+            return if sign != 0 { -v } else { v };
+        }
+        (0x1f, f) => sign | 0x7f80_0000 | (f << 13),
+        (e, f) => sign | ((e + 112) << 23) | (f << 13),
+    };
+    f32::from_bits(bits)
+}
+
+/// Writes f32 tensors plus metadata as a model file (converters, tests).
+pub fn write_model(
+    path: &Path,
+    meta: &ModelMeta,
+    tensors: &BTreeMap<String, Tensor>,
+) -> Result<()> {
+    let bytes = model_bytes(meta, tensors)?;
+    std::fs::write(path, bytes).map_err(|source| Error::Io {
+        path: path.to_path_buf(),
+        source,
+    })
+}
+
+/// The bytes of a model file.
+pub fn model_bytes(meta: &ModelMeta, tensors: &BTreeMap<String, Tensor>) -> Result<Vec<u8>> {
+    let json = serde_json::to_string(meta).expect("metadata serialises");
+    let mut md = HashMap::new();
+    md.insert(METADATA_KEY.to_string(), json);
+    safetensors_bytes(tensors, Some(md))
+}
+
+/// Plain safetensors bytes for f32 tensors (also used for sample inputs/outputs).
+pub fn safetensors_bytes(
+    tensors: &BTreeMap<String, Tensor>,
+    metadata: Option<HashMap<String, String>>,
+) -> Result<Vec<u8>> {
+    let raw: Vec<(String, Vec<u8>, Vec<usize>)> = tensors
+        .iter()
+        .map(|(k, t)| (k.clone(), bytemuck::cast_slice(&t.data).to_vec(), t.shape.clone()))
+        .collect();
+    let views: Vec<(String, safetensors::tensor::TensorView)> = raw
+        .iter()
+        .map(|(k, b, s)| {
+            (
+                k.clone(),
+                safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), b)
+                    .expect("shape matches data"),
+            )
+        })
+        .collect();
+    safetensors::serialize(views, metadata).map_err(|e| Error::BadFile {
+        path: PathBuf::from("<memory>"),
+        reason: e.to_string(),
+    })
+}
