@@ -1,9 +1,20 @@
 //! scoreflow: diffusion-policy inference on any GPU through wgpu and WGSL.
+//!
+//! ```no_run
+//! let gpu = scoreflow::Gpu::new()?;
+//! let model = scoreflow::Model::open(gpu, "weights/demo.safetensors")?;
+//! # Ok::<(), scoreflow::Error>(())
+//! ```
 
 pub mod convert;
 pub mod diffusion;
+pub mod engine;
 pub mod error;
+pub mod gpu;
 pub mod model;
+pub mod policy;
 pub mod weights;
 
+pub use engine::{Model, SampleOutput, SampleRequest, Settings};
 pub use error::{Error, Result};
+pub use gpu::Gpu;

@@ -59,7 +59,7 @@ fn default_guidance() -> f32 {
 /// `(y + 1) / 2 * (max - min) + min`), and optionally `normalizer.clip_low`,
 /// `normalizer.clip_high` (model-space clamp bounds, already `bound * 1.1`
 /// rounded from f64 as upstream's `clip_action`).
-#[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq)]
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct NormalizerMeta {
     /// `identity` (upstream `Scaler` with scale_data false), `standard`
@@ -69,6 +69,15 @@ pub struct NormalizerMeta {
     /// Goal feature indices zeroed after scaling (upstream block push).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub goal_zero_dims: Vec<usize>,
+}
+
+impl Default for NormalizerMeta {
+    fn default() -> Self {
+        NormalizerMeta {
+            kind: identity(),
+            goal_zero_dims: Vec::new(),
+        }
+    }
 }
 
 fn identity() -> String {

@@ -79,3 +79,296 @@ impl BesoGptConfig {
         e
     }
 }
+
+/// Rows of f32 padded to a multiple of 4 (vec4 loads along K).
+fn pad4(n: usize) -> usize {
+    n.next_multiple_of(4)
+}
+
+/// A linear layer's weight [N, K] copied into [N, pad4(K)] with zero padding.
+fn padded_rows(w: &[f32], n: usize, k: usize) -> Vec<f32> {
+    let kp = pad4(k);
+    let mut out = vec![0.0; n * kp];
+    for r in 0..n {
+        out[r * kp..r * kp + k].copy_from_slice(&w[r * k..(r + 1) * k]);
+    }
+    out
+}
+
+struct Linear {
+    weight: wgpu::Buffer,
+    bias: wgpu::Buffer,
+    n: usize,
+    k: usize,
+}
+
+struct Block {
+    ln1: wgpu::Buffer,
+    qkv: Linear,
+    proj: Linear,
+    ln2: wgpu::Buffer,
+    fc1: Linear,
+    fc2: Linear,
+}
+
+/// DiffusionGPT weights resident on the GPU.
+pub struct BesoGpt {
+    pub cfg: BesoGptConfig,
+    embed: wgpu::Buffer,
+    embed_off: [u32; 6], // tok_b, act_w, act_b, sig_w, sig_b, pos
+    blocks: Vec<Block>,
+    ln_f: wgpu::Buffer,
+    head: wgpu::Buffer,
+    head_off_b: u32,
+}
+
+/// Activations for `rows` network rows of `tokens` tokens.
+pub struct Activations {
+    pub rows: usize,
+    pub tokens: usize,
+    resid: wgpu::Buffer,
+    h: wgpu::Buffer,
+    qkv: wgpu::Buffer,
+    att: wgpu::Buffer,
+    mlp: wgpu::Buffer,
+}
+
+/// Bind groups of the layers (shared by every chunk) and where they start.
+#[derive(Default)]
+pub struct NetBindings {
+    first: usize,
+}
+
+/// Per-evaluation values of one denoiser call on one chunk.
+pub struct EvalArgs {
+    pub rows: usize,
+    pub batch: usize,
+    pub cond_rows: usize,
+    pub passes: usize,
+    pub t: usize,
+    pub x_off: u32,
+    pub out_off: u32,
+    pub sigma: f32,
+    pub sigma_data: f32,
+    pub guidance: f32,
+    pub embed_bg: usize,
+    pub head_bg: usize,
+}
+
+use crate::diffusion::precond::karras;
+use crate::gpu::{Dispatch, Gpu, Kernel};
+use crate::weights::ModelFile;
+use crate::{Error, Result};
+
+fn f(v: f32) -> u32 {
+    v.to_bits()
+}
+
+impl BesoGpt {
+    pub fn load(gpu: &Gpu, file: &ModelFile) -> Result<Self> {
+        let cfg: BesoGptConfig =
+            serde_json::from_value(file.meta.config.clone()).map_err(|e| Error::BadMetadata {
+                path: file.path.clone(),
+                reason: format!("config of a beso_gpt model: {e}"),
+            })?;
+        let bad = |reason: String| Error::BadMetadata {
+            path: file.path.clone(),
+            reason,
+        };
+        if cfg.embed_dim == 0 || cfg.n_heads == 0 || cfg.embed_dim % cfg.n_heads != 0 {
+            return Err(bad(format!(
+                "embed_dim {} must be a positive multiple of n_heads {}",
+                cfg.embed_dim, cfg.n_heads
+            )));
+        }
+        if cfg.obs_dim == 0 || cfg.action_dim == 0 || cfg.obs_seq_len == 0 || cfg.n_layers == 0 {
+            return Err(bad("obs_dim, action_dim, obs_seq_len and n_layers must be positive".into()));
+        }
+        if cfg.block_size() > MAX_TOKENS {
+            return Err(bad(format!(
+                "sequences of {} tokens (1 + G + 2T) exceed the attention kernel's {MAX_TOKENS}",
+                cfg.block_size()
+            )));
+        }
+        if !cfg.linear_output {
+            return Err(bad(
+                "linear_output = false (the Linear-SiLU-Linear action head) is not supported yet".into(),
+            ));
+        }
+        file.check(&cfg.expected_tensors())?;
+        let t = |name: &str| -> Result<&[f32]> { Ok(&file.get(&format!("inner_model.{name}"))?.data) };
+        let (s, a, d) = (cfg.obs_dim, cfg.action_dim, cfg.embed_dim);
+
+        // Packed embedding weights: tok_emb W [D,S] at 0, then the rest.
+        let mut emb: Vec<f32> = t("tok_emb.weight")?.to_vec();
+        let mut off = [0u32; 6];
+        for (i, name) in [
+            "tok_emb.bias",
+            "action_emb.weight",
+            "action_emb.bias",
+            "sigma_emb.weight",
+            "sigma_emb.bias",
+            "pos_emb",
+        ]
+        .iter()
+        .enumerate()
+        {
+            off[i] = emb.len() as u32;
+            emb.extend_from_slice(t(name)?);
+        }
+        let embed = gpu.upload("embed", &emb);
+
+        let linear = |w: &[f32], b: &[f32], n: usize, k: usize, label: &str| Linear {
+            weight: gpu.upload(label, &padded_rows(w, n, k)),
+            bias: gpu.upload(label, b),
+            n,
+            k,
+        };
+        let affine = |w: &[f32], b: &[f32], label: &str| gpu.upload(label, &[w, b].concat());
+        let mut blocks = Vec::new();
+        for n in 0..cfg.n_layers {
+            let p = |x: &str| format!("blocks.{n}.{x}");
+            // One GEMM for Q, K and V: rows [query; key; value].
+            let qkv_w = [t(&p("attn.query.weight"))?, t(&p("attn.key.weight"))?, t(&p("attn.value.weight"))?].concat();
+            let qkv_b = [t(&p("attn.query.bias"))?, t(&p("attn.key.bias"))?, t(&p("attn.value.bias"))?].concat();
+            blocks.push(Block {
+                ln1: affine(t(&p("ln1.weight"))?, t(&p("ln1.bias"))?, "ln1"),
+                qkv: linear(&qkv_w, &qkv_b, 3 * d, d, "qkv"),
+                proj: linear(t(&p("attn.proj.weight"))?, t(&p("attn.proj.bias"))?, d, d, "proj"),
+                ln2: affine(t(&p("ln2.weight"))?, t(&p("ln2.bias"))?, "ln2"),
+                fc1: linear(t(&p("mlp.0.weight"))?, t(&p("mlp.0.bias"))?, 4 * d, d, "fc1"),
+                fc2: linear(t(&p("mlp.2.weight"))?, t(&p("mlp.2.bias"))?, d, 4 * d, "fc2"),
+            });
+        }
+        let ln_f = affine(t("ln_f.weight")?, t("ln_f.bias")?, "ln_f");
+        let mut head = padded_rows(t("action_pred.weight")?, a, d);
+        let head_off_b = head.len() as u32;
+        head.extend_from_slice(t("action_pred.bias")?);
+        let head = gpu.upload("head", &head);
+        let _ = s;
+        Ok(BesoGpt {
+            cfg,
+            embed,
+            embed_off: off,
+            blocks,
+            ln_f,
+            head,
+            head_off_b,
+        })
+    }
+
+    /// Tokens for a history of length t: sigma, G goals, t (state, action) pairs.
+    pub fn tokens(&self, t: usize) -> usize {
+        1 + self.cfg.goal_seq_len + 2 * t
+    }
+
+    /// Bytes of the largest activation buffer per network row.
+    pub fn bytes_per_row(&self, t: usize) -> u64 {
+        let d = self.cfg.embed_dim;
+        (self.tokens(t) * pad4(4 * d).max(pad4(3 * d)) * 4) as u64
+    }
+
+    pub fn activations(&self, gpu: &Gpu, rows: usize, t: usize) -> Activations {
+        let d = self.cfg.embed_dim;
+        let m = (rows * self.tokens(t)) as u64;
+        let buf = |label: &str, width: usize| gpu.storage(label, m * pad4(width) as u64 * 4);
+        Activations {
+            rows,
+            tokens: self.tokens(t),
+            resid: buf("resid", d),
+            h: buf("h", d),
+            qkv: buf("qkv", 3 * d),
+            att: buf("att", d),
+            mlp: buf("mlp", 4 * d),
+        }
+    }
+
+    /// Layer bind groups, appended to `out`.
+    pub fn bind_layers(&self, gpu: &Gpu, params: &wgpu::Buffer, act: &Activations, out: &mut Vec<wgpu::BindGroup>) -> NetBindings {
+        let first = out.len();
+        for b in &self.blocks {
+            out.push(gpu.bind(Kernel::LayerNorm, params, &[&act.resid, &b.ln1, &act.h]));
+            out.push(gpu.bind(Kernel::Linear, params, &[&act.h, &b.qkv.weight, &b.qkv.bias, &act.qkv]));
+            out.push(gpu.bind(Kernel::Attention, params, &[&act.qkv, &act.att]));
+            out.push(gpu.bind(Kernel::Linear, params, &[&act.att, &b.proj.weight, &b.proj.bias, &act.resid]));
+            out.push(gpu.bind(Kernel::LayerNorm, params, &[&act.resid, &b.ln2, &act.h]));
+            out.push(gpu.bind(Kernel::Linear, params, &[&act.h, &b.fc1.weight, &b.fc1.bias, &act.mlp]));
+            out.push(gpu.bind(Kernel::Linear, params, &[&act.mlp, &b.fc2.weight, &b.fc2.bias, &act.resid]));
+        }
+        out.push(gpu.bind(Kernel::LayerNorm, params, &[&act.resid, &self.ln_f, &act.h]));
+        NetBindings { first }
+    }
+
+    pub fn bind_embed(&self, gpu: &Gpu, params: &wgpu::Buffer, obs: &wgpu::Buffer, goal: &wgpu::Buffer, state: &wgpu::Buffer, act: &Activations) -> wgpu::BindGroup {
+        gpu.bind(Kernel::BesoEmbed, params, &[obs, goal, state, &self.embed, &act.resid])
+    }
+
+    pub fn bind_head(&self, gpu: &Gpu, params: &wgpu::Buffer, state: &wgpu::Buffer, act: &Activations) -> wgpu::BindGroup {
+        gpu.bind(Kernel::Precond, params, &[&act.h, &self.head, state])
+    }
+
+    /// One denoiser evaluation D(x, sigma) for a chunk: embedding, the
+    /// blocks, the final LayerNorm, then head + preconditioning + guidance.
+    pub fn encode(&self, nb: &NetBindings, e: &EvalArgs, out: &mut Vec<Dispatch>) {
+        let c = &self.cfg;
+        let d = c.embed_dim;
+        let tokens = self.tokens(e.t);
+        let m = (e.rows * tokens) as u32;
+        let pre = karras(e.sigma, e.sigma_data);
+        let c_noise = e.sigma.ln() / 4.0;
+        let o = &self.embed_off;
+        out.push(Dispatch::new(
+            Kernel::BesoEmbed,
+            e.embed_bg,
+            &[
+                e.rows as u32, e.batch as u32, e.cond_rows as u32, tokens as u32, e.t as u32,
+                c.goal_seq_len as u32, c.obs_dim as u32, c.action_dim as u32, d as u32, pad4(d) as u32,
+                e.x_off, o[0], o[1], o[2], o[3], o[4], o[5], f(pre.c_in), f(c_noise), 0,
+            ],
+            (m as u64) * d as u64,
+        ));
+        let ln = |bg: usize, out: &mut Vec<Dispatch>| {
+            out.push(Dispatch::new(Kernel::LayerNorm, bg, &[m, d as u32, pad4(d) as u32, f(1e-5)], m as u64));
+        };
+        let lin = |bg: usize, l: &Linear, epilogue: u32, out: &mut Vec<Dispatch>| {
+            let tiles_n = l.n.div_ceil(4) as u32;
+            out.push(Dispatch::new(
+                Kernel::Linear,
+                bg,
+                &[m, l.n as u32, (pad4(l.k) / 4) as u32, (pad4(l.k) / 4) as u32, pad4(l.n) as u32, tiles_n, epilogue, 0],
+                (m as u64).div_ceil(4) * tiles_n as u64,
+            ));
+        };
+        let hs = d / c.n_heads;
+        let scale = (1.0f64 / (hs as f64).sqrt()) as f32;
+        for (i, b) in self.blocks.iter().enumerate() {
+            let bg = nb.first + 7 * i;
+            ln(bg, out);
+            lin(bg + 1, &b.qkv, 0, out);
+            out.push(Dispatch::new(
+                Kernel::Attention,
+                bg + 2,
+                &[e.rows as u32, tokens as u32, c.n_heads as u32, hs as u32, pad4(3 * d) as u32, pad4(d) as u32, d as u32, f(scale)],
+                (e.rows * c.n_heads * tokens) as u64,
+            ));
+            lin(bg + 3, &b.proj, 2, out);
+            ln(bg + 4, out);
+            lin(bg + 5, &b.fc1, 1, out);
+            lin(bg + 6, &b.fc2, 2, out);
+        }
+        ln(nb.first + 7 * self.blocks.len(), out);
+        out.push(Dispatch::new(
+            Kernel::Precond,
+            e.head_bg,
+            &[
+                e.batch as u32, e.t as u32, c.action_dim as u32, c.goal_seq_len as u32, tokens as u32, d as u32,
+                pad4(d) as u32, e.passes as u32, e.x_off, e.out_off, self.head_off_b, 0,
+                f(pre.c_skip), f(pre.c_out), f(e.guidance), 0,
+            ],
+            (e.batch * e.t * c.action_dim) as u64,
+        ));
+    }
+}
+
+/// Longest token sequence the attention kernel holds (its MAX_TOKENS).
+pub const MAX_TOKENS: usize = 128;

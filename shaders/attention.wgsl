@@ -1,0 +1,66 @@
+// Causal multi-head self-attention for short sequences, any head size.
+// One invocation per (row, head, query token): scores against keys j <= i,
+// softmax with the max subtracted, then probabilities times values.
+// q, k, v sit side by side in one buffer (the fused QKV linear's output).
+
+const MAX_TOKENS: u32 = 128u;
+
+struct Params {
+    rows: u32,
+    tokens: u32,
+    heads: u32,
+    head_size: u32,
+    ld_qkv: u32, // row stride of qkv (floats); q at 0, k at d, v at 2d
+    ld_y: u32,
+    d: u32,
+    scale: f32,  // f32(1/sqrt(head_size)), applied after the dot product as upstream
+}
+
+@group(0) @binding(0) var<uniform> p: Params;
+@group(0) @binding(1) var<storage, read> qkv: array<f32>;
+@group(0) @binding(2) var<storage, read_write> y: array<f32>;
+
+@compute @workgroup_size(64)
+fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let id = gid.x + gid.y * nwg.x * 64u;
+    if (id >= p.rows * p.heads * p.tokens) {
+        return;
+    }
+    let i = id % p.tokens;
+    let h = (id / p.tokens) % p.heads;
+    let r = id / (p.tokens * p.heads);
+    let row0 = r * p.tokens;
+    let q = (row0 + i) * p.ld_qkv + h * p.head_size;
+    let kcol = p.d + h * p.head_size;
+    let vcol = 2u * p.d + h * p.head_size;
+
+    var prob: array<f32, MAX_TOKENS>;
+    var m = -3.4028235e38;
+    for (var j = 0u; j <= i; j++) {
+        let k = (row0 + j) * p.ld_qkv + kcol;
+        var s = 0.0;
+        for (var c = 0u; c < p.head_size; c++) {
+            s += qkv[q + c] * qkv[k + c];
+        }
+        s = s * p.scale;
+        prob[j] = s;
+        m = max(m, s);
+    }
+    var sum = 0.0;
+    for (var j = 0u; j <= i; j++) {
+        let e = exp(prob[j] - m);
+        prob[j] = e;
+        sum += e;
+    }
+    for (var j = 0u; j <= i; j++) {
+        prob[j] = prob[j] / sum;
+    }
+    let out = (row0 + i) * p.ld_y + h * p.head_size;
+    for (var c = 0u; c < p.head_size; c++) {
+        var acc = 0.0;
+        for (var j = 0u; j <= i; j++) {
+            acc += prob[j] * qkv[(row0 + j) * p.ld_qkv + vcol + c];
+        }
+        y[out + c] = acc;
+    }
+}

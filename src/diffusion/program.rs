@@ -1,0 +1,116 @@
+//! The step API samplers are written against. A sampler never touches the
+//! GPU: it records a short program of denoiser evaluations, linear updates
+//! and noise draws over "slots" (vectors shaped like x). The runtime turns
+//! the program into dispatches of one pass, for every chunk of the batch.
+
+/// A vector the size of x [B, t, A] in the sampler's state buffer.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub struct Slot(pub u32);
+
+#[derive(Clone, Debug, PartialEq)]
+pub enum Op {
+    /// `out = D(x, sigma)`: network, preconditioning and guidance.
+    Denoise { x: Slot, sigma: f32, out: Slot },
+    /// `out = sum coef * slot` (at most four terms; `out` may be an input).
+    Combine { out: Slot, terms: Vec<(f32, Slot)> },
+    /// `out = scale * N(0, 1)` from the engine's generator.
+    Noise { out: Slot, draw: u32, scale: f32 },
+}
+
+/// Where a sampler's noise comes from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum NoiseSource {
+    /// The caller uploaded one draw per step: slots `first .. first + steps`.
+    Given { first: u32, steps: u32 },
+    /// Drawn on the GPU from the seed.
+    Generated,
+}
+
+/// A recorded sampling run.
+#[derive(Clone, Debug)]
+pub struct Program {
+    pub ops: Vec<Op>,
+    pub slots: u32,
+    noise: NoiseSource,
+    draws: u32,
+    scratch_noise: Option<Slot>,
+}
+
+/// Slot 0 is always x: it holds x_init on entry and x0 on exit.
+pub const X: Slot = Slot(0);
+
+impl Program {
+    /// `reserved` slots after x are set aside (for given noise).
+    pub fn new(noise: NoiseSource, reserved: u32) -> Self {
+        Program {
+            ops: Vec::new(),
+            slots: 1 + reserved,
+            noise,
+            draws: 0,
+            scratch_noise: None,
+        }
+    }
+
+    /// A fresh scratch vector.
+    pub fn slot(&mut self) -> Slot {
+        self.slots += 1;
+        Slot(self.slots - 1)
+    }
+
+    pub fn denoise(&mut self, x: Slot, sigma: f32, out: Slot) {
+        self.ops.push(Op::Denoise { x, sigma, out });
+    }
+
+    /// `out = sum coef * slot`; longer sums are split left to right.
+    pub fn combine(&mut self, out: Slot, terms: &[(f32, Slot)]) {
+        assert!(!terms.is_empty());
+        let mut rest = terms;
+        let first = rest.len().min(4);
+        self.ops.push(Op::Combine {
+            out,
+            terms: rest[..first].to_vec(),
+        });
+        rest = &rest[first..];
+        while !rest.is_empty() {
+            let n = rest.len().min(3);
+            let mut t = vec![(1.0, out)];
+            t.extend_from_slice(&rest[..n]);
+            self.ops.push(Op::Combine { out, terms: t });
+            rest = &rest[n..];
+        }
+    }
+
+    /// The standard-normal draw step `step` uses: the caller's row of
+    /// `step_noise`, or a fresh draw keyed by (seed, row, draw counter).
+    pub fn noise(&mut self, step: usize) -> Slot {
+        match self.noise {
+            NoiseSource::Given { first, steps } => {
+                assert!((step as u32) < steps, "step_noise has too few rows");
+                Slot(first + step as u32)
+            }
+            NoiseSource::Generated => {
+                let out = match self.scratch_noise {
+                    Some(s) => s,
+                    None => {
+                        let s = self.slot();
+                        self.scratch_noise = Some(s);
+                        s
+                    }
+                };
+                // Draw 0 is x_init's; sampler draws count from 1.
+                self.draws += 1;
+                self.ops.push(Op::Noise {
+                    out,
+                    draw: self.draws,
+                    scale: 1.0,
+                });
+                out
+            }
+        }
+    }
+
+    /// Network evaluations this program makes.
+    pub fn evaluations(&self) -> usize {
+        self.ops.iter().filter(|o| matches!(o, Op::Denoise { .. })).count()
+    }
+}

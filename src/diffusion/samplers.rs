@@ -1,0 +1,328 @@
+//! The samplers of upstream BESO (`gc_sampling.py`, after k-diffusion), each
+//! a short function whose lines follow its paper's update. They record a
+//! [`Program`]; every scalar is computed here in f32, in upstream's order.
+
+use super::program::{Program, Slot, X};
+use crate::error::{Error, Result};
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Sampler {
+    Ddim,
+    Euler,
+    EulerAncestral,
+    Heun,
+    Dpm2,
+    Dpm2Ancestral,
+    Dpmpp2s,
+    Dpmpp2sAncestral,
+    Dpmpp2m,
+}
+
+pub struct SamplerInfo {
+    pub sampler: Sampler,
+    pub name: &'static str,
+    /// Other names upstream dispatches to the same function.
+    pub aliases: &'static [&'static str],
+    /// Network evaluations per step (the last step may use fewer).
+    pub evals_per_step: usize,
+    pub stochastic: bool,
+    pub paper: &'static str,
+}
+
+pub const SAMPLERS: &[SamplerInfo] = &[
+    SamplerInfo { sampler: Sampler::Ddim, name: "ddim", aliases: &[], evals_per_step: 1, stochastic: false, paper: "Song et al. 2021, DDIM (as the DPM-Solver-1 form)" },
+    SamplerInfo { sampler: Sampler::Euler, name: "euler", aliases: &[], evals_per_step: 1, stochastic: false, paper: "Karras et al. 2022, Alg. 2 (Euler)" },
+    SamplerInfo { sampler: Sampler::EulerAncestral, name: "euler_ancestral", aliases: &[], evals_per_step: 1, stochastic: true, paper: "k-diffusion (ancestral Euler)" },
+    SamplerInfo { sampler: Sampler::Heun, name: "heun", aliases: &[], evals_per_step: 2, stochastic: false, paper: "Karras et al. 2022, Alg. 2" },
+    SamplerInfo { sampler: Sampler::Dpm2, name: "dpm_2", aliases: &["dpm"], evals_per_step: 2, stochastic: false, paper: "Karras et al. 2022 (DPM-Solver-2 style midpoint)" },
+    SamplerInfo { sampler: Sampler::Dpm2Ancestral, name: "dpm_2_ancestral", aliases: &["ancestral"], evals_per_step: 2, stochastic: true, paper: "k-diffusion (ancestral DPM-2)" },
+    SamplerInfo { sampler: Sampler::Dpmpp2s, name: "dpmpp_2s", aliases: &[], evals_per_step: 2, stochastic: false, paper: "Lu et al. 2022, DPM-Solver++(2S)" },
+    SamplerInfo { sampler: Sampler::Dpmpp2sAncestral, name: "dpmpp_2s_ancestral", aliases: &[], evals_per_step: 2, stochastic: true, paper: "Lu et al. 2022, DPM-Solver++(2S) ancestral" },
+    SamplerInfo { sampler: Sampler::Dpmpp2m, name: "dpmpp_2m", aliases: &[], evals_per_step: 1, stochastic: false, paper: "Lu et al. 2022, DPM-Solver++(2M)" },
+];
+
+impl std::str::FromStr for Sampler {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
+        SAMPLERS
+            .iter()
+            .find(|i| i.name == s || i.aliases.contains(&s))
+            .map(|i| i.sampler)
+            .ok_or_else(|| Error::UnknownSampler {
+                found: s.to_string(),
+                expected: SAMPLERS.iter().map(|i| i.name).collect::<Vec<_>>().join(", "),
+            })
+    }
+}
+
+impl Sampler {
+    pub fn info(self) -> &'static SamplerInfo {
+        SAMPLERS.iter().find(|i| i.sampler == self).unwrap()
+    }
+}
+
+/// Churn and ancestral options, upstream names and defaults.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct SamplerOptions {
+    pub s_churn: f32,
+    pub s_tmin: f32,
+    pub s_tmax: f32,
+    pub s_noise: f32,
+    pub eta: f32,
+}
+
+impl Default for SamplerOptions {
+    fn default() -> Self {
+        SamplerOptions { s_churn: 0.0, s_tmin: 0.0, s_tmax: f32::INFINITY, s_noise: 1.0, eta: 1.0 }
+    }
+}
+
+/// Records `sampler` over `sigmas` (ending in 0) into `p`.
+pub fn record(sampler: Sampler, p: &mut Program, sigmas: &[f32], o: &SamplerOptions) {
+    match sampler {
+        Sampler::Ddim => sample_ddim(p, sigmas),
+        Sampler::Euler => sample_euler(p, sigmas, o),
+        Sampler::EulerAncestral => sample_euler_ancestral(p, sigmas, o),
+        Sampler::Heun => sample_heun(p, sigmas, o),
+        Sampler::Dpm2 => sample_dpm_2(p, sigmas, o),
+        Sampler::Dpm2Ancestral => sample_dpm_2_ancestral(p, sigmas, o),
+        Sampler::Dpmpp2s => sample_dpmpp_2s(p, sigmas),
+        Sampler::Dpmpp2sAncestral => sample_dpmpp_2s_ancestral(p, sigmas, o),
+        Sampler::Dpmpp2m => sample_dpmpp_2m(p, sigmas),
+    }
+}
+
+fn t_fn(sigma: f32) -> f32 {
+    -sigma.ln()
+}
+
+fn sigma_fn(t: f32) -> f32 {
+    (-t).exp()
+}
+
+/// torch.lerp: `start + w (end - start)` for |w| < 0.5, else `end - (end - start)(1 - w)`.
+fn lerp(start: f32, end: f32, w: f32) -> f32 {
+    if w.abs() < 0.5 {
+        start + w * (end - start)
+    } else {
+        end - (end - start) * (1.0 - w)
+    }
+}
+
+/// (sigma_down, sigma_up) of an ancestral step, literally as upstream (f32).
+fn get_ancestral_step(sigma_from: f32, sigma_to: f32, eta: f32) -> (f32, f32) {
+    if eta == 0.0 {
+        return (sigma_to, 0.0);
+    }
+    let sigma_up = sigma_to
+        .min(eta * (sigma_to * sigma_to * (sigma_from * sigma_from - sigma_to * sigma_to) / (sigma_from * sigma_from)).sqrt());
+    let sigma_down = (sigma_to * sigma_to - sigma_up * sigma_up).sqrt();
+    (sigma_down, sigma_up)
+}
+
+/// `d = (x - denoised) / sigma`.
+fn to_d(p: &mut Program, d: Slot, x: Slot, sigma: f32, denoised: Slot) {
+    p.combine(d, &[(1.0 / sigma, x), (-1.0 / sigma, denoised)]);
+}
+
+/// Karras churn: gamma, sigma_hat, and x moved up to sigma_hat with fresh noise.
+fn churn(p: &mut Program, sigmas: &[f32], i: usize, o: &SamplerOptions) -> f32 {
+    let n = (sigmas.len() - 1) as f32;
+    let gamma = if o.s_tmin <= sigmas[i] && sigmas[i] <= o.s_tmax {
+        (o.s_churn / n).min(2f32.sqrt() - 1.0)
+    } else {
+        0.0
+    };
+    let sigma_hat = sigmas[i] * (gamma + 1.0);
+    if gamma > 0.0 {
+        // Upstream draws eps every step; unused draws change nothing.
+        let eps = p.noise(i);
+        let scale = o.s_noise * (sigma_hat * sigma_hat - sigmas[i] * sigmas[i]).sqrt();
+        p.combine(X, &[(1.0, X), (scale, eps)]);
+    }
+    sigma_hat
+}
+
+/// DDIM in its exponential-integrator form: x <- (sigma_{i+1}/sigma_i) x - expm1(-h) D.
+pub fn sample_ddim(p: &mut Program, sigmas: &[f32]) {
+    let denoised = p.slot();
+    for i in 0..sigmas.len() - 1 {
+        if sigmas[i + 1] == 0.0 {
+            // t_{i+1} = inf: the ratio is 0 and expm1(-inf) = -1, so x = D.
+            p.denoise(X, sigmas[i], X);
+            continue;
+        }
+        p.denoise(X, sigmas[i], denoised);
+        let (t, t_next) = (t_fn(sigmas[i]), t_fn(sigmas[i + 1]));
+        let h = t_next - t;
+        p.combine(X, &[(sigma_fn(t_next) / sigma_fn(t), X), (-(-h).exp_m1(), denoised)]);
+    }
+}
+
+/// Karras et al. Alg. 2 with the Euler step (churn optional).
+pub fn sample_euler(p: &mut Program, sigmas: &[f32], o: &SamplerOptions) {
+    let (denoised, d) = (p.slot(), p.slot());
+    for i in 0..sigmas.len() - 1 {
+        let sigma_hat = churn(p, sigmas, i, o);
+        p.denoise(X, sigma_hat, denoised);
+        to_d(p, d, X, sigma_hat, denoised);
+        let dt = sigmas[i + 1] - sigma_hat;
+        p.combine(X, &[(1.0, X), (dt, d)]);
+    }
+}
+
+/// Ancestral Euler: step down to sigma_down, then add noise of sigma_up.
+pub fn sample_euler_ancestral(p: &mut Program, sigmas: &[f32], o: &SamplerOptions) {
+    let (denoised, d) = (p.slot(), p.slot());
+    for i in 0..sigmas.len() - 1 {
+        p.denoise(X, sigmas[i], denoised);
+        let (sigma_down, sigma_up) = get_ancestral_step(sigmas[i], sigmas[i + 1], o.eta);
+        to_d(p, d, X, sigmas[i], denoised);
+        let dt = sigma_down - sigmas[i];
+        p.combine(X, &[(1.0, X), (dt, d)]);
+        if sigma_down > 0.0 {
+            let noise = p.noise(i);
+            p.combine(X, &[(1.0, X), (o.s_noise * sigma_up, noise)]);
+        }
+    }
+}
+
+/// Heun's second-order method (Karras et al. Alg. 2); Euler on the last step.
+pub fn sample_heun(p: &mut Program, sigmas: &[f32], o: &SamplerOptions) {
+    let (denoised, d, x_2, d_2) = (p.slot(), p.slot(), p.slot(), p.slot());
+    for i in 0..sigmas.len() - 1 {
+        let sigma_hat = churn(p, sigmas, i, o);
+        p.denoise(X, sigma_hat, denoised);
+        to_d(p, d, X, sigma_hat, denoised);
+        let dt = sigmas[i + 1] - sigma_hat;
+        if sigmas[i + 1] == 0.0 {
+            p.combine(X, &[(1.0, X), (dt, d)]);
+        } else {
+            p.combine(x_2, &[(1.0, X), (dt, d)]);
+            p.denoise(x_2, sigmas[i + 1], denoised);
+            to_d(p, d_2, x_2, sigmas[i + 1], denoised);
+            // d' = (d + d_2) / 2; x = x + d' dt
+            p.combine(d, &[(0.5, d), (0.5, d_2)]);
+            p.combine(X, &[(1.0, X), (dt, d)]);
+        }
+    }
+}
+
+/// DPM-Solver-2 (midpoint in log sigma); Euler on the last step.
+pub fn sample_dpm_2(p: &mut Program, sigmas: &[f32], o: &SamplerOptions) {
+    let (denoised, d, x_2) = (p.slot(), p.slot(), p.slot());
+    for i in 0..sigmas.len() - 1 {
+        let sigma_hat = churn(p, sigmas, i, o);
+        p.denoise(X, sigma_hat, denoised);
+        to_d(p, d, X, sigma_hat, denoised);
+        if sigmas[i + 1] == 0.0 {
+            p.combine(X, &[(1.0, X), (sigmas[i + 1] - sigma_hat, d)]);
+        } else {
+            let sigma_mid = lerp(sigma_hat.ln(), sigmas[i + 1].ln(), 0.5).exp();
+            let (dt_1, dt_2) = (sigma_mid - sigma_hat, sigmas[i + 1] - sigma_hat);
+            p.combine(x_2, &[(1.0, X), (dt_1, d)]);
+            p.denoise(x_2, sigma_mid, denoised);
+            to_d(p, d, x_2, sigma_mid, denoised);
+            p.combine(X, &[(1.0, X), (dt_2, d)]);
+        }
+    }
+}
+
+/// Ancestral DPM-2: the midpoint step to sigma_down, then noise of sigma_up.
+pub fn sample_dpm_2_ancestral(p: &mut Program, sigmas: &[f32], o: &SamplerOptions) {
+    let (denoised, d, x_2) = (p.slot(), p.slot(), p.slot());
+    for i in 0..sigmas.len() - 1 {
+        p.denoise(X, sigmas[i], denoised);
+        let (sigma_down, sigma_up) = get_ancestral_step(sigmas[i], sigmas[i + 1], o.eta);
+        to_d(p, d, X, sigmas[i], denoised);
+        if sigma_down == 0.0 {
+            p.combine(X, &[(1.0, X), (sigma_down - sigmas[i], d)]);
+        } else {
+            let sigma_mid = lerp(sigmas[i].ln(), sigma_down.ln(), 0.5).exp();
+            let (dt_1, dt_2) = (sigma_mid - sigmas[i], sigma_down - sigmas[i]);
+            p.combine(x_2, &[(1.0, X), (dt_1, d)]);
+            p.denoise(x_2, sigma_mid, denoised);
+            to_d(p, d, x_2, sigma_mid, denoised);
+            p.combine(X, &[(1.0, X), (dt_2, d)]);
+        }
+        if sigma_up != 0.0 {
+            let noise = p.noise(i);
+            p.combine(X, &[(1.0, X), (o.s_noise * sigma_up, noise)]);
+        }
+    }
+}
+
+/// One DPM-Solver++ first-order update from sigma to sigma_to with `denoised`.
+fn dpmpp_1(p: &mut Program, out: Slot, x: Slot, sigma: f32, sigma_to: f32, denoised: Slot) {
+    let (t, t_to) = (t_fn(sigma), t_fn(sigma_to));
+    let h = t_to - t;
+    p.combine(out, &[(sigma_fn(t_to) / sigma_fn(t), x), (-(-h).exp_m1(), denoised)]);
+}
+
+/// The shared body of DPM-Solver++(2S): midpoint s = t + h/2, then the full step.
+fn dpmpp_2s_step(p: &mut Program, sigma: f32, sigma_to: f32, denoised: Slot, x_2: Slot) {
+    let (t, t_next) = (t_fn(sigma), t_fn(sigma_to));
+    let r = 0.5f32;
+    let h = t_next - t;
+    let s = t + r * h;
+    p.combine(x_2, &[(sigma_fn(s) / sigma_fn(t), X), (-(-h * r).exp_m1(), denoised)]);
+    p.denoise(x_2, sigma_fn(s), denoised);
+    p.combine(X, &[(sigma_fn(t_next) / sigma_fn(t), X), (-(-h).exp_m1(), denoised)]);
+}
+
+/// DPM-Solver++(2S); Euler on the last step.
+pub fn sample_dpmpp_2s(p: &mut Program, sigmas: &[f32]) {
+    let (denoised, d, x_2) = (p.slot(), p.slot(), p.slot());
+    for i in 0..sigmas.len() - 1 {
+        p.denoise(X, sigmas[i], denoised);
+        if sigmas[i + 1] == 0.0 {
+            to_d(p, d, X, sigmas[i], denoised);
+            p.combine(X, &[(1.0, X), (sigmas[i + 1] - sigmas[i], d)]);
+        } else {
+            dpmpp_2s_step(p, sigmas[i], sigmas[i + 1], denoised, x_2);
+        }
+    }
+}
+
+/// Ancestral DPM-Solver++(2S): targets sigma_down, then adds noise of
+/// sigma_up after every step (upstream draws on the last step too).
+pub fn sample_dpmpp_2s_ancestral(p: &mut Program, sigmas: &[f32], o: &SamplerOptions) {
+    let (denoised, d, x_2) = (p.slot(), p.slot(), p.slot());
+    for i in 0..sigmas.len() - 1 {
+        p.denoise(X, sigmas[i], denoised);
+        let (sigma_down, sigma_up) = get_ancestral_step(sigmas[i], sigmas[i + 1], o.eta);
+        if sigma_down == 0.0 {
+            to_d(p, d, X, sigmas[i], denoised);
+            p.combine(X, &[(1.0, X), (sigma_down - sigmas[i], d)]);
+        } else {
+            dpmpp_2s_step(p, sigmas[i], sigma_down, denoised, x_2);
+        }
+        let noise = p.noise(i);
+        p.combine(X, &[(1.0, X), (o.s_noise * sigma_up, noise)]);
+    }
+}
+
+/// DPM-Solver++(2M): the multistep correction from the previous denoised.
+pub fn sample_dpmpp_2m(p: &mut Program, sigmas: &[f32]) {
+    let (denoised, old_denoised, denoised_d) = (p.slot(), p.slot(), p.slot());
+    for i in 0..sigmas.len() - 1 {
+        if sigmas[i + 1] == 0.0 {
+            // t_next = inf: x = D exactly (see ddim).
+            p.denoise(X, sigmas[i], X);
+            continue;
+        }
+        p.denoise(X, sigmas[i], denoised);
+        if i == 0 {
+            dpmpp_1(p, X, X, sigmas[i], sigmas[i + 1], denoised);
+        } else {
+            let (t, t_next) = (t_fn(sigmas[i]), t_fn(sigmas[i + 1]));
+            let h = t_next - t;
+            let h_last = t - t_fn(sigmas[i - 1]);
+            let r = h_last / h;
+            let w = 1.0 / (2.0 * r);
+            p.combine(denoised_d, &[(1.0 + w, denoised), (-w, old_denoised)]);
+            dpmpp_1(p, X, X, sigmas[i], sigmas[i + 1], denoised_d);
+        }
+        p.combine(old_denoised, &[(1.0, denoised)]);
+    }
+}

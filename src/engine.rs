@@ -1,0 +1,492 @@
+//! A loaded model and its sample call: validate the request, record the
+//! sampler's program, expand it into dispatches for every chunk of the
+//! batch, run it as one pass and one submit, read x0 back once.
+
+use crate::diffusion::program::{NoiseSource, Op, Program, Slot, X};
+use crate::diffusion::samplers::{self, Sampler, SamplerOptions};
+use crate::diffusion::schedule::{self, Schedule};
+use crate::error::{Error, Result};
+use crate::gpu::{CallStats, Dispatch, Gpu, Kernel, Recorder};
+use crate::model::beso_gpt::{Activations, BesoGpt, EvalArgs, NetBindings};
+use crate::policy::Normalizer;
+use crate::weights::{ModelFile, ModelMeta};
+use std::collections::HashMap;
+use std::path::Path;
+use std::sync::{Arc, Mutex};
+
+/// Most denoising steps a call may ask for.
+pub const MAX_STEPS: usize = 10_000;
+
+/// A model loaded onto a device: load once, sample many (from many threads).
+pub struct Model {
+    gpu: Arc<Gpu>,
+    pub meta: ModelMeta,
+    pub net: BesoGpt,
+    pub normalizer: Normalizer,
+    plans: Mutex<HashMap<PlanKey, Arc<Mutex<Plan>>>>,
+    /// Caps the rows of one chunk below what the device allows (tests).
+    max_chunk_rows: Option<usize>,
+}
+
+/// Everything a sample call takes. Tensors are row-major f32 in model space.
+#[derive(Clone, Debug)]
+pub struct SampleRequest<'a> {
+    /// [B, t, S] with 1 <= t <= T (a shorter history at episode start).
+    pub obs: &'a [f32],
+    /// [B, G, S].
+    pub goal: &'a [f32],
+    pub batch: usize,
+    /// Starting point [B, t, A], already scaled by sigma_max; else drawn from the seed.
+    pub x_init: Option<&'a [f32]>,
+    /// One standard-normal draw per step [steps, B, t, A]; else drawn from the seed.
+    pub step_noise: Option<&'a [f32]>,
+    pub settings: Settings,
+}
+
+/// Sampler settings; `None` takes the model file's default.
+#[derive(Clone, Debug, Default)]
+pub struct Settings {
+    pub sampler: Option<String>,
+    pub schedule: Option<String>,
+    pub steps: Option<usize>,
+    pub sigma_min: Option<f32>,
+    pub sigma_max: Option<f32>,
+    pub rho: Option<f32>,
+    pub guidance: Option<f32>,
+    pub seed: u64,
+    pub options: SamplerOptions,
+}
+
+/// What a sample call returns.
+#[derive(Clone, Debug)]
+pub struct SampleOutput {
+    /// [B, t, A]: the sampler's raw output, model space, unclipped.
+    pub x0: Vec<f32>,
+    /// [B, A]: the last window position, clipped and mapped to environment units.
+    pub actions: Vec<f32>,
+    pub t: usize,
+    pub sigmas: Vec<f32>,
+    pub stats: CallStats,
+}
+
+/// The resolved settings of one call.
+#[derive(Clone, Debug)]
+pub struct Resolved {
+    pub sampler: Sampler,
+    pub schedule: Schedule,
+    pub steps: usize,
+    pub sigmas: Vec<f32>,
+    pub guidance: f32,
+}
+
+#[derive(Clone, Copy, PartialEq, Eq, Hash)]
+struct PlanKey {
+    batch: usize,
+    t: usize,
+    passes: usize,
+}
+
+struct Chunk {
+    b0: usize,
+    rows: usize,
+    obs: wgpu::Buffer,
+    goal: wgpu::Buffer,
+    state: wgpu::Buffer,
+    state_slots: u32,
+}
+
+/// Buffers and bind groups for one (batch, history length, passes); built on
+/// first use and reused by every later call with the same key.
+struct Plan {
+    chunks: Vec<Chunk>,
+    act: Activations,
+    recorder: Recorder,
+    bind_groups: Vec<wgpu::BindGroup>,
+    layers: NetBindings,
+    /// Per chunk: (embed, head, solver, rng) bind group indices.
+    chunk_bgs: Vec<[usize; 4]>,
+    dispatches: Vec<Dispatch>,
+}
+
+impl Model {
+    pub fn open(gpu: Arc<Gpu>, path: impl AsRef<Path>) -> Result<Model> {
+        let file = ModelFile::open(path)?;
+        Self::from_file(gpu, &file)
+    }
+
+    pub fn from_file(gpu: Arc<Gpu>, file: &ModelFile) -> Result<Model> {
+        if file.meta.architecture != "beso_gpt" {
+            return Err(Error::UnknownArchitecture {
+                found: file.meta.architecture.clone(),
+                expected: "beso_gpt".into(),
+            });
+        }
+        let d = &file.meta.diffusion;
+        let bad = |reason: String| Error::BadMetadata {
+            path: file.path.clone(),
+            reason,
+        };
+        if !(d.sigma_data > 0.0 && d.sigma_data.is_finite()) {
+            return Err(bad(format!("sigma_data must be positive, got {}", d.sigma_data)));
+        }
+        // Defaults must themselves be valid settings.
+        d.sampler.parse::<Sampler>().map_err(|e| bad(format!("default sampler: {e}")))?;
+        d.schedule.parse::<Schedule>().map_err(|e| bad(format!("default schedule: {e}")))?;
+        let net = BesoGpt::load(&gpu, file)?;
+        let normalizer = Normalizer::from_file(file, net.cfg.obs_dim, net.cfg.action_dim)?;
+        let total: u64 = file.tensors.values().map(|t| t.data.len() as u64 * 4).sum();
+        if total > gpu.limits.max_buffer_size.saturating_mul(64) {
+            return Err(Error::TooLarge(format!("{total} bytes of weights")));
+        }
+        Ok(Model {
+            gpu,
+            meta: file.meta.clone(),
+            net,
+            normalizer,
+            plans: Mutex::new(HashMap::new()),
+            max_chunk_rows: None,
+        })
+    }
+
+    /// Caps the batch rows per chunk (to test chunking on small batches).
+    pub fn set_max_chunk_rows(&mut self, rows: Option<usize>) {
+        self.max_chunk_rows = rows;
+        self.plans.lock().unwrap().clear();
+    }
+
+    pub fn gpu(&self) -> &Arc<Gpu> {
+        &self.gpu
+    }
+
+    /// Resolves a call's settings against the model's defaults and checks them.
+    pub fn resolve(&self, s: &Settings) -> Result<Resolved> {
+        let d = &self.meta.diffusion;
+        let sampler: Sampler = s.sampler.as_deref().unwrap_or(&d.sampler).parse()?;
+        let schedule: Schedule = s.schedule.as_deref().unwrap_or(&d.schedule).parse()?;
+        let steps = s.steps.unwrap_or(d.steps);
+        if steps == 0 || steps > MAX_STEPS {
+            return Err(Error::option("steps", format!("{steps}: expected 1 to {MAX_STEPS}")));
+        }
+        let sigma_min = s.sigma_min.unwrap_or(d.sigma_min);
+        let sigma_max = s.sigma_max.unwrap_or(d.sigma_max);
+        if !(sigma_min > 0.0 && sigma_min.is_finite()) {
+            return Err(Error::option("sigma_min", format!("{sigma_min}: expected a positive finite number")));
+        }
+        if !(sigma_max.is_finite() && sigma_min < sigma_max) {
+            return Err(Error::option(
+                "sigma_max",
+                format!("{sigma_max}: expected a finite number above sigma_min ({sigma_min})"),
+            ));
+        }
+        let rho = s.rho.unwrap_or(d.rho);
+        let guidance = s.guidance.unwrap_or(d.guidance);
+        if !guidance.is_finite() || guidance.abs() > 1e3 {
+            return Err(Error::option("guidance", format!("{guidance}: expected a finite number within +-1000")));
+        }
+        let o = &s.options;
+        for (name, v) in [("s_churn", o.s_churn), ("s_noise", o.s_noise), ("eta", o.eta)] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(Error::option(name, format!("{v}: expected a finite number >= 0")));
+            }
+        }
+        if o.s_tmin.is_nan() || o.s_tmax.is_nan() {
+            return Err(Error::option("s_tmin/s_tmax", "NaN"));
+        }
+        let sigmas = schedule::sigmas(schedule, steps, sigma_min, sigma_max, rho)?;
+        Ok(Resolved {
+            sampler,
+            schedule,
+            steps,
+            sigmas,
+            guidance,
+        })
+    }
+
+    /// Validates the request's tensors; returns the history length t.
+    fn check_request(&self, r: &SampleRequest) -> Result<usize> {
+        let c = &self.net.cfg;
+        let b = r.batch;
+        if b == 0 {
+            return Err(Error::input("batch", "is 0: expected at least one row"));
+        }
+        let per_obs = b * c.obs_dim;
+        if r.obs.is_empty() || r.obs.len() % per_obs != 0 {
+            return Err(Error::input(
+                "obs",
+                format!(
+                    "has {} values: expected [B={b}, t, S={}] with 1 <= t <= {}",
+                    r.obs.len(),
+                    c.obs_dim,
+                    c.obs_seq_len
+                ),
+            ));
+        }
+        let t = r.obs.len() / per_obs;
+        if t > c.obs_seq_len {
+            return Err(Error::input(
+                "obs",
+                format!("has a history of {t} steps: the model's window is {}", c.obs_seq_len),
+            ));
+        }
+        let goal_len = b * c.goal_seq_len * c.obs_dim;
+        if r.goal.len() != goal_len {
+            return Err(Error::input(
+                "goal",
+                format!(
+                    "has {} values: expected [B={b}, G={}, S={}] = {goal_len}",
+                    r.goal.len(),
+                    c.goal_seq_len,
+                    c.obs_dim
+                ),
+            ));
+        }
+        let n = b * t * c.action_dim;
+        finite("obs", r.obs)?;
+        finite("goal", r.goal)?;
+        if let Some(x) = r.x_init {
+            if x.len() != n {
+                return Err(Error::input(
+                    "x_init",
+                    format!("has {} values: expected [B={b}, t={t}, A={}] = {n}", x.len(), c.action_dim),
+                ));
+            }
+            finite("x_init", x)?;
+        }
+        Ok(t)
+    }
+
+    /// One sampling run for the whole batch: one submit, one readback.
+    pub fn sample(&self, r: &SampleRequest) -> Result<SampleOutput> {
+        let t = self.check_request(r)?;
+        let res = self.resolve(&r.settings)?;
+        let c = &self.net.cfg;
+        let n_row = t * c.action_dim;
+        if let Some(noise) = r.step_noise {
+            let want = res.steps * r.batch * n_row;
+            if noise.len() != want {
+                return Err(Error::input(
+                    "step_noise",
+                    format!(
+                        "has {} values: expected [steps={}, B={}, t={t}, A={}] = {want}",
+                        noise.len(),
+                        res.steps,
+                        r.batch,
+                        c.action_dim
+                    ),
+                ));
+            }
+            finite("step_noise", noise)?;
+        }
+        let (passes, cond) = match res.guidance {
+            g if g == 1.0 => (1, true),
+            g if g == 0.0 => (1, false),
+            _ => (2, true),
+        };
+
+        // The sampler's program; given noise occupies slots 1..=steps.
+        let noise = match r.step_noise {
+            Some(_) => NoiseSource::Given {
+                first: 1,
+                steps: res.steps as u32,
+            },
+            None => NoiseSource::Generated,
+        };
+        let reserved = if r.step_noise.is_some() { res.steps as u32 } else { 0 };
+        let mut program = Program::new(noise, reserved);
+        samplers::record(res.sampler, &mut program, &res.sigmas, &r.settings.options);
+
+        let key = PlanKey {
+            batch: r.batch,
+            t,
+            passes,
+        };
+        let plan = self.plan(key, program.slots)?;
+        let mut plan = plan.lock().unwrap();
+        let plan = &mut *plan;
+        if program.slots > plan.chunks[0].state_slots {
+            self.grow_state(plan, key, program.slots);
+        }
+
+        // Uploads: queue writes land before the one submit below.
+        let q = &self.gpu.queue;
+        let (s_dim, g_len) = (c.obs_dim, c.goal_seq_len * c.obs_dim);
+        for ch in &plan.chunks {
+            let rows = ch.b0..ch.b0 + ch.rows;
+            q.write_buffer(&ch.obs, 0, bytemuck::cast_slice(&r.obs[rows.start * t * s_dim..rows.end * t * s_dim]));
+            q.write_buffer(&ch.goal, 0, bytemuck::cast_slice(&r.goal[rows.start * g_len..rows.end * g_len]));
+            let n = (ch.rows * n_row) as u64 * 4;
+            if let Some(x) = r.x_init {
+                q.write_buffer(&ch.state, 0, bytemuck::cast_slice(&x[rows.start * n_row..rows.end * n_row]));
+            }
+            if let Some(noise) = r.step_noise {
+                for s in 0..res.steps {
+                    let base = s * r.batch * n_row;
+                    let src = &noise[base + rows.start * n_row..base + rows.end * n_row];
+                    q.write_buffer(&ch.state, (1 + s) as u64 * n, bytemuck::cast_slice(src));
+                }
+            }
+        }
+
+        // Dispatches, chunk after chunk.
+        plan.dispatches.clear();
+        let sigma_max = res.sigmas[0];
+        for (ci, ch) in plan.chunks.iter().enumerate() {
+            let [embed_bg, head_bg, state_bg, rng_bg] = plan.chunk_bgs[ci];
+            let n = (ch.rows * n_row) as u32;
+            let off = |s: Slot| s.0 * n;
+            if r.x_init.is_none() {
+                plan.dispatches.push(rng(rng_bg, n, n_row, ch.b0, 0, r.settings.seed, off(X), sigma_max));
+            }
+            for op in &program.ops {
+                match op {
+                    Op::Denoise { x, sigma, out } => self.net.encode(
+                        &plan.layers,
+                        &EvalArgs {
+                            rows: ch.rows * passes,
+                            batch: ch.rows,
+                            cond_rows: if cond { ch.rows } else { 0 },
+                            passes,
+                            t,
+                            x_off: off(*x),
+                            out_off: off(*out),
+                            sigma: *sigma,
+                            sigma_data: self.meta.diffusion.sigma_data,
+                            guidance: res.guidance,
+                            embed_bg,
+                            head_bg,
+                        },
+                        &mut plan.dispatches,
+                    ),
+                    Op::Combine { out, terms } => {
+                        let mut offs = [0u32; 4];
+                        let mut coefs = [0u32; 4];
+                        for (k, (cf, s)) in terms.iter().enumerate() {
+                            offs[k] = off(*s);
+                            coefs[k] = cf.to_bits();
+                        }
+                        let mut params = vec![n, terms.len() as u32, off(*out), 0];
+                        params.extend_from_slice(&offs);
+                        params.extend_from_slice(&coefs);
+                        plan.dispatches.push(Dispatch::new(Kernel::Solver, state_bg, &params, n as u64));
+                    }
+                    Op::Noise { out, draw, scale } => {
+                        plan.dispatches.push(rng(rng_bg, n, n_row, ch.b0, *draw, r.settings.seed, off(*out), *scale))
+                    }
+                }
+            }
+        }
+        if !plan.recorder.ensure_capacity(plan.dispatches.len() as u64) {
+            self.rebind(plan);
+        }
+        let outputs: Vec<(&wgpu::Buffer, u64, u64)> =
+            plan.chunks.iter().map(|ch| (&ch.state, 0, (ch.rows * n_row) as u64 * 4)).collect();
+        let x0 = plan.recorder.run(&plan.bind_groups, &plan.dispatches, &outputs)?;
+        let actions = self.normalizer.actions(&x0, r.batch, t);
+        Ok(SampleOutput {
+            x0,
+            actions,
+            t,
+            sigmas: res.sigmas,
+            stats: plan.recorder.stats,
+        })
+    }
+
+    /// Batch rows per chunk: the largest that keeps every binding in limits.
+    pub fn chunk_rows(&self, t: usize, passes: usize, slots: u32) -> usize {
+        let limit = self.gpu.max_binding();
+        let per_net_row = self.net.bytes_per_row(t);
+        let per_state_row = (slots.max(8) as u64) * (t * self.net.cfg.action_dim) as u64 * 4;
+        let rows = (limit / per_net_row / passes as u64).min(limit / per_state_row) as usize;
+        let rows = rows.max(1);
+        self.max_chunk_rows.map_or(rows, |m| rows.min(m.max(1)))
+    }
+
+    fn plan(&self, key: PlanKey, slots: u32) -> Result<Arc<Mutex<Plan>>> {
+        let mut plans = self.plans.lock().unwrap();
+        if let Some(p) = plans.get(&key) {
+            return Ok(p.clone());
+        }
+        let gpu = &self.gpu;
+        let c = &self.net.cfg;
+        let slots = slots.max(8);
+        let per_chunk = self.chunk_rows(key.t, key.passes, slots);
+        let mut chunks = Vec::new();
+        let mut b0 = 0;
+        while b0 < key.batch {
+            let rows = per_chunk.min(key.batch - b0);
+            chunks.push(Chunk {
+                b0,
+                rows,
+                obs: gpu.storage("obs", (rows * key.t * c.obs_dim * 4) as u64),
+                goal: gpu.storage("goal", (rows * c.goal_seq_len * c.obs_dim * 4) as u64),
+                state: gpu.storage("state", slots as u64 * (rows * key.t * c.action_dim * 4) as u64),
+                state_slots: slots,
+            });
+            b0 += rows;
+        }
+        let act = self.net.activations(gpu, per_chunk.min(key.batch) * key.passes, key.t);
+        let layers_per_eval = 3 + 7 * c.n_layers as u64;
+        let recorder = Recorder::new(gpu.clone(), layers_per_eval * 4 * chunks.len() as u64);
+        let mut plan = Plan {
+            chunks,
+            act,
+            recorder,
+            bind_groups: Vec::new(),
+            layers: NetBindings::default(),
+            chunk_bgs: Vec::new(),
+            dispatches: Vec::new(),
+        };
+        self.rebind(&mut plan);
+        let plan = Arc::new(Mutex::new(plan));
+        plans.insert(key, plan.clone());
+        Ok(plan)
+    }
+
+    fn grow_state(&self, plan: &mut Plan, key: PlanKey, slots: u32) {
+        let c = &self.net.cfg;
+        for ch in &mut plan.chunks {
+            ch.state = self
+                .gpu
+                .storage("state", slots as u64 * (ch.rows * key.t * c.action_dim * 4) as u64);
+            ch.state_slots = slots;
+        }
+        self.rebind(plan);
+    }
+
+    /// (Re)creates every bind group; only when buffers were (re)allocated.
+    fn rebind(&self, plan: &mut Plan) {
+        let gpu = &self.gpu;
+        let params = &plan.recorder.params;
+        plan.bind_groups.clear();
+        plan.layers = self.net.bind_layers(gpu, params, &plan.act, &mut plan.bind_groups);
+        plan.chunk_bgs.clear();
+        for ch in &plan.chunks {
+            let i = plan.bind_groups.len();
+            plan.bind_groups.push(self.net.bind_embed(gpu, params, &ch.obs, &ch.goal, &ch.state, &plan.act));
+            plan.bind_groups.push(self.net.bind_head(gpu, params, &ch.state, &plan.act));
+            plan.bind_groups.push(gpu.bind(Kernel::Solver, params, &[&ch.state]));
+            plan.bind_groups.push(gpu.bind(Kernel::Rng, params, &[&ch.state]));
+            plan.chunk_bgs.push([i, i + 1, i + 2, i + 3]);
+        }
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn rng(bg: usize, n: u32, per_row: usize, row0: usize, draw: u32, seed: u64, out: u32, scale: f32) -> Dispatch {
+    Dispatch::new(
+        Kernel::Rng,
+        bg,
+        &[n, per_row as u32, row0 as u32, draw, seed as u32, (seed >> 32) as u32, out, scale.to_bits()],
+        n as u64,
+    )
+}
+
+fn finite(name: &str, v: &[f32]) -> Result<()> {
+    match v.iter().position(|x| !x.is_finite()) {
+        None => Ok(()),
+        Some(i) => Err(Error::input(
+            name,
+            format!("value at flat index {i} is {}: expected finite numbers", v[i]),
+        )),
+    }
+}

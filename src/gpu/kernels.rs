@@ -1,0 +1,103 @@
+//! The kernel families: one WGSL file each, explicit bind group layouts
+//! (binding 0 is the parameter record at a dynamic offset).
+
+/// Every WGSL file, for validation and for building pipelines.
+pub const SHADERS: &[(&str, &str)] = &[
+    ("linear.wgsl", include_str!("../../shaders/linear.wgsl")),
+    ("layernorm.wgsl", include_str!("../../shaders/layernorm.wgsl")),
+    ("attention.wgsl", include_str!("../../shaders/attention.wgsl")),
+    ("beso_embed.wgsl", include_str!("../../shaders/beso_embed.wgsl")),
+    ("precond.wgsl", include_str!("../../shaders/precond.wgsl")),
+    ("solver.wgsl", include_str!("../../shaders/solver.wgsl")),
+    ("rng.wgsl", include_str!("../../shaders/rng.wgsl")),
+];
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Kernel {
+    Linear = 0,
+    LayerNorm,
+    Attention,
+    BesoEmbed,
+    Precond,
+    Solver,
+    Rng,
+}
+
+impl Kernel {
+    pub const ALL: [Kernel; 7] = [
+        Kernel::Linear,
+        Kernel::LayerNorm,
+        Kernel::Attention,
+        Kernel::BesoEmbed,
+        Kernel::Precond,
+        Kernel::Solver,
+        Kernel::Rng,
+    ];
+
+    pub fn name(self) -> &'static str {
+        SHADERS[self as usize].0
+    }
+
+    fn source(self) -> &'static str {
+        SHADERS[self as usize].1
+    }
+
+    /// Read-only flag of each storage binding, in binding order from 1.
+    fn storage(self) -> &'static [bool] {
+        match self {
+            Kernel::Linear => &[true, true, true, false],
+            Kernel::LayerNorm => &[true, true, false],
+            Kernel::Attention => &[true, false],
+            Kernel::BesoEmbed => &[true, true, true, true, false],
+            Kernel::Precond => &[true, true, false],
+            Kernel::Solver | Kernel::Rng => &[false],
+        }
+    }
+
+    pub(super) fn build(self, device: &wgpu::Device) -> (wgpu::ComputePipeline, wgpu::BindGroupLayout) {
+        let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
+            label: Some(self.name()),
+            source: wgpu::ShaderSource::Wgsl(self.source().into()),
+        });
+        let mut entries = vec![wgpu::BindGroupLayoutEntry {
+            binding: 0,
+            visibility: wgpu::ShaderStages::COMPUTE,
+            ty: wgpu::BindingType::Buffer {
+                ty: wgpu::BufferBindingType::Uniform,
+                has_dynamic_offset: true,
+                min_binding_size: None,
+            },
+            count: None,
+        }];
+        for (i, &read_only) in self.storage().iter().enumerate() {
+            entries.push(wgpu::BindGroupLayoutEntry {
+                binding: i as u32 + 1,
+                visibility: wgpu::ShaderStages::COMPUTE,
+                ty: wgpu::BindingType::Buffer {
+                    ty: wgpu::BufferBindingType::Storage { read_only },
+                    has_dynamic_offset: false,
+                    min_binding_size: None,
+                },
+                count: None,
+            });
+        }
+        let layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+            label: Some(self.name()),
+            entries: &entries,
+        });
+        let pipeline_layout = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+            label: Some(self.name()),
+            bind_group_layouts: &[Some(&layout)],
+            immediate_size: 0,
+        });
+        let pipeline = device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+            label: Some(self.name()),
+            layout: Some(&pipeline_layout),
+            module: &module,
+            entry_point: Some("main"),
+            compilation_options: Default::default(),
+            cache: None,
+        });
+        (pipeline, layout)
+    }
+}

@@ -1,0 +1,245 @@
+//! Device and adapter choice, kernels, buffers and the one-pass recorder.
+
+mod kernels;
+mod recorder;
+
+pub use kernels::{Kernel, SHADERS};
+pub use recorder::{CallStats, Dispatch, Recorder, PARAM_STRIDE};
+
+use crate::error::{Error, Result};
+use std::sync::Arc;
+
+/// One adapter as `scoreflow adapters` lists it.
+#[derive(Clone, Debug)]
+pub struct AdapterSummary {
+    pub index: usize,
+    pub name: String,
+    pub backend: String,
+    pub device_type: String,
+    pub driver: String,
+}
+
+impl std::fmt::Display for AdapterSummary {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "{}: {} ({}, {}{})",
+            self.index,
+            self.name,
+            self.backend,
+            self.device_type,
+            if self.driver.is_empty() { String::new() } else { format!(", {}", self.driver) }
+        )
+    }
+}
+
+fn instance() -> wgpu::Instance {
+    let mut desc = wgpu::InstanceDescriptor::new_without_display_handle_from_env();
+    // Vulkan first, GL (llvmpipe through EGL) as the fallback a fresh machine has.
+    if std::env::var_os("WGPU_BACKEND").is_none() {
+        desc.backends = wgpu::Backends::VULKAN | wgpu::Backends::METAL | wgpu::Backends::DX12 | wgpu::Backends::GL;
+    }
+    wgpu::Instance::new(desc)
+}
+
+fn summary(index: usize, a: &wgpu::Adapter) -> AdapterSummary {
+    let info = a.get_info();
+    AdapterSummary {
+        index,
+        name: info.name.clone(),
+        backend: format!("{:?}", info.backend),
+        device_type: format!("{:?}", info.device_type),
+        driver: format!("{} {}", info.driver, info.driver_info).trim().to_string(),
+    }
+}
+
+fn enumerate() -> Vec<wgpu::Adapter> {
+    let mut adapters = pollster::block_on(instance().enumerate_adapters(wgpu::Backends::all()));
+    // Stable order: hardware before software, Vulkan before GL.
+    adapters.sort_by_key(|a| {
+        let info = a.get_info();
+        (rank_type(info.device_type), rank_backend(info.backend))
+    });
+    adapters
+}
+
+fn rank_type(t: wgpu::DeviceType) -> u8 {
+    match t {
+        wgpu::DeviceType::DiscreteGpu => 0,
+        wgpu::DeviceType::IntegratedGpu => 1,
+        wgpu::DeviceType::VirtualGpu => 2,
+        wgpu::DeviceType::Other => 3,
+        wgpu::DeviceType::Cpu => 4,
+    }
+}
+
+fn rank_backend(b: wgpu::Backend) -> u8 {
+    match b {
+        wgpu::Backend::Vulkan | wgpu::Backend::Metal | wgpu::Backend::Dx12 => 0,
+        wgpu::Backend::Gl => 1,
+        _ => 2,
+    }
+}
+
+/// Every adapter wgpu finds, in the order `SCOREFLOW_ADAPTER` indexes them.
+pub fn list_adapters() -> Vec<AdapterSummary> {
+    enumerate().iter().enumerate().map(|(i, a)| summary(i, a)).collect()
+}
+
+/// What the engine knows about its device.
+pub struct Gpu {
+    pub device: wgpu::Device,
+    pub queue: wgpu::Queue,
+    pub adapter: AdapterSummary,
+    pub limits: wgpu::Limits,
+    pub is_cpu: bool,
+    pipelines: Vec<(wgpu::ComputePipeline, wgpu::BindGroupLayout)>,
+    lost: Arc<std::sync::atomic::AtomicBool>,
+}
+
+impl Gpu {
+    /// The adapter `SCOREFLOW_ADAPTER` names (index or part of the name), else
+    /// the best one: a hardware GPU, then a software adapter.
+    pub fn new() -> Result<Arc<Gpu>> {
+        Self::with_adapter(std::env::var("SCOREFLOW_ADAPTER").ok().as_deref())
+    }
+
+    pub fn with_adapter(wanted: Option<&str>) -> Result<Arc<Gpu>> {
+        let adapters = enumerate();
+        if adapters.is_empty() {
+            return Err(Error::NoAdapter("wgpu enumerated no Vulkan, Metal, DX12 or GL adapter".into()));
+        }
+        let index = match wanted.map(str::trim).filter(|w| !w.is_empty()) {
+            None => 0,
+            Some(w) => {
+                let by_index = w.parse::<usize>().ok().filter(|&i| i < adapters.len());
+                let lower = w.to_lowercase();
+                by_index
+                    .or_else(|| {
+                        adapters.iter().position(|a| {
+                            let s = summary(0, a);
+                            s.name.to_lowercase().contains(&lower) || s.backend.to_lowercase() == lower
+                        })
+                    })
+                    .ok_or_else(|| Error::AdapterNotFound {
+                        wanted: w.to_string(),
+                        available: adapters
+                            .iter()
+                            .enumerate()
+                            .map(|(i, a)| summary(i, a).to_string())
+                            .collect::<Vec<_>>()
+                            .join("; "),
+                    })?
+            }
+        };
+        let adapter = &adapters[index];
+        let info = adapter.get_info();
+        let limits = adapter.limits();
+        let desc = wgpu::DeviceDescriptor {
+            label: Some("scoreflow"),
+            required_features: wgpu::Features::empty(),
+            required_limits: limits.clone(),
+            experimental_features: wgpu::ExperimentalFeatures::disabled(),
+            memory_hints: wgpu::MemoryHints::Performance,
+            trace: wgpu::Trace::Off,
+        };
+        let (device, queue) = pollster::block_on(adapter.request_device(&desc))
+            .map_err(|e| Error::Device(format!("{}: {e}", info.name)))?;
+        let lost = Arc::new(std::sync::atomic::AtomicBool::new(false));
+        {
+            let lost = lost.clone();
+            device.set_device_lost_callback(move |_reason, _msg| {
+                lost.store(true, std::sync::atomic::Ordering::SeqCst);
+            });
+        }
+        // Errors are caught per call by error scopes; anything that escapes
+        // them must not abort the host process.
+        device.on_uncaptured_error(Arc::new(|e| {
+            eprintln!("scoreflow: uncaptured wgpu error: {e}");
+        }));
+        let scope = device.push_error_scope(wgpu::ErrorFilter::Validation);
+        let pipelines = Kernel::ALL.iter().map(|k| k.build(&device)).collect();
+        if let Some(e) = pollster::block_on(scope.pop()) {
+            return Err(Error::Gpu {
+                during: "pipeline creation".into(),
+                reason: e.to_string(),
+            });
+        }
+        Ok(Arc::new(Gpu {
+            device,
+            queue,
+            adapter: summary(index, adapter),
+            limits,
+            is_cpu: info.device_type == wgpu::DeviceType::Cpu,
+            pipelines,
+            lost,
+        }))
+    }
+
+    pub fn pipeline(&self, k: Kernel) -> &wgpu::ComputePipeline {
+        &self.pipelines[k as usize].0
+    }
+
+    pub fn layout(&self, k: Kernel) -> &wgpu::BindGroupLayout {
+        &self.pipelines[k as usize].1
+    }
+
+    pub fn is_lost(&self) -> bool {
+        self.lost.load(std::sync::atomic::Ordering::SeqCst)
+    }
+
+    /// Largest storage binding, in bytes, a kernel may see.
+    pub fn max_binding(&self) -> u64 {
+        (self.limits.max_storage_buffer_binding_size as u64).min(self.limits.max_buffer_size)
+    }
+
+    /// A storage buffer holding `data` (rounded up to 16 bytes for vec4 views).
+    pub fn upload(&self, label: &str, data: &[f32]) -> wgpu::Buffer {
+        let buf = self.storage(label, data.len() as u64 * 4);
+        self.queue.write_buffer(&buf, 0, bytemuck::cast_slice(data));
+        buf
+    }
+
+    /// A zeroed storage buffer of at least `bytes` bytes.
+    pub fn storage(&self, label: &str, bytes: u64) -> wgpu::Buffer {
+        self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some(label),
+            size: bytes.max(16).next_multiple_of(16),
+            usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST | wgpu::BufferUsages::COPY_SRC,
+            mapped_at_creation: false,
+        })
+    }
+
+    /// A bind group for kernel `k`: the parameter record first, then `buffers`
+    /// in binding order.
+    pub fn bind(&self, k: Kernel, params: &wgpu::Buffer, buffers: &[&wgpu::Buffer]) -> wgpu::BindGroup {
+        let mut entries = vec![wgpu::BindGroupEntry {
+            binding: 0,
+            resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                buffer: params,
+                offset: 0,
+                size: Some(std::num::NonZeroU64::new(PARAM_STRIDE).unwrap()),
+            }),
+        }];
+        for (i, b) in buffers.iter().enumerate() {
+            entries.push(wgpu::BindGroupEntry {
+                binding: i as u32 + 1,
+                resource: b.as_entire_binding(),
+            });
+        }
+        self.device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some(k.name()),
+            layout: self.layout(k),
+            entries: &entries,
+        })
+    }
+}
+
+/// Splits `invocations` (workgroups of 64) into a 2-D grid within the
+/// per-dimension dispatch limit; kernels rebuild the linear index.
+pub fn grid(invocations: u64, max_dim: u32) -> (u32, u32) {
+    let groups = invocations.div_ceil(64).max(1);
+    let x = groups.min(max_dim as u64);
+    let y = groups.div_ceil(x);
+    (x as u32, y as u32)
+}
