@@ -382,13 +382,43 @@ impl Model {
             plan.chunks.iter().map(|ch| (&ch.state, 0, (ch.rows * n_row) as u64 * 4)).collect();
         let x0 = plan.recorder.run(&plan.bind_groups, &plan.dispatches, &outputs)?;
         let actions = self.normalizer.actions(&x0, r.batch, t);
+        let mut stats = plan.recorder.stats;
+        stats.evals = program.evaluations();
+        stats.chunks = plan.chunks.len();
         Ok(SampleOutput {
             x0,
             actions,
             t,
             sigmas: res.sigmas,
-            stats: plan.recorder.stats,
+            stats,
         })
+    }
+
+    /// GPU memory a sample call of `batch` rows (full window, guidance on)
+    /// allocates, by part.
+    pub fn memory_report(&self, batch: usize) -> Result<serde_json::Value> {
+        if batch == 0 {
+            return Err(Error::input("batch", "is 0: expected at least one row"));
+        }
+        let c = &self.net.cfg;
+        let t = c.obs_seq_len;
+        let slots = 8u64;
+        let rows = self.chunk_rows(t, 2, slots as u32).min(batch);
+        let chunks = batch.div_ceil(rows);
+        let act = self.net.activation_bytes(rows * 2, t);
+        let state = slots * (batch * t * c.action_dim * 4) as u64;
+        let inputs = (batch * (t + c.goal_seq_len) * c.obs_dim * 4) as u64;
+        Ok(serde_json::json!({
+            "batch": batch,
+            "chunks": chunks,
+            "rows_per_chunk": rows,
+            "weights_bytes": self.net.weight_bytes,
+            "activation_bytes": act,
+            "state_bytes": state,
+            "input_bytes": inputs,
+            "total_bytes": self.net.weight_bytes + act + state + inputs,
+            "max_binding_bytes": self.gpu.max_binding(),
+        }))
     }
 
     /// Batch rows per chunk: the largest that keeps every binding in limits.

@@ -6,6 +6,7 @@
 //! # Ok::<(), scoreflow::Error>(())
 //! ```
 
+pub mod bench;
 pub mod convert;
 pub mod diffusion;
 pub mod engine;

@@ -1,1 +1,347 @@
-fn main() {}
+//! The `scoreflow` command line (contract in README.md).
+
+use clap::{Parser, Subcommand};
+use scoreflow::diffusion::samplers::{SamplerOptions, SAMPLERS};
+use scoreflow::diffusion::schedule::Schedule;
+use scoreflow::weights::{read_safetensors, safetensors_bytes, Tensor};
+use scoreflow::{Error, Gpu, Model, Result, SampleRequest, Settings};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+#[derive(Parser)]
+#[command(name = "scoreflow", version, about = "Diffusion-policy inference on any GPU (wgpu + WGSL)")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(clap::Args, Clone, Debug, Default)]
+struct SamplingArgs {
+    /// Sampler (upstream name); default: the model's.
+    #[arg(long)]
+    sampler: Option<String>,
+    /// Noise schedule; default: the model's.
+    #[arg(long)]
+    schedule: Option<String>,
+    #[arg(long)]
+    steps: Option<usize>,
+    #[arg(long)]
+    sigma_min: Option<f32>,
+    #[arg(long)]
+    sigma_max: Option<f32>,
+    /// Karras schedule exponent.
+    #[arg(long)]
+    rho: Option<f32>,
+    /// Classifier-free guidance lambda (1: conditional only, 0: unconditional).
+    #[arg(long)]
+    guidance: Option<f32>,
+    /// Seed of the GPU noise generator (x_init and step noise when not given).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    #[arg(long, default_value_t = 0.0)]
+    s_churn: f32,
+    #[arg(long, default_value_t = 0.0)]
+    s_tmin: f32,
+    #[arg(long, default_value_t = f32::INFINITY)]
+    s_tmax: f32,
+    #[arg(long, default_value_t = 1.0)]
+    s_noise: f32,
+    /// Ancestral noise factor.
+    #[arg(long, default_value_t = 1.0)]
+    eta: f32,
+}
+
+impl SamplingArgs {
+    fn settings(&self) -> Settings {
+        Settings {
+            sampler: self.sampler.clone(),
+            schedule: self.schedule.clone(),
+            steps: self.steps,
+            sigma_min: self.sigma_min,
+            sigma_max: self.sigma_max,
+            rho: self.rho,
+            guidance: self.guidance,
+            seed: self.seed,
+            options: SamplerOptions {
+                s_churn: self.s_churn,
+                s_tmin: self.s_tmin,
+                s_tmax: self.s_tmax,
+                s_noise: self.s_noise,
+                eta: self.eta,
+            },
+        }
+    }
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// List the GPU adapters wgpu finds (SCOREFLOW_ADAPTER picks one by index or name).
+    Adapters,
+    /// Architecture, dimensions, parameter count and sampling defaults of a model file.
+    Info {
+        model: PathBuf,
+        /// Also report the GPU memory a sample call allocates, per batch size.
+        #[arg(long)]
+        memory: bool,
+    },
+    /// Sample x0 and actions for the obs/goal in IN; write them to OUT.
+    Sample {
+        model: PathBuf,
+        #[arg(long)]
+        input: PathBuf,
+        #[arg(long)]
+        output: PathBuf,
+        #[command(flatten)]
+        sampling: SamplingArgs,
+    },
+    /// Convert an upstream checkpoint folder into a scoreflow model file.
+    Convert {
+        /// Upstream family: beso.
+        kind: String,
+        /// The checkpoint folder (model_state_dict.pth + .hydra/config.yaml).
+        checkpoint: PathBuf,
+        #[arg(short, long)]
+        output: PathBuf,
+        /// Normaliser statistics (JSON or safetensors: obs_mean, obs_std, action_*).
+        #[arg(long)]
+        normalizer: Option<PathBuf>,
+    },
+    /// Every sampler with its network evaluations per step.
+    Samplers,
+    /// Time sample calls; one JSON object per line per setting.
+    Bench {
+        /// A model file, or a preset with random weights: kitchen, block_push.
+        model: String,
+        /// Comma-separated batch sizes.
+        #[arg(long, default_value = "1,64")]
+        batch: String,
+        /// Comma-separated guidance values.
+        #[arg(long, default_value = "1")]
+        guidance: String,
+        #[arg(long, default_value = "ddim")]
+        sampler: String,
+        #[arg(long, default_value_t = 3)]
+        steps: usize,
+        /// Measured calls: at least this many...
+        #[arg(long, default_value_t = 5)]
+        min_iters: usize,
+        /// ...and until this many seconds have passed.
+        #[arg(long, default_value_t = 2.0)]
+        seconds: f64,
+    },
+    /// Write a model file with random weights at a published size.
+    Synth {
+        /// kitchen or block_push.
+        preset: String,
+        #[arg(short, long)]
+        output: PathBuf,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    match run(cli) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::Adapters => {
+            let list = scoreflow::gpu::list_adapters();
+            if list.is_empty() {
+                return Err(Error::NoAdapter("wgpu enumerated none".into()));
+            }
+            for a in list {
+                println!("{a}");
+            }
+            Ok(())
+        }
+        Command::Info { model, memory } => info(&model, memory),
+        Command::Sample {
+            model,
+            input,
+            output,
+            sampling,
+        } => sample(&model, &input, &output, &sampling),
+        Command::Convert {
+            kind,
+            checkpoint,
+            output,
+            normalizer,
+        } => {
+            scoreflow::convert::convert_main(&kind, &checkpoint, &output, normalizer.as_deref())?;
+            println!("wrote {}", output.display());
+            Ok(())
+        }
+        Command::Bench {
+            model,
+            batch,
+            guidance,
+            sampler,
+            steps,
+            min_iters,
+            seconds,
+        } => {
+            let gpu = Gpu::new()?;
+            let m = match scoreflow::model::beso_gpt::preset(&model) {
+                Some(cfg) => {
+                    let (meta, tensors) = scoreflow::model::beso_gpt::random_model(&cfg, 0);
+                    let bytes = scoreflow::weights::model_bytes(&meta, &tensors)?;
+                    let file = scoreflow::weights::ModelFile::from_bytes(PathBuf::from(&model), &bytes)?;
+                    Model::from_file(gpu, &file)?
+                }
+                None => Model::open(gpu, &model)?,
+            };
+            for b in parse_list::<usize>("batch", &batch)? {
+                for g in parse_list::<f32>("guidance", &guidance)? {
+                    let s = scoreflow::bench::BenchSetting {
+                        batch: b,
+                        guidance: g,
+                        sampler: sampler.clone(),
+                        steps,
+                    };
+                    let row = scoreflow::bench::bench(&m, &model, &s, 2, min_iters, 1000, seconds)?;
+                    println!("{row}");
+                }
+            }
+            Ok(())
+        }
+        Command::Synth { preset, output, seed } => {
+            let cfg = scoreflow::model::beso_gpt::preset(&preset)
+                .ok_or_else(|| Error::option("preset", format!("{preset:?}: expected kitchen or block_push")))?;
+            let (meta, tensors) = scoreflow::model::beso_gpt::random_model(&cfg, seed);
+            scoreflow::weights::write_model(&output, &meta, &tensors)?;
+            println!("wrote {}", output.display());
+            Ok(())
+        }
+        Command::Samplers => {
+            println!("{:<20} {:>14} {:>11}  paper", "sampler", "evals/step", "stochastic");
+            for s in SAMPLERS {
+                println!(
+                    "{:<20} {:>14} {:>11}  {}",
+                    s.name,
+                    s.evals_per_step,
+                    if s.stochastic { "yes" } else { "no" },
+                    s.paper
+                );
+            }
+            println!(
+                "schedules: {}",
+                Schedule::ALL.iter().map(|s| s.name()).collect::<Vec<_>>().join(", ")
+            );
+            Ok(())
+        }
+    }
+}
+
+fn info(path: &Path, memory: bool) -> Result<()> {
+    let file = scoreflow::weights::ModelFile::open(path)?;
+    let m = &file.meta;
+    let params: usize = file
+        .tensors
+        .iter()
+        .filter(|(k, _)| !k.starts_with("normalizer.") && !k.ends_with("attn.mask"))
+        .map(|(_, t)| t.data.len())
+        .sum();
+    let info = serde_json::json!({
+        "model": path.display().to_string(),
+        "architecture": m.architecture,
+        "config": m.config,
+        "parameters": params,
+        "diffusion": m.diffusion,
+        "normalizer": m.normalizer,
+        "source": m.source,
+    });
+    println!("{}", serde_json::to_string_pretty(&info).unwrap());
+    if memory {
+        let gpu = Gpu::new()?;
+        let model = Model::from_file(gpu, &file)?;
+        for batch in [1usize, 64, 1024, 4096] {
+            let report = model.memory_report(batch)?;
+            println!("{}", serde_json::to_string(&report).unwrap());
+        }
+    }
+    Ok(())
+}
+
+fn sample(model_path: &Path, input: &Path, output: &Path, args: &SamplingArgs) -> Result<()> {
+    let bytes = std::fs::read(input).map_err(|source| Error::Io {
+        path: input.to_path_buf(),
+        source,
+    })?;
+    let (tensors, _) = read_safetensors(input, &bytes)?;
+    let get = |name: &str| tensors.get(name);
+    let obs = get("obs").ok_or_else(|| Error::input("obs", format!("missing from {}", input.display())))?;
+    let goal = get("goal").ok_or_else(|| Error::input("goal", format!("missing from {}", input.display())))?;
+    if obs.shape.len() != 3 {
+        return Err(Error::input("obs", format!("has shape {:?}: expected [B, t, S]", obs.shape)));
+    }
+    if goal.shape.len() != 3 || goal.shape[0] != obs.shape[0] {
+        return Err(Error::input(
+            "goal",
+            format!("has shape {:?}: expected [B={}, G, S]", goal.shape, obs.shape[0]),
+        ));
+    }
+    for k in tensors.keys() {
+        if !["obs", "goal", "x_init", "step_noise"].contains(&k.as_str()) {
+            return Err(Error::input(k, "is not an input: expected obs, goal, x_init, step_noise"));
+        }
+    }
+    let batch = obs.shape[0];
+    let gpu = Gpu::new()?;
+    let model = Model::open(gpu, model_path)?;
+    let c = &model.net.cfg;
+    if obs.shape[2] != c.obs_dim {
+        return Err(Error::input(
+            "obs",
+            format!("has shape {:?}: the model's obs_dim is {}", obs.shape, c.obs_dim),
+        ));
+    }
+    let req = SampleRequest {
+        obs: &obs.data,
+        goal: &goal.data,
+        batch,
+        x_init: get("x_init").map(|t| t.data.as_slice()),
+        step_noise: get("step_noise").map(|t| t.data.as_slice()),
+        settings: args.settings(),
+    };
+    let out = model.sample(&req)?;
+    let mut result = BTreeMap::new();
+    result.insert(
+        "x0".to_string(),
+        Tensor {
+            shape: vec![batch, out.t, c.action_dim],
+            data: out.x0,
+        },
+    );
+    result.insert(
+        "actions".to_string(),
+        Tensor {
+            shape: vec![batch, c.action_dim],
+            data: out.actions,
+        },
+    );
+    let bytes = safetensors_bytes(&result, None)?;
+    std::fs::write(output, bytes).map_err(|source| Error::Io {
+        path: output.to_path_buf(),
+        source,
+    })
+}
+
+fn parse_list<T: std::str::FromStr>(name: &str, s: &str) -> Result<Vec<T>> {
+    s.split(',')
+        .map(|v| {
+            v.trim()
+                .parse()
+                .map_err(|_| Error::option(name, format!("{v:?} in {s:?}: expected a comma-separated list of numbers")))
+        })
+        .collect()
+}

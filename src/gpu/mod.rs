@@ -93,6 +93,8 @@ pub struct Gpu {
     pub adapter: AdapterSummary,
     pub limits: wgpu::Limits,
     pub is_cpu: bool,
+    /// Subgroup operations are enabled, with this (min, max) subgroup size.
+    pub subgroups: Option<(u32, u32)>,
     pipelines: Vec<(wgpu::ComputePipeline, wgpu::BindGroupLayout)>,
     lost: Arc<std::sync::atomic::AtomicBool>,
 }
@@ -135,9 +137,16 @@ impl Gpu {
         let adapter = &adapters[index];
         let info = adapter.get_info();
         let limits = adapter.limits();
+        // Subgroup operations feed the fast GEMM variants; SCOREFLOW_NO_SUBGROUPS=1 turns them off.
+        let want = if std::env::var_os("SCOREFLOW_NO_SUBGROUPS").is_some() {
+            wgpu::Features::empty()
+        } else {
+            wgpu::Features::SUBGROUP
+        };
+        let features = adapter.features() & want;
         let desc = wgpu::DeviceDescriptor {
             label: Some("scoreflow"),
-            required_features: wgpu::Features::empty(),
+            required_features: features,
             required_limits: limits.clone(),
             experimental_features: wgpu::ExperimentalFeatures::disabled(),
             memory_hints: wgpu::MemoryHints::Performance,
@@ -171,6 +180,9 @@ impl Gpu {
             adapter: summary(index, adapter),
             limits,
             is_cpu: info.device_type == wgpu::DeviceType::Cpu,
+            subgroups: features
+                .contains(wgpu::Features::SUBGROUP)
+                .then_some((info.subgroup_min_size, info.subgroup_max_size)),
             pipelines,
             lost,
         }))

@@ -50,6 +50,11 @@ pub struct CallStats {
     pub passes: usize,
     pub submits: usize,
     pub readbacks: usize,
+    /// Network evaluations per chunk and the number of chunks.
+    pub evals: usize,
+    pub chunks: usize,
+    /// Dispatches of the network (not solver updates or noise draws).
+    pub network_dispatches: usize,
 }
 
 impl Recorder {
@@ -194,6 +199,11 @@ impl Recorder {
             passes: 1,
             submits: 1,
             readbacks: 1,
+            network_dispatches: dispatches
+                .iter()
+                .filter(|d| !matches!(d.kernel, Kernel::Solver | Kernel::Rng))
+                .count(),
+            ..CallStats::default()
         };
         Ok(out)
     }

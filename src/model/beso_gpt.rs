@@ -120,6 +120,8 @@ pub struct BesoGpt {
     ln_f: wgpu::Buffer,
     head: wgpu::Buffer,
     head_off_b: u32,
+    /// Bytes of weights resident on the device.
+    pub weight_bytes: u64,
 }
 
 /// Activations for `rows` network rows of `tokens` tokens.
@@ -244,7 +246,11 @@ impl BesoGpt {
         let mut head = padded_rows(t("action_pred.weight")?, a, d);
         let head_off_b = head.len() as u32;
         head.extend_from_slice(t("action_pred.bias")?);
+        let head_bytes = head.len() as u64 * 4;
         let head = gpu.upload("head", &head);
+        let pd = pad4(d) as u64;
+        let per_block = 4 * d as u64 + (3 * d as u64 + d as u64 + 4 * d as u64) * pd + (d * 4 * d) as u64 + 9 * d as u64;
+        let weight_bytes = emb.len() as u64 * 4 + head_bytes + 4 * (per_block * cfg.n_layers as u64 + 2 * d as u64);
         let _ = s;
         Ok(BesoGpt {
             cfg,
@@ -254,6 +260,7 @@ impl BesoGpt {
             ln_f,
             head,
             head_off_b,
+            weight_bytes,
         })
     }
 
@@ -266,6 +273,13 @@ impl BesoGpt {
     pub fn bytes_per_row(&self, t: usize) -> u64 {
         let d = self.cfg.embed_dim;
         (self.tokens(t) * pad4(4 * d).max(pad4(3 * d)) * 4) as u64
+    }
+
+    /// Bytes of the activation buffers for `rows` network rows.
+    pub fn activation_bytes(&self, rows: usize, t: usize) -> u64 {
+        let d = self.cfg.embed_dim;
+        let m = (rows * self.tokens(t)) as u64;
+        m * 4 * (3 * pad4(d) + pad4(3 * d) + pad4(4 * d)) as u64
     }
 
     pub fn activations(&self, gpu: &Gpu, rows: usize, t: usize) -> Activations {
@@ -372,3 +386,65 @@ impl BesoGpt {
 
 /// Longest token sequence the attention kernel holds (its MAX_TOKENS).
 pub const MAX_TOKENS: usize = 128;
+
+/// Published BESO sizes (beso.md §0), for benchmarks and synthetic models.
+pub fn preset(name: &str) -> Option<BesoGptConfig> {
+    let (obs_dim, action_dim, embed_dim, n_layers, n_heads, obs_seq_len, goal_seq_len) = match name {
+        "kitchen" => (30, 9, 360, 6, 6, 4, 2),
+        "block_push" => (10, 2, 240, 4, 12, 5, 1),
+        _ => return None,
+    };
+    Some(BesoGptConfig {
+        obs_dim,
+        action_dim,
+        embed_dim,
+        n_layers,
+        n_heads,
+        obs_seq_len,
+        goal_seq_len,
+        linear_output: true,
+    })
+}
+
+/// A model file with random weights of the given shape (deterministic in
+/// `seed`): benchmarks and tests of sizes no checkpoint ships.
+pub fn random_model(cfg: &BesoGptConfig, seed: u64) -> (crate::weights::ModelMeta, std::collections::BTreeMap<String, crate::weights::Tensor>) {
+    let mut state = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+    let mut uniform = move || {
+        // xorshift64*: fast, reproducible, good enough for weights.
+        state ^= state >> 12;
+        state ^= state << 25;
+        state ^= state >> 27;
+        ((state.wrapping_mul(0x2545_F491_4F6C_DD1D) >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+    };
+    let mut tensors = std::collections::BTreeMap::new();
+    for e in cfg.expected_tensors().into_iter().filter(|e| e.required) {
+        let n: usize = e.shape.iter().product();
+        let fan_in = *e.shape.last().unwrap() as f32;
+        let data: Vec<f32> = if e.name.contains(".ln") && e.name.ends_with(".weight") {
+            (0..n).map(|_| 1.0 + 0.1 * uniform()).collect()
+        } else {
+            let scale = if e.name.ends_with("pos_emb") { 0.1 } else { 1.0 / fan_in.sqrt() };
+            (0..n).map(|_| scale * uniform()).collect()
+        };
+        tensors.insert(e.name, crate::weights::Tensor { shape: e.shape, data });
+    }
+    let meta = crate::weights::ModelMeta {
+        format_version: crate::weights::FORMAT_VERSION,
+        architecture: "beso_gpt".into(),
+        config: serde_json::to_value(cfg).unwrap(),
+        diffusion: crate::weights::DiffusionDefaults {
+            sigma_data: 0.5,
+            sigma_min: 0.005,
+            sigma_max: 1.0,
+            rho: 5.0,
+            sampler: "ddim".into(),
+            schedule: "exponential".into(),
+            steps: 3,
+            guidance: 1.0,
+        },
+        normalizer: Default::default(),
+        source: Some(format!("random weights, seed {seed}")),
+    };
+    (meta, tensors)
+}

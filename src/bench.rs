@@ -1,0 +1,82 @@
+//! End-to-end timing of sample calls, one JSON object per setting (the
+//! field names are a contract: tests and outside scripts read them).
+
+use crate::engine::{Model, SampleRequest, Settings};
+use crate::error::Result;
+use std::time::Instant;
+
+#[derive(Clone, Debug)]
+pub struct BenchSetting {
+    pub batch: usize,
+    pub guidance: f32,
+    pub sampler: String,
+    pub steps: usize,
+}
+
+/// Times `model.sample` for one setting after `warmup` calls: at least
+/// `min_iters` calls and until `min_seconds` have passed (at most `max_iters`).
+pub fn bench(
+    model: &Model,
+    model_name: &str,
+    s: &BenchSetting,
+    warmup: usize,
+    min_iters: usize,
+    max_iters: usize,
+    min_seconds: f64,
+) -> Result<serde_json::Value> {
+    let c = &model.net.cfg;
+    let t = c.obs_seq_len;
+    let obs: Vec<f32> = (0..s.batch * t * c.obs_dim).map(|i| ((i % 97) as f32 / 48.5) - 1.0).collect();
+    let goal: Vec<f32> = (0..s.batch * c.goal_seq_len * c.obs_dim)
+        .map(|i| ((i % 89) as f32 / 44.5) - 1.0)
+        .collect();
+    let req = SampleRequest {
+        obs: &obs,
+        goal: &goal,
+        batch: s.batch,
+        x_init: None,
+        step_noise: None,
+        settings: Settings {
+            sampler: Some(s.sampler.clone()),
+            steps: Some(s.steps),
+            guidance: Some(s.guidance),
+            ..Default::default()
+        },
+    };
+    let mut out = model.sample(&req)?;
+    for _ in 1..warmup {
+        out = model.sample(&req)?;
+    }
+    let mut times = Vec::new();
+    let start = Instant::now();
+    while times.len() < max_iters && (times.len() < min_iters || start.elapsed().as_secs_f64() < min_seconds) {
+        let t0 = Instant::now();
+        out = model.sample(&req)?;
+        times.push(t0.elapsed().as_secs_f64());
+    }
+    times.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    let median = times[times.len() / 2];
+    let p99 = times[((times.len() as f64 * 0.99).ceil() as usize).clamp(1, times.len()) - 1];
+    let st = out.stats;
+    let evals = (st.evals * st.chunks).max(1);
+    Ok(serde_json::json!({
+        "adapter": model.gpu().adapter.to_string(),
+        "model": model_name,
+        "batch": s.batch,
+        "guidance": s.guidance,
+        "sampler": s.sampler,
+        "steps": s.steps,
+        "median_s": median,
+        "p99_s": p99,
+        "actions_per_s": s.batch as f64 / median,
+        "iters": times.len(),
+        "submits_per_call": st.submits,
+        "readbacks_per_call": st.readbacks,
+        "passes_per_call": st.passes,
+        "dispatches_per_call": st.dispatches,
+        "dispatches_per_eval": st.network_dispatches as f64 / evals as f64,
+        "evals_per_call": st.evals,
+        "chunks": st.chunks,
+        "layers": c.n_layers,
+    }))
+}
