@@ -97,6 +97,21 @@ pub struct Gpu {
     pub subgroups: Option<(u32, u32)>,
     pipelines: Vec<(wgpu::ComputePipeline, wgpu::BindGroupLayout)>,
     lost: Arc<std::sync::atomic::AtomicBool>,
+    /// Buffers and bind groups created so far (a repeated call must add none).
+    pub created: Counters,
+}
+
+#[derive(Default, Debug)]
+pub struct Counters {
+    pub buffers: std::sync::atomic::AtomicU64,
+    pub bind_groups: std::sync::atomic::AtomicU64,
+}
+
+impl Counters {
+    pub fn snapshot(&self) -> (u64, u64) {
+        use std::sync::atomic::Ordering::Relaxed;
+        (self.buffers.load(Relaxed), self.bind_groups.load(Relaxed))
+    }
 }
 
 impl Gpu {
@@ -185,7 +200,12 @@ impl Gpu {
                 .then_some((info.subgroup_min_size, info.subgroup_max_size)),
             pipelines,
             lost,
+            created: Counters::default(),
         }))
+    }
+
+    pub fn count_buffer(&self) {
+        self.created.buffers.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
     }
 
     pub fn pipeline(&self, k: Kernel) -> &wgpu::ComputePipeline {
@@ -214,6 +234,7 @@ impl Gpu {
 
     /// A zeroed storage buffer of at least `bytes` bytes.
     pub fn storage(&self, label: &str, bytes: u64) -> wgpu::Buffer {
+        self.count_buffer();
         self.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some(label),
             size: bytes.max(16).next_multiple_of(16),
@@ -239,6 +260,7 @@ impl Gpu {
                 resource: b.as_entire_binding(),
             });
         }
+        self.created.bind_groups.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
         self.device.create_bind_group(&wgpu::BindGroupDescriptor {
             label: Some(k.name()),
             layout: self.layout(k),

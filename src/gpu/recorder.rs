@@ -72,6 +72,7 @@ impl Recorder {
     }
 
     fn param_buffer(gpu: &Gpu, records: u64) -> wgpu::Buffer {
+        gpu.count_buffer();
         gpu.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("params"),
             size: records * PARAM_STRIDE,
@@ -114,6 +115,7 @@ impl Recorder {
         let total: u64 = outputs.iter().map(|o| o.2).sum();
         if self.readback.as_ref().map_or(true, |(_, size)| *size < total) {
             let size = total.max(16).next_multiple_of(16);
+            gpu.count_buffer();
             let buf = gpu.device.create_buffer(&wgpu::BufferDescriptor {
                 label: Some("readback"),
                 size,

@@ -32,3 +32,75 @@ pub fn scratch(name: &str) -> PathBuf {
     std::fs::create_dir_all(&dir).unwrap();
     dir
 }
+
+/// A fixture checkpoint converted to a scoreflow model file (in memory).
+pub fn fixture_model(name: &str) -> scoreflow::weights::ModelFile {
+    let dir = fixtures().join("beso").join(name);
+    let (meta, tensors) = scoreflow::convert::convert_beso(&dir, None).expect("convert fixture");
+    let bytes = scoreflow::weights::model_bytes(&meta, &tensors).unwrap();
+    scoreflow::weights::ModelFile::from_bytes(dir, &bytes).unwrap()
+}
+
+/// One golden sampling run of ../shared/fixtures/beso/cases.
+pub struct Case {
+    pub name: String,
+    pub dir: PathBuf,
+    pub json: serde_json::Value,
+    pub input: HashMap<String, Tensor>,
+    pub expected: HashMap<String, Tensor>,
+}
+
+impl Case {
+    pub fn model(&self) -> &str {
+        self.json["model"].as_str().unwrap()
+    }
+    pub fn batch(&self) -> usize {
+        self.json["batch"].as_u64().unwrap() as usize
+    }
+    pub fn settings(&self) -> scoreflow::Settings {
+        let c = &self.json;
+        let f = |k: &str| c[k].as_f64().map(|v| v as f32);
+        scoreflow::Settings {
+            sampler: Some(c["sampler"].as_str().unwrap().into()),
+            schedule: Some(c["schedule"].as_str().unwrap().into()),
+            steps: Some(c["steps"].as_u64().unwrap() as usize),
+            sigma_min: f("sigma_min"),
+            sigma_max: f("sigma_max"),
+            // The fixtures' karras schedule uses rho 7 (fixtures README).
+            rho: f("rho").or(Some(7.0)),
+            guidance: f("guidance"),
+            ..Default::default()
+        }
+    }
+    pub fn request(&self) -> scoreflow::SampleRequest<'_> {
+        scoreflow::SampleRequest {
+            obs: &self.input["obs"].data,
+            goal: &self.input["goal"].data,
+            batch: self.batch(),
+            x_init: Some(&self.input["x_init"].data),
+            step_noise: self.input.get("step_noise").map(|t| t.data.as_slice()),
+            settings: self.settings(),
+        }
+    }
+}
+
+pub fn cases() -> Vec<Case> {
+    let mut dirs: Vec<PathBuf> = std::fs::read_dir(fixtures().join("beso/cases"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
+    dirs.sort();
+    dirs.into_iter()
+        .map(|dir| Case {
+            name: dir.file_name().unwrap().to_string_lossy().into_owned(),
+            json: serde_json::from_str(&std::fs::read_to_string(dir.join("case.json")).unwrap()).unwrap(),
+            input: read(&dir.join("input.safetensors")),
+            expected: read(&dir.join("expected.safetensors")),
+            dir,
+        })
+        .collect()
+}
+
+pub fn load_model(name: &str) -> scoreflow::Model {
+    scoreflow::Model::from_file(gpu(), &fixture_model(name)).unwrap()
+}

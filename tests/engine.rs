@@ -1,0 +1,146 @@
+//! Engine properties no fixture covers: chunking, plan reuse, history
+//! prefixes, GPU noise reproducibility, published sizes, the GL backend.
+
+mod common;
+use common::*;
+use scoreflow::{Model, SampleRequest, Settings};
+
+fn tiny_case() -> Case {
+    cases().into_iter().find(|c| c.name == "tiny_cfg15_ddim_exp3").unwrap()
+}
+
+fn bits(v: &[f32]) -> Vec<u32> {
+    v.iter().map(|x| x.to_bits()).collect()
+}
+
+#[test]
+fn chunked_batches_equal_unchunked() {
+    let case = tiny_case();
+    let whole = load_model("tiny").sample(&case.request()).unwrap();
+    let mut model = load_model("tiny");
+    model.set_max_chunk_rows(Some(1));
+    let chunked = model.sample(&case.request()).unwrap();
+    assert_eq!(chunked.stats.chunks, case.batch());
+    assert_eq!((chunked.stats.submits, chunked.stats.readbacks), (1, 1));
+    assert_eq!(bits(&chunked.x0), bits(&whole.x0));
+    // Ancestral noise rows are split the same way.
+    let case = cases().into_iter().find(|c| c.name == "tiny_dpmpp2sa_exp4").unwrap();
+    let whole = load_model("tiny").sample(&case.request()).unwrap();
+    model.set_max_chunk_rows(Some(3));
+    let chunked = model.sample(&case.request()).unwrap();
+    assert_eq!(bits(&chunked.x0), bits(&whole.x0));
+}
+
+#[test]
+fn repeated_calls_allocate_nothing_and_submit_once() {
+    let case = tiny_case();
+    // Its own device: other tests share the common one concurrently.
+    let model = Model::from_file(scoreflow::Gpu::new().unwrap(), &fixture_model("tiny")).unwrap();
+    let first = model.sample(&case.request()).unwrap();
+    let before = model.gpu().created.snapshot();
+    for _ in 0..5 {
+        let again = model.sample(&case.request()).unwrap();
+        assert_eq!(bits(&again.x0), bits(&first.x0));
+        assert_eq!((again.stats.submits, again.stats.readbacks, again.stats.passes), (1, 1, 1));
+    }
+    assert_eq!(model.gpu().created.snapshot(), before, "buffers or bind groups created on a repeated call");
+}
+
+#[test]
+fn short_history_is_a_causal_prefix_of_the_full_window() {
+    let case = tiny_case();
+    let model = load_model("tiny");
+    let (b, t, s, a) = (case.batch(), 3, 6, 3);
+    let full = model.sample(&case.request()).unwrap();
+    for tp in 1..t {
+        let obs: Vec<f32> = (0..b).flat_map(|i| case.input["obs"].data[i * t * s..(i * t + tp) * s].to_vec()).collect();
+        let x: Vec<f32> = (0..b).flat_map(|i| case.input["x_init"].data[i * t * a..(i * t + tp) * a].to_vec()).collect();
+        let out = model
+            .sample(&SampleRequest { obs: &obs, x_init: Some(&x), ..case.request() })
+            .unwrap();
+        assert_eq!(out.t, tp);
+        let prefix: Vec<f32> = (0..b).flat_map(|i| full.x0[i * t * a..(i * t + tp) * a].to_vec()).collect();
+        assert!(max_abs_diff(&out.x0, &prefix) < 1e-6, "t = {tp}");
+    }
+}
+
+#[test]
+fn gpu_noise_is_reproducible_and_independent_of_batch_size() {
+    let case = tiny_case();
+    let model = load_model("tiny");
+    let seeded = |batch: usize, seed: u64, sampler: &str| {
+        let (s, g) = (3 * 6, 6);
+        let obs: Vec<f32> = (0..batch).flat_map(|i| case.input["obs"].data[(i % 4) * s..(i % 4 + 1) * s].to_vec()).collect();
+        let goal: Vec<f32> = (0..batch).flat_map(|i| case.input["goal"].data[(i % 4) * g..(i % 4 + 1) * g].to_vec()).collect();
+        let req = SampleRequest {
+            obs: &obs,
+            goal: &goal,
+            batch,
+            x_init: None,
+            step_noise: None,
+            settings: Settings { seed, sampler: Some(sampler.into()), ..case.settings() },
+        };
+        model.sample(&req).unwrap().x0
+    };
+    for sampler in ["ddim", "euler_ancestral"] {
+        let a = seeded(4, 7, sampler);
+        assert_eq!(bits(&a), bits(&seeded(4, 7, sampler)), "{sampler}: same seed, same bits");
+        assert_ne!(bits(&a), bits(&seeded(4, 8, sampler)), "{sampler}: another seed");
+        let big = seeded(64, 7, sampler);
+        assert_eq!(bits(&big[..a.len()]), bits(&a), "{sampler}: rows do not depend on the batch size");
+        assert!(a.iter().all(|v| v.is_finite()));
+    }
+}
+
+#[test]
+fn published_sizes_run() {
+    for (name, batch) in [("kitchen", 1), ("block_push", 3)] {
+        let cfg = scoreflow::model::beso_gpt::preset(name).unwrap();
+        let (meta, tensors) = scoreflow::model::beso_gpt::random_model(&cfg, 1);
+        let bytes = scoreflow::weights::model_bytes(&meta, &tensors).unwrap();
+        let file = scoreflow::weights::ModelFile::from_bytes(name.into(), &bytes).unwrap();
+        let model = Model::from_file(gpu(), &file).unwrap();
+        let obs = vec![0.1; batch * cfg.obs_seq_len * cfg.obs_dim];
+        let goal = vec![-0.2; batch * cfg.goal_seq_len * cfg.obs_dim];
+        for guidance in [1.0, 1.25] {
+            let out = model
+                .sample(&SampleRequest {
+                    obs: &obs,
+                    goal: &goal,
+                    batch,
+                    x_init: None,
+                    step_noise: None,
+                    settings: Settings { guidance: Some(guidance), ..Default::default() },
+                })
+                .unwrap();
+            assert_eq!(out.x0.len(), batch * cfg.obs_seq_len * cfg.action_dim);
+            assert!(out.x0.iter().all(|v| v.is_finite()), "{name}");
+        }
+    }
+}
+
+#[test]
+fn gl_backend_smoke() {
+    let adapters = scoreflow::gpu::list_adapters();
+    if !adapters.iter().any(|a| a.backend == "Gl") {
+        println!("no GL adapter on this machine: {adapters:?}");
+        return;
+    }
+    let gpu = scoreflow::Gpu::with_adapter(Some("gl")).unwrap();
+    assert_eq!(gpu.adapter.backend, "Gl");
+    let model = Model::from_file(gpu, &fixture_model("odd")).unwrap();
+    for name in ["odd_ddim_exp3", "odd_cfg3_dpmpp2m_karras8"] {
+        let case = cases().into_iter().find(|c| c.name == name).unwrap();
+        let out = model.sample(&case.request()).unwrap();
+        let err = max_abs_diff(&out.x0, &case.expected["x0"].data);
+        println!("GL {name}: {err:.3e}");
+        assert!(err < 1e-4, "{name} on GL: {err}");
+    }
+}
+
+#[test]
+fn adapter_selection_errors_name_the_choices() {
+    let e = scoreflow::Gpu::with_adapter(Some("no-such-gpu-xyz")).err().expect("no such adapter");
+    let m = e.to_string();
+    assert!(m.contains("no-such-gpu-xyz") && m.contains("available"), "{m}");
+}

@@ -1,0 +1,27 @@
+//! Every WGSL file parses and validates with naga (no GPU needed).
+
+use std::path::Path;
+
+#[test]
+fn every_wgsl_file_validates() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("shaders");
+    let mut n = 0;
+    for entry in std::fs::read_dir(&dir).unwrap() {
+        let path = entry.unwrap().path();
+        if path.extension().and_then(|e| e.to_str()) != Some("wgsl") {
+            continue;
+        }
+        let src = std::fs::read_to_string(&path).unwrap();
+        let module = naga::front::wgsl::parse_str(&src)
+            .unwrap_or_else(|e| panic!("{}: {}", path.display(), e.emit_to_string(&src)));
+        naga::valid::Validator::new(naga::valid::ValidationFlags::all(), naga::valid::Capabilities::all())
+            .validate(&module)
+            .unwrap_or_else(|e| panic!("{}: {}", path.display(), e.emit_to_string(&src)));
+        n += 1;
+    }
+    // Every file the engine embeds is one of them.
+    assert!(n >= scoreflow::gpu::SHADERS.len(), "only {n} shaders found in {}", dir.display());
+    for (name, _) in scoreflow::gpu::SHADERS {
+        assert!(dir.join(name).exists(), "{name} is embedded but not in shaders/");
+    }
+}
