@@ -1,7 +1,6 @@
 //! Schedules, preconditioning, samplers and guidance.
 
 pub mod coeffs;
-pub mod precond;
 pub mod program;
 pub mod samplers;
 pub mod schedule;

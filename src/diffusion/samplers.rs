@@ -2,6 +2,7 @@
 //! a short function whose lines follow its paper's update. They record a
 //! [`Program`]; every scalar is computed here in f32, in upstream's order.
 
+use super::coeffs::{exp_cr, expm1_cr, get_ancestral_step, lerp, ln_cr, sigma_fn, t_fn};
 use super::program::{Program, Slot, X};
 use crate::error::{Error, Result};
 
@@ -92,34 +93,6 @@ pub fn record(sampler: Sampler, p: &mut Program, sigmas: &[f32], o: &SamplerOpti
     }
 }
 
-fn t_fn(sigma: f32) -> f32 {
-    -sigma.ln()
-}
-
-fn sigma_fn(t: f32) -> f32 {
-    (-t).exp()
-}
-
-/// torch.lerp: `start + w (end - start)` for |w| < 0.5, else `end - (end - start)(1 - w)`.
-fn lerp(start: f32, end: f32, w: f32) -> f32 {
-    if w.abs() < 0.5 {
-        start + w * (end - start)
-    } else {
-        end - (end - start) * (1.0 - w)
-    }
-}
-
-/// (sigma_down, sigma_up) of an ancestral step, literally as upstream (f32).
-fn get_ancestral_step(sigma_from: f32, sigma_to: f32, eta: f32) -> (f32, f32) {
-    if eta == 0.0 {
-        return (sigma_to, 0.0);
-    }
-    let sigma_up = sigma_to
-        .min(eta * (sigma_to * sigma_to * (sigma_from * sigma_from - sigma_to * sigma_to) / (sigma_from * sigma_from)).sqrt());
-    let sigma_down = (sigma_to * sigma_to - sigma_up * sigma_up).sqrt();
-    (sigma_down, sigma_up)
-}
-
 /// `d = (x - denoised) / sigma`.
 fn to_d(p: &mut Program, d: Slot, x: Slot, sigma: f32, denoised: Slot) {
     p.combine(d, &[(1.0 / sigma, x), (-1.0 / sigma, denoised)]);
@@ -155,7 +128,7 @@ pub fn sample_ddim(p: &mut Program, sigmas: &[f32]) {
         p.denoise(X, sigmas[i], denoised);
         let (t, t_next) = (t_fn(sigmas[i]), t_fn(sigmas[i + 1]));
         let h = t_next - t;
-        p.combine(X, &[(sigma_fn(t_next) / sigma_fn(t), X), (-(-h).exp_m1(), denoised)]);
+        p.combine(X, &[(sigma_fn(t_next) / sigma_fn(t), X), (-expm1_cr(-h), denoised)]);
     }
 }
 
@@ -218,7 +191,7 @@ pub fn sample_dpm_2(p: &mut Program, sigmas: &[f32], o: &SamplerOptions) {
         if sigmas[i + 1] == 0.0 {
             p.combine(X, &[(1.0, X), (sigmas[i + 1] - sigma_hat, d)]);
         } else {
-            let sigma_mid = lerp(sigma_hat.ln(), sigmas[i + 1].ln(), 0.5).exp();
+            let sigma_mid = exp_cr(lerp(ln_cr(sigma_hat), ln_cr(sigmas[i + 1]), 0.5));
             let (dt_1, dt_2) = (sigma_mid - sigma_hat, sigmas[i + 1] - sigma_hat);
             p.combine(x_2, &[(1.0, X), (dt_1, d)]);
             p.denoise(x_2, sigma_mid, denoised);
@@ -238,7 +211,7 @@ pub fn sample_dpm_2_ancestral(p: &mut Program, sigmas: &[f32], o: &SamplerOption
         if sigma_down == 0.0 {
             p.combine(X, &[(1.0, X), (sigma_down - sigmas[i], d)]);
         } else {
-            let sigma_mid = lerp(sigmas[i].ln(), sigma_down.ln(), 0.5).exp();
+            let sigma_mid = exp_cr(lerp(ln_cr(sigmas[i]), ln_cr(sigma_down), 0.5));
             let (dt_1, dt_2) = (sigma_mid - sigmas[i], sigma_down - sigmas[i]);
             p.combine(x_2, &[(1.0, X), (dt_1, d)]);
             p.denoise(x_2, sigma_mid, denoised);
@@ -256,7 +229,7 @@ pub fn sample_dpm_2_ancestral(p: &mut Program, sigmas: &[f32], o: &SamplerOption
 fn dpmpp_1(p: &mut Program, out: Slot, x: Slot, sigma: f32, sigma_to: f32, denoised: Slot) {
     let (t, t_to) = (t_fn(sigma), t_fn(sigma_to));
     let h = t_to - t;
-    p.combine(out, &[(sigma_fn(t_to) / sigma_fn(t), x), (-(-h).exp_m1(), denoised)]);
+    p.combine(out, &[(sigma_fn(t_to) / sigma_fn(t), x), (-expm1_cr(-h), denoised)]);
 }
 
 /// The shared body of DPM-Solver++(2S): midpoint s = t + h/2, then the full step.
@@ -265,9 +238,9 @@ fn dpmpp_2s_step(p: &mut Program, sigma: f32, sigma_to: f32, denoised: Slot, x_2
     let r = 0.5f32;
     let h = t_next - t;
     let s = t + r * h;
-    p.combine(x_2, &[(sigma_fn(s) / sigma_fn(t), X), (-(-h * r).exp_m1(), denoised)]);
+    p.combine(x_2, &[(sigma_fn(s) / sigma_fn(t), X), (-expm1_cr(-h * r), denoised)]);
     p.denoise(x_2, sigma_fn(s), denoised);
-    p.combine(X, &[(sigma_fn(t_next) / sigma_fn(t), X), (-(-h).exp_m1(), denoised)]);
+    p.combine(X, &[(sigma_fn(t_next) / sigma_fn(t), X), (-expm1_cr(-h), denoised)]);
 }
 
 /// DPM-Solver++(2S); Euler on the last step.

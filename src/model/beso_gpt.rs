@@ -157,7 +157,7 @@ pub struct EvalArgs {
     pub head_bg: usize,
 }
 
-use crate::diffusion::precond::karras;
+use crate::diffusion::coeffs::{karras_precond, ln_cr};
 use crate::gpu::{Dispatch, Gpu, Kernel};
 use crate::weights::ModelFile;
 use crate::{Error, Result};
@@ -328,8 +328,8 @@ impl BesoGpt {
         let d = c.embed_dim;
         let tokens = self.tokens(e.t);
         let m = (e.rows * tokens) as u32;
-        let pre = karras(e.sigma, e.sigma_data);
-        let c_noise = e.sigma.ln() / 4.0;
+        let pre = karras_precond(e.sigma, e.sigma_data);
+        let c_noise = ln_cr(e.sigma) / 4.0;
         let o = &self.embed_off;
         out.push(Dispatch::new(
             Kernel::BesoEmbed,

@@ -1,0 +1,91 @@
+//! The command-line contract: convert, info, sample on every DDIM case
+//! (and the rest), errors on stderr with a non-zero exit.
+
+mod common;
+use common::*;
+use std::path::Path;
+use std::process::Command;
+
+fn scoreflow() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_scoreflow"))
+}
+
+fn run_ok(cmd: &mut Command) -> String {
+    let out = cmd.output().unwrap();
+    assert!(
+        out.status.success(),
+        "{:?} failed: {}",
+        cmd,
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8(out.stdout).unwrap()
+}
+
+fn run_err(cmd: &mut Command) -> String {
+    let out = cmd.output().unwrap();
+    assert!(!out.status.success(), "{cmd:?} should have failed");
+    String::from_utf8(out.stderr).unwrap()
+}
+
+fn convert(dir: &Path, name: &str) -> std::path::PathBuf {
+    let model = dir.join(format!("{name}.safetensors"));
+    run_ok(scoreflow().args(["convert", "beso"]).arg(fixtures().join("beso").join(name)).arg("-o").arg(&model));
+    model
+}
+
+#[test]
+fn convert_info_and_sample_every_case() {
+    let dir = scratch("cli");
+    let tiny = convert(&dir, "tiny");
+    let odd = convert(&dir, "odd");
+    let info: serde_json::Value = serde_json::from_str(&run_ok(scoreflow().arg("info").arg(&tiny))).unwrap();
+    assert_eq!(info["architecture"], "beso_gpt");
+    assert_eq!(info["config"]["embed_dim"], 64);
+    assert_eq!(info["diffusion"]["sampler"], "ddim");
+    for case in cases() {
+        let model = if case.model() == "tiny" { &tiny } else { &odd };
+        let out = dir.join(format!("{}.out.safetensors", case.name));
+        let c = &case.json;
+        let mut cmd = scoreflow();
+        cmd.arg("sample").arg(model).arg("--input").arg(case.dir.join("input.safetensors")).arg("--output").arg(&out);
+        for (flag, key) in [("--sampler", "sampler"), ("--schedule", "schedule")] {
+            cmd.arg(flag).arg(c[key].as_str().unwrap());
+        }
+        for (flag, key) in [("--steps", "steps"), ("--sigma-min", "sigma_min"), ("--sigma-max", "sigma_max"), ("--guidance", "guidance")] {
+            cmd.arg(flag).arg(c[key].to_string());
+        }
+        cmd.args(["--rho", "7"]);
+        run_ok(&mut cmd);
+        let got = read(&out);
+        let err = max_abs_diff(&got["x0"].data, &case.expected["x0"].data);
+        println!("cli {:<28} {err:.3e}", case.name);
+        assert!(err <= 1e-4, "{}: {err}", case.name);
+        assert_eq!(got["x0"].shape, case.expected["x0"].shape);
+        assert_eq!(got["actions"].shape, vec![case.batch(), case.expected["x0"].shape[2]]);
+    }
+}
+
+#[test]
+fn cli_errors_go_to_stderr_with_nonzero_exit() {
+    let dir = scratch("cli-errors");
+    let tiny = convert(&dir, "tiny");
+    let input = fixtures().join("beso/cases/tiny_ddim_exp3/input.safetensors");
+    let odd_input = fixtures().join("beso/cases/odd_ddim_exp3/input.safetensors");
+    let out = dir.join("o.safetensors");
+    let sample = |extra: &[&str], input: &Path| {
+        let mut c = scoreflow();
+        c.arg("sample").arg(&tiny).arg("--input").arg(input).arg("--output").arg(&out).args(extra);
+        c
+    };
+    assert!(run_err(&mut sample(&["--sampler", "nope"], &input)).contains("unknown sampler \"nope\""));
+    assert!(run_err(&mut sample(&["--steps", "0"], &input)).contains("steps"));
+    assert!(run_err(&mut sample(&["--sigma-min", "2"], &input)).contains("sigma_max"));
+    assert!(run_err(&mut sample(&[], &odd_input)).contains("obs_dim is 6"));
+    let e = run_err(&mut sample(&[], Path::new("/nonexistent.safetensors")));
+    assert!(e.contains("/nonexistent.safetensors"), "{e}");
+    let e = run_err(scoreflow().arg("info").arg(fixtures().join("beso/tiny/config.yaml")));
+    assert!(e.starts_with("error:"), "{e}");
+    let e = run_err(scoreflow().args(["convert", "diffuser9"]).arg(&dir).arg("-o").arg(&out));
+    assert!(e.contains("beso"), "{e}");
+    assert!(!out.exists(), "no output is written on error");
+}
