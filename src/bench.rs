@@ -26,7 +26,9 @@ pub fn bench(
 ) -> Result<serde_json::Value> {
     let c = &model.net.cfg;
     let t = c.obs_seq_len;
-    let obs: Vec<f32> = (0..s.batch * t * c.obs_dim).map(|i| ((i % 97) as f32 / 48.5) - 1.0).collect();
+    let obs: Vec<f32> = (0..s.batch * t * c.obs_dim)
+        .map(|i| ((i % 97) as f32 / 48.5) - 1.0)
+        .collect();
     let goal: Vec<f32> = (0..s.batch * c.goal_seq_len * c.obs_dim)
         .map(|i| ((i % 89) as f32 / 44.5) - 1.0)
         .collect();
@@ -49,7 +51,9 @@ pub fn bench(
     }
     let mut times = Vec::new();
     let start = Instant::now();
-    while times.len() < max_iters && (times.len() < min_iters || start.elapsed().as_secs_f64() < min_seconds) {
+    while times.len() < max_iters
+        && (times.len() < min_iters || start.elapsed().as_secs_f64() < min_seconds)
+    {
         let t0 = Instant::now();
         out = model.sample(&req)?;
         times.push(t0.elapsed().as_secs_f64());

@@ -127,11 +127,18 @@ impl Model {
             reason,
         };
         if !(d.sigma_data > 0.0 && d.sigma_data.is_finite()) {
-            return Err(bad(format!("sigma_data must be positive, got {}", d.sigma_data)));
+            return Err(bad(format!(
+                "sigma_data must be positive, got {}",
+                d.sigma_data
+            )));
         }
         // Defaults must themselves be valid settings.
-        d.sampler.parse::<Sampler>().map_err(|e| bad(format!("default sampler: {e}")))?;
-        d.schedule.parse::<Schedule>().map_err(|e| bad(format!("default schedule: {e}")))?;
+        d.sampler
+            .parse::<Sampler>()
+            .map_err(|e| bad(format!("default sampler: {e}")))?;
+        d.schedule
+            .parse::<Schedule>()
+            .map_err(|e| bad(format!("default schedule: {e}")))?;
         let net = BesoGpt::load(&gpu, file)?;
         let normalizer = Normalizer::from_file(file, net.cfg.obs_dim, net.cfg.action_dim)?;
         let total: u64 = file.tensors.values().map(|t| t.data.len() as u64 * 4).sum();
@@ -165,12 +172,18 @@ impl Model {
         let schedule: Schedule = s.schedule.as_deref().unwrap_or(&d.schedule).parse()?;
         let steps = s.steps.unwrap_or(d.steps);
         if steps == 0 || steps > MAX_STEPS {
-            return Err(Error::option("steps", format!("{steps}: expected 1 to {MAX_STEPS}")));
+            return Err(Error::option(
+                "steps",
+                format!("{steps}: expected 1 to {MAX_STEPS}"),
+            ));
         }
         let sigma_min = s.sigma_min.unwrap_or(d.sigma_min);
         let sigma_max = s.sigma_max.unwrap_or(d.sigma_max);
         if !(sigma_min > 0.0 && sigma_min.is_finite()) {
-            return Err(Error::option("sigma_min", format!("{sigma_min}: expected a positive finite number")));
+            return Err(Error::option(
+                "sigma_min",
+                format!("{sigma_min}: expected a positive finite number"),
+            ));
         }
         if !(sigma_max.is_finite() && sigma_min < sigma_max) {
             return Err(Error::option(
@@ -181,12 +194,22 @@ impl Model {
         let rho = s.rho.unwrap_or(d.rho);
         let guidance = s.guidance.unwrap_or(d.guidance);
         if !guidance.is_finite() || guidance.abs() > 1e3 {
-            return Err(Error::option("guidance", format!("{guidance}: expected a finite number within +-1000")));
+            return Err(Error::option(
+                "guidance",
+                format!("{guidance}: expected a finite number within +-1000"),
+            ));
         }
         let o = &s.options;
-        for (name, v) in [("s_churn", o.s_churn), ("s_noise", o.s_noise), ("eta", o.eta)] {
+        for (name, v) in [
+            ("s_churn", o.s_churn),
+            ("s_noise", o.s_noise),
+            ("eta", o.eta),
+        ] {
             if !(v.is_finite() && v >= 0.0) {
-                return Err(Error::option(name, format!("{v}: expected a finite number >= 0")));
+                return Err(Error::option(
+                    name,
+                    format!("{v}: expected a finite number >= 0"),
+                ));
             }
         }
         if o.s_tmin.is_nan() || o.s_tmax.is_nan() {
@@ -210,7 +233,7 @@ impl Model {
             return Err(Error::input("batch", "is 0: expected at least one row"));
         }
         let per_obs = b * c.obs_dim;
-        if r.obs.is_empty() || r.obs.len() % per_obs != 0 {
+        if r.obs.is_empty() || !r.obs.len().is_multiple_of(per_obs) {
             return Err(Error::input(
                 "obs",
                 format!(
@@ -225,7 +248,10 @@ impl Model {
         if t > c.obs_seq_len {
             return Err(Error::input(
                 "obs",
-                format!("has a history of {t} steps: the model's window is {}", c.obs_seq_len),
+                format!(
+                    "has a history of {t} steps: the model's window is {}",
+                    c.obs_seq_len
+                ),
             ));
         }
         let goal_len = b * c.goal_seq_len * c.obs_dim;
@@ -247,7 +273,11 @@ impl Model {
             if x.len() != n {
                 return Err(Error::input(
                     "x_init",
-                    format!("has {} values: expected [B={b}, t={t}, A={}] = {n}", x.len(), c.action_dim),
+                    format!(
+                        "has {} values: expected [B={b}, t={t}, A={}] = {n}",
+                        x.len(),
+                        c.action_dim
+                    ),
                 ));
             }
             finite("x_init", x)?;
@@ -277,10 +307,14 @@ impl Model {
             }
             finite("step_noise", noise)?;
         }
-        let (passes, cond) = match res.guidance {
-            g if g == 1.0 => (1, true),
-            g if g == 0.0 => (1, false),
-            _ => (2, true),
+        // Upstream: lambda 1 is one conditional pass, 0 one unconditional
+        // pass, anything else both halves as one doubled batch.
+        let (passes, cond) = if res.guidance == 1.0 {
+            (1, true)
+        } else if res.guidance == 0.0 {
+            (1, false)
+        } else {
+            (2, true)
         };
 
         // The sampler's program; given noise occupies slots 1..=steps.
@@ -291,7 +325,11 @@ impl Model {
             },
             None => NoiseSource::Generated,
         };
-        let reserved = if r.step_noise.is_some() { res.steps as u32 } else { 0 };
+        let reserved = if r.step_noise.is_some() {
+            res.steps as u32
+        } else {
+            0
+        };
         let mut program = Program::new(noise, reserved);
         samplers::record(res.sampler, &mut program, &res.sigmas, &r.settings.options);
 
@@ -312,11 +350,23 @@ impl Model {
         let (s_dim, g_len) = (c.obs_dim, c.goal_seq_len * c.obs_dim);
         for ch in &plan.chunks {
             let rows = ch.b0..ch.b0 + ch.rows;
-            q.write_buffer(&ch.obs, 0, bytemuck::cast_slice(&r.obs[rows.start * t * s_dim..rows.end * t * s_dim]));
-            q.write_buffer(&ch.goal, 0, bytemuck::cast_slice(&r.goal[rows.start * g_len..rows.end * g_len]));
+            q.write_buffer(
+                &ch.obs,
+                0,
+                bytemuck::cast_slice(&r.obs[rows.start * t * s_dim..rows.end * t * s_dim]),
+            );
+            q.write_buffer(
+                &ch.goal,
+                0,
+                bytemuck::cast_slice(&r.goal[rows.start * g_len..rows.end * g_len]),
+            );
             let n = (ch.rows * n_row) as u64 * 4;
             if let Some(x) = r.x_init {
-                q.write_buffer(&ch.state, 0, bytemuck::cast_slice(&x[rows.start * n_row..rows.end * n_row]));
+                q.write_buffer(
+                    &ch.state,
+                    0,
+                    bytemuck::cast_slice(&x[rows.start * n_row..rows.end * n_row]),
+                );
             }
             if let Some(noise) = r.step_noise {
                 for s in 0..res.steps {
@@ -335,7 +385,16 @@ impl Model {
             let n = (ch.rows * n_row) as u32;
             let off = |s: Slot| s.0 * n;
             if r.x_init.is_none() {
-                plan.dispatches.push(rng(rng_bg, n, n_row, ch.b0, 0, r.settings.seed, off(X), sigma_max));
+                plan.dispatches.push(rng(
+                    rng_bg,
+                    n,
+                    n_row,
+                    ch.b0,
+                    0,
+                    r.settings.seed,
+                    off(X),
+                    sigma_max,
+                ));
             }
             for op in &program.ops {
                 match op {
@@ -367,20 +426,37 @@ impl Model {
                         let mut params = vec![n, terms.len() as u32, off(*out), 0];
                         params.extend_from_slice(&offs);
                         params.extend_from_slice(&coefs);
-                        plan.dispatches.push(Dispatch::new(Kernel::Solver, state_bg, &params, n as u64));
+                        plan.dispatches.push(Dispatch::new(
+                            Kernel::Solver,
+                            state_bg,
+                            &params,
+                            n as u64,
+                        ));
                     }
-                    Op::Noise { out, draw, scale } => {
-                        plan.dispatches.push(rng(rng_bg, n, n_row, ch.b0, *draw, r.settings.seed, off(*out), *scale))
-                    }
+                    Op::Noise { out, draw, scale } => plan.dispatches.push(rng(
+                        rng_bg,
+                        n,
+                        n_row,
+                        ch.b0,
+                        *draw,
+                        r.settings.seed,
+                        off(*out),
+                        *scale,
+                    )),
                 }
             }
         }
         if !plan.recorder.ensure_capacity(plan.dispatches.len() as u64) {
             self.rebind(plan);
         }
-        let outputs: Vec<(&wgpu::Buffer, u64, u64)> =
-            plan.chunks.iter().map(|ch| (&ch.state, 0, (ch.rows * n_row) as u64 * 4)).collect();
-        let x0 = plan.recorder.run(&plan.bind_groups, &plan.dispatches, &outputs)?;
+        let outputs: Vec<(&wgpu::Buffer, u64, u64)> = plan
+            .chunks
+            .iter()
+            .map(|ch| (&ch.state, 0, (ch.rows * n_row) as u64 * 4))
+            .collect();
+        let x0 = plan
+            .recorder
+            .run(&plan.bind_groups, &plan.dispatches, &outputs)?;
         let actions = self.normalizer.actions(&x0, r.batch, t);
         let mut stats = plan.recorder.stats;
         stats.evals = program.evaluations();
@@ -449,12 +525,17 @@ impl Model {
                 rows,
                 obs: gpu.storage("obs", (rows * key.t * c.obs_dim * 4) as u64),
                 goal: gpu.storage("goal", (rows * c.goal_seq_len * c.obs_dim * 4) as u64),
-                state: gpu.storage("state", slots as u64 * (rows * key.t * c.action_dim * 4) as u64),
+                state: gpu.storage(
+                    "state",
+                    slots as u64 * (rows * key.t * c.action_dim * 4) as u64,
+                ),
                 state_slots: slots,
             });
             b0 += rows;
         }
-        let act = self.net.activations(gpu, per_chunk.min(key.batch) * key.passes, key.t);
+        let act = self
+            .net
+            .activations(gpu, per_chunk.min(key.batch) * key.passes, key.t);
         let layers_per_eval = 3 + 7 * c.n_layers as u64;
         let recorder = Recorder::new(gpu.clone(), layers_per_eval * 4 * chunks.len() as u64);
         let mut plan = Plan {
@@ -475,9 +556,10 @@ impl Model {
     fn grow_state(&self, plan: &mut Plan, key: PlanKey, slots: u32) {
         let c = &self.net.cfg;
         for ch in &mut plan.chunks {
-            ch.state = self
-                .gpu
-                .storage("state", slots as u64 * (ch.rows * key.t * c.action_dim * 4) as u64);
+            ch.state = self.gpu.storage(
+                "state",
+                slots as u64 * (ch.rows * key.t * c.action_dim * 4) as u64,
+            );
             ch.state_slots = slots;
         }
         self.rebind(plan);
@@ -488,25 +570,51 @@ impl Model {
         let gpu = &self.gpu;
         let params = &plan.recorder.params;
         plan.bind_groups.clear();
-        plan.layers = self.net.bind_layers(gpu, params, &plan.act, &mut plan.bind_groups);
+        plan.layers = self
+            .net
+            .bind_layers(gpu, params, &plan.act, &mut plan.bind_groups);
         plan.chunk_bgs.clear();
         for ch in &plan.chunks {
             let i = plan.bind_groups.len();
-            plan.bind_groups.push(self.net.bind_embed(gpu, params, &ch.obs, &ch.goal, &ch.state, &plan.act));
-            plan.bind_groups.push(self.net.bind_head(gpu, params, &ch.state, &plan.act));
-            plan.bind_groups.push(gpu.bind(Kernel::Solver, params, &[&ch.state]));
-            plan.bind_groups.push(gpu.bind(Kernel::Rng, params, &[&ch.state]));
+            plan.bind_groups.push(
+                self.net
+                    .bind_embed(gpu, params, &ch.obs, &ch.goal, &ch.state, &plan.act),
+            );
+            plan.bind_groups
+                .push(self.net.bind_head(gpu, params, &ch.state, &plan.act));
+            plan.bind_groups
+                .push(gpu.bind(Kernel::Solver, params, &[&ch.state]));
+            plan.bind_groups
+                .push(gpu.bind(Kernel::Rng, params, &[&ch.state]));
             plan.chunk_bgs.push([i, i + 1, i + 2, i + 3]);
         }
     }
 }
 
 #[allow(clippy::too_many_arguments)]
-fn rng(bg: usize, n: u32, per_row: usize, row0: usize, draw: u32, seed: u64, out: u32, scale: f32) -> Dispatch {
+fn rng(
+    bg: usize,
+    n: u32,
+    per_row: usize,
+    row0: usize,
+    draw: u32,
+    seed: u64,
+    out: u32,
+    scale: f32,
+) -> Dispatch {
     Dispatch::new(
         Kernel::Rng,
         bg,
-        &[n, per_row as u32, row0 as u32, draw, seed as u32, (seed >> 32) as u32, out, scale.to_bits()],
+        &[
+            n,
+            per_row as u32,
+            row0 as u32,
+            draw,
+            seed as u32,
+            (seed >> 32) as u32,
+            out,
+            scale.to_bits(),
+        ],
         n as u64,
     )
 }
@@ -516,7 +624,10 @@ fn finite(name: &str, v: &[f32]) -> Result<()> {
         None => Ok(()),
         Some(i) => Err(Error::input(
             name,
-            format!("value at flat index {i} is {}: expected finite numbers", v[i]),
+            format!(
+                "value at flat index {i} is {}: expected finite numbers",
+                v[i]
+            ),
         )),
     }
 }

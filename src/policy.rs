@@ -33,7 +33,10 @@ impl Normalizer {
                 Some(t) if t.data.len() == len => Ok(Some(t.data.clone())),
                 Some(t) => Err(Error::Tensors {
                     path: file.path.clone(),
-                    problems: vec![format!("tensor `normalizer.{name}` has shape {:?}, expected [{len}]", t.shape)],
+                    problems: vec![format!(
+                        "tensor `normalizer.{name}` has shape {:?}, expected [{len}]",
+                        t.shape
+                    )],
                 }),
             }
         };
@@ -66,7 +69,9 @@ impl Normalizer {
             other => {
                 return Err(Error::BadMetadata {
                     path: file.path.clone(),
-                    reason: format!("normalizer kind {other:?}: expected identity, standard or minmax"),
+                    reason: format!(
+                        "normalizer kind {other:?}: expected identity, standard or minmax"
+                    ),
                 })
             }
         };
@@ -76,11 +81,19 @@ impl Normalizer {
             _ => {
                 return Err(Error::Tensors {
                     path: file.path.clone(),
-                    problems: vec!["normalizer.clip_low and normalizer.clip_high must come together".into()],
+                    problems: vec![
+                        "normalizer.clip_low and normalizer.clip_high must come together".into(),
+                    ],
                 })
             }
         };
-        if let Some(&d) = file.meta.normalizer.goal_zero_dims.iter().find(|&&d| d >= obs_dim) {
+        if let Some(&d) = file
+            .meta
+            .normalizer
+            .goal_zero_dims
+            .iter()
+            .find(|&&d| d >= obs_dim)
+        {
             return Err(Error::BadMetadata {
                 path: file.path.clone(),
                 reason: format!("goal_zero_dims has {d}, beyond the goal size {obs_dim}"),
@@ -141,7 +154,9 @@ impl Normalizer {
             .map(|(i, &y)| match &self.action {
                 Scale::Identity => y,
                 Scale::Standard { mean, std } => y * (std[i % n] + 1e-12) + mean[i % n],
-                Scale::MinMax { min, max } => (y - -1.0) / (1.0 - -1.0) * (max[i % n] - min[i % n]) + min[i % n],
+                Scale::MinMax { min, max } => {
+                    (y - -1.0) / (1.0 - -1.0) * (max[i % n] - min[i % n]) + min[i % n]
+                }
             })
             .collect()
     }

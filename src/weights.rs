@@ -180,9 +180,10 @@ impl ModelFile {
         for e in expected {
             known.insert(&e.name, ());
             match self.tensors.get(&e.name) {
-                None if e.required => {
-                    problems.push(format!("missing tensor `{}` (expected shape {:?})", e.name, e.shape))
-                }
+                None if e.required => problems.push(format!(
+                    "missing tensor `{}` (expected shape {:?})",
+                    e.name, e.shape
+                )),
                 None => {}
                 Some(t) if t.shape != e.shape => problems.push(format!(
                     "tensor `{}` has shape {:?}, expected {:?}",
@@ -205,7 +206,9 @@ impl ModelFile {
         }
         for (name, t) in &self.tensors {
             if let Some(i) = t.data.iter().position(|v| !v.is_finite()) {
-                problems.push(format!("tensor `{name}` has a non-finite value at flat index {i}"));
+                problems.push(format!(
+                    "tensor `{name}` has a non-finite value at flat index {i}"
+                ));
             }
         }
         if problems.is_empty() {
@@ -238,7 +241,8 @@ pub fn read_safetensors(
         path: path.to_path_buf(),
         reason,
     };
-    let (_, header) = safetensors::SafeTensors::read_metadata(bytes).map_err(|e| bad(e.to_string()))?;
+    let (_, header) =
+        safetensors::SafeTensors::read_metadata(bytes).map_err(|e| bad(e.to_string()))?;
     let st = safetensors::SafeTensors::deserialize(bytes).map_err(|e| bad(e.to_string()))?;
     let mut out = HashMap::new();
     for (name, view) in st.tensors() {
@@ -328,7 +332,13 @@ pub fn safetensors_bytes(
 ) -> Result<Vec<u8>> {
     let raw: Vec<(String, Vec<u8>, Vec<usize>)> = tensors
         .iter()
-        .map(|(k, t)| (k.clone(), bytemuck::cast_slice(&t.data).to_vec(), t.shape.clone()))
+        .map(|(k, t)| {
+            (
+                k.clone(),
+                bytemuck::cast_slice(&t.data).to_vec(),
+                t.shape.clone(),
+            )
+        })
         .collect();
     let views: Vec<(String, safetensors::tensor::TensorView)> = raw
         .iter()

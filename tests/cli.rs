@@ -29,7 +29,13 @@ fn run_err(cmd: &mut Command) -> String {
 
 fn convert(dir: &Path, name: &str) -> std::path::PathBuf {
     let model = dir.join(format!("{name}.safetensors"));
-    run_ok(scoreflow().args(["convert", "beso"]).arg(fixtures().join("beso").join(name)).arg("-o").arg(&model));
+    run_ok(
+        scoreflow()
+            .args(["convert", "beso"])
+            .arg(fixtures().join("beso").join(name))
+            .arg("-o")
+            .arg(&model),
+    );
     model
 }
 
@@ -38,7 +44,8 @@ fn convert_info_and_sample_every_case() {
     let dir = scratch("cli");
     let tiny = convert(&dir, "tiny");
     let odd = convert(&dir, "odd");
-    let info: serde_json::Value = serde_json::from_str(&run_ok(scoreflow().arg("info").arg(&tiny))).unwrap();
+    let info: serde_json::Value =
+        serde_json::from_str(&run_ok(scoreflow().arg("info").arg(&tiny))).unwrap();
     assert_eq!(info["architecture"], "beso_gpt");
     assert_eq!(info["config"]["embed_dim"], 64);
     assert_eq!(info["diffusion"]["sampler"], "ddim");
@@ -47,11 +54,21 @@ fn convert_info_and_sample_every_case() {
         let out = dir.join(format!("{}.out.safetensors", case.name));
         let c = &case.json;
         let mut cmd = scoreflow();
-        cmd.arg("sample").arg(model).arg("--input").arg(case.dir.join("input.safetensors")).arg("--output").arg(&out);
+        cmd.arg("sample")
+            .arg(model)
+            .arg("--input")
+            .arg(case.dir.join("input.safetensors"))
+            .arg("--output")
+            .arg(&out);
         for (flag, key) in [("--sampler", "sampler"), ("--schedule", "schedule")] {
             cmd.arg(flag).arg(c[key].as_str().unwrap());
         }
-        for (flag, key) in [("--steps", "steps"), ("--sigma-min", "sigma_min"), ("--sigma-max", "sigma_max"), ("--guidance", "guidance")] {
+        for (flag, key) in [
+            ("--steps", "steps"),
+            ("--sigma-min", "sigma_min"),
+            ("--sigma-max", "sigma_max"),
+            ("--guidance", "guidance"),
+        ] {
             cmd.arg(flag).arg(c[key].to_string());
         }
         cmd.args(["--rho", "7"]);
@@ -61,7 +78,10 @@ fn convert_info_and_sample_every_case() {
         println!("cli {:<28} {err:.3e}", case.name);
         assert!(err <= 1e-4, "{}: {err}", case.name);
         assert_eq!(got["x0"].shape, case.expected["x0"].shape);
-        assert_eq!(got["actions"].shape, vec![case.batch(), case.expected["x0"].shape[2]]);
+        assert_eq!(
+            got["actions"].shape,
+            vec![case.batch(), case.expected["x0"].shape[2]]
+        );
     }
 }
 
@@ -74,18 +94,36 @@ fn cli_errors_go_to_stderr_with_nonzero_exit() {
     let out = dir.join("o.safetensors");
     let sample = |extra: &[&str], input: &Path| {
         let mut c = scoreflow();
-        c.arg("sample").arg(&tiny).arg("--input").arg(input).arg("--output").arg(&out).args(extra);
+        c.arg("sample")
+            .arg(&tiny)
+            .arg("--input")
+            .arg(input)
+            .arg("--output")
+            .arg(&out)
+            .args(extra);
         c
     };
-    assert!(run_err(&mut sample(&["--sampler", "nope"], &input)).contains("unknown sampler \"nope\""));
+    assert!(
+        run_err(&mut sample(&["--sampler", "nope"], &input)).contains("unknown sampler \"nope\"")
+    );
     assert!(run_err(&mut sample(&["--steps", "0"], &input)).contains("steps"));
     assert!(run_err(&mut sample(&["--sigma-min", "2"], &input)).contains("sigma_max"));
     assert!(run_err(&mut sample(&[], &odd_input)).contains("obs_dim is 6"));
     let e = run_err(&mut sample(&[], Path::new("/nonexistent.safetensors")));
     assert!(e.contains("/nonexistent.safetensors"), "{e}");
-    let e = run_err(scoreflow().arg("info").arg(fixtures().join("beso/tiny/config.yaml")));
+    let e = run_err(
+        scoreflow()
+            .arg("info")
+            .arg(fixtures().join("beso/tiny/config.yaml")),
+    );
     assert!(e.starts_with("error:"), "{e}");
-    let e = run_err(scoreflow().args(["convert", "diffuser9"]).arg(&dir).arg("-o").arg(&out));
+    let e = run_err(
+        scoreflow()
+            .args(["convert", "diffuser9"])
+            .arg(&dir)
+            .arg("-o")
+            .arg(&out),
+    );
     assert!(e.contains("beso"), "{e}");
     assert!(!out.exists(), "no output is written on error");
 }

@@ -6,7 +6,10 @@ use common::*;
 use scoreflow::{Model, SampleRequest, Settings};
 
 fn tiny_case() -> Case {
-    cases().into_iter().find(|c| c.name == "tiny_cfg15_ddim_exp3").unwrap()
+    cases()
+        .into_iter()
+        .find(|c| c.name == "tiny_cfg15_ddim_exp3")
+        .unwrap()
 }
 
 fn bits(v: &[f32]) -> Vec<u32> {
@@ -24,7 +27,10 @@ fn chunked_batches_equal_unchunked() {
     assert_eq!((chunked.stats.submits, chunked.stats.readbacks), (1, 1));
     assert_eq!(bits(&chunked.x0), bits(&whole.x0));
     // Ancestral noise rows are split the same way.
-    let case = cases().into_iter().find(|c| c.name == "tiny_dpmpp2sa_exp4").unwrap();
+    let case = cases()
+        .into_iter()
+        .find(|c| c.name == "tiny_dpmpp2sa_exp4")
+        .unwrap();
     let whole = load_model("tiny").sample(&case.request()).unwrap();
     model.set_max_chunk_rows(Some(3));
     let chunked = model.sample(&case.request()).unwrap();
@@ -41,9 +47,20 @@ fn repeated_calls_allocate_nothing_and_submit_once() {
     for _ in 0..5 {
         let again = model.sample(&case.request()).unwrap();
         assert_eq!(bits(&again.x0), bits(&first.x0));
-        assert_eq!((again.stats.submits, again.stats.readbacks, again.stats.passes), (1, 1, 1));
+        assert_eq!(
+            (
+                again.stats.submits,
+                again.stats.readbacks,
+                again.stats.passes
+            ),
+            (1, 1, 1)
+        );
     }
-    assert_eq!(model.gpu().created.snapshot(), before, "buffers or bind groups created on a repeated call");
+    assert_eq!(
+        model.gpu().created.snapshot(),
+        before,
+        "buffers or bind groups created on a repeated call"
+    );
 }
 
 #[test]
@@ -53,13 +70,23 @@ fn short_history_is_a_causal_prefix_of_the_full_window() {
     let (b, t, s, a) = (case.batch(), 3, 6, 3);
     let full = model.sample(&case.request()).unwrap();
     for tp in 1..t {
-        let obs: Vec<f32> = (0..b).flat_map(|i| case.input["obs"].data[i * t * s..(i * t + tp) * s].to_vec()).collect();
-        let x: Vec<f32> = (0..b).flat_map(|i| case.input["x_init"].data[i * t * a..(i * t + tp) * a].to_vec()).collect();
+        let obs: Vec<f32> = (0..b)
+            .flat_map(|i| case.input["obs"].data[i * t * s..(i * t + tp) * s].to_vec())
+            .collect();
+        let x: Vec<f32> = (0..b)
+            .flat_map(|i| case.input["x_init"].data[i * t * a..(i * t + tp) * a].to_vec())
+            .collect();
         let out = model
-            .sample(&SampleRequest { obs: &obs, x_init: Some(&x), ..case.request() })
+            .sample(&SampleRequest {
+                obs: &obs,
+                x_init: Some(&x),
+                ..case.request()
+            })
             .unwrap();
         assert_eq!(out.t, tp);
-        let prefix: Vec<f32> = (0..b).flat_map(|i| full.x0[i * t * a..(i * t + tp) * a].to_vec()).collect();
+        let prefix: Vec<f32> = (0..b)
+            .flat_map(|i| full.x0[i * t * a..(i * t + tp) * a].to_vec())
+            .collect();
         assert!(max_abs_diff(&out.x0, &prefix) < 1e-6, "t = {tp}");
     }
 }
@@ -70,24 +97,44 @@ fn gpu_noise_is_reproducible_and_independent_of_batch_size() {
     let model = load_model("tiny");
     let seeded = |batch: usize, seed: u64, sampler: &str| {
         let (s, g) = (3 * 6, 6);
-        let obs: Vec<f32> = (0..batch).flat_map(|i| case.input["obs"].data[(i % 4) * s..(i % 4 + 1) * s].to_vec()).collect();
-        let goal: Vec<f32> = (0..batch).flat_map(|i| case.input["goal"].data[(i % 4) * g..(i % 4 + 1) * g].to_vec()).collect();
+        let obs: Vec<f32> = (0..batch)
+            .flat_map(|i| case.input["obs"].data[(i % 4) * s..(i % 4 + 1) * s].to_vec())
+            .collect();
+        let goal: Vec<f32> = (0..batch)
+            .flat_map(|i| case.input["goal"].data[(i % 4) * g..(i % 4 + 1) * g].to_vec())
+            .collect();
         let req = SampleRequest {
             obs: &obs,
             goal: &goal,
             batch,
             x_init: None,
             step_noise: None,
-            settings: Settings { seed, sampler: Some(sampler.into()), ..case.settings() },
+            settings: Settings {
+                seed,
+                sampler: Some(sampler.into()),
+                ..case.settings()
+            },
         };
         model.sample(&req).unwrap().x0
     };
     for sampler in ["ddim", "euler_ancestral"] {
         let a = seeded(4, 7, sampler);
-        assert_eq!(bits(&a), bits(&seeded(4, 7, sampler)), "{sampler}: same seed, same bits");
-        assert_ne!(bits(&a), bits(&seeded(4, 8, sampler)), "{sampler}: another seed");
+        assert_eq!(
+            bits(&a),
+            bits(&seeded(4, 7, sampler)),
+            "{sampler}: same seed, same bits"
+        );
+        assert_ne!(
+            bits(&a),
+            bits(&seeded(4, 8, sampler)),
+            "{sampler}: another seed"
+        );
         let big = seeded(64, 7, sampler);
-        assert_eq!(bits(&big[..a.len()]), bits(&a), "{sampler}: rows do not depend on the batch size");
+        assert_eq!(
+            bits(&big[..a.len()]),
+            bits(&a),
+            "{sampler}: rows do not depend on the batch size"
+        );
         assert!(a.iter().all(|v| v.is_finite()));
     }
 }
@@ -110,7 +157,10 @@ fn published_sizes_run() {
                     batch,
                     x_init: None,
                     step_noise: None,
-                    settings: Settings { guidance: Some(guidance), ..Default::default() },
+                    settings: Settings {
+                        guidance: Some(guidance),
+                        ..Default::default()
+                    },
                 })
                 .unwrap();
             assert_eq!(out.x0.len(), batch * cfg.obs_seq_len * cfg.action_dim);
@@ -140,7 +190,12 @@ fn gl_backend_smoke() {
 
 #[test]
 fn adapter_selection_errors_name_the_choices() {
-    let e = scoreflow::Gpu::with_adapter(Some("no-such-gpu-xyz")).err().expect("no such adapter");
+    let e = scoreflow::Gpu::with_adapter(Some("no-such-gpu-xyz"))
+        .err()
+        .expect("no such adapter");
     let m = e.to_string();
-    assert!(m.contains("no-such-gpu-xyz") && m.contains("available"), "{m}");
+    assert!(
+        m.contains("no-such-gpu-xyz") && m.contains("available"),
+        "{m}"
+    );
 }

@@ -8,7 +8,7 @@ use std::path::PathBuf;
 
 fn tiny_bytes() -> Vec<u8> {
     let f = fixture_model("tiny");
-    let tensors = f.tensors.into_iter().map(|(k, v)| (k, v)).collect();
+    let tensors = f.tensors.into_iter().collect();
     model_bytes(&f.meta, &tensors).unwrap()
 }
 
@@ -26,7 +26,10 @@ fn msg<T>(r: scoreflow::Result<T>) -> (Error, String) {
 fn truncated_and_corrupt_files() {
     let bytes = tiny_bytes();
     for cut in [0, 4, 8, 100, bytes.len() / 2, bytes.len() - 1] {
-        let (e, m) = msg(ModelFile::from_bytes(PathBuf::from("cut.safetensors"), &bytes[..cut]));
+        let (e, m) = msg(ModelFile::from_bytes(
+            PathBuf::from("cut.safetensors"),
+            &bytes[..cut],
+        ));
         assert!(matches!(e, Error::BadFile { .. }), "cut at {cut}: {m}");
         assert!(m.contains("cut.safetensors"), "{m}");
     }
@@ -37,14 +40,20 @@ fn truncated_and_corrupt_files() {
     assert!(m.contains("safetensors"), "{m}");
     // A missing file names the path.
     let (e, m) = msg(ModelFile::open("/nonexistent/model.safetensors"));
-    assert!(matches!(e, Error::Io { .. }) && m.contains("/nonexistent/model.safetensors"), "{m}");
+    assert!(
+        matches!(e, Error::Io { .. }) && m.contains("/nonexistent/model.safetensors"),
+        "{m}"
+    );
 }
 
 #[test]
 fn raw_state_dict_without_metadata_is_explained() {
     let path = fixtures().join("beso/tiny/state_dict.safetensors");
     let (e, m) = msg(ModelFile::open(&path));
-    assert!(matches!(e, Error::BadMetadata { .. }) && m.contains("convert"), "{m}");
+    assert!(
+        matches!(e, Error::BadMetadata { .. }) && m.contains("convert"),
+        "{m}"
+    );
 }
 
 #[test]
@@ -52,12 +61,28 @@ fn missing_misshapen_and_unexpected_tensors_are_all_named() {
     let mut f = fixture_model("tiny");
     f.tensors.remove("inner_model.blocks.1.mlp.0.bias");
     f.tensors.get_mut("inner_model.ln_f.weight").unwrap().shape = vec![63];
-    f.tensors.get_mut("inner_model.ln_f.weight").unwrap().data.pop();
-    f.tensors.insert("inner_model.extra".into(), scoreflow::weights::Tensor { shape: vec![1], data: vec![0.0] });
+    f.tensors
+        .get_mut("inner_model.ln_f.weight")
+        .unwrap()
+        .data
+        .pop();
+    f.tensors.insert(
+        "inner_model.extra".into(),
+        scoreflow::weights::Tensor {
+            shape: vec![1],
+            data: vec![0.0],
+        },
+    );
     let (e, m) = msg(scoreflow::Model::from_file(gpu(), &f));
     assert!(matches!(e, Error::Tensors { .. }), "{m}");
-    assert!(m.contains("missing tensor `inner_model.blocks.1.mlp.0.bias` (expected shape [256])"), "{m}");
-    assert!(m.contains("`inner_model.ln_f.weight` has shape [63], expected [64]"), "{m}");
+    assert!(
+        m.contains("missing tensor `inner_model.blocks.1.mlp.0.bias` (expected shape [256])"),
+        "{m}"
+    );
+    assert!(
+        m.contains("`inner_model.ln_f.weight` has shape [63], expected [64]"),
+        "{m}"
+    );
     assert!(m.contains("unexpected tensor `inner_model.extra`"), "{m}");
 }
 
@@ -66,7 +91,10 @@ fn non_finite_weights_are_rejected() {
     let mut f = fixture_model("tiny");
     f.tensors.get_mut("inner_model.tok_emb.bias").unwrap().data[3] = f32::NAN;
     let (_, m) = msg(scoreflow::Model::from_file(gpu(), &f));
-    assert!(m.contains("inner_model.tok_emb.bias") && m.contains("non-finite"), "{m}");
+    assert!(
+        m.contains("inner_model.tok_emb.bias") && m.contains("non-finite"),
+        "{m}"
+    );
 }
 
 #[test]
@@ -74,13 +102,19 @@ fn unknown_architecture() {
     let mut f = fixture_model("tiny");
     f.meta.architecture = "unet9000".into();
     let (e, m) = msg(scoreflow::Model::from_file(gpu(), &f));
-    assert!(matches!(e, Error::UnknownArchitecture { .. }) && m.contains("beso_gpt"), "{m}");
+    assert!(
+        matches!(e, Error::UnknownArchitecture { .. }) && m.contains("beso_gpt"),
+        "{m}"
+    );
 }
 
 #[test]
 fn bad_requests() {
     let model = load_model("tiny");
-    let case = cases().into_iter().find(|c| c.name == "tiny_ddim_exp3").unwrap();
+    let case = cases()
+        .into_iter()
+        .find(|c| c.name == "tiny_ddim_exp3")
+        .unwrap();
     let ok = case.request();
     let check = |req: scoreflow::SampleRequest, what: &str, expect: &[&str]| {
         let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
@@ -93,37 +127,121 @@ fn bad_requests() {
         assert_eq!((bits(req.obs), bits(req.goal)), before);
     };
     let short_obs = &ok.obs[..ok.obs.len() - 1];
-    check(scoreflow::SampleRequest { obs: short_obs, ..ok.clone() }, "obs size", &["obs", "S=6"]);
+    check(
+        scoreflow::SampleRequest {
+            obs: short_obs,
+            ..ok.clone()
+        },
+        "obs size",
+        &["obs", "S=6"],
+    );
     let long_goal = [ok.goal, &[0.0]].concat();
-    check(scoreflow::SampleRequest { goal: &long_goal, ..ok.clone() }, "goal size", &["goal", "G=1", "S=6"]);
+    check(
+        scoreflow::SampleRequest {
+            goal: &long_goal,
+            ..ok.clone()
+        },
+        "goal size",
+        &["goal", "G=1", "S=6"],
+    );
     let mut nan_obs = ok.obs.to_vec();
     nan_obs[5] = f32::NAN;
-    check(scoreflow::SampleRequest { obs: &nan_obs, ..ok.clone() }, "NaN obs", &["obs", "index 5", "finite"]);
+    check(
+        scoreflow::SampleRequest {
+            obs: &nan_obs,
+            ..ok.clone()
+        },
+        "NaN obs",
+        &["obs", "index 5", "finite"],
+    );
     let mut inf_goal = ok.goal.to_vec();
     inf_goal[0] = f32::INFINITY;
-    check(scoreflow::SampleRequest { goal: &inf_goal, ..ok.clone() }, "inf goal", &["goal", "inf"]);
-    check(scoreflow::SampleRequest { batch: 0, ..ok.clone() }, "batch 0", &["batch", "0"]);
+    check(
+        scoreflow::SampleRequest {
+            goal: &inf_goal,
+            ..ok.clone()
+        },
+        "inf goal",
+        &["goal", "inf"],
+    );
+    check(
+        scoreflow::SampleRequest {
+            batch: 0,
+            ..ok.clone()
+        },
+        "batch 0",
+        &["batch", "0"],
+    );
     let x = &ok.x_init.unwrap()[1..];
-    check(scoreflow::SampleRequest { x_init: Some(x), ..ok.clone() }, "x_init", &["x_init", "A=3"]);
+    check(
+        scoreflow::SampleRequest {
+            x_init: Some(x),
+            ..ok.clone()
+        },
+        "x_init",
+        &["x_init", "A=3"],
+    );
     let noise = vec![0.0; 5];
-    check(scoreflow::SampleRequest { step_noise: Some(&noise), ..ok.clone() }, "noise", &["step_noise", "steps=3"]);
+    check(
+        scoreflow::SampleRequest {
+            step_noise: Some(&noise),
+            ..ok.clone()
+        },
+        "noise",
+        &["step_noise", "steps=3"],
+    );
     let long_obs = [ok.obs, ok.obs].concat();
-    check(scoreflow::SampleRequest { obs: &long_obs, ..ok.clone() }, "window", &["obs", "window is 3"]);
+    check(
+        scoreflow::SampleRequest {
+            obs: &long_obs,
+            ..ok.clone()
+        },
+        "window",
+        &["obs", "window is 3"],
+    );
     let with = |f: &dyn Fn(&mut scoreflow::Settings)| {
         let mut r = ok.clone();
         f(&mut r.settings);
         r
     };
-    check(with(&|s| s.sampler = Some("ddpm9".into())), "sampler", &["ddpm9", "ddim", "euler_ancestral"]);
-    check(with(&|s| s.schedule = Some("cosine9".into())), "schedule", &["cosine9", "karras"]);
-    check(with(&|s| s.steps = Some(0)), "steps 0", &["steps", "expected 1 to"]);
-    check(with(&|s| s.steps = Some(1_000_000)), "steps huge", &["steps", "10000"]);
-    check(with(&|s| {
-        s.sigma_min = Some(1.0);
-        s.sigma_max = Some(0.5)
-    }), "sigma order", &["sigma_max", "above sigma_min"]);
-    check(with(&|s| s.sigma_min = Some(-1.0)), "sigma_min", &["sigma_min", "positive"]);
-    check(with(&|s| s.guidance = Some(f32::NAN)), "guidance", &["guidance", "finite"]);
+    check(
+        with(&|s| s.sampler = Some("ddpm9".into())),
+        "sampler",
+        &["ddpm9", "ddim", "euler_ancestral"],
+    );
+    check(
+        with(&|s| s.schedule = Some("cosine9".into())),
+        "schedule",
+        &["cosine9", "karras"],
+    );
+    check(
+        with(&|s| s.steps = Some(0)),
+        "steps 0",
+        &["steps", "expected 1 to"],
+    );
+    check(
+        with(&|s| s.steps = Some(1_000_000)),
+        "steps huge",
+        &["steps", "10000"],
+    );
+    check(
+        with(&|s| {
+            s.sigma_min = Some(1.0);
+            s.sigma_max = Some(0.5)
+        }),
+        "sigma order",
+        &["sigma_max", "above sigma_min"],
+    );
+    check(
+        with(&|s| s.sigma_min = Some(-1.0)),
+        "sigma_min",
+        &["sigma_min", "positive"],
+    );
+    check(
+        with(&|s| s.guidance = Some(f32::NAN)),
+        "guidance",
+        &["guidance", "finite"],
+    );
     check(with(&|s| s.options.eta = -1.0), "eta", &["eta", ">= 0"]);
     // The valid request still works after all of that.
     model.sample(&ok).unwrap();

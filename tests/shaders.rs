@@ -14,14 +14,24 @@ fn every_wgsl_file_validates() {
         let src = std::fs::read_to_string(&path).unwrap();
         let module = naga::front::wgsl::parse_str(&src)
             .unwrap_or_else(|e| panic!("{}: {}", path.display(), e.emit_to_string(&src)));
-        naga::valid::Validator::new(naga::valid::ValidationFlags::all(), naga::valid::Capabilities::all())
-            .validate(&module)
-            .unwrap_or_else(|e| panic!("{}: {}", path.display(), e.emit_to_string(&src)));
+        naga::valid::Validator::new(
+            naga::valid::ValidationFlags::all(),
+            naga::valid::Capabilities::all(),
+        )
+        .validate(&module)
+        .unwrap_or_else(|e| panic!("{}: {}", path.display(), e.emit_to_string(&src)));
         n += 1;
     }
     // Every file the engine embeds is one of them.
-    assert!(n >= scoreflow::gpu::SHADERS.len(), "only {n} shaders found in {}", dir.display());
+    assert!(
+        n >= scoreflow::gpu::SHADERS.len(),
+        "only {n} shaders found in {}",
+        dir.display()
+    );
     for (name, _) in scoreflow::gpu::SHADERS {
-        assert!(dir.join(name).exists(), "{name} is embedded but not in shaders/");
+        assert!(
+            dir.join(name).exists(),
+            "{name} is embedded but not in shaders/"
+        );
     }
 }

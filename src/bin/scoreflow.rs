@@ -10,7 +10,11 @@ use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 #[derive(Parser)]
-#[command(name = "scoreflow", version, about = "Diffusion-policy inference on any GPU (wgpu + WGSL)")]
+#[command(
+    name = "scoreflow",
+    version,
+    about = "Diffusion-policy inference on any GPU (wgpu + WGSL)"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -195,7 +199,8 @@ fn run(cli: Cli) -> Result<()> {
                 Some(cfg) => {
                     let (meta, tensors) = scoreflow::model::beso_gpt::random_model(&cfg, 0);
                     let bytes = scoreflow::weights::model_bytes(&meta, &tensors)?;
-                    let file = scoreflow::weights::ModelFile::from_bytes(PathBuf::from(&model), &bytes)?;
+                    let file =
+                        scoreflow::weights::ModelFile::from_bytes(PathBuf::from(&model), &bytes)?;
                     Model::from_file(gpu, &file)?
                 }
                 None => Model::open(gpu, &model)?,
@@ -214,16 +219,27 @@ fn run(cli: Cli) -> Result<()> {
             }
             Ok(())
         }
-        Command::Synth { preset, output, seed } => {
-            let cfg = scoreflow::model::beso_gpt::preset(&preset)
-                .ok_or_else(|| Error::option("preset", format!("{preset:?}: expected kitchen or block_push")))?;
+        Command::Synth {
+            preset,
+            output,
+            seed,
+        } => {
+            let cfg = scoreflow::model::beso_gpt::preset(&preset).ok_or_else(|| {
+                Error::option(
+                    "preset",
+                    format!("{preset:?}: expected kitchen or block_push"),
+                )
+            })?;
             let (meta, tensors) = scoreflow::model::beso_gpt::random_model(&cfg, seed);
             scoreflow::weights::write_model(&output, &meta, &tensors)?;
             println!("wrote {}", output.display());
             Ok(())
         }
         Command::Samplers => {
-            println!("{:<20} {:>14} {:>11}  paper", "sampler", "evals/step", "stochastic");
+            println!(
+                "{:<20} {:>14} {:>11}  paper",
+                "sampler", "evals/step", "stochastic"
+            );
             for s in SAMPLERS {
                 println!(
                     "{:<20} {:>14} {:>11}  {}",
@@ -235,7 +251,11 @@ fn run(cli: Cli) -> Result<()> {
             }
             println!(
                 "schedules: {}",
-                Schedule::ALL.iter().map(|s| s.name()).collect::<Vec<_>>().join(", ")
+                Schedule::ALL
+                    .iter()
+                    .map(|s| s.name())
+                    .collect::<Vec<_>>()
+                    .join(", ")
             );
             Ok(())
         }
@@ -279,20 +299,31 @@ fn sample(model_path: &Path, input: &Path, output: &Path, args: &SamplingArgs) -
     })?;
     let (tensors, _) = read_safetensors(input, &bytes)?;
     let get = |name: &str| tensors.get(name);
-    let obs = get("obs").ok_or_else(|| Error::input("obs", format!("missing from {}", input.display())))?;
-    let goal = get("goal").ok_or_else(|| Error::input("goal", format!("missing from {}", input.display())))?;
+    let obs = get("obs")
+        .ok_or_else(|| Error::input("obs", format!("missing from {}", input.display())))?;
+    let goal = get("goal")
+        .ok_or_else(|| Error::input("goal", format!("missing from {}", input.display())))?;
     if obs.shape.len() != 3 {
-        return Err(Error::input("obs", format!("has shape {:?}: expected [B, t, S]", obs.shape)));
+        return Err(Error::input(
+            "obs",
+            format!("has shape {:?}: expected [B, t, S]", obs.shape),
+        ));
     }
     if goal.shape.len() != 3 || goal.shape[0] != obs.shape[0] {
         return Err(Error::input(
             "goal",
-            format!("has shape {:?}: expected [B={}, G, S]", goal.shape, obs.shape[0]),
+            format!(
+                "has shape {:?}: expected [B={}, G, S]",
+                goal.shape, obs.shape[0]
+            ),
         ));
     }
     for k in tensors.keys() {
         if !["obs", "goal", "x_init", "step_noise"].contains(&k.as_str()) {
-            return Err(Error::input(k, "is not an input: expected obs, goal, x_init, step_noise"));
+            return Err(Error::input(
+                k,
+                "is not an input: expected obs, goal, x_init, step_noise",
+            ));
         }
     }
     let batch = obs.shape[0];
@@ -302,7 +333,10 @@ fn sample(model_path: &Path, input: &Path, output: &Path, args: &SamplingArgs) -
     if obs.shape[2] != c.obs_dim {
         return Err(Error::input(
             "obs",
-            format!("has shape {:?}: the model's obs_dim is {}", obs.shape, c.obs_dim),
+            format!(
+                "has shape {:?}: the model's obs_dim is {}",
+                obs.shape, c.obs_dim
+            ),
         ));
     }
     let req = SampleRequest {
@@ -339,9 +373,12 @@ fn sample(model_path: &Path, input: &Path, output: &Path, args: &SamplingArgs) -
 fn parse_list<T: std::str::FromStr>(name: &str, s: &str) -> Result<Vec<T>> {
     s.split(',')
         .map(|v| {
-            v.trim()
-                .parse()
-                .map_err(|_| Error::option(name, format!("{v:?} in {s:?}: expected a comma-separated list of numbers")))
+            v.trim().parse().map_err(|_| {
+                Error::option(
+                    name,
+                    format!("{v:?} in {s:?}: expected a comma-separated list of numbers"),
+                )
+            })
         })
         .collect()
 }

@@ -203,6 +203,8 @@ pub fn lms_coefficient(order: usize, t: &[f32], i: usize, j: usize) -> f32 {
 }
 
 #[cfg(test)]
+// Reference values are quoted as upstream printed them.
+#[allow(clippy::excessive_precision)]
 mod tests {
     use super::*;
 

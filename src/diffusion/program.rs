@@ -111,6 +111,9 @@ impl Program {
 
     /// Network evaluations this program makes.
     pub fn evaluations(&self) -> usize {
-        self.ops.iter().filter(|o| matches!(o, Op::Denoise { .. })).count()
+        self.ops
+            .iter()
+            .filter(|o| matches!(o, Op::Denoise { .. }))
+            .count()
     }
 }

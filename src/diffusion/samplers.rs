@@ -31,15 +31,78 @@ pub struct SamplerInfo {
 }
 
 pub const SAMPLERS: &[SamplerInfo] = &[
-    SamplerInfo { sampler: Sampler::Ddim, name: "ddim", aliases: &[], evals_per_step: 1, stochastic: false, paper: "Song et al. 2021, DDIM (as the DPM-Solver-1 form)" },
-    SamplerInfo { sampler: Sampler::Euler, name: "euler", aliases: &[], evals_per_step: 1, stochastic: false, paper: "Karras et al. 2022, Alg. 2 (Euler)" },
-    SamplerInfo { sampler: Sampler::EulerAncestral, name: "euler_ancestral", aliases: &[], evals_per_step: 1, stochastic: true, paper: "k-diffusion (ancestral Euler)" },
-    SamplerInfo { sampler: Sampler::Heun, name: "heun", aliases: &[], evals_per_step: 2, stochastic: false, paper: "Karras et al. 2022, Alg. 2" },
-    SamplerInfo { sampler: Sampler::Dpm2, name: "dpm_2", aliases: &["dpm"], evals_per_step: 2, stochastic: false, paper: "Karras et al. 2022 (DPM-Solver-2 style midpoint)" },
-    SamplerInfo { sampler: Sampler::Dpm2Ancestral, name: "dpm_2_ancestral", aliases: &["ancestral"], evals_per_step: 2, stochastic: true, paper: "k-diffusion (ancestral DPM-2)" },
-    SamplerInfo { sampler: Sampler::Dpmpp2s, name: "dpmpp_2s", aliases: &[], evals_per_step: 2, stochastic: false, paper: "Lu et al. 2022, DPM-Solver++(2S)" },
-    SamplerInfo { sampler: Sampler::Dpmpp2sAncestral, name: "dpmpp_2s_ancestral", aliases: &[], evals_per_step: 2, stochastic: true, paper: "Lu et al. 2022, DPM-Solver++(2S) ancestral" },
-    SamplerInfo { sampler: Sampler::Dpmpp2m, name: "dpmpp_2m", aliases: &[], evals_per_step: 1, stochastic: false, paper: "Lu et al. 2022, DPM-Solver++(2M)" },
+    SamplerInfo {
+        sampler: Sampler::Ddim,
+        name: "ddim",
+        aliases: &[],
+        evals_per_step: 1,
+        stochastic: false,
+        paper: "Song et al. 2021, DDIM (as the DPM-Solver-1 form)",
+    },
+    SamplerInfo {
+        sampler: Sampler::Euler,
+        name: "euler",
+        aliases: &[],
+        evals_per_step: 1,
+        stochastic: false,
+        paper: "Karras et al. 2022, Alg. 2 (Euler)",
+    },
+    SamplerInfo {
+        sampler: Sampler::EulerAncestral,
+        name: "euler_ancestral",
+        aliases: &[],
+        evals_per_step: 1,
+        stochastic: true,
+        paper: "k-diffusion (ancestral Euler)",
+    },
+    SamplerInfo {
+        sampler: Sampler::Heun,
+        name: "heun",
+        aliases: &[],
+        evals_per_step: 2,
+        stochastic: false,
+        paper: "Karras et al. 2022, Alg. 2",
+    },
+    SamplerInfo {
+        sampler: Sampler::Dpm2,
+        name: "dpm_2",
+        aliases: &["dpm"],
+        evals_per_step: 2,
+        stochastic: false,
+        paper: "Karras et al. 2022 (DPM-Solver-2 style midpoint)",
+    },
+    SamplerInfo {
+        sampler: Sampler::Dpm2Ancestral,
+        name: "dpm_2_ancestral",
+        aliases: &["ancestral"],
+        evals_per_step: 2,
+        stochastic: true,
+        paper: "k-diffusion (ancestral DPM-2)",
+    },
+    SamplerInfo {
+        sampler: Sampler::Dpmpp2s,
+        name: "dpmpp_2s",
+        aliases: &[],
+        evals_per_step: 2,
+        stochastic: false,
+        paper: "Lu et al. 2022, DPM-Solver++(2S)",
+    },
+    SamplerInfo {
+        sampler: Sampler::Dpmpp2sAncestral,
+        name: "dpmpp_2s_ancestral",
+        aliases: &[],
+        evals_per_step: 2,
+        stochastic: true,
+        paper: "Lu et al. 2022, DPM-Solver++(2S) ancestral",
+    },
+    SamplerInfo {
+        sampler: Sampler::Dpmpp2m,
+        name: "dpmpp_2m",
+        aliases: &[],
+        evals_per_step: 1,
+        stochastic: false,
+        paper: "Lu et al. 2022, DPM-Solver++(2M)",
+    },
 ];
 
 impl std::str::FromStr for Sampler {
@@ -51,7 +114,11 @@ impl std::str::FromStr for Sampler {
             .map(|i| i.sampler)
             .ok_or_else(|| Error::UnknownSampler {
                 found: s.to_string(),
-                expected: SAMPLERS.iter().map(|i| i.name).collect::<Vec<_>>().join(", "),
+                expected: SAMPLERS
+                    .iter()
+                    .map(|i| i.name)
+                    .collect::<Vec<_>>()
+                    .join(", "),
             })
     }
 }
@@ -74,7 +141,13 @@ pub struct SamplerOptions {
 
 impl Default for SamplerOptions {
     fn default() -> Self {
-        SamplerOptions { s_churn: 0.0, s_tmin: 0.0, s_tmax: f32::INFINITY, s_noise: 1.0, eta: 1.0 }
+        SamplerOptions {
+            s_churn: 0.0,
+            s_tmin: 0.0,
+            s_tmax: f32::INFINITY,
+            s_noise: 1.0,
+            eta: 1.0,
+        }
     }
 }
 
@@ -128,7 +201,13 @@ pub fn sample_ddim(p: &mut Program, sigmas: &[f32]) {
         p.denoise(X, sigmas[i], denoised);
         let (t, t_next) = (t_fn(sigmas[i]), t_fn(sigmas[i + 1]));
         let h = t_next - t;
-        p.combine(X, &[(sigma_fn(t_next) / sigma_fn(t), X), (-expm1_cr(-h), denoised)]);
+        p.combine(
+            X,
+            &[
+                (sigma_fn(t_next) / sigma_fn(t), X),
+                (-expm1_cr(-h), denoised),
+            ],
+        );
     }
 }
 
@@ -229,7 +308,10 @@ pub fn sample_dpm_2_ancestral(p: &mut Program, sigmas: &[f32], o: &SamplerOption
 fn dpmpp_1(p: &mut Program, out: Slot, x: Slot, sigma: f32, sigma_to: f32, denoised: Slot) {
     let (t, t_to) = (t_fn(sigma), t_fn(sigma_to));
     let h = t_to - t;
-    p.combine(out, &[(sigma_fn(t_to) / sigma_fn(t), x), (-expm1_cr(-h), denoised)]);
+    p.combine(
+        out,
+        &[(sigma_fn(t_to) / sigma_fn(t), x), (-expm1_cr(-h), denoised)],
+    );
 }
 
 /// The shared body of DPM-Solver++(2S): midpoint s = t + h/2, then the full step.
@@ -238,9 +320,21 @@ fn dpmpp_2s_step(p: &mut Program, sigma: f32, sigma_to: f32, denoised: Slot, x_2
     let r = 0.5f32;
     let h = t_next - t;
     let s = t + r * h;
-    p.combine(x_2, &[(sigma_fn(s) / sigma_fn(t), X), (-expm1_cr(-h * r), denoised)]);
+    p.combine(
+        x_2,
+        &[
+            (sigma_fn(s) / sigma_fn(t), X),
+            (-expm1_cr(-h * r), denoised),
+        ],
+    );
     p.denoise(x_2, sigma_fn(s), denoised);
-    p.combine(X, &[(sigma_fn(t_next) / sigma_fn(t), X), (-expm1_cr(-h), denoised)]);
+    p.combine(
+        X,
+        &[
+            (sigma_fn(t_next) / sigma_fn(t), X),
+            (-expm1_cr(-h), denoised),
+        ],
+    );
 }
 
 /// DPM-Solver++(2S); Euler on the last step.

@@ -294,6 +294,8 @@ fn cosine_betas(n: usize) -> Vec<f32> {
 }
 
 #[cfg(test)]
+// Reference values are quoted as upstream printed them.
+#[allow(clippy::excessive_precision)]
 mod tests {
     use super::*;
 

@@ -4,9 +4,18 @@
 /// Every WGSL file, for validation and for building pipelines.
 pub const SHADERS: &[(&str, &str)] = &[
     ("linear.wgsl", include_str!("../../shaders/linear.wgsl")),
-    ("layernorm.wgsl", include_str!("../../shaders/layernorm.wgsl")),
-    ("attention.wgsl", include_str!("../../shaders/attention.wgsl")),
-    ("beso_embed.wgsl", include_str!("../../shaders/beso_embed.wgsl")),
+    (
+        "layernorm.wgsl",
+        include_str!("../../shaders/layernorm.wgsl"),
+    ),
+    (
+        "attention.wgsl",
+        include_str!("../../shaders/attention.wgsl"),
+    ),
+    (
+        "beso_embed.wgsl",
+        include_str!("../../shaders/beso_embed.wgsl"),
+    ),
     ("precond.wgsl", include_str!("../../shaders/precond.wgsl")),
     ("solver.wgsl", include_str!("../../shaders/solver.wgsl")),
     ("rng.wgsl", include_str!("../../shaders/rng.wgsl")),
@@ -54,7 +63,10 @@ impl Kernel {
         }
     }
 
-    pub(super) fn build(self, device: &wgpu::Device) -> (wgpu::ComputePipeline, wgpu::BindGroupLayout) {
+    pub(super) fn build(
+        self,
+        device: &wgpu::Device,
+    ) -> (wgpu::ComputePipeline, wgpu::BindGroupLayout) {
         let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
             label: Some(self.name()),
             source: wgpu::ShaderSource::Wgsl(self.source().into()),

@@ -28,7 +28,11 @@ impl std::fmt::Display for AdapterSummary {
             self.name,
             self.backend,
             self.device_type,
-            if self.driver.is_empty() { String::new() } else { format!(", {}", self.driver) }
+            if self.driver.is_empty() {
+                String::new()
+            } else {
+                format!(", {}", self.driver)
+            }
         )
     }
 }
@@ -37,7 +41,10 @@ fn instance() -> wgpu::Instance {
     let mut desc = wgpu::InstanceDescriptor::new_without_display_handle_from_env();
     // Vulkan first, GL (llvmpipe through EGL) as the fallback a fresh machine has.
     if std::env::var_os("WGPU_BACKEND").is_none() {
-        desc.backends = wgpu::Backends::VULKAN | wgpu::Backends::METAL | wgpu::Backends::DX12 | wgpu::Backends::GL;
+        desc.backends = wgpu::Backends::VULKAN
+            | wgpu::Backends::METAL
+            | wgpu::Backends::DX12
+            | wgpu::Backends::GL;
     }
     wgpu::Instance::new(desc)
 }
@@ -49,7 +56,9 @@ fn summary(index: usize, a: &wgpu::Adapter) -> AdapterSummary {
         name: info.name.clone(),
         backend: format!("{:?}", info.backend),
         device_type: format!("{:?}", info.device_type),
-        driver: format!("{} {}", info.driver, info.driver_info).trim().to_string(),
+        driver: format!("{} {}", info.driver, info.driver_info)
+            .trim()
+            .to_string(),
     }
 }
 
@@ -83,7 +92,11 @@ fn rank_backend(b: wgpu::Backend) -> u8 {
 
 /// Every adapter wgpu finds, in the order `SCOREFLOW_ADAPTER` indexes them.
 pub fn list_adapters() -> Vec<AdapterSummary> {
-    enumerate().iter().enumerate().map(|(i, a)| summary(i, a)).collect()
+    enumerate()
+        .iter()
+        .enumerate()
+        .map(|(i, a)| summary(i, a))
+        .collect()
 }
 
 /// What the engine knows about its device.
@@ -124,7 +137,9 @@ impl Gpu {
     pub fn with_adapter(wanted: Option<&str>) -> Result<Arc<Gpu>> {
         let adapters = enumerate();
         if adapters.is_empty() {
-            return Err(Error::NoAdapter("wgpu enumerated no Vulkan, Metal, DX12 or GL adapter".into()));
+            return Err(Error::NoAdapter(
+                "wgpu enumerated no Vulkan, Metal, DX12 or GL adapter".into(),
+            ));
         }
         let index = match wanted.map(str::trim).filter(|w| !w.is_empty()) {
             None => 0,
@@ -135,7 +150,8 @@ impl Gpu {
                     .or_else(|| {
                         adapters.iter().position(|a| {
                             let s = summary(0, a);
-                            s.name.to_lowercase().contains(&lower) || s.backend.to_lowercase() == lower
+                            s.name.to_lowercase().contains(&lower)
+                                || s.backend.to_lowercase() == lower
                         })
                     })
                     .ok_or_else(|| Error::AdapterNotFound {
@@ -205,7 +221,9 @@ impl Gpu {
     }
 
     pub fn count_buffer(&self) {
-        self.created.buffers.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        self.created
+            .buffers
+            .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
     }
 
     pub fn pipeline(&self, k: Kernel) -> &wgpu::ComputePipeline {
@@ -222,7 +240,7 @@ impl Gpu {
 
     /// Largest storage binding, in bytes, a kernel may see.
     pub fn max_binding(&self) -> u64 {
-        (self.limits.max_storage_buffer_binding_size as u64).min(self.limits.max_buffer_size)
+        self.limits.max_storage_buffer_binding_size.min(self.limits.max_buffer_size)
     }
 
     /// A storage buffer holding `data` (rounded up to 16 bytes for vec4 views).
@@ -238,14 +256,21 @@ impl Gpu {
         self.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some(label),
             size: bytes.max(16).next_multiple_of(16),
-            usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST | wgpu::BufferUsages::COPY_SRC,
+            usage: wgpu::BufferUsages::STORAGE
+                | wgpu::BufferUsages::COPY_DST
+                | wgpu::BufferUsages::COPY_SRC,
             mapped_at_creation: false,
         })
     }
 
     /// A bind group for kernel `k`: the parameter record first, then `buffers`
     /// in binding order.
-    pub fn bind(&self, k: Kernel, params: &wgpu::Buffer, buffers: &[&wgpu::Buffer]) -> wgpu::BindGroup {
+    pub fn bind(
+        &self,
+        k: Kernel,
+        params: &wgpu::Buffer,
+        buffers: &[&wgpu::Buffer],
+    ) -> wgpu::BindGroup {
         let mut entries = vec![wgpu::BindGroupEntry {
             binding: 0,
             resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
@@ -260,7 +285,9 @@ impl Gpu {
                 resource: b.as_entire_binding(),
             });
         }
-        self.created.bind_groups.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        self.created
+            .bind_groups
+            .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
         self.device.create_bind_group(&wgpu::BindGroupDescriptor {
             label: Some(k.name()),
             layout: self.layout(k),

@@ -107,13 +107,17 @@ impl Recorder {
                 reason: "the device was lost; create a new engine".into(),
             });
         }
-        assert!(dispatches.len() as u64 <= self.capacity, "ensure_capacity not called");
+        assert!(
+            dispatches.len() as u64 <= self.capacity,
+            "ensure_capacity not called"
+        );
         self.staging.clear();
         for d in dispatches {
-            self.staging.extend_from_slice(bytemuck::cast_slice(&d.params));
+            self.staging
+                .extend_from_slice(bytemuck::cast_slice(&d.params));
         }
         let total: u64 = outputs.iter().map(|o| o.2).sum();
-        if self.readback.as_ref().map_or(true, |(_, size)| *size < total) {
+        if self.readback.as_ref().is_none_or(|(_, size)| *size < total) {
             let size = total.max(16).next_multiple_of(16);
             gpu.count_buffer();
             let buf = gpu.device.create_buffer(&wgpu::BufferDescriptor {
@@ -131,7 +135,9 @@ impl Recorder {
         gpu.queue.write_buffer(&self.params, 0, &self.staging);
         let mut encoder = gpu
             .device
-            .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("sample") });
+            .create_command_encoder(&wgpu::CommandEncoderDescriptor {
+                label: Some("sample"),
+            });
         {
             let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
                 label: Some("sample"),
@@ -144,7 +150,11 @@ impl Recorder {
                     pass.set_pipeline(gpu.pipeline(d.kernel));
                     current = Some(d.kernel);
                 }
-                pass.set_bind_group(0, &bind_groups[d.bind_group], &[(i as u64 * PARAM_STRIDE) as u32]);
+                pass.set_bind_group(
+                    0,
+                    &bind_groups[d.bind_group],
+                    &[(i as u64 * PARAM_STRIDE) as u32],
+                );
                 let (x, y) = grid(d.invocations, max_dim);
                 pass.dispatch_workgroups(x, y, 1);
             }

@@ -39,7 +39,10 @@ impl BesoGptConfig {
         let (s, a, d) = (self.obs_dim, self.action_dim, self.embed_dim);
         let p = "inner_model.";
         let mut e = vec![
-            Expected::required(format!("{p}pos_emb"), &[1, self.goal_seq_len + self.obs_seq_len + 1, d]),
+            Expected::required(
+                format!("{p}pos_emb"),
+                &[1, self.goal_seq_len + self.obs_seq_len + 1, d],
+            ),
             Expected::required(format!("{p}tok_emb.weight"), &[d, s]),
             Expected::required(format!("{p}tok_emb.bias"), &[d]),
             Expected::required(format!("{p}ln_f.weight"), &[d]),
@@ -50,12 +53,21 @@ impl BesoGptConfig {
             Expected::required(format!("{p}action_emb.bias"), &[d]),
         ];
         if self.linear_output {
-            e.push(Expected::required(format!("{p}action_pred.weight"), &[a, d]));
+            e.push(Expected::required(
+                format!("{p}action_pred.weight"),
+                &[a, d],
+            ));
             e.push(Expected::required(format!("{p}action_pred.bias"), &[a]));
         } else {
-            e.push(Expected::required(format!("{p}action_pred.0.weight"), &[100, d]));
+            e.push(Expected::required(
+                format!("{p}action_pred.0.weight"),
+                &[100, d],
+            ));
             e.push(Expected::required(format!("{p}action_pred.0.bias"), &[100]));
-            e.push(Expected::required(format!("{p}action_pred.2.weight"), &[a, 100]));
+            e.push(Expected::required(
+                format!("{p}action_pred.2.weight"),
+                &[a, 100],
+            ));
             e.push(Expected::required(format!("{p}action_pred.2.bias"), &[a]));
         }
         for n in 0..self.n_layers {
@@ -177,14 +189,16 @@ impl BesoGpt {
             path: file.path.clone(),
             reason,
         };
-        if cfg.embed_dim == 0 || cfg.n_heads == 0 || cfg.embed_dim % cfg.n_heads != 0 {
+        if cfg.embed_dim == 0 || cfg.n_heads == 0 || !cfg.embed_dim.is_multiple_of(cfg.n_heads) {
             return Err(bad(format!(
                 "embed_dim {} must be a positive multiple of n_heads {}",
                 cfg.embed_dim, cfg.n_heads
             )));
         }
         if cfg.obs_dim == 0 || cfg.action_dim == 0 || cfg.obs_seq_len == 0 || cfg.n_layers == 0 {
-            return Err(bad("obs_dim, action_dim, obs_seq_len and n_layers must be positive".into()));
+            return Err(bad(
+                "obs_dim, action_dim, obs_seq_len and n_layers must be positive".into(),
+            ));
         }
         if cfg.block_size() > MAX_TOKENS {
             return Err(bad(format!(
@@ -194,11 +208,13 @@ impl BesoGpt {
         }
         if !cfg.linear_output {
             return Err(bad(
-                "linear_output = false (the Linear-SiLU-Linear action head) is not supported yet".into(),
+                "linear_output = false (the Linear-SiLU-Linear action head) is not supported yet"
+                    .into(),
             ));
         }
         file.check(&cfg.expected_tensors())?;
-        let t = |name: &str| -> Result<&[f32]> { Ok(&file.get(&format!("inner_model.{name}"))?.data) };
+        let t =
+            |name: &str| -> Result<&[f32]> { Ok(&file.get(&format!("inner_model.{name}"))?.data) };
         let (s, a, d) = (cfg.obs_dim, cfg.action_dim, cfg.embed_dim);
 
         // Packed embedding weights: tok_emb W [D,S] at 0, then the rest.
@@ -231,15 +247,43 @@ impl BesoGpt {
         for n in 0..cfg.n_layers {
             let p = |x: &str| format!("blocks.{n}.{x}");
             // One GEMM for Q, K and V: rows [query; key; value].
-            let qkv_w = [t(&p("attn.query.weight"))?, t(&p("attn.key.weight"))?, t(&p("attn.value.weight"))?].concat();
-            let qkv_b = [t(&p("attn.query.bias"))?, t(&p("attn.key.bias"))?, t(&p("attn.value.bias"))?].concat();
+            let qkv_w = [
+                t(&p("attn.query.weight"))?,
+                t(&p("attn.key.weight"))?,
+                t(&p("attn.value.weight"))?,
+            ]
+            .concat();
+            let qkv_b = [
+                t(&p("attn.query.bias"))?,
+                t(&p("attn.key.bias"))?,
+                t(&p("attn.value.bias"))?,
+            ]
+            .concat();
             blocks.push(Block {
                 ln1: affine(t(&p("ln1.weight"))?, t(&p("ln1.bias"))?, "ln1"),
                 qkv: linear(&qkv_w, &qkv_b, 3 * d, d, "qkv"),
-                proj: linear(t(&p("attn.proj.weight"))?, t(&p("attn.proj.bias"))?, d, d, "proj"),
+                proj: linear(
+                    t(&p("attn.proj.weight"))?,
+                    t(&p("attn.proj.bias"))?,
+                    d,
+                    d,
+                    "proj",
+                ),
                 ln2: affine(t(&p("ln2.weight"))?, t(&p("ln2.bias"))?, "ln2"),
-                fc1: linear(t(&p("mlp.0.weight"))?, t(&p("mlp.0.bias"))?, 4 * d, d, "fc1"),
-                fc2: linear(t(&p("mlp.2.weight"))?, t(&p("mlp.2.bias"))?, d, 4 * d, "fc2"),
+                fc1: linear(
+                    t(&p("mlp.0.weight"))?,
+                    t(&p("mlp.0.bias"))?,
+                    4 * d,
+                    d,
+                    "fc1",
+                ),
+                fc2: linear(
+                    t(&p("mlp.2.weight"))?,
+                    t(&p("mlp.2.bias"))?,
+                    d,
+                    4 * d,
+                    "fc2",
+                ),
             });
         }
         let ln_f = affine(t("ln_f.weight")?, t("ln_f.bias")?, "ln_f");
@@ -249,8 +293,13 @@ impl BesoGpt {
         let head_bytes = head.len() as u64 * 4;
         let head = gpu.upload("head", &head);
         let pd = pad4(d) as u64;
-        let per_block = 4 * d as u64 + (3 * d as u64 + d as u64 + 4 * d as u64) * pd + (d * 4 * d) as u64 + 9 * d as u64;
-        let weight_bytes = emb.len() as u64 * 4 + head_bytes + 4 * (per_block * cfg.n_layers as u64 + 2 * d as u64);
+        let per_block = 4 * d as u64
+            + (3 * d as u64 + d as u64 + 4 * d as u64) * pd
+            + (d * 4 * d) as u64
+            + 9 * d as u64;
+        let weight_bytes = emb.len() as u64 * 4
+            + head_bytes
+            + 4 * (per_block * cfg.n_layers as u64 + 2 * d as u64);
         let _ = s;
         Ok(BesoGpt {
             cfg,
@@ -298,26 +347,66 @@ impl BesoGpt {
     }
 
     /// Layer bind groups, appended to `out`.
-    pub fn bind_layers(&self, gpu: &Gpu, params: &wgpu::Buffer, act: &Activations, out: &mut Vec<wgpu::BindGroup>) -> NetBindings {
+    pub fn bind_layers(
+        &self,
+        gpu: &Gpu,
+        params: &wgpu::Buffer,
+        act: &Activations,
+        out: &mut Vec<wgpu::BindGroup>,
+    ) -> NetBindings {
         let first = out.len();
         for b in &self.blocks {
             out.push(gpu.bind(Kernel::LayerNorm, params, &[&act.resid, &b.ln1, &act.h]));
-            out.push(gpu.bind(Kernel::Linear, params, &[&act.h, &b.qkv.weight, &b.qkv.bias, &act.qkv]));
+            out.push(gpu.bind(
+                Kernel::Linear,
+                params,
+                &[&act.h, &b.qkv.weight, &b.qkv.bias, &act.qkv],
+            ));
             out.push(gpu.bind(Kernel::Attention, params, &[&act.qkv, &act.att]));
-            out.push(gpu.bind(Kernel::Linear, params, &[&act.att, &b.proj.weight, &b.proj.bias, &act.resid]));
+            out.push(gpu.bind(
+                Kernel::Linear,
+                params,
+                &[&act.att, &b.proj.weight, &b.proj.bias, &act.resid],
+            ));
             out.push(gpu.bind(Kernel::LayerNorm, params, &[&act.resid, &b.ln2, &act.h]));
-            out.push(gpu.bind(Kernel::Linear, params, &[&act.h, &b.fc1.weight, &b.fc1.bias, &act.mlp]));
-            out.push(gpu.bind(Kernel::Linear, params, &[&act.mlp, &b.fc2.weight, &b.fc2.bias, &act.resid]));
+            out.push(gpu.bind(
+                Kernel::Linear,
+                params,
+                &[&act.h, &b.fc1.weight, &b.fc1.bias, &act.mlp],
+            ));
+            out.push(gpu.bind(
+                Kernel::Linear,
+                params,
+                &[&act.mlp, &b.fc2.weight, &b.fc2.bias, &act.resid],
+            ));
         }
         out.push(gpu.bind(Kernel::LayerNorm, params, &[&act.resid, &self.ln_f, &act.h]));
         NetBindings { first }
     }
 
-    pub fn bind_embed(&self, gpu: &Gpu, params: &wgpu::Buffer, obs: &wgpu::Buffer, goal: &wgpu::Buffer, state: &wgpu::Buffer, act: &Activations) -> wgpu::BindGroup {
-        gpu.bind(Kernel::BesoEmbed, params, &[obs, goal, state, &self.embed, &act.resid])
+    pub fn bind_embed(
+        &self,
+        gpu: &Gpu,
+        params: &wgpu::Buffer,
+        obs: &wgpu::Buffer,
+        goal: &wgpu::Buffer,
+        state: &wgpu::Buffer,
+        act: &Activations,
+    ) -> wgpu::BindGroup {
+        gpu.bind(
+            Kernel::BesoEmbed,
+            params,
+            &[obs, goal, state, &self.embed, &act.resid],
+        )
     }
 
-    pub fn bind_head(&self, gpu: &Gpu, params: &wgpu::Buffer, state: &wgpu::Buffer, act: &Activations) -> wgpu::BindGroup {
+    pub fn bind_head(
+        &self,
+        gpu: &Gpu,
+        params: &wgpu::Buffer,
+        state: &wgpu::Buffer,
+        act: &Activations,
+    ) -> wgpu::BindGroup {
         gpu.bind(Kernel::Precond, params, &[&act.h, &self.head, state])
     }
 
@@ -335,21 +424,52 @@ impl BesoGpt {
             Kernel::BesoEmbed,
             e.embed_bg,
             &[
-                e.rows as u32, e.batch as u32, e.cond_rows as u32, tokens as u32, e.t as u32,
-                c.goal_seq_len as u32, c.obs_dim as u32, c.action_dim as u32, d as u32, pad4(d) as u32,
-                e.x_off, o[0], o[1], o[2], o[3], o[4], o[5], f(pre.c_in), f(c_noise), 0,
+                e.rows as u32,
+                e.batch as u32,
+                e.cond_rows as u32,
+                tokens as u32,
+                e.t as u32,
+                c.goal_seq_len as u32,
+                c.obs_dim as u32,
+                c.action_dim as u32,
+                d as u32,
+                pad4(d) as u32,
+                e.x_off,
+                o[0],
+                o[1],
+                o[2],
+                o[3],
+                o[4],
+                o[5],
+                f(pre.c_in),
+                f(c_noise),
+                0,
             ],
             (m as u64) * d as u64,
         ));
         let ln = |bg: usize, out: &mut Vec<Dispatch>| {
-            out.push(Dispatch::new(Kernel::LayerNorm, bg, &[m, d as u32, pad4(d) as u32, f(1e-5)], m as u64));
+            out.push(Dispatch::new(
+                Kernel::LayerNorm,
+                bg,
+                &[m, d as u32, pad4(d) as u32, f(1e-5)],
+                m as u64,
+            ));
         };
         let lin = |bg: usize, l: &Linear, epilogue: u32, out: &mut Vec<Dispatch>| {
             let tiles_n = l.n.div_ceil(4) as u32;
             out.push(Dispatch::new(
                 Kernel::Linear,
                 bg,
-                &[m, l.n as u32, (pad4(l.k) / 4) as u32, (pad4(l.k) / 4) as u32, pad4(l.n) as u32, tiles_n, epilogue, 0],
+                &[
+                    m,
+                    l.n as u32,
+                    (pad4(l.k) / 4) as u32,
+                    (pad4(l.k) / 4) as u32,
+                    pad4(l.n) as u32,
+                    tiles_n,
+                    epilogue,
+                    0,
+                ],
                 (m as u64).div_ceil(4) * tiles_n as u64,
             ));
         };
@@ -362,7 +482,16 @@ impl BesoGpt {
             out.push(Dispatch::new(
                 Kernel::Attention,
                 bg + 2,
-                &[e.rows as u32, tokens as u32, c.n_heads as u32, hs as u32, pad4(3 * d) as u32, pad4(d) as u32, d as u32, f(scale)],
+                &[
+                    e.rows as u32,
+                    tokens as u32,
+                    c.n_heads as u32,
+                    hs as u32,
+                    pad4(3 * d) as u32,
+                    pad4(d) as u32,
+                    d as u32,
+                    f(scale),
+                ],
                 (e.rows * c.n_heads * tokens) as u64,
             ));
             lin(bg + 3, &b.proj, 2, out);
@@ -375,9 +504,22 @@ impl BesoGpt {
             Kernel::Precond,
             e.head_bg,
             &[
-                e.batch as u32, e.t as u32, c.action_dim as u32, c.goal_seq_len as u32, tokens as u32, d as u32,
-                pad4(d) as u32, e.passes as u32, e.x_off, e.out_off, self.head_off_b, 0,
-                f(pre.c_skip), f(pre.c_out), f(e.guidance), 0,
+                e.batch as u32,
+                e.t as u32,
+                c.action_dim as u32,
+                c.goal_seq_len as u32,
+                tokens as u32,
+                d as u32,
+                pad4(d) as u32,
+                e.passes as u32,
+                e.x_off,
+                e.out_off,
+                self.head_off_b,
+                0,
+                f(pre.c_skip),
+                f(pre.c_out),
+                f(e.guidance),
+                0,
             ],
             (e.batch * e.t * c.action_dim) as u64,
         ));
@@ -389,7 +531,8 @@ pub const MAX_TOKENS: usize = 128;
 
 /// Published BESO sizes (beso.md §0), for benchmarks and synthetic models.
 pub fn preset(name: &str) -> Option<BesoGptConfig> {
-    let (obs_dim, action_dim, embed_dim, n_layers, n_heads, obs_seq_len, goal_seq_len) = match name {
+    let (obs_dim, action_dim, embed_dim, n_layers, n_heads, obs_seq_len, goal_seq_len) = match name
+    {
         "kitchen" => (30, 9, 360, 6, 6, 4, 2),
         "block_push" => (10, 2, 240, 4, 12, 5, 1),
         _ => return None,
@@ -408,7 +551,13 @@ pub fn preset(name: &str) -> Option<BesoGptConfig> {
 
 /// A model file with random weights of the given shape (deterministic in
 /// `seed`): benchmarks and tests of sizes no checkpoint ships.
-pub fn random_model(cfg: &BesoGptConfig, seed: u64) -> (crate::weights::ModelMeta, std::collections::BTreeMap<String, crate::weights::Tensor>) {
+pub fn random_model(
+    cfg: &BesoGptConfig,
+    seed: u64,
+) -> (
+    crate::weights::ModelMeta,
+    std::collections::BTreeMap<String, crate::weights::Tensor>,
+) {
     let mut state = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
     let mut uniform = move || {
         // xorshift64*: fast, reproducible, good enough for weights.
@@ -424,10 +573,20 @@ pub fn random_model(cfg: &BesoGptConfig, seed: u64) -> (crate::weights::ModelMet
         let data: Vec<f32> = if e.name.contains(".ln") && e.name.ends_with(".weight") {
             (0..n).map(|_| 1.0 + 0.1 * uniform()).collect()
         } else {
-            let scale = if e.name.ends_with("pos_emb") { 0.1 } else { 1.0 / fan_in.sqrt() };
+            let scale = if e.name.ends_with("pos_emb") {
+                0.1
+            } else {
+                1.0 / fan_in.sqrt()
+            };
             (0..n).map(|_| scale * uniform()).collect()
         };
-        tensors.insert(e.name, crate::weights::Tensor { shape: e.shape, data });
+        tensors.insert(
+            e.name,
+            crate::weights::Tensor {
+                shape: e.shape,
+                data,
+            },
+        );
     }
     let meta = crate::weights::ModelMeta {
         format_version: crate::weights::FORMAT_VERSION,

@@ -17,12 +17,16 @@ pub fn read(path: &Path) -> HashMap<String, Tensor> {
 
 pub fn gpu() -> Arc<scoreflow::Gpu> {
     static GPU: OnceLock<Arc<scoreflow::Gpu>> = OnceLock::new();
-    GPU.get_or_init(|| scoreflow::Gpu::new().expect("a GPU adapter (install mesa-vulkan-drivers)")).clone()
+    GPU.get_or_init(|| scoreflow::Gpu::new().expect("a GPU adapter (install mesa-vulkan-drivers)"))
+        .clone()
 }
 
 pub fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
     assert_eq!(a.len(), b.len(), "length mismatch");
-    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f32::max)
 }
 
 /// A unique scratch directory under the system temp dir.
@@ -93,7 +97,8 @@ pub fn cases() -> Vec<Case> {
     dirs.into_iter()
         .map(|dir| Case {
             name: dir.file_name().unwrap().to_string_lossy().into_owned(),
-            json: serde_json::from_str(&std::fs::read_to_string(dir.join("case.json")).unwrap()).unwrap(),
+            json: serde_json::from_str(&std::fs::read_to_string(dir.join("case.json")).unwrap())
+                .unwrap(),
             input: read(&dir.join("input.safetensors")),
             expected: read(&dir.join("expected.safetensors")),
             dir,
