@@ -1,0 +1,662 @@
+//! BESO (`intuitive-robots/beso`) checkpoints to `beso_gpt` model files.
+//!
+//! Input: a training run folder with `model_state_dict.pth` (or
+//! `state_dict.safetensors`) and `.hydra/config.yaml` (or `config.yaml`).
+//! The state_dict is `GCDenoiser.state_dict()`, keys `inner_model.*`.
+//!
+//! Optional normaliser statistics (upstream exports them from Python; they
+//! are not in the checkpoint) come as a safetensors file or a JSON object of
+//! name → flat list of numbers, e.g.
+//! `{"obs_mean": [..S], "obs_std": [..S], "action_min": [..A], "action_max": [..A]}`.
+//! Names: `obs_mean`, `obs_std` (S values), `action_mean`, `action_std`,
+//! `action_min`, `action_max` (A values), optionally prefixed `normalizer.`;
+//! safetensors tensors may have any shape with that many elements.
+
+use super::hydra::HydraConfig;
+use super::pickle::read_state_dict;
+use crate::error::{Error, Result};
+use crate::model::beso_gpt::BesoGptConfig;
+use crate::weights::{
+    read_safetensors, DiffusionDefaults, Expected, ModelFile, ModelMeta, NormalizerMeta, Tensor,
+    FORMAT_VERSION,
+};
+use std::collections::{BTreeMap, BTreeSet, HashMap};
+use std::path::{Path, PathBuf};
+
+/// `BesoAgent.sample_loop`'s sampler keys.
+pub const UPSTREAM_SAMPLERS: &[&str] = &[
+    "ddim",
+    "euler",
+    "heun",
+    "dpm",
+    "ancestral",
+    "euler_ancestral",
+    "dpmpp_2s",
+    "dpmpp_2s_ancestral",
+    "dpmpp_2m",
+    "dpmpp_2m_sde",
+    "lms",
+    "dpm_fast",
+    "dpm_adaptive",
+];
+
+/// Goal features upstream zeroes after scaling when goals have 10 dims
+/// (`BaseAgent.process_batch`, block push).
+pub const BLOCK_PUSH_GOAL_ZERO_DIMS: &[usize] = &[2, 5, 6, 7, 8, 9];
+
+/// Names accepted in a normaliser statistics file.
+pub const NORMALIZER_STATS: &[&str] = &[
+    "obs_mean",
+    "obs_std",
+    "action_mean",
+    "action_std",
+    "action_min",
+    "action_max",
+];
+
+const INNER: &str = "agents.model.inner_model";
+
+/// Converts a BESO run folder (or a checkpoint file inside one) into model
+/// metadata and tensors ready for [`crate::weights::write_model`].
+pub fn convert_beso(
+    checkpoint_dir: &Path,
+    normalizer: Option<&Path>,
+) -> Result<(ModelMeta, BTreeMap<String, Tensor>)> {
+    let (dir, ckpt) = find_checkpoint(checkpoint_dir)?;
+    let config_path = find_config(&dir)?;
+    let cfg = HydraConfig::load(&config_path)?;
+
+    let gpt = model_config(&cfg)?;
+    let diffusion = diffusion_defaults(&cfg)?;
+    let (kind, kind_from) = normalizer_kind(&cfg)?;
+
+    let mut tensors = read_state_dict(&ckpt)?;
+    let fail = |reason: String| Error::Checkpoint {
+        path: ckpt.clone(),
+        reason,
+    };
+    let problems = cross_check(&gpt, &tensors);
+    if !problems.is_empty() {
+        return Err(fail(format!(
+            "the state_dict disagrees with {}:\n  {}",
+            config_path.display(),
+            problems.join("\n  ")
+        )));
+    }
+    tensors = check_tensors(&ckpt, &gpt, tensors, &[])?;
+    drop_masks(&ckpt, &gpt, &mut tensors)?;
+
+    let mut goal_zero_dims = Vec::new();
+    if gpt.obs_dim == 10 {
+        goal_zero_dims = BLOCK_PUSH_GOAL_ZERO_DIMS.to_vec();
+    }
+    if let Some(npath) = normalizer {
+        let stats = read_normalizer(npath, &gpt)?;
+        let extra = normalizer_tensors(npath, &kind, &kind_from, &stats)?;
+        tensors.extend(extra);
+        tensors = check_tensors(
+            &ckpt,
+            &gpt,
+            tensors,
+            &normalizer_expected(gpt.obs_dim, gpt.action_dim),
+        )?;
+    }
+
+    let name_of = |p: &Path| -> String { p.strip_prefix(&dir).unwrap_or(p).display().to_string() };
+    let meta = ModelMeta {
+        format_version: FORMAT_VERSION,
+        architecture: "beso_gpt".into(),
+        config: serde_json::to_value(&gpt)
+            .map_err(|e| fail(format!("cannot serialise the config: {e}")))?,
+        diffusion,
+        normalizer: NormalizerMeta {
+            kind,
+            goal_zero_dims,
+        },
+        source: Some(format!(
+            "BESO run `{}`: {} with {}, converted by scoreflow",
+            dir.file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_default(),
+            name_of(&ckpt),
+            name_of(&config_path),
+        )),
+    };
+    Ok((meta, tensors))
+}
+
+/// Optional expectations for the normaliser tensors of a model file.
+pub fn normalizer_expected(obs_dim: usize, action_dim: usize) -> Vec<Expected> {
+    let mut e: Vec<Expected> = ["obs_mean", "obs_std"]
+        .iter()
+        .map(|n| Expected::optional(format!("normalizer.{n}"), &[obs_dim]))
+        .collect();
+    for n in [
+        "action_mean",
+        "action_std",
+        "action_min",
+        "action_max",
+        "clip_low",
+        "clip_high",
+    ] {
+        e.push(Expected::optional(format!("normalizer.{n}"), &[action_dim]));
+    }
+    e
+}
+
+fn checkpoint_error(path: &Path, reason: impl Into<String>) -> Error {
+    Error::Checkpoint {
+        path: path.to_path_buf(),
+        reason: reason.into(),
+    }
+}
+
+/// The run folder and the state_dict file in it.
+fn find_checkpoint(given: &Path) -> Result<(PathBuf, PathBuf)> {
+    if given.is_file() {
+        let dir = given
+            .parent()
+            .map(Path::to_path_buf)
+            .unwrap_or_else(|| PathBuf::from("."));
+        return Ok((dir, given.to_path_buf()));
+    }
+    if !given.is_dir() {
+        return Err(checkpoint_error(given, "no such file or folder"));
+    }
+    let candidates = ["model_state_dict.pth", "state_dict.safetensors"];
+    for c in candidates {
+        let p = given.join(c);
+        if p.is_file() {
+            return Ok((given.to_path_buf(), p));
+        }
+    }
+    Err(checkpoint_error(
+        given,
+        format!(
+            "no checkpoint in this folder (looked for {})",
+            candidates.join(", ")
+        ),
+    ))
+}
+
+fn find_config(dir: &Path) -> Result<PathBuf> {
+    let candidates = [
+        dir.join(".hydra").join("config.yaml"),
+        dir.join("config.yaml"),
+    ];
+    for c in &candidates {
+        if c.is_file() {
+            return Ok(c.clone());
+        }
+    }
+    Err(checkpoint_error(
+        dir,
+        "no Hydra config (looked for .hydra/config.yaml and config.yaml)",
+    ))
+}
+
+fn model_config(cfg: &HydraConfig) -> Result<BesoGptConfig> {
+    let k = |name: &str| format!("{INNER}.{name}");
+    let goal_conditioned = cfg.bool(&k("goal_conditioned"))?;
+    // DiffusionGPT drops the goal tokens entirely without goal conditioning.
+    let goal_seq_len = if goal_conditioned {
+        cfg.usize(&k("goal_seq_len"))?
+    } else {
+        0
+    };
+    let gpt = BesoGptConfig {
+        obs_dim: cfg.usize(&k("state_dim"))?,
+        action_dim: cfg.usize(&k("action_dim"))?,
+        embed_dim: cfg.usize(&k("embed_dim"))?,
+        n_layers: cfg.usize(&k("n_layers"))?,
+        n_heads: cfg.usize(&k("n_heads"))?,
+        obs_seq_len: cfg.usize(&k("obs_seq_len"))?,
+        goal_seq_len,
+        // DiffusionGPT's default when the key is absent.
+        linear_output: cfg.opt_bool(&k("linear_output"))?.unwrap_or(false),
+    };
+    for (name, v) in [
+        ("state_dim", gpt.obs_dim),
+        ("action_dim", gpt.action_dim),
+        ("embed_dim", gpt.embed_dim),
+        ("n_layers", gpt.n_layers),
+        ("n_heads", gpt.n_heads),
+        ("obs_seq_len", gpt.obs_seq_len),
+    ] {
+        if v == 0 {
+            return Err(cfg.error(format!("config `{}` is 0", k(name))));
+        }
+    }
+    if !gpt.embed_dim.is_multiple_of(gpt.n_heads) {
+        return Err(cfg.error(format!(
+            "config `{}` ({}) is not divisible by `{}` ({})",
+            k("embed_dim"),
+            gpt.embed_dim,
+            k("n_heads"),
+            gpt.n_heads
+        )));
+    }
+    Ok(gpt)
+}
+
+fn diffusion_defaults(cfg: &HydraConfig) -> Result<DiffusionDefaults> {
+    // GCDenoiser (the preconditioner) has its own sigma_data; the agent's
+    // copy only shapes the training noise. They must agree if both exist.
+    let model_sd = cfg.opt_f64("agents.model.sigma_data")?;
+    let agent_sd = cfg.opt_f64("agents.sigma_data")?;
+    let sigma_data = match (model_sd, agent_sd) {
+        (Some(m), Some(a)) if m != a => {
+            return Err(cfg.error(format!(
+                "config `agents.model.sigma_data` ({m}) and `agents.sigma_data` ({a}) differ"
+            )))
+        }
+        (Some(v), _) | (None, Some(v)) => v,
+        (None, None) => {
+            return Err(
+                cfg.error("missing config key `agents.model.sigma_data` (or `agents.sigma_data`)")
+            )
+        }
+    };
+    let sigma_min = cfg.f64("agents.sigma_min")?;
+    let sigma_max = cfg.f64("agents.sigma_max")?;
+    let rho = cfg.f64("agents.rho")?;
+    let steps = cfg.usize("agents.num_sampling_steps")?;
+    let sampler = cfg.str("agents.sampler_type")?.to_string();
+    if !UPSTREAM_SAMPLERS.contains(&sampler.as_str()) {
+        return Err(cfg.error(format!(
+            "config `agents.sampler_type` is {sampler:?}; upstream BESO knows {}",
+            UPSTREAM_SAMPLERS.join(", ")
+        )));
+    }
+    if !(sigma_data.is_finite() && sigma_data > 0.0) {
+        return Err(cfg.error(format!(
+            "config sigma_data is {sigma_data}; expected a positive number"
+        )));
+    }
+    if !(sigma_min.is_finite() && sigma_max.is_finite() && 0.0 < sigma_min && sigma_min < sigma_max)
+    {
+        return Err(cfg.error(format!(
+            "config `agents.sigma_min` ({sigma_min}) and `agents.sigma_max` ({sigma_max}) must satisfy 0 < min < max"
+        )));
+    }
+    if !(rho.is_finite() && rho > 0.0) {
+        return Err(cfg.error(format!(
+            "config `agents.rho` is {rho}; expected a positive number"
+        )));
+    }
+    if steps == 0 {
+        return Err(cfg.error("config `agents.num_sampling_steps` is 0"));
+    }
+    // training.py wraps the model for classifier-free guidance only when it
+    // was trained with goal dropout.
+    let cond_mask_prob = cfg.f64("cond_mask_prob")?;
+    let guidance = if cond_mask_prob > 0.0 {
+        let l = cfg.f64("cond_lambda")?;
+        if !l.is_finite() {
+            return Err(cfg.error(format!("config `cond_lambda` is {l}")));
+        }
+        l
+    } else {
+        1.0
+    };
+    Ok(DiffusionDefaults {
+        sigma_data: sigma_data as f32,
+        sigma_min: sigma_min as f32,
+        sigma_max: sigma_max as f32,
+        rho: rho as f32,
+        sampler,
+        // BesoAgent hard-codes `self.noise_scheduler = 'exponential'`.
+        schedule: "exponential".into(),
+        steps,
+        guidance: guidance as f32,
+    })
+}
+
+/// The upstream scaler as a normaliser kind, with the config keys it came from.
+fn normalizer_kind(cfg: &HydraConfig) -> Result<(String, String)> {
+    let Some(scale_key) = cfg.first_present(&["workspaces.scale_data", "scale_data"]) else {
+        return Err(cfg.error("missing config key `workspaces.scale_data` (or `scale_data`)"));
+    };
+    if !cfg.bool(scale_key)? {
+        return Ok(("identity".into(), format!("{scale_key}: false")));
+    }
+    // The workspace constructor's use_minmax_scaler defaults to False.
+    let mm_key = cfg.first_present(&[
+        "workspaces.use_minmax_scaler",
+        "agents.use_minmax_scaler",
+        "use_minmax_scaler",
+    ]);
+    let minmax = match mm_key {
+        Some(k) => cfg.bool(k)?,
+        None => false,
+    };
+    let from = match mm_key {
+        Some(k) => format!("{scale_key}: true, {k}: {minmax}"),
+        None => format!("{scale_key}: true, no use_minmax_scaler"),
+    };
+    Ok((if minmax { "minmax" } else { "standard" }.into(), from))
+}
+
+/// Checks the dimensions the config names against the tensors, so that a
+/// mismatch reports the config key rather than a cascade of shape errors.
+fn cross_check(gpt: &BesoGptConfig, t: &BTreeMap<String, Tensor>) -> Vec<String> {
+    let mut p = Vec::new();
+    let k = |name: &str| format!("`{INNER}.{name}`");
+    let mut dim = |tensor: &str, axis: usize, what: &str, want: usize, key: String| {
+        let name = format!("inner_model.{tensor}");
+        if let Some(x) = t.get(&name) {
+            match x.shape.get(axis) {
+                Some(&got) if got != want => p.push(format!(
+                    "tensor `{name}` has shape {:?}: its {what} is {got}, but config {key} is {want}",
+                    x.shape
+                )),
+                None => p.push(format!("tensor `{name}` has shape {:?}, expected at least {} dims", x.shape, axis + 1)),
+                _ => {}
+            }
+        }
+    };
+    dim(
+        "tok_emb.weight",
+        0,
+        "embed dim (dim 0)",
+        gpt.embed_dim,
+        k("embed_dim"),
+    );
+    dim(
+        "tok_emb.weight",
+        1,
+        "state dim (dim 1)",
+        gpt.obs_dim,
+        k("state_dim"),
+    );
+    dim(
+        "action_emb.weight",
+        1,
+        "action dim (dim 1)",
+        gpt.action_dim,
+        k("action_dim"),
+    );
+    dim(
+        "pos_emb",
+        1,
+        "position count (dim 1)",
+        gpt.goal_seq_len + gpt.obs_seq_len + 1,
+        format!("{} + {} + 1", k("goal_seq_len"), k("obs_seq_len")),
+    );
+    dim(
+        "blocks.0.attn.mask",
+        2,
+        "block size (dim 2)",
+        gpt.block_size(),
+        format!("{} + 2 * {} + 1", k("goal_seq_len"), k("obs_seq_len")),
+    );
+    let blocks: BTreeSet<usize> = t
+        .keys()
+        .filter_map(|n| {
+            n.strip_prefix("inner_model.blocks.")?
+                .split('.')
+                .next()?
+                .parse()
+                .ok()
+        })
+        .collect();
+    let count = blocks.iter().next_back().map_or(0, |m| m + 1);
+    if count != gpt.n_layers || blocks.len() != count {
+        p.push(format!(
+            "the state_dict has blocks {:?} (`inner_model.blocks.N.*`), but config {} is {}",
+            blocks,
+            k("n_layers"),
+            gpt.n_layers
+        ));
+    }
+    let linear = t.contains_key("inner_model.action_pred.weight");
+    let mlp = t.contains_key("inner_model.action_pred.0.weight");
+    if gpt.linear_output && mlp && !linear {
+        p.push(format!(
+            "the state_dict has the two-layer head `inner_model.action_pred.0.*`, but config {} is true",
+            k("linear_output")
+        ));
+    }
+    if !gpt.linear_output && linear && !mlp {
+        p.push(format!(
+            "the state_dict has the linear head `inner_model.action_pred.weight`, but config {} is false (or absent)",
+            k("linear_output")
+        ));
+    }
+    p
+}
+
+/// Presence, shapes, no strays, all finite: the model file's own check.
+fn check_tensors(
+    ckpt: &Path,
+    gpt: &BesoGptConfig,
+    tensors: BTreeMap<String, Tensor>,
+    extra: &[Expected],
+) -> Result<BTreeMap<String, Tensor>> {
+    let mut expected = gpt.expected_tensors();
+    expected.extend(extra.iter().map(|e| Expected {
+        name: e.name.clone(),
+        shape: e.shape.clone(),
+        required: e.required,
+    }));
+    let file = ModelFile {
+        path: ckpt.to_path_buf(),
+        // Only the tensors are checked; the metadata is a placeholder.
+        meta: placeholder_meta(),
+        tensors: tensors.into_iter().collect::<HashMap<_, _>>(),
+    };
+    match file.check(&expected) {
+        Ok(()) => Ok(file.tensors.into_iter().collect()),
+        Err(Error::Tensors { problems, .. }) => Err(checkpoint_error(
+            ckpt,
+            format!(
+                "the state_dict does not match the config:\n  {}",
+                problems.join("\n  ")
+            ),
+        )),
+        Err(e) => Err(e),
+    }
+}
+
+fn placeholder_meta() -> ModelMeta {
+    ModelMeta {
+        format_version: FORMAT_VERSION,
+        architecture: "beso_gpt".into(),
+        config: serde_json::Value::Null,
+        diffusion: DiffusionDefaults {
+            sigma_data: 0.0,
+            sigma_min: 0.0,
+            sigma_max: 0.0,
+            rho: 0.0,
+            sampler: String::new(),
+            schedule: String::new(),
+            steps: 0,
+            guidance: 0.0,
+        },
+        normalizer: NormalizerMeta::default(),
+        source: None,
+    }
+}
+
+/// The causal masks are constants the engine rebuilds; drop them once they
+/// are known to be what upstream registers (`tril(ones)`).
+fn drop_masks(
+    ckpt: &Path,
+    gpt: &BesoGptConfig,
+    tensors: &mut BTreeMap<String, Tensor>,
+) -> Result<()> {
+    let bs = gpt.block_size();
+    for n in 0..gpt.n_layers {
+        let name = format!("inner_model.blocks.{n}.attn.mask");
+        let Some(m) = tensors.remove(&name) else {
+            continue;
+        };
+        // Shape already checked: [1, 1, bs, bs].
+        for (i, &v) in m.data.iter().enumerate() {
+            let (r, c) = (i / bs, i % bs);
+            let want = if c <= r { 1.0 } else { 0.0 };
+            if v != want {
+                return Err(checkpoint_error(
+                    ckpt,
+                    format!(
+                        "tensor `{name}` is not the causal mask tril(ones({bs}, {bs})): entry [{r}, {c}] is {v}, expected {want}"
+                    ),
+                ));
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Reads normaliser statistics (JSON or safetensors), checked against the dims.
+fn read_normalizer(path: &Path, gpt: &BesoGptConfig) -> Result<BTreeMap<String, Vec<f32>>> {
+    let bytes = std::fs::read(path).map_err(|source| Error::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    let is_json = path
+        .extension()
+        .is_some_and(|e| e.eq_ignore_ascii_case("json"))
+        || bytes.iter().find(|b| !b.is_ascii_whitespace()) == Some(&b'{');
+    let raw: Vec<(String, Vec<f32>)> = if is_json {
+        let v: serde_json::Value = serde_json::from_slice(&bytes)
+            .map_err(|e| checkpoint_error(path, format!("invalid JSON: {e}")))?;
+        let obj = v.as_object().ok_or_else(|| {
+            checkpoint_error(path, "expected a JSON object of name -> list of numbers")
+        })?;
+        let mut out = Vec::new();
+        for (name, val) in obj {
+            let list = val.as_array().ok_or_else(|| {
+                checkpoint_error(path, format!("`{name}` is not a list of numbers"))
+            })?;
+            let nums = list
+                .iter()
+                .map(|x| x.as_f64().map(|f| f as f32))
+                .collect::<Option<Vec<f32>>>()
+                .ok_or_else(|| {
+                    checkpoint_error(path, format!("`{name}` holds something other than numbers"))
+                })?;
+            out.push((name.clone(), nums));
+        }
+        out
+    } else {
+        let (t, _) = read_safetensors(path, &bytes)?;
+        t.into_iter().map(|(k, v)| (k, v.data)).collect()
+    };
+    let mut stats = BTreeMap::new();
+    for (name, data) in raw {
+        let short = name
+            .strip_prefix("normalizer.")
+            .unwrap_or(&name)
+            .to_string();
+        let want = match short.as_str() {
+            "obs_mean" | "obs_std" => gpt.obs_dim,
+            "action_mean" | "action_std" | "action_min" | "action_max" => gpt.action_dim,
+            _ => {
+                return Err(checkpoint_error(
+                    path,
+                    format!(
+                        "unknown statistic `{name}`; expected {}",
+                        NORMALIZER_STATS.join(", ")
+                    ),
+                ))
+            }
+        };
+        if data.len() != want {
+            return Err(checkpoint_error(
+                path,
+                format!("`{name}` has {} values; the model needs {want}", data.len()),
+            ));
+        }
+        if let Some(i) = data.iter().position(|v| !v.is_finite()) {
+            return Err(checkpoint_error(
+                path,
+                format!("`{name}` has a non-finite value at index {i}"),
+            ));
+        }
+        if stats.insert(short.clone(), data).is_some() {
+            return Err(checkpoint_error(path, format!("`{short}` is given twice")));
+        }
+    }
+    Ok(stats)
+}
+
+/// `normalizer.*` tensors: the statistics plus the clamp bounds
+/// `f32(bound * 1.1)` computed in f64 from upstream's `y_bounds`.
+fn normalizer_tensors(
+    path: &Path,
+    kind: &str,
+    kind_from: &str,
+    stats: &BTreeMap<String, Vec<f32>>,
+) -> Result<BTreeMap<String, Tensor>> {
+    let needs: &[&str] = match kind {
+        "standard" => &["obs_mean", "obs_std", "action_mean", "action_std"],
+        "minmax" => &["obs_mean", "obs_std", "action_min", "action_max"],
+        _ => &[],
+    };
+    let missing: Vec<&str> = needs
+        .iter()
+        .copied()
+        .filter(|n| !stats.contains_key(*n))
+        .collect();
+    if !missing.is_empty() {
+        return Err(checkpoint_error(
+            path,
+            format!(
+                "the config's scaler is `{kind}` ({kind_from}), which needs {}; missing: {}",
+                needs.join(", "),
+                missing.join(", ")
+            ),
+        ));
+    }
+    let (min, max) = (stats.get("action_min"), stats.get("action_max"));
+    if min.is_some() != max.is_some() {
+        return Err(checkpoint_error(
+            path,
+            "give both action_min and action_max, or neither",
+        ));
+    }
+    let f64s = |v: &Vec<f32>| v.iter().map(|&x| x as f64).collect::<Vec<f64>>();
+    let bounds: Option<(Vec<f64>, Vec<f64>)> = match (kind, min, max) {
+        ("minmax", _, _) => {
+            let a = stats.get("action_min").map_or(0, Vec::len);
+            Some((vec![-1.0; a], vec![1.0; a]))
+        }
+        ("standard", Some(lo), Some(hi)) => {
+            let (mean, std) = (f64s(&stats["action_mean"]), f64s(&stats["action_std"]));
+            let z = |v: &Vec<f32>| -> Vec<f64> {
+                f64s(v)
+                    .iter()
+                    .zip(mean.iter().zip(&std))
+                    .map(|(x, (m, s))| (x - m) / (s + 1e-12))
+                    .collect()
+            };
+            Some((z(lo), z(hi)))
+        }
+        (_, Some(lo), Some(hi)) => Some((f64s(lo), f64s(hi))),
+        _ => None,
+    };
+    let mut out = BTreeMap::new();
+    for (name, data) in stats {
+        out.insert(
+            format!("normalizer.{name}"),
+            Tensor {
+                shape: vec![data.len()],
+                data: data.clone(),
+            },
+        );
+    }
+    if let Some((lo, hi)) = bounds {
+        for (name, b) in [("clip_low", lo), ("clip_high", hi)] {
+            let data: Vec<f32> = b.iter().map(|x| (x * 1.1) as f32).collect();
+            out.insert(
+                format!("normalizer.{name}"),
+                Tensor {
+                    shape: vec![data.len()],
+                    data,
+                },
+            );
+        }
+    }
+    Ok(out)
+}
