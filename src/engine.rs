@@ -212,6 +212,12 @@ impl Model {
                 ));
             }
         }
+        if o.extra_steps > MAX_STEPS {
+            return Err(Error::option(
+                "extra_steps",
+                format!("{}: expected at most {MAX_STEPS}", o.extra_steps),
+            ));
+        }
         if o.s_tmin.is_nan() || o.s_tmax.is_nan() {
             return Err(Error::option("s_tmin/s_tmax", "NaN"));
         }
@@ -291,15 +297,20 @@ impl Model {
         let res = self.resolve(&r.settings)?;
         let c = &self.net.cfg;
         let n_row = t * c.action_dim;
+        let noise_rows = res.steps * res.sampler.info().draws_per_step;
         if let Some(noise) = r.step_noise {
-            let want = res.steps * r.batch * n_row;
+            let want = noise_rows * r.batch * n_row;
             if noise.len() != want {
                 return Err(Error::input(
                     "step_noise",
                     format!(
-                        "has {} values: expected [steps={}, B={}, t={t}, A={}] = {want}",
+                        "has {} values: expected [steps={}{}, B={}, t={t}, A={}] = {want}",
                         noise.len(),
                         res.steps,
+                        match res.sampler.info().draws_per_step {
+                            1 => String::new(),
+                            k => format!(" x {k} draws"),
+                        },
                         r.batch,
                         c.action_dim
                     ),
@@ -321,12 +332,12 @@ impl Model {
         let noise = match r.step_noise {
             Some(_) => NoiseSource::Given {
                 first: 1,
-                steps: res.steps as u32,
+                rows: noise_rows as u32,
             },
             None => NoiseSource::Generated,
         };
         let reserved = if r.step_noise.is_some() {
-            res.steps as u32
+            noise_rows as u32
         } else {
             0
         };
@@ -369,7 +380,7 @@ impl Model {
                 );
             }
             if let Some(noise) = r.step_noise {
-                for s in 0..res.steps {
+                for s in 0..noise_rows {
                     let base = s * r.batch * n_row;
                     let src = &noise[base + rows.start * n_row..base + rows.end * n_row];
                     q.write_buffer(&ch.state, (1 + s) as u64 * n, bytemuck::cast_slice(src));

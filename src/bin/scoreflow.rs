@@ -54,6 +54,9 @@ struct SamplingArgs {
     /// Ancestral noise factor.
     #[arg(long, default_value_t = 1.0)]
     eta: f32,
+    /// Diffusion-X: extra denoising steps at the last noise level.
+    #[arg(long, default_value_t = 0)]
+    extra_steps: usize,
 }
 
 impl SamplingArgs {
@@ -73,6 +76,7 @@ impl SamplingArgs {
                 s_tmax: self.s_tmax,
                 s_noise: self.s_noise,
                 eta: self.eta,
+                extra_steps: self.extra_steps,
             },
         }
     }

@@ -21,7 +21,7 @@ pub enum Op {
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum NoiseSource {
     /// The caller uploaded one draw per step: slots `first .. first + steps`.
-    Given { first: u32, steps: u32 },
+    Given { first: u32, rows: u32 },
     /// Drawn on the GPU from the seed.
     Generated,
 }
@@ -80,13 +80,14 @@ impl Program {
         }
     }
 
-    /// The standard-normal draw step `step` uses: the caller's row of
-    /// `step_noise`, or a fresh draw keyed by (seed, row, draw counter).
-    pub fn noise(&mut self, step: usize) -> Slot {
+    /// Standard-normal draw number `row` (step i's draws are rows
+    /// i * draws_per_step ..): the caller's row of `step_noise`, or a fresh
+    /// draw keyed by (seed, batch row, draw counter).
+    pub fn noise(&mut self, row: usize) -> Slot {
         match self.noise {
-            NoiseSource::Given { first, steps } => {
-                assert!((step as u32) < steps, "step_noise has too few rows");
-                Slot(first + step as u32)
+            NoiseSource::Given { first, rows } => {
+                assert!((row as u32) < rows, "step_noise has too few rows");
+                Slot(first + row as u32)
             }
             NoiseSource::Generated => {
                 let out = match self.scratch_noise {

@@ -2,7 +2,9 @@
 //! a short function whose lines follow its paper's update. They record a
 //! [`Program`]; every scalar is computed here in f32, in upstream's order.
 
-use super::coeffs::{exp_cr, expm1_cr, get_ancestral_step, lerp, ln_cr, sigma_fn, t_fn};
+use super::coeffs::{
+    exp_cr, expm1_cr, get_ancestral_step, lerp, lms_coefficient, ln_cr, sigma_fn, t_fn,
+};
 use super::program::{Program, Slot, X};
 use crate::error::{Error, Result};
 
@@ -17,6 +19,9 @@ pub enum Sampler {
     Dpmpp2s,
     Dpmpp2sAncestral,
     Dpmpp2m,
+    Lms,
+    DpmppSde,
+    Dpmpp2mSde,
 }
 
 pub struct SamplerInfo {
@@ -26,84 +31,52 @@ pub struct SamplerInfo {
     pub aliases: &'static [&'static str],
     /// Network evaluations per step (the last step may use fewer).
     pub evals_per_step: usize,
+    /// Standard-normal draws per step (rows of `step_noise` per step).
+    pub draws_per_step: usize,
     pub stochastic: bool,
     pub paper: &'static str,
 }
 
+#[rustfmt::skip]
 pub const SAMPLERS: &[SamplerInfo] = &[
-    SamplerInfo {
-        sampler: Sampler::Ddim,
-        name: "ddim",
-        aliases: &[],
-        evals_per_step: 1,
-        stochastic: false,
-        paper: "Song et al. 2021, DDIM (as the DPM-Solver-1 form)",
-    },
-    SamplerInfo {
-        sampler: Sampler::Euler,
-        name: "euler",
-        aliases: &[],
-        evals_per_step: 1,
-        stochastic: false,
-        paper: "Karras et al. 2022, Alg. 2 (Euler)",
-    },
-    SamplerInfo {
-        sampler: Sampler::EulerAncestral,
-        name: "euler_ancestral",
-        aliases: &[],
-        evals_per_step: 1,
-        stochastic: true,
-        paper: "k-diffusion (ancestral Euler)",
-    },
-    SamplerInfo {
-        sampler: Sampler::Heun,
-        name: "heun",
-        aliases: &[],
-        evals_per_step: 2,
-        stochastic: false,
-        paper: "Karras et al. 2022, Alg. 2",
-    },
-    SamplerInfo {
-        sampler: Sampler::Dpm2,
-        name: "dpm_2",
-        aliases: &["dpm"],
-        evals_per_step: 2,
-        stochastic: false,
-        paper: "Karras et al. 2022 (DPM-Solver-2 style midpoint)",
-    },
-    SamplerInfo {
-        sampler: Sampler::Dpm2Ancestral,
-        name: "dpm_2_ancestral",
-        aliases: &["ancestral"],
-        evals_per_step: 2,
-        stochastic: true,
-        paper: "k-diffusion (ancestral DPM-2)",
-    },
-    SamplerInfo {
-        sampler: Sampler::Dpmpp2s,
-        name: "dpmpp_2s",
-        aliases: &[],
-        evals_per_step: 2,
-        stochastic: false,
-        paper: "Lu et al. 2022, DPM-Solver++(2S)",
-    },
-    SamplerInfo {
-        sampler: Sampler::Dpmpp2sAncestral,
-        name: "dpmpp_2s_ancestral",
-        aliases: &[],
-        evals_per_step: 2,
-        stochastic: true,
-        paper: "Lu et al. 2022, DPM-Solver++(2S) ancestral",
-    },
-    SamplerInfo {
-        sampler: Sampler::Dpmpp2m,
-        name: "dpmpp_2m",
-        aliases: &[],
-        evals_per_step: 1,
-        stochastic: false,
-        paper: "Lu et al. 2022, DPM-Solver++(2M)",
-    },
+    info(Sampler::Ddim, "ddim", &[], 1, 0, "Song et al. 2021, DDIM (as DPM-Solver-1)"),
+    info(Sampler::Euler, "euler", &[], 1, 1, "Karras et al. 2022, Alg. 2 (Euler; noise only with s_churn)"),
+    info(Sampler::EulerAncestral, "euler_ancestral", &[], 1, 1, "k-diffusion, ancestral Euler"),
+    info(Sampler::Heun, "heun", &[], 2, 1, "Karras et al. 2022, Alg. 2 (noise only with s_churn)"),
+    info(Sampler::Dpm2, "dpm_2", &["dpm"], 2, 1, "Karras et al. 2022, DPM-Solver-2 midpoint (noise only with s_churn)"),
+    info(Sampler::Dpm2Ancestral, "dpm_2_ancestral", &["ancestral"], 2, 1, "k-diffusion, ancestral DPM-2"),
+    info(Sampler::Dpmpp2s, "dpmpp_2s", &[], 2, 0, "Lu et al. 2022, DPM-Solver++(2S)"),
+    info(Sampler::Dpmpp2sAncestral, "dpmpp_2s_ancestral", &[], 2, 1, "Lu et al. 2022, DPM-Solver++(2S) ancestral"),
+    info(Sampler::Dpmpp2m, "dpmpp_2m", &[], 1, 0, "Lu et al. 2022, DPM-Solver++(2M)"),
+    info(Sampler::Lms, "lms", &[], 1, 0, "Karras et al. 2022 / k-diffusion, linear multistep (order 4)"),
+    info(Sampler::DpmppSde, "dpmpp_sde", &[], 2, 2, "Lu et al. 2022, DPM-Solver++ SDE (upstream BESO's `dpmpp_2m_sde` key)"),
+    info(Sampler::Dpmpp2mSde, "dpmpp_2m_sde", &[], 1, 1, "Lu et al. 2022, DPM-Solver++(2M) SDE, midpoint (k-diffusion)"),
 ];
+
+const fn info(
+    sampler: Sampler,
+    name: &'static str,
+    aliases: &'static [&'static str],
+    evals_per_step: usize,
+    draws_per_step: usize,
+    paper: &'static str,
+) -> SamplerInfo {
+    let stochastic =
+        !matches!(sampler, Sampler::Euler | Sampler::Heun | Sampler::Dpm2) && draws_per_step > 0;
+    SamplerInfo {
+        sampler,
+        name,
+        aliases,
+        evals_per_step,
+        draws_per_step: if draws_per_step == 0 {
+            1
+        } else {
+            draws_per_step
+        },
+        stochastic,
+        paper,
+    }
+}
 
 impl std::str::FromStr for Sampler {
     type Err = Error;
@@ -137,6 +110,8 @@ pub struct SamplerOptions {
     pub s_tmax: f32,
     pub s_noise: f32,
     pub eta: f32,
+    /// Diffusion-X: extra denoising steps at the last noise level.
+    pub extra_steps: usize,
 }
 
 impl Default for SamplerOptions {
@@ -147,6 +122,7 @@ impl Default for SamplerOptions {
             s_tmax: f32::INFINITY,
             s_noise: 1.0,
             eta: 1.0,
+            extra_steps: 0,
         }
     }
 }
@@ -163,6 +139,22 @@ pub fn record(sampler: Sampler, p: &mut Program, sigmas: &[f32], o: &SamplerOpti
         Sampler::Dpmpp2s => sample_dpmpp_2s(p, sigmas),
         Sampler::Dpmpp2sAncestral => sample_dpmpp_2s_ancestral(p, sigmas, o),
         Sampler::Dpmpp2m => sample_dpmpp_2m(p, sigmas),
+        Sampler::Lms => sample_lms(p, sigmas, 4),
+        Sampler::DpmppSde => sample_dpmpp_sde(p, sigmas, o),
+        Sampler::Dpmpp2mSde => sample_dpmpp_2m_sde(p, sigmas, o),
+    }
+    diffusion_x(p, sigmas, o.extra_steps);
+}
+
+/// Diffusion-X (CX-Diff in the BESO paper, CleanDiffuser's `diffusion_x`):
+/// `extra` more noise-free denoising steps from the last noise level to 0.
+pub fn diffusion_x(p: &mut Program, sigmas: &[f32], extra: usize) {
+    let n = sigmas.len() - 1;
+    let Some(&sigma_last) = sigmas[..n].iter().rev().find(|&&s| s > 0.0) else {
+        return;
+    };
+    for _ in 0..extra {
+        p.denoise(X, sigma_last, X);
     }
 }
 
@@ -391,5 +383,110 @@ pub fn sample_dpmpp_2m(p: &mut Program, sigmas: &[f32]) {
             dpmpp_1(p, X, X, sigmas[i], sigmas[i + 1], denoised_d);
         }
         p.combine(old_denoised, &[(1.0, denoised)]);
+    }
+}
+
+/// Linear multistep (order 4): x += sum_j c_j d_{i-j}, the c_j integrals of
+/// the Lagrange basis over [sigma_i, sigma_{i+1}].
+pub fn sample_lms(p: &mut Program, sigmas: &[f32], order: usize) {
+    let denoised = p.slot();
+    let ds: Vec<Slot> = (0..order).map(|_| p.slot()).collect();
+    for i in 0..sigmas.len() - 1 {
+        p.denoise(X, sigmas[i], denoised);
+        // d_{i-j} lives in ds[(i - j) % order].
+        to_d(p, ds[i % order], X, sigmas[i], denoised);
+        let cur_order = (i + 1).min(order);
+        let mut terms = vec![(1.0, X)];
+        for j in 0..cur_order {
+            terms.push((
+                lms_coefficient(cur_order, sigmas, i, j),
+                ds[(i - j) % order],
+            ));
+        }
+        p.combine(X, &terms);
+    }
+}
+
+/// DPM-Solver++ SDE (r = 1/2, k-diffusion `sample_dpmpp_sde`): two ancestral
+/// half steps per step. Upstream draws from a Brownian tree (torchsde);
+/// scoreflow draws two independent standard normals per step instead.
+pub fn sample_dpmpp_sde(p: &mut Program, sigmas: &[f32], o: &SamplerOptions) {
+    let (denoised, d, x_2, denoised_d) = (p.slot(), p.slot(), p.slot(), p.slot());
+    let r = 0.5f32;
+    for i in 0..sigmas.len() - 1 {
+        p.denoise(X, sigmas[i], denoised);
+        if sigmas[i + 1] == 0.0 {
+            to_d(p, d, X, sigmas[i], denoised);
+            p.combine(X, &[(1.0, X), (sigmas[i + 1] - sigmas[i], d)]);
+            continue;
+        }
+        let (t, t_next) = (t_fn(sigmas[i]), t_fn(sigmas[i + 1]));
+        let h = t_next - t;
+        let s = t + h * r;
+        let fac = 1.0 / (2.0 * r);
+        // Step 1: to s, ancestrally.
+        let (sd, su) = get_ancestral_step(sigma_fn(t), sigma_fn(s), o.eta);
+        let s_ = t_fn(sd);
+        let noise = p.noise(2 * i);
+        p.combine(
+            x_2,
+            &[
+                (sigma_fn(s_) / sigma_fn(t), X),
+                (-expm1_cr(t - s_), denoised),
+                (o.s_noise * su, noise),
+            ],
+        );
+        let denoised_2 = d;
+        p.denoise(x_2, sigma_fn(s), denoised_2);
+        // Step 2: to t_next with the blended denoised.
+        let (sd, su) = get_ancestral_step(sigma_fn(t), sigma_fn(t_next), o.eta);
+        let t_next_ = t_fn(sd);
+        p.combine(denoised_d, &[(1.0 - fac, denoised), (fac, denoised_2)]);
+        let noise = p.noise(2 * i + 1);
+        p.combine(
+            X,
+            &[
+                (sigma_fn(t_next_) / sigma_fn(t), X),
+                (-expm1_cr(t - t_next_), denoised_d),
+                (o.s_noise * su, noise),
+            ],
+        );
+    }
+}
+
+/// DPM-Solver++(2M) SDE with the midpoint correction (k-diffusion
+/// `sample_dpmpp_2m_sde`); eta = 0 makes it the deterministic 2M solver.
+pub fn sample_dpmpp_2m_sde(p: &mut Program, sigmas: &[f32], o: &SamplerOptions) {
+    let (denoised, old_denoised) = (p.slot(), p.slot());
+    let mut h_last: Option<f32> = None;
+    for i in 0..sigmas.len() - 1 {
+        if sigmas[i + 1] == 0.0 {
+            // Denoising step: x = D.
+            p.denoise(X, sigmas[i], X);
+            continue;
+        }
+        p.denoise(X, sigmas[i], denoised);
+        let (t, s) = (t_fn(sigmas[i]), t_fn(sigmas[i + 1]));
+        let h = s - t;
+        let eta_h = o.eta * h;
+        let w = -expm1_cr(-h - eta_h);
+        let mut terms = vec![
+            (sigmas[i + 1] / sigmas[i] * exp_cr(-eta_h), X),
+            (w, denoised),
+        ];
+        if let Some(h_last) = h_last {
+            // x += 0.5 w (1/r) (denoised - old_denoised), r = h_last / h.
+            let c = 0.5 * w * (1.0 / (h_last / h));
+            terms.push((c, denoised));
+            terms.push((-c, old_denoised));
+        }
+        p.combine(X, &terms);
+        if o.eta != 0.0 {
+            let noise = p.noise(i);
+            let scale = sigmas[i + 1] * (-expm1_cr(-2.0 * eta_h)).sqrt() * o.s_noise;
+            p.combine(X, &[(1.0, X), (scale, noise)]);
+        }
+        p.combine(old_denoised, &[(1.0, denoised)]);
+        h_last = Some(h);
     }
 }
