@@ -268,6 +268,20 @@ fn diffusion_defaults(cfg: &HydraConfig) -> Result<DiffusionDefaults> {
             UPSTREAM_SAMPLERS.join(", ")
         )));
     }
+    // Upstream keys to scoreflow's sampler names: `dpmpp_2m_sde` runs
+    // sample_dpmpp_sde upstream (beso.md §4), the others are aliases.
+    let sampler = match sampler.as_str() {
+        "dpm" => "dpm_2".to_string(),
+        "ancestral" => "dpm_2_ancestral".to_string(),
+        "dpmpp_2m_sde" => "dpmpp_sde".to_string(),
+        "dpm_fast" | "dpm_adaptive" => {
+            return Err(cfg.error(format!(
+                "config `agents.sampler_type` is {sampler:?}, which scoreflow does not implement; \
+                 edit the config to another sampler (e.g. ddim)"
+            )))
+        }
+        _ => sampler,
+    };
     if !(sigma_data.is_finite() && sigma_data > 0.0) {
         return Err(cfg.error(format!(
             "config sigma_data is {sigma_data}; expected a positive number"
@@ -526,6 +540,10 @@ fn read_normalizer(path: &Path, gpt: &BesoGptConfig) -> Result<BTreeMap<String, 
         })?;
         let mut out = Vec::new();
         for (name, val) in obj {
+            // A scaler name may ride along for readers; the config decides the kind.
+            if name == "kind" && val.is_string() {
+                continue;
+            }
             let list = val.as_array().ok_or_else(|| {
                 checkpoint_error(path, format!("`{name}` is not a list of numbers"))
             })?;

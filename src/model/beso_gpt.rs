@@ -212,7 +212,9 @@ impl BesoGpt {
                     .into(),
             ));
         }
-        file.check(&cfg.expected_tensors())?;
+        let mut expected = cfg.expected_tensors();
+        expected.extend(crate::convert::beso::normalizer_expected(cfg.obs_dim, cfg.action_dim));
+        file.check(&expected)?;
         let t =
             |name: &str| -> Result<&[f32]> { Ok(&file.get(&format!("inner_model.{name}"))?.data) };
         let (s, a, d) = (cfg.obs_dim, cfg.action_dim, cfg.embed_dim);
