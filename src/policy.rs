@@ -22,6 +22,7 @@ pub struct Normalizer {
     /// Model-space clamp bounds (upstream `clip_action`), if known.
     pub clip: Option<(Vec<f32>, Vec<f32>)>,
     pub goal_zero_dims: Vec<usize>,
+    pub obs_dim: usize,
     pub action_dim: usize,
 }
 
@@ -104,6 +105,7 @@ impl Normalizer {
             action,
             clip,
             goal_zero_dims: file.meta.normalizer.goal_zero_dims.clone(),
+            obs_dim,
             action_dim,
         })
     }
@@ -125,12 +127,10 @@ impl Normalizer {
     /// A goal to model space: scaled, then upstream's zeroed dimensions.
     pub fn scale_goal(&self, g: &[f32]) -> Vec<f32> {
         let mut out = self.scale_obs(g);
-        if let Some((mean, _)) = &self.obs {
-            let s = mean.len();
-            for (i, v) in out.iter_mut().enumerate() {
-                if self.goal_zero_dims.contains(&(i % s)) {
-                    *v = 0.0;
-                }
+        let s = self.obs_dim;
+        for (i, v) in out.iter_mut().enumerate() {
+            if self.goal_zero_dims.contains(&(i % s)) {
+                *v = 0.0;
             }
         }
         out
@@ -171,5 +171,186 @@ impl Normalizer {
         }
         self.clip(&mut last);
         self.action_out(&last)
+    }
+}
+
+/// Upstream BESO's `predict` for many environments at once: per-environment
+/// observation window and action history, the normaliser on the way in and
+/// out, and one sample call per step for every environment that shares a
+/// history length (all of them, when they reset together).
+pub struct Policy {
+    model: std::sync::Arc<crate::engine::Model>,
+    pub settings: crate::engine::Settings,
+    envs: Vec<History>,
+    noise: NoiseStream,
+}
+
+#[derive(Clone, Default)]
+struct History {
+    /// Scaled observations, at most T (upstream `obs_context`).
+    obs: std::collections::VecDeque<Vec<f32>>,
+    /// Clipped model-space actions, at most T - 1 (upstream `action_context`).
+    actions: std::collections::VecDeque<Vec<f32>>,
+}
+
+impl Policy {
+    pub fn new(
+        model: std::sync::Arc<crate::engine::Model>,
+        n_envs: usize,
+        settings: crate::engine::Settings,
+    ) -> Result<Self> {
+        if n_envs == 0 {
+            return Err(Error::input(
+                "n_envs",
+                "is 0: expected at least one environment",
+            ));
+        }
+        let noise = NoiseStream::new(settings.seed);
+        Ok(Policy {
+            model,
+            settings,
+            envs: vec![History::default(); n_envs],
+            noise,
+        })
+    }
+
+    pub fn n_envs(&self) -> usize {
+        self.envs.len()
+    }
+
+    /// Clears one environment's history (upstream `agent.reset()`).
+    pub fn reset(&mut self, env: usize) {
+        self.envs[env] = History::default();
+    }
+
+    /// One action per environment, in environment units. `obs` is
+    /// [n_envs, S] and `goal` [n_envs, G, S], both in environment units.
+    pub fn act(&mut self, obs: &[f32], goal: &[f32]) -> Result<Vec<f32>> {
+        let a = self.model.net.cfg.action_dim;
+        let x_new: Vec<f32> = (0..self.envs.len() * a)
+            .map(|_| self.noise.normal())
+            .collect();
+        self.act_with_noise(obs, goal, &x_new)
+    }
+
+    /// As [`act`](Self::act), with the fresh standard-normal draw for each
+    /// environment's new action given ([n_envs, A]; upstream's
+    /// `randn(1, 1, A)` before the sigma_max scaling).
+    pub fn act_with_noise(&mut self, obs: &[f32], goal: &[f32], x_new: &[f32]) -> Result<Vec<f32>> {
+        let c = self.model.net.cfg.clone();
+        let (n, s, a, g) = (self.envs.len(), c.obs_dim, c.action_dim, c.goal_seq_len);
+        for (name, v, want) in [
+            ("obs", obs, n * s),
+            ("goal", goal, n * g * s),
+            ("x_new", x_new, n * a),
+        ] {
+            if v.len() != want {
+                return Err(Error::input(
+                    name,
+                    format!(
+                        "has {} values: expected {want} for {n} environments",
+                        v.len()
+                    ),
+                ));
+            }
+            if let Some(i) = v.iter().position(|x| !x.is_finite()) {
+                return Err(Error::input(
+                    name,
+                    format!(
+                        "value at flat index {i} is {}: expected finite numbers",
+                        v[i]
+                    ),
+                ));
+            }
+        }
+        let norm = &self.model.normalizer;
+        for (e, h) in self.envs.iter_mut().enumerate() {
+            if h.obs.len() == c.obs_seq_len {
+                h.obs.pop_front();
+            }
+            h.obs.push_back(norm.scale_obs(&obs[e * s..(e + 1) * s]));
+        }
+        let scaled_goal = norm.scale_goal(goal);
+        let sigma_max = self
+            .settings
+            .sigma_max
+            .unwrap_or(self.model.meta.diffusion.sigma_max);
+        let mut out = vec![0.0; n * a];
+        // Environments with the same history length share one sample call.
+        let mut lengths: Vec<usize> = self.envs.iter().map(|h| h.obs.len()).collect();
+        lengths.sort_unstable();
+        lengths.dedup();
+        for t in lengths {
+            let members: Vec<usize> = (0..n).filter(|&e| self.envs[e].obs.len() == t).collect();
+            let mut o = Vec::with_capacity(members.len() * t * s);
+            let mut gl = Vec::with_capacity(members.len() * g * s);
+            let mut x = Vec::with_capacity(members.len() * t * a);
+            for &e in &members {
+                let h = &self.envs[e];
+                h.obs.iter().for_each(|v| o.extend_from_slice(v));
+                gl.extend_from_slice(&scaled_goal[e * g * s..(e + 1) * g * s]);
+                // Previous clipped actions, then fresh noise at sigma_max.
+                h.actions.iter().for_each(|v| x.extend_from_slice(v));
+                x.extend(x_new[e * a..(e + 1) * a].iter().map(|v| v * sigma_max));
+            }
+            let res = self.model.sample(&crate::engine::SampleRequest {
+                obs: &o,
+                goal: &gl,
+                batch: members.len(),
+                x_init: Some(&x),
+                step_noise: None,
+                settings: self.settings.clone(),
+            })?;
+            for (k, &e) in members.iter().enumerate() {
+                let at = (k * t + t - 1) * a;
+                let mut act = res.x0[at..at + a].to_vec();
+                norm.clip(&mut act);
+                out[e * a..(e + 1) * a].copy_from_slice(&norm.action_out(&act));
+                let h = &mut self.envs[e];
+                if h.actions.len() == c.obs_seq_len - 1 {
+                    h.actions.pop_front();
+                }
+                if c.obs_seq_len > 1 {
+                    h.actions.push_back(act);
+                }
+            }
+        }
+        Ok(out)
+    }
+}
+
+/// Host-side standard normals for the policy's fresh action noise
+/// (SplitMix64 + Box-Muller): reproducible from the seed.
+pub struct NoiseStream {
+    state: u64,
+    spare: Option<f32>,
+}
+
+impl NoiseStream {
+    pub fn new(seed: u64) -> Self {
+        NoiseStream {
+            state: seed ^ 0x5DEE_CE66_D1CE_4E5B,
+            spare: None,
+        }
+    }
+
+    fn next_u64(&mut self) -> u64 {
+        self.state = self.state.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.state;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+
+    pub fn normal(&mut self) -> f32 {
+        if let Some(v) = self.spare.take() {
+            return v;
+        }
+        let u1 = ((self.next_u64() >> 11) as f64 + 1.0) / (1u64 << 53) as f64;
+        let u2 = (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64;
+        let r = (-2.0 * u1.ln()).sqrt();
+        let th = std::f64::consts::TAU * u2;
+        self.spare = Some((r * th.sin()) as f32);
+        (r * th.cos()) as f32
     }
 }
