@@ -8,12 +8,14 @@
 
 pub mod bench;
 pub mod convert;
+pub mod demo;
 pub mod diffusion;
 pub mod engine;
 pub mod error;
 pub mod gpu;
 pub mod model;
 pub mod policy;
+pub mod sim;
 pub mod weights;
 
 pub use engine::{Model, SampleOutput, SampleRequest, Settings};

@@ -342,6 +342,11 @@ impl NoiseStream {
         z ^ (z >> 31)
     }
 
+    /// Uniform in [-1, 1).
+    pub fn uniform(&mut self) -> f32 {
+        ((self.next_u64() >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+    }
+
     pub fn normal(&mut self) -> f32 {
         if let Some(v) = self.spare.take() {
             return v;

@@ -138,6 +138,22 @@ enum Command {
         #[arg(long, default_value_t = 2.0)]
         seconds: f64,
     },
+    /// Roll out the bundled policy on the point-mass task: success rate, mode
+    /// split, time per action, and a picture of the trajectories.
+    Demo {
+        #[arg(long, default_value = "weights/demo.safetensors")]
+        model: PathBuf,
+        #[arg(long, default_value_t = 100)]
+        episodes: usize,
+        /// Print one JSON object instead of the summary.
+        #[arg(long)]
+        json: bool,
+        /// Where to write the SVG picture of the trajectories.
+        #[arg(long, default_value = "docs/demo.svg")]
+        svg: PathBuf,
+        #[command(flatten)]
+        sampling: SamplingArgs,
+    },
     /// Write a model file with random weights at a published size.
     Synth {
         /// kitchen or block_push.
@@ -223,6 +239,13 @@ fn run(cli: Cli) -> Result<()> {
             }
             Ok(())
         }
+        Command::Demo {
+            model,
+            episodes,
+            json,
+            svg,
+            sampling,
+        } => demo(&model, episodes, json, &svg, &sampling),
         Command::Synth {
             preset,
             output,
@@ -385,4 +408,58 @@ fn parse_list<T: std::str::FromStr>(name: &str, s: &str) -> Result<Vec<T>> {
             })
         })
         .collect()
+}
+
+fn demo(
+    model: &Path,
+    episodes: usize,
+    json: bool,
+    svg: &Path,
+    sampling: &SamplingArgs,
+) -> Result<()> {
+    if episodes == 0 {
+        return Err(Error::option(
+            "episodes",
+            "0: expected at least one episode",
+        ));
+    }
+    let gpu = Gpu::new()?;
+    let adapter = gpu.adapter.to_string();
+    let m = std::sync::Arc::new(Model::open(gpu, model)?);
+    let settings = sampling.settings();
+    let progress = !json && std::io::IsTerminal::is_terminal(&std::io::stderr());
+    let report = scoreflow::demo::run(m, episodes, settings.clone(), progress)?;
+    if let Some(dir) = svg.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).map_err(|source| Error::Io {
+            path: dir.to_path_buf(),
+            source,
+        })?;
+    }
+    std::fs::write(svg, scoreflow::demo::svg(&report)).map_err(|source| Error::Io {
+        path: svg.to_path_buf(),
+        source,
+    })?;
+    let j = report.json(&adapter, &settings);
+    if json {
+        println!("{j}");
+        return Ok(());
+    }
+    let pct = |k: &str| 100.0 * j["mode_fractions"][k].as_f64().unwrap_or(0.0);
+    println!("adapter          {adapter}");
+    println!("episodes         {}", report.episodes);
+    println!("success rate     {:.1}%", 100.0 * report.success_rate());
+    println!(
+        "obstacle passed  left {:.1}%, right {:.1}% (never crossed {:.1}%)",
+        pct("left"),
+        pct("right"),
+        pct("none")
+    );
+    println!(
+        "time per action  {:.3} ms ({} environments per call, {:.1} ms per call)",
+        1e3 * report.seconds / report.actions.max(1) as f64,
+        report.episodes,
+        1e3 * report.seconds / report.policy_calls.max(1) as f64
+    );
+    println!("picture          {}", svg.display());
+    Ok(())
 }
