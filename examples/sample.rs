@@ -11,7 +11,7 @@ fn main() -> scoreflow::Result<()> {
     let gpu = Gpu::new()?; // SCOREFLOW_ADAPTER picks an adapter by index or name
     println!("adapter: {}", gpu.adapter);
     let model = Model::open(gpu, &path)?;
-    let c = model.net.cfg.clone();
+    let c = model.dims();
     let batch = 8;
     // Model-space observations [B, T, S] and goals [B, G, S].
     let obs = vec![0.1f32; batch * c.obs_seq_len * c.obs_dim];

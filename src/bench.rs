@@ -24,7 +24,7 @@ pub fn bench(
     max_iters: usize,
     min_seconds: f64,
 ) -> Result<serde_json::Value> {
-    let c = &model.net.cfg;
+    let c = model.dims();
     let t = c.obs_seq_len;
     let obs: Vec<f32> = (0..s.batch * t * c.obs_dim)
         .map(|i| ((i % 97) as f32 / 48.5) - 1.0)
@@ -81,6 +81,6 @@ pub fn bench(
         "dispatches_per_eval": st.network_dispatches as f64 / evals as f64,
         "evals_per_call": st.evals,
         "chunks": st.chunks,
-        "layers": c.n_layers,
+        "layers": model.net.layers(),
     }))
 }

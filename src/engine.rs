@@ -7,7 +7,7 @@ use crate::diffusion::samplers::{self, Sampler, SamplerOptions};
 use crate::diffusion::schedule::{self, Schedule};
 use crate::error::{Error, Result};
 use crate::gpu::{CallStats, Dispatch, Gpu, Kernel, Recorder};
-use crate::model::beso_gpt::{Activations, BesoGpt, EvalArgs, NetBindings};
+use crate::model::{self, Activations, ChunkInputs, Dims, EvalArgs, Network};
 use crate::policy::Normalizer;
 use crate::weights::{ModelFile, ModelMeta};
 use std::collections::HashMap;
@@ -21,7 +21,7 @@ pub const MAX_STEPS: usize = 10_000;
 pub struct Model {
     gpu: Arc<Gpu>,
     pub meta: ModelMeta,
-    pub net: BesoGpt,
+    pub net: Box<dyn Network>,
     pub normalizer: Normalizer,
     plans: Mutex<HashMap<PlanKey, Arc<Mutex<Plan>>>>,
     /// Caps the rows of one chunk below what the device allows (tests).
@@ -102,9 +102,10 @@ struct Plan {
     act: Activations,
     recorder: Recorder,
     bind_groups: Vec<wgpu::BindGroup>,
-    layers: NetBindings,
-    /// Per chunk: (embed, head, solver, rng) bind group indices.
-    chunk_bgs: Vec<[usize; 4]>,
+    /// First of the network's shared bind groups.
+    layers: usize,
+    /// Per chunk: (network, solver, rng) bind group indices.
+    chunk_bgs: Vec<[usize; 3]>,
     dispatches: Vec<Dispatch>,
 }
 
@@ -115,12 +116,6 @@ impl Model {
     }
 
     pub fn from_file(gpu: Arc<Gpu>, file: &ModelFile) -> Result<Model> {
-        if file.meta.architecture != "beso_gpt" {
-            return Err(Error::UnknownArchitecture {
-                found: file.meta.architecture.clone(),
-                expected: "beso_gpt".into(),
-            });
-        }
         let d = &file.meta.diffusion;
         let bad = |reason: String| Error::BadMetadata {
             path: file.path.clone(),
@@ -139,8 +134,9 @@ impl Model {
         d.schedule
             .parse::<Schedule>()
             .map_err(|e| bad(format!("default schedule: {e}")))?;
-        let net = BesoGpt::load(&gpu, file)?;
-        let normalizer = Normalizer::from_file(file, net.cfg.obs_dim, net.cfg.action_dim)?;
+        let net = model::load(&gpu, file)?;
+        let dims = net.dims();
+        let normalizer = Normalizer::from_file(file, dims.obs_dim, dims.action_dim)?;
         let total: u64 = file.tensors.values().map(|t| t.data.len() as u64 * 4).sum();
         if total > gpu.limits.max_buffer_size.saturating_mul(64) {
             return Err(Error::TooLarge(format!("{total} bytes of weights")));
@@ -163,6 +159,11 @@ impl Model {
 
     pub fn gpu(&self) -> &Arc<Gpu> {
         &self.gpu
+    }
+
+    /// The shapes of the model's inputs and outputs.
+    pub fn dims(&self) -> Dims {
+        self.net.dims()
     }
 
     /// Resolves a call's settings against the model's defaults and checks them.
@@ -233,13 +234,21 @@ impl Model {
 
     /// Validates the request's tensors; returns the history length t.
     fn check_request(&self, r: &SampleRequest) -> Result<usize> {
-        let c = &self.net.cfg;
+        let c = self.net.dims();
         let b = r.batch;
         if b == 0 {
             return Err(Error::input("batch", "is 0: expected at least one row"));
         }
         let per_obs = b * c.obs_dim;
-        if r.obs.is_empty() || !r.obs.len().is_multiple_of(per_obs) {
+        if c.obs_dim == 0 {
+            // An unconditional model: x spans the whole window.
+            if !r.obs.is_empty() || !r.goal.is_empty() {
+                return Err(Error::input(
+                    "obs",
+                    "given, but this model takes no observations or goals",
+                ));
+            }
+        } else if r.obs.is_empty() || !r.obs.len().is_multiple_of(per_obs) {
             return Err(Error::input(
                 "obs",
                 format!(
@@ -250,7 +259,11 @@ impl Model {
                 ),
             ));
         }
-        let t = r.obs.len() / per_obs;
+        let t = if c.obs_dim == 0 {
+            c.obs_seq_len
+        } else {
+            r.obs.len() / per_obs
+        };
         if t > c.obs_seq_len {
             return Err(Error::input(
                 "obs",
@@ -295,7 +308,7 @@ impl Model {
     pub fn sample(&self, r: &SampleRequest) -> Result<SampleOutput> {
         let t = self.check_request(r)?;
         let res = self.resolve(&r.settings)?;
-        let c = &self.net.cfg;
+        let c = self.net.dims();
         let n_row = t * c.action_dim;
         let noise_rows = res.steps * res.sampler.info().draws_per_step;
         if let Some(noise) = r.step_noise {
@@ -392,7 +405,7 @@ impl Model {
         plan.dispatches.clear();
         let sigma_max = res.sigmas[0];
         for (ci, ch) in plan.chunks.iter().enumerate() {
-            let [embed_bg, head_bg, state_bg, rng_bg] = plan.chunk_bgs[ci];
+            let [net_bg, state_bg, rng_bg] = plan.chunk_bgs[ci];
             let n = (ch.rows * n_row) as u32;
             let off = |s: Slot| s.0 * n;
             if r.x_init.is_none() {
@@ -410,7 +423,6 @@ impl Model {
             for op in &program.ops {
                 match op {
                     Op::Denoise { x, sigma, out } => self.net.encode(
-                        &plan.layers,
                         &EvalArgs {
                             rows: ch.rows * passes,
                             batch: ch.rows,
@@ -422,8 +434,8 @@ impl Model {
                             sigma: *sigma,
                             sigma_data: self.meta.diffusion.sigma_data,
                             guidance: res.guidance,
-                            embed_bg,
-                            head_bg,
+                            chunk_bg: net_bg,
+                            layers_bg: plan.layers,
                         },
                         &mut plan.dispatches,
                     ),
@@ -487,7 +499,7 @@ impl Model {
         if batch == 0 {
             return Err(Error::input("batch", "is 0: expected at least one row"));
         }
-        let c = &self.net.cfg;
+        let c = self.net.dims();
         let t = c.obs_seq_len;
         let slots = 8u64;
         let rows = self.chunk_rows(t, 2, slots as u32).min(batch);
@@ -499,11 +511,11 @@ impl Model {
             "batch": batch,
             "chunks": chunks,
             "rows_per_chunk": rows,
-            "weights_bytes": self.net.weight_bytes,
+            "weights_bytes": self.net.weight_bytes(),
             "activation_bytes": act,
             "state_bytes": state,
             "input_bytes": inputs,
-            "total_bytes": self.net.weight_bytes + act + state + inputs,
+            "total_bytes": self.net.weight_bytes() + act + state + inputs,
             "max_binding_bytes": self.gpu.max_binding(),
         }))
     }
@@ -512,7 +524,7 @@ impl Model {
     pub fn chunk_rows(&self, t: usize, passes: usize, slots: u32) -> usize {
         let limit = self.gpu.max_binding();
         let per_net_row = self.net.bytes_per_row(t);
-        let per_state_row = (slots.max(8) as u64) * (t * self.net.cfg.action_dim) as u64 * 4;
+        let per_state_row = (slots.max(8) as u64) * (t * self.net.dims().action_dim) as u64 * 4;
         let rows = (limit / per_net_row / passes as u64).min(limit / per_state_row) as usize;
         let rows = rows.max(1);
         self.max_chunk_rows.map_or(rows, |m| rows.min(m.max(1)))
@@ -524,7 +536,7 @@ impl Model {
             return Ok(p.clone());
         }
         let gpu = &self.gpu;
-        let c = &self.net.cfg;
+        let c = self.net.dims();
         let slots = slots.max(8);
         let per_chunk = self.chunk_rows(key.t, key.passes, slots);
         let mut chunks = Vec::new();
@@ -547,14 +559,14 @@ impl Model {
         let act = self
             .net
             .activations(gpu, per_chunk.min(key.batch) * key.passes, key.t);
-        let layers_per_eval = 3 + 7 * c.n_layers as u64;
+        let layers_per_eval = 3 + 7 * self.net.layers() as u64;
         let recorder = Recorder::new(gpu.clone(), layers_per_eval * 4 * chunks.len() as u64);
         let mut plan = Plan {
             chunks,
             act,
             recorder,
             bind_groups: Vec::new(),
-            layers: NetBindings::default(),
+            layers: 0,
             chunk_bgs: Vec::new(),
             dispatches: Vec::new(),
         };
@@ -565,7 +577,7 @@ impl Model {
     }
 
     fn grow_state(&self, plan: &mut Plan, key: PlanKey, slots: u32) {
-        let c = &self.net.cfg;
+        let c = self.net.dims();
         for ch in &mut plan.chunks {
             ch.state = self.gpu.storage(
                 "state",
@@ -586,18 +598,20 @@ impl Model {
             .bind_layers(gpu, params, &plan.act, &mut plan.bind_groups);
         plan.chunk_bgs.clear();
         for ch in &plan.chunks {
+            let inputs = ChunkInputs {
+                obs: &ch.obs,
+                goal: &ch.goal,
+                state: &ch.state,
+            };
+            let net = self
+                .net
+                .bind_chunk(gpu, params, &inputs, &plan.act, &mut plan.bind_groups);
             let i = plan.bind_groups.len();
-            plan.bind_groups.push(
-                self.net
-                    .bind_embed(gpu, params, &ch.obs, &ch.goal, &ch.state, &plan.act),
-            );
-            plan.bind_groups
-                .push(self.net.bind_head(gpu, params, &ch.state, &plan.act));
             plan.bind_groups
                 .push(gpu.bind(Kernel::Solver, params, &[&ch.state]));
             plan.bind_groups
                 .push(gpu.bind(Kernel::Rng, params, &[&ch.state]));
-            plan.chunk_bgs.push([i, i + 1, i + 2, i + 3]);
+            plan.chunk_bgs.push([net, i, i + 1]);
         }
     }
 }

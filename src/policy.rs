@@ -226,7 +226,7 @@ impl Policy {
     /// One action per environment, in environment units. `obs` is
     /// [n_envs, S] and `goal` [n_envs, G, S], both in environment units.
     pub fn act(&mut self, obs: &[f32], goal: &[f32]) -> Result<Vec<f32>> {
-        let a = self.model.net.cfg.action_dim;
+        let a = self.model.dims().action_dim;
         let x_new: Vec<f32> = (0..self.envs.len() * a)
             .map(|_| self.noise.normal())
             .collect();
@@ -237,7 +237,7 @@ impl Policy {
     /// environment's new action given ([n_envs, A]; upstream's
     /// `randn(1, 1, A)` before the sigma_max scaling).
     pub fn act_with_noise(&mut self, obs: &[f32], goal: &[f32], x_new: &[f32]) -> Result<Vec<f32>> {
-        let c = self.model.net.cfg.clone();
+        let c = self.model.dims();
         let (n, s, a, g) = (self.envs.len(), c.obs_dim, c.action_dim, c.goal_seq_len);
         for (name, v, want) in [
             ("obs", obs, n * s),

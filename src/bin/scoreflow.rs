@@ -356,7 +356,7 @@ fn sample(model_path: &Path, input: &Path, output: &Path, args: &SamplingArgs) -
     let batch = obs.shape[0];
     let gpu = Gpu::new()?;
     let model = Model::open(gpu, model_path)?;
-    let c = &model.net.cfg;
+    let c = model.dims();
     if obs.shape[2] != c.obs_dim {
         return Err(Error::input(
             "obs",

@@ -19,6 +19,7 @@ pub const SHADERS: &[(&str, &str)] = &[
     ("precond.wgsl", include_str!("../../shaders/precond.wgsl")),
     ("solver.wgsl", include_str!("../../shaders/solver.wgsl")),
     ("rng.wgsl", include_str!("../../shaders/rng.wgsl")),
+    ("gmm.wgsl", include_str!("../../shaders/gmm.wgsl")),
 ];
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -30,10 +31,11 @@ pub enum Kernel {
     Precond,
     Solver,
     Rng,
+    Gmm,
 }
 
 impl Kernel {
-    pub const ALL: [Kernel; 7] = [
+    pub const ALL: [Kernel; 8] = [
         Kernel::Linear,
         Kernel::LayerNorm,
         Kernel::Attention,
@@ -41,6 +43,7 @@ impl Kernel {
         Kernel::Precond,
         Kernel::Solver,
         Kernel::Rng,
+        Kernel::Gmm,
     ];
 
     pub fn name(self) -> &'static str {
@@ -60,6 +63,7 @@ impl Kernel {
             Kernel::BesoEmbed => &[true, true, true, true, false],
             Kernel::Precond => &[true, true, false],
             Kernel::Solver | Kernel::Rng => &[false],
+            Kernel::Gmm => &[true, false],
         }
     }
 

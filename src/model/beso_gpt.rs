@@ -136,39 +136,7 @@ pub struct BesoGpt {
     pub weight_bytes: u64,
 }
 
-/// Activations for `rows` network rows of `tokens` tokens.
-pub struct Activations {
-    pub rows: usize,
-    pub tokens: usize,
-    resid: wgpu::Buffer,
-    h: wgpu::Buffer,
-    qkv: wgpu::Buffer,
-    att: wgpu::Buffer,
-    mlp: wgpu::Buffer,
-}
-
-/// Bind groups of the layers (shared by every chunk) and where they start.
-#[derive(Default)]
-pub struct NetBindings {
-    first: usize,
-}
-
-/// Per-evaluation values of one denoiser call on one chunk.
-pub struct EvalArgs {
-    pub rows: usize,
-    pub batch: usize,
-    pub cond_rows: usize,
-    pub passes: usize,
-    pub t: usize,
-    pub x_off: u32,
-    pub out_off: u32,
-    pub sigma: f32,
-    pub sigma_data: f32,
-    pub guidance: f32,
-    pub embed_bg: usize,
-    pub head_bg: usize,
-}
-
+use super::{Activations, ChunkInputs, Dims, EvalArgs, Network};
 use crate::diffusion::coeffs::{karras_precond, ln_cr};
 use crate::gpu::{Dispatch, Gpu, Kernel};
 use crate::weights::ModelFile;
@@ -213,7 +181,10 @@ impl BesoGpt {
             ));
         }
         let mut expected = cfg.expected_tensors();
-        expected.extend(crate::convert::beso::normalizer_expected(cfg.obs_dim, cfg.action_dim));
+        expected.extend(crate::convert::beso::normalizer_expected(
+            cfg.obs_dim,
+            cfg.action_dim,
+        ));
         file.check(&expected)?;
         let t =
             |name: &str| -> Result<&[f32]> { Ok(&file.get(&format!("inner_model.{name}"))?.data) };
@@ -319,102 +290,124 @@ impl BesoGpt {
     pub fn tokens(&self, t: usize) -> usize {
         1 + self.cfg.goal_seq_len + 2 * t
     }
+}
 
-    /// Bytes of the largest activation buffer per network row.
-    pub fn bytes_per_row(&self, t: usize) -> u64 {
+impl Network for BesoGpt {
+    fn dims(&self) -> Dims {
+        Dims {
+            obs_dim: self.cfg.obs_dim,
+            action_dim: self.cfg.action_dim,
+            obs_seq_len: self.cfg.obs_seq_len,
+            goal_seq_len: self.cfg.goal_seq_len,
+        }
+    }
+
+    fn weight_bytes(&self) -> u64 {
+        self.weight_bytes
+    }
+
+    fn bytes_per_row(&self, t: usize) -> u64 {
         let d = self.cfg.embed_dim;
         (self.tokens(t) * pad4(4 * d).max(pad4(3 * d)) * 4) as u64
     }
 
-    /// Bytes of the activation buffers for `rows` network rows.
-    pub fn activation_bytes(&self, rows: usize, t: usize) -> u64 {
+    fn activation_bytes(&self, rows: usize, t: usize) -> u64 {
         let d = self.cfg.embed_dim;
         let m = (rows * self.tokens(t)) as u64;
         m * 4 * (3 * pad4(d) + pad4(3 * d) + pad4(4 * d)) as u64
     }
 
-    pub fn activations(&self, gpu: &Gpu, rows: usize, t: usize) -> Activations {
+    /// resid, h (LayerNorm output), qkv, att (attention output), mlp.
+    fn activations(&self, gpu: &Gpu, rows: usize, t: usize) -> Activations {
         let d = self.cfg.embed_dim;
         let m = (rows * self.tokens(t)) as u64;
         let buf = |label: &str, width: usize| gpu.storage(label, m * pad4(width) as u64 * 4);
         Activations {
             rows,
-            tokens: self.tokens(t),
-            resid: buf("resid", d),
-            h: buf("h", d),
-            qkv: buf("qkv", 3 * d),
-            att: buf("att", d),
-            mlp: buf("mlp", 4 * d),
+            buffers: vec![
+                buf("resid", d),
+                buf("h", d),
+                buf("qkv", 3 * d),
+                buf("att", d),
+                buf("mlp", 4 * d),
+            ],
         }
     }
 
-    /// Layer bind groups, appended to `out`.
-    pub fn bind_layers(
+    fn bind_layers(
         &self,
         gpu: &Gpu,
         params: &wgpu::Buffer,
         act: &Activations,
         out: &mut Vec<wgpu::BindGroup>,
-    ) -> NetBindings {
+    ) -> usize {
         let first = out.len();
+        let [resid, h, qkv, att, mlp] = [0, 1, 2, 3, 4].map(|i| &act.buffers[i]);
         for b in &self.blocks {
-            out.push(gpu.bind(Kernel::LayerNorm, params, &[&act.resid, &b.ln1, &act.h]));
+            out.push(gpu.bind(Kernel::LayerNorm, params, &[resid, &b.ln1, h]));
             out.push(gpu.bind(
                 Kernel::Linear,
                 params,
-                &[&act.h, &b.qkv.weight, &b.qkv.bias, &act.qkv],
+                &[h, &b.qkv.weight, &b.qkv.bias, qkv],
             ));
-            out.push(gpu.bind(Kernel::Attention, params, &[&act.qkv, &act.att]));
+            out.push(gpu.bind(Kernel::Attention, params, &[qkv, att]));
             out.push(gpu.bind(
                 Kernel::Linear,
                 params,
-                &[&act.att, &b.proj.weight, &b.proj.bias, &act.resid],
+                &[att, &b.proj.weight, &b.proj.bias, resid],
             ));
-            out.push(gpu.bind(Kernel::LayerNorm, params, &[&act.resid, &b.ln2, &act.h]));
+            out.push(gpu.bind(Kernel::LayerNorm, params, &[resid, &b.ln2, h]));
             out.push(gpu.bind(
                 Kernel::Linear,
                 params,
-                &[&act.h, &b.fc1.weight, &b.fc1.bias, &act.mlp],
+                &[h, &b.fc1.weight, &b.fc1.bias, mlp],
             ));
             out.push(gpu.bind(
                 Kernel::Linear,
                 params,
-                &[&act.mlp, &b.fc2.weight, &b.fc2.bias, &act.resid],
+                &[mlp, &b.fc2.weight, &b.fc2.bias, resid],
             ));
         }
-        out.push(gpu.bind(Kernel::LayerNorm, params, &[&act.resid, &self.ln_f, &act.h]));
-        NetBindings { first }
+        out.push(gpu.bind(Kernel::LayerNorm, params, &[resid, &self.ln_f, h]));
+        first
     }
 
-    pub fn bind_embed(
+    /// The embedding (obs, goal, x) and the head (final LayerNorm output, x slot).
+    fn bind_chunk(
         &self,
         gpu: &Gpu,
         params: &wgpu::Buffer,
-        obs: &wgpu::Buffer,
-        goal: &wgpu::Buffer,
-        state: &wgpu::Buffer,
+        inputs: &ChunkInputs,
         act: &Activations,
-    ) -> wgpu::BindGroup {
-        gpu.bind(
+        out: &mut Vec<wgpu::BindGroup>,
+    ) -> usize {
+        let first = out.len();
+        out.push(gpu.bind(
             Kernel::BesoEmbed,
             params,
-            &[obs, goal, state, &self.embed, &act.resid],
-        )
+            &[
+                inputs.obs,
+                inputs.goal,
+                inputs.state,
+                &self.embed,
+                &act.buffers[0],
+            ],
+        ));
+        out.push(gpu.bind(
+            Kernel::Precond,
+            params,
+            &[&act.buffers[1], &self.head, inputs.state],
+        ));
+        first
     }
 
-    pub fn bind_head(
-        &self,
-        gpu: &Gpu,
-        params: &wgpu::Buffer,
-        state: &wgpu::Buffer,
-        act: &Activations,
-    ) -> wgpu::BindGroup {
-        gpu.bind(Kernel::Precond, params, &[&act.h, &self.head, state])
+    fn layers(&self) -> usize {
+        self.cfg.n_layers
     }
 
-    /// One denoiser evaluation D(x, sigma) for a chunk: embedding, the
-    /// blocks, the final LayerNorm, then head + preconditioning + guidance.
-    pub fn encode(&self, nb: &NetBindings, e: &EvalArgs, out: &mut Vec<Dispatch>) {
+    /// Embedding, the blocks, the final LayerNorm, then head +
+    /// preconditioning + guidance: 3 + 7 per layer dispatches.
+    fn encode(&self, e: &EvalArgs, out: &mut Vec<Dispatch>) {
         let c = &self.cfg;
         let d = c.embed_dim;
         let tokens = self.tokens(e.t);
@@ -424,7 +417,7 @@ impl BesoGpt {
         let o = &self.embed_off;
         out.push(Dispatch::new(
             Kernel::BesoEmbed,
-            e.embed_bg,
+            e.chunk_bg,
             &[
                 e.rows as u32,
                 e.batch as u32,
@@ -478,7 +471,7 @@ impl BesoGpt {
         let hs = d / c.n_heads;
         let scale = (1.0f64 / (hs as f64).sqrt()) as f32;
         for (i, b) in self.blocks.iter().enumerate() {
-            let bg = nb.first + 7 * i;
+            let bg = e.layers_bg + 7 * i;
             ln(bg, out);
             lin(bg + 1, &b.qkv, 0, out);
             out.push(Dispatch::new(
@@ -501,10 +494,10 @@ impl BesoGpt {
             lin(bg + 5, &b.fc1, 1, out);
             lin(bg + 6, &b.fc2, 2, out);
         }
-        ln(nb.first + 7 * self.blocks.len(), out);
+        ln(e.layers_bg + 7 * self.blocks.len(), out);
         out.push(Dispatch::new(
             Kernel::Precond,
-            e.head_bg,
+            e.chunk_bg + 1,
             &[
                 e.batch as u32,
                 e.t as u32,

@@ -1,3 +1,97 @@
-//! Network architectures, one file each.
+//! Network architectures, one file each, behind one interface the engine
+//! drives: buffers for a number of rows, bind groups, and the dispatches of
+//! one denoiser evaluation D(x, sigma) written into a sampler slot.
 
 pub mod beso_gpt;
+pub mod gmm;
+
+use crate::gpu::{Dispatch, Gpu};
+
+/// Shapes of a denoiser's inputs and outputs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Dims {
+    /// S: observation features per step (0: no observation input).
+    pub obs_dim: usize,
+    /// A: action features per step.
+    pub action_dim: usize,
+    /// T: the longest history (window) x spans.
+    pub obs_seq_len: usize,
+    /// G: goal tokens of S features each (0: unconditional model).
+    pub goal_seq_len: usize,
+}
+
+/// Network-owned GPU buffers for a number of rows.
+pub struct Activations {
+    pub rows: usize,
+    pub buffers: Vec<wgpu::Buffer>,
+}
+
+/// Per-chunk input buffers the engine fills before each call.
+pub struct ChunkInputs<'a> {
+    pub obs: &'a wgpu::Buffer,
+    pub goal: &'a wgpu::Buffer,
+    pub state: &'a wgpu::Buffer,
+}
+
+/// One denoiser evaluation on one chunk.
+pub struct EvalArgs {
+    /// Network rows: batch rows times CFG passes.
+    pub rows: usize,
+    pub batch: usize,
+    pub cond_rows: usize,
+    pub passes: usize,
+    pub t: usize,
+    pub x_off: u32,
+    pub out_off: u32,
+    pub sigma: f32,
+    pub sigma_data: f32,
+    pub guidance: f32,
+    /// First of this chunk's bind groups (from `bind_chunk`).
+    pub chunk_bg: usize,
+    /// First of the shared layer bind groups (from `bind_layers`).
+    pub layers_bg: usize,
+}
+
+pub trait Network: Send + Sync {
+    fn dims(&self) -> Dims;
+    fn weight_bytes(&self) -> u64;
+    /// Bytes of the largest activation buffer per network row (chunking).
+    fn bytes_per_row(&self, t: usize) -> u64;
+    fn activation_bytes(&self, rows: usize, t: usize) -> u64;
+    fn activations(&self, gpu: &Gpu, rows: usize, t: usize) -> Activations;
+    /// Bind groups shared by every chunk; returns the index of the first.
+    fn bind_layers(
+        &self,
+        gpu: &Gpu,
+        params: &wgpu::Buffer,
+        act: &Activations,
+        out: &mut Vec<wgpu::BindGroup>,
+    ) -> usize;
+    /// Bind groups of one chunk; returns the index of the first.
+    fn bind_chunk(
+        &self,
+        gpu: &Gpu,
+        params: &wgpu::Buffer,
+        inputs: &ChunkInputs,
+        act: &Activations,
+        out: &mut Vec<wgpu::BindGroup>,
+    ) -> usize;
+    /// Dispatches computing `D(x, sigma)` (preconditioning and guidance included).
+    fn encode(&self, e: &EvalArgs, out: &mut Vec<Dispatch>);
+    /// Dispatches per evaluation that are the network proper.
+    fn layers(&self) -> usize;
+}
+
+/// Loads the network a model file describes.
+pub fn load(gpu: &Gpu, file: &crate::weights::ModelFile) -> crate::Result<Box<dyn Network>> {
+    match file.meta.architecture.as_str() {
+        "beso_gpt" => Ok(Box::new(beso_gpt::BesoGpt::load(gpu, file)?)),
+        "gmm" => Ok(Box::new(gmm::Gmm::load(gpu, file)?)),
+        other => Err(crate::Error::UnknownArchitecture {
+            found: other.to_string(),
+            expected: ARCHITECTURES.join(", "),
+        }),
+    }
+}
+
+pub const ARCHITECTURES: &[&str] = &["beso_gpt", "gmm"];
