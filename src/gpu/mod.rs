@@ -112,6 +112,7 @@ pub struct Gpu {
     lost: Arc<std::sync::atomic::AtomicBool>,
     /// Buffers and bind groups created so far (a repeated call must add none).
     pub created: Counters,
+    binding_cap: Option<u64>,
 }
 
 #[derive(Default, Debug)]
@@ -135,6 +136,12 @@ impl Gpu {
     }
 
     pub fn with_adapter(wanted: Option<&str>) -> Result<Arc<Gpu>> {
+        Self::with_options(wanted, None)
+    }
+
+    /// `max_binding` lowers the largest storage binding the engine uses
+    /// below the device's (to exercise chunking and size errors).
+    pub fn with_options(wanted: Option<&str>, max_binding: Option<u64>) -> Result<Arc<Gpu>> {
         let adapters = enumerate();
         if adapters.is_empty() {
             return Err(Error::NoAdapter(
@@ -217,6 +224,7 @@ impl Gpu {
             pipelines,
             lost,
             created: Counters::default(),
+            binding_cap: max_binding,
         }))
     }
 
@@ -240,7 +248,25 @@ impl Gpu {
 
     /// Largest storage binding, in bytes, a kernel may see.
     pub fn max_binding(&self) -> u64 {
-        self.limits.max_storage_buffer_binding_size.min(self.limits.max_buffer_size)
+        let device = self
+            .limits
+            .max_storage_buffer_binding_size
+            .min(self.limits.max_buffer_size);
+        self.binding_cap.map_or(device, |c| c.min(device))
+    }
+
+    /// A weight buffer holding `data`, or a clear error when one binding
+    /// cannot hold it.
+    pub fn upload_weights(&self, name: &str, data: &[f32]) -> Result<wgpu::Buffer> {
+        let bytes = data.len() as u64 * 4;
+        if bytes > self.max_binding() {
+            return Err(Error::TooLarge(format!(
+                "tensor `{name}` needs {bytes} bytes in one binding; this device allows {} ({})",
+                self.max_binding(),
+                self.adapter.name
+            )));
+        }
+        Ok(self.upload(name, data))
     }
 
     /// A storage buffer holding `data` (rounded up to 16 bytes for vec4 views).

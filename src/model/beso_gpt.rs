@@ -207,13 +207,15 @@ impl BesoGpt {
             off[i] = emb.len() as u32;
             emb.extend_from_slice(t(name)?);
         }
-        let embed = gpu.upload("embed", &emb);
+        let embed = gpu.upload_weights("embedding tensors", &emb)?;
 
-        let linear = |w: &[f32], b: &[f32], n: usize, k: usize, label: &str| Linear {
-            weight: gpu.upload(label, &padded_rows(w, n, k)),
-            bias: gpu.upload(label, b),
-            n,
-            k,
+        let linear = |w: &[f32], b: &[f32], n: usize, k: usize, label: &str| -> Result<Linear> {
+            Ok(Linear {
+                weight: gpu.upload_weights(label, &padded_rows(w, n, k))?,
+                bias: gpu.upload_weights(label, b)?,
+                n,
+                k,
+            })
         };
         let affine = |w: &[f32], b: &[f32], label: &str| gpu.upload(label, &[w, b].concat());
         let mut blocks = Vec::new();
@@ -234,29 +236,29 @@ impl BesoGpt {
             .concat();
             blocks.push(Block {
                 ln1: affine(t(&p("ln1.weight"))?, t(&p("ln1.bias"))?, "ln1"),
-                qkv: linear(&qkv_w, &qkv_b, 3 * d, d, "qkv"),
+                qkv: linear(&qkv_w, &qkv_b, 3 * d, d, &p("attn.{query,key,value}"))?,
                 proj: linear(
                     t(&p("attn.proj.weight"))?,
                     t(&p("attn.proj.bias"))?,
                     d,
                     d,
-                    "proj",
-                ),
+                    &p("attn.proj.weight"),
+                )?,
                 ln2: affine(t(&p("ln2.weight"))?, t(&p("ln2.bias"))?, "ln2"),
                 fc1: linear(
                     t(&p("mlp.0.weight"))?,
                     t(&p("mlp.0.bias"))?,
                     4 * d,
                     d,
-                    "fc1",
-                ),
+                    &p("mlp.0.weight"),
+                )?,
                 fc2: linear(
                     t(&p("mlp.2.weight"))?,
                     t(&p("mlp.2.bias"))?,
                     d,
                     4 * d,
-                    "fc2",
-                ),
+                    &p("mlp.2.weight"),
+                )?,
             });
         }
         let ln_f = affine(t("ln_f.weight")?, t("ln_f.bias")?, "ln_f");
@@ -264,7 +266,7 @@ impl BesoGpt {
         let head_off_b = head.len() as u32;
         head.extend_from_slice(t("action_pred.bias")?);
         let head_bytes = head.len() as u64 * 4;
-        let head = gpu.upload("head", &head);
+        let head = gpu.upload_weights("action_pred", &head)?;
         let pd = pad4(d) as u64;
         let per_block = 4 * d as u64
             + (3 * d as u64 + d as u64 + 4 * d as u64) * pd
