@@ -12,6 +12,7 @@ pub mod demo;
 pub mod diffusion;
 pub mod engine;
 pub mod error;
+pub mod fuzz;
 pub mod gpu;
 pub mod model;
 pub mod policy;

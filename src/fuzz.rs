@@ -1,0 +1,215 @@
+//! Fuzz targets and a small mutation engine (no nightly toolchain needed):
+//! every target takes arbitrary bytes and must return, never panic or hang.
+//! `examples/fuzz.rs` runs them for millions of executions; `tests/fuzz.rs`
+//! replays the committed corpus plus fresh mutations in CI.
+
+use crate::engine::{Model, SampleRequest, Settings};
+use crate::gpu::Gpu;
+use crate::weights::ModelFile;
+use std::path::PathBuf;
+use std::sync::Arc;
+
+pub const TARGETS: &[&str] = &["model_file", "request", "torch_zip", "hydra_config"];
+
+/// Model files: safetensors header, metadata JSON, tensor table, dtypes,
+/// shapes, offsets; files that parse are also loaded onto the GPU.
+pub fn model_file(gpu: &Arc<Gpu>, data: &[u8]) {
+    if let Ok(file) = ModelFile::from_bytes(PathBuf::from("fuzz.safetensors"), data) {
+        let _ = Model::from_file(gpu.clone(), &file);
+    }
+}
+
+/// Checkpoint readers: torch zip-pickle.
+pub fn torch_zip(data: &[u8]) {
+    let _ = crate::convert::pickle::read_torch_zip(std::path::Path::new("fuzz.pth"), data);
+}
+
+/// Hydra configs with `${...}` interpolation.
+pub fn hydra_config(data: &[u8]) {
+    if let Ok(text) = std::str::from_utf8(data) {
+        if let Ok(cfg) =
+            crate::convert::HydraConfig::parse(std::path::Path::new("config.yaml"), text)
+        {
+            for key in [
+                "agents.model.inner_model.embed_dim",
+                "agents.sigma_min",
+                "obs_dim",
+                "a.b.c",
+            ] {
+                let _ = cfg.lookup(key);
+            }
+        }
+    }
+}
+
+/// A sample request decoded from bytes (shapes, values, sampler options)
+/// on a small valid model.
+pub fn request(model: &Model, data: &[u8]) {
+    let mut r = Reader { data, at: 0 };
+    let d = model.dims();
+    let batch = r.byte() as usize % 9;
+    let t = 1 + r.byte() as usize % (d.obs_seq_len + 1);
+    let jitter = |r: &mut Reader| (r.byte() as usize % 5) as isize - 2;
+    let len =
+        |base: usize, j: isize| (base as isize + if j.abs() == 2 { j } else { 0 }).max(0) as usize;
+    let obs: Vec<f32> = (0..len(batch * t * d.obs_dim, jitter(&mut r)))
+        .map(|_| r.value())
+        .collect();
+    let goal: Vec<f32> = (0..len(batch * d.goal_seq_len * d.obs_dim, jitter(&mut r)))
+        .map(|_| r.value())
+        .collect();
+    let samplers = crate::diffusion::samplers::SAMPLERS;
+    let flags = r.byte();
+    let steps = r.byte() as usize % 7;
+    let sampler = match r.byte() as usize % (samplers.len() + 1) {
+        i if i < samplers.len() => samplers[i].name.to_string(),
+        _ => "nonsense".to_string(),
+    };
+    let schedules = crate::diffusion::schedule::Schedule::ALL;
+    let schedule = schedules[r.byte() as usize % schedules.len()]
+        .name()
+        .to_string();
+    let x_init: Vec<f32> = (0..len(batch * t * d.action_dim, jitter(&mut r)))
+        .map(|_| r.value())
+        .collect();
+    let noise: Vec<f32> = (0..len(2 * steps * batch * t * d.action_dim, jitter(&mut r)))
+        .map(|_| r.value())
+        .collect();
+    let mut settings = Settings {
+        sampler: Some(sampler),
+        schedule: Some(schedule),
+        steps: Some(steps),
+        seed: r.byte() as u64,
+        ..Default::default()
+    };
+    if flags & 1 != 0 {
+        settings.sigma_min = Some(r.value());
+    }
+    if flags & 2 != 0 {
+        settings.sigma_max = Some(r.value());
+    }
+    if flags & 4 != 0 {
+        settings.guidance = Some(r.value());
+    }
+    if flags & 8 != 0 {
+        settings.rho = Some(r.value());
+    }
+    if flags & 16 != 0 {
+        settings.options.s_churn = r.value();
+        settings.options.eta = r.value();
+        settings.options.extra_steps = r.byte() as usize % 4;
+    }
+    let req = SampleRequest {
+        obs: &obs,
+        goal: &goal,
+        batch,
+        x_init: (flags & 32 != 0).then_some(x_init.as_slice()),
+        step_noise: (flags & 64 != 0).then_some(noise.as_slice()),
+        settings,
+    };
+    if let Ok(out) = model.sample(&req) {
+        // Valid inputs give finite outputs of the promised shape.
+        assert_eq!(out.x0.len(), batch * out.t * d.action_dim);
+    }
+}
+
+struct Reader<'a> {
+    data: &'a [u8],
+    at: usize,
+}
+
+impl Reader<'_> {
+    fn byte(&mut self) -> u8 {
+        let b = self.data.get(self.at).copied().unwrap_or(0);
+        self.at += 1;
+        b
+    }
+    /// Mostly ordinary numbers, sometimes NaN, inf or huge ones.
+    fn value(&mut self) -> f32 {
+        match self.byte() {
+            250 => f32::NAN,
+            251 => f32::INFINITY,
+            252 => -1e30,
+            253 => 1e-30,
+            254 => 0.0,
+            b => (b as f32 - 125.0) / 50.0,
+        }
+    }
+}
+
+/// Deterministic byte mutations (xorshift64*), libFuzzer-style.
+pub struct Mutator {
+    state: u64,
+}
+
+impl Mutator {
+    pub fn new(seed: u64) -> Self {
+        Mutator {
+            state: seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1,
+        }
+    }
+
+    pub fn next(&mut self) -> u64 {
+        self.state ^= self.state >> 12;
+        self.state ^= self.state << 25;
+        self.state ^= self.state >> 27;
+        self.state.wrapping_mul(0x2545_F491_4F6C_DD1D)
+    }
+
+    fn below(&mut self, n: usize) -> usize {
+        (self.next() % n.max(1) as u64) as usize
+    }
+
+    /// A mutated copy of `input`: 1 to 4 edits.
+    pub fn mutate(&mut self, input: &[u8]) -> Vec<u8> {
+        let mut v = input.to_vec();
+        for _ in 0..1 + self.below(4) {
+            let n = v.len();
+            match self.below(8) {
+                0 if n > 0 => {
+                    let i = self.below(n);
+                    v[i] ^= 1 << self.below(8);
+                }
+                1 if n > 0 => {
+                    let i = self.below(n);
+                    v[i] = [0u8, 0xff, 0x7f, 0x80, b'0', b'9', b'-', b'{'][self.below(8)];
+                }
+                2 if n > 0 => v.truncate(self.below(n)),
+                3 => {
+                    let i = self.below(n + 1);
+                    let k = 1 + self.below(16);
+                    let bytes: Vec<u8> = (0..k).map(|_| self.next() as u8).collect();
+                    v.splice(i..i, bytes);
+                }
+                4 if n >= 8 => {
+                    let i = self.below(n - 7);
+                    let word: u64 =
+                        [0, 1, u32::MAX as u64, u64::MAX, 1 << 40, 0x7fff_ffff][self.below(6)];
+                    v[i..i + 8].copy_from_slice(&word.to_le_bytes());
+                }
+                5 if n > 0 => {
+                    let (a, b) = (self.below(n), self.below(n));
+                    let (lo, hi) = (a.min(b), a.max(b).min(a.min(b) + 64));
+                    let chunk = v[lo..hi].to_vec();
+                    let at = self.below(v.len() + 1);
+                    v.splice(at..at, chunk);
+                }
+                6 if n > 0 => {
+                    // Rewrite a decimal digit (JSON numbers, YAML values).
+                    if let Some(i) = (0..8)
+                        .map(|_| self.below(n))
+                        .find(|&i| v[i].is_ascii_digit())
+                    {
+                        v[i] = b'0' + self.below(10) as u8;
+                    }
+                }
+                _ if n > 1 => {
+                    let i = self.below(n - 1);
+                    v.remove(i);
+                }
+                _ => v.push(self.next() as u8),
+            }
+        }
+        v
+    }
+}

@@ -1,0 +1,54 @@
+//! CI's share of fuzzing: every committed corpus input and a few thousand
+//! fresh mutations of each, per target; any panic fails the test.
+
+mod common;
+use scoreflow::fuzz::{self, Mutator};
+use std::path::Path;
+
+fn corpus(target: &str) -> Vec<Vec<u8>> {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("fuzz/corpus")
+        .join(target);
+    let mut v: Vec<Vec<u8>> = std::fs::read_dir(&dir)
+        .unwrap_or_else(|e| panic!("{}: {e}", dir.display()))
+        .map(|e| std::fs::read(e.unwrap().path()).unwrap())
+        .collect();
+    assert!(!v.is_empty(), "empty corpus {}", dir.display());
+    v.sort();
+    v
+}
+
+fn replay(target: &str, mutations: usize, mut run: impl FnMut(&[u8])) {
+    let seeds = corpus(target);
+    for s in &seeds {
+        run(s);
+    }
+    let mut m = Mutator::new(target.len() as u64);
+    for i in 0..mutations {
+        run(&m.mutate(&seeds[i % seeds.len()]));
+    }
+}
+
+#[test]
+fn model_file_target() {
+    let gpu = common::gpu();
+    replay("model_file", 3000, |d| fuzz::model_file(&gpu, d));
+}
+
+#[test]
+fn request_target() {
+    let dir =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("fuzz/corpus/model_file/small_beso.safetensors");
+    let model = scoreflow::Model::open(common::gpu(), dir).unwrap();
+    replay("request", 1500, |d| fuzz::request(&model, d));
+}
+
+#[test]
+fn torch_zip_target() {
+    replay("torch_zip", 5000, fuzz::torch_zip);
+}
+
+#[test]
+fn hydra_config_target() {
+    replay("hydra_config", 5000, fuzz::hydra_config);
+}
