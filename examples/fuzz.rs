@@ -34,15 +34,6 @@ fn main() {
             small_beso(),
         )
         .unwrap();
-        for (i, seed) in [
-            [3u8, 2, 2, 2, 0, 3, 0, 0, 1].as_slice(),
-            &[1, 1, 2, 2, 96, 2, 2, 2, 0],
-        ]
-        .iter()
-        .enumerate()
-        {
-            std::fs::write(corpus.join(format!("request/seed{i}")), seed).unwrap();
-        }
         return;
     }
     let execs: u64 = args
@@ -63,6 +54,7 @@ fn main() {
     std::panic::set_hook(Box::new(|_| {}));
     let mut m = Mutator::new(0x5EED);
     let (mut n, mut crashes, mut hangs, mut slowest) = (0u64, 0u64, 0u64, Duration::ZERO);
+    let mut accepted = 0u64;
     let start = Instant::now();
     while n < execs && start.elapsed().as_secs_f64() < seconds {
         let seed = &seeds[(m.next() % seeds.len() as u64) as usize];
@@ -70,7 +62,11 @@ fn main() {
         let t0 = Instant::now();
         let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| match target {
             "model_file" => fuzz::model_file(&gpu, &input),
-            "request" => fuzz::request(&model, &input),
+            "request" => {
+                if fuzz::request(&model, &input) {
+                    accepted += 1;
+                }
+            }
             "torch_zip" => fuzz::torch_zip(&input),
             "hydra_config" => fuzz::hydra_config(&input),
             other => panic!("unknown target {other}"),
@@ -89,7 +85,7 @@ fn main() {
         n += 1;
     }
     println!(
-        "{{\"target\":\"{target}\",\"executions\":{n},\"seconds\":{:.1},\"crashes\":{crashes},\"hangs\":{hangs},\"slowest_s\":{:.4}}}",
+        "{{\"target\":\"{target}\",\"executions\":{n},\"seconds\":{:.1},\"crashes\":{crashes},\"hangs\":{hangs},\"slowest_s\":{:.4},\"accepted\":{accepted}}}",
         start.elapsed().as_secs_f64(),
         slowest.as_secs_f64()
     );

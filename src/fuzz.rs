@@ -43,43 +43,60 @@ pub fn hydra_config(data: &[u8]) {
 }
 
 /// A sample request decoded from bytes (shapes, values, sampler options)
-/// on a small valid model.
-pub fn request(model: &Model, data: &[u8]) {
+/// on a small valid model. Most decoded requests are valid, so the GPU path
+/// runs; flag bits break shapes, values or options. Returns whether the
+/// request was accepted.
+pub fn request(model: &Model, data: &[u8]) -> bool {
     let mut r = Reader { data, at: 0 };
     let d = model.dims();
-    let batch = r.byte() as usize % 9;
-    let t = 1 + r.byte() as usize % (d.obs_seq_len + 1);
-    let jitter = |r: &mut Reader| (r.byte() as usize % 5) as isize - 2;
-    let len =
-        |base: usize, j: isize| (base as isize + if j.abs() == 2 { j } else { 0 }).max(0) as usize;
-    let obs: Vec<f32> = (0..len(batch * t * d.obs_dim, jitter(&mut r)))
-        .map(|_| r.value())
-        .collect();
-    let goal: Vec<f32> = (0..len(batch * d.goal_seq_len * d.obs_dim, jitter(&mut r)))
-        .map(|_| r.value())
-        .collect();
-    let samplers = crate::diffusion::samplers::SAMPLERS;
     let flags = r.byte();
-    let steps = r.byte() as usize % 7;
-    let sampler = match r.byte() as usize % (samplers.len() + 1) {
-        i if i < samplers.len() => samplers[i].name.to_string(),
-        _ => "nonsense".to_string(),
+    let broken = flags & 0x80 != 0;
+    let batch = 1 + r.byte() as usize % 8 - usize::from(broken && r.byte() % 4 == 0);
+    let t = 1 + r.byte() as usize % d.obs_seq_len + usize::from(broken && r.byte() % 4 == 0);
+    let len = |r: &mut Reader, base: usize| {
+        let j = r.byte();
+        if broken && j % 3 == 0 {
+            base.saturating_add(j as usize % 5).saturating_sub(2)
+        } else {
+            base
+        }
     };
+    let n_obs = len(&mut r, batch * t * d.obs_dim);
+    let n_goal = len(&mut r, batch * d.goal_seq_len * d.obs_dim);
+    let samplers = crate::diffusion::samplers::SAMPLERS;
+    let info = &samplers[r.byte() as usize % samplers.len()];
+    let steps = 1 + r.byte() as usize % 6 - usize::from(broken && r.byte() % 5 == 0);
+    let n_x = len(&mut r, batch * t * d.action_dim);
+    let n_noise = len(
+        &mut r,
+        steps * info.draws_per_step * batch * t * d.action_dim,
+    );
+    let value = |r: &mut Reader| {
+        if flags & 0x40 != 0 {
+            r.value()
+        } else {
+            r.finite()
+        }
+    };
+    let obs: Vec<f32> = (0..n_obs).map(|_| value(&mut r)).collect();
+    let goal: Vec<f32> = (0..n_goal).map(|_| value(&mut r)).collect();
+    let x_init: Vec<f32> = (0..n_x).map(|_| value(&mut r)).collect();
+    let noise: Vec<f32> = (0..n_noise).map(|_| value(&mut r)).collect();
     let schedules = crate::diffusion::schedule::Schedule::ALL;
-    let schedule = schedules[r.byte() as usize % schedules.len()]
-        .name()
-        .to_string();
-    let x_init: Vec<f32> = (0..len(batch * t * d.action_dim, jitter(&mut r)))
-        .map(|_| r.value())
-        .collect();
-    let noise: Vec<f32> = (0..len(2 * steps * batch * t * d.action_dim, jitter(&mut r)))
-        .map(|_| r.value())
-        .collect();
     let mut settings = Settings {
-        sampler: Some(sampler),
-        schedule: Some(schedule),
+        sampler: Some(if broken && r.byte() % 7 == 0 {
+            "nonsense".into()
+        } else {
+            info.name.into()
+        }),
+        schedule: Some(
+            schedules[r.byte() as usize % schedules.len()]
+                .name()
+                .to_string(),
+        ),
         steps: Some(steps),
         seed: r.byte() as u64,
+        guidance: Some([1.0, 0.0, 1.5, 3.0][r.byte() as usize % 4]),
         ..Default::default()
     };
     if flags & 1 != 0 {
@@ -95,8 +112,8 @@ pub fn request(model: &Model, data: &[u8]) {
         settings.rho = Some(r.value());
     }
     if flags & 16 != 0 {
-        settings.options.s_churn = r.value();
-        settings.options.eta = r.value();
+        settings.options.s_churn = r.value().abs();
+        settings.options.eta = r.value().abs();
         settings.options.extra_steps = r.byte() as usize % 4;
     }
     let req = SampleRequest {
@@ -104,12 +121,16 @@ pub fn request(model: &Model, data: &[u8]) {
         goal: &goal,
         batch,
         x_init: (flags & 32 != 0).then_some(x_init.as_slice()),
-        step_noise: (flags & 64 != 0).then_some(noise.as_slice()),
+        step_noise: (r.byte() % 2 == 0).then_some(noise.as_slice()),
         settings,
     };
-    if let Ok(out) = model.sample(&req) {
-        // Valid inputs give finite outputs of the promised shape.
-        assert_eq!(out.x0.len(), batch * out.t * d.action_dim);
+    match model.sample(&req) {
+        Ok(out) => {
+            // Accepted inputs give outputs of the promised shape.
+            assert_eq!(out.x0.len(), batch * out.t * d.action_dim);
+            true
+        }
+        Err(_) => false,
     }
 }
 
@@ -124,6 +145,10 @@ impl Reader<'_> {
         self.at += 1;
         b
     }
+    fn finite(&mut self) -> f32 {
+        (self.byte() as f32 - 128.0) / 40.0
+    }
+
     /// Mostly ordinary numbers, sometimes NaN, inf or huge ones.
     fn value(&mut self) -> f32 {
         match self.byte() {

@@ -40,7 +40,12 @@ fn request_target() {
     let dir =
         Path::new(env!("CARGO_MANIFEST_DIR")).join("fuzz/corpus/model_file/small_beso.safetensors");
     let model = scoreflow::Model::open(common::gpu(), dir).unwrap();
-    replay("request", 1500, |d| fuzz::request(&model, d));
+    let mut accepted = 0;
+    replay("request", 1500, |d| {
+        accepted += fuzz::request(&model, d) as usize
+    });
+    // Most decoded requests are valid, so the GPU path is exercised.
+    assert!(accepted > 300, "only {accepted} requests were accepted");
 }
 
 #[test]
