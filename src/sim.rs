@@ -8,7 +8,10 @@
 //! Layout (world units):
 //! - start `(0, -1)` plus a caller-chosen jitter (uniform in
 //!   `±START_JITTER` per axis when drawn by the Python scripts);
-//! - goals `(-0.3, 1)`, `(0, 1)`, `(0.3, 1)` (index 0, 1, 2);
+//! - goals `(-0.45, 1)`, `(-0.15, 1)`, `(0.15, 1)`, `(0.45, 1)` (index 0..=3);
+//!   none at `x = 0`: BESO's goal dropout zeroes goal features in scaled
+//!   space, where 0 is the data mean (x ≈ 0 by symmetry), so a goal there
+//!   would be confused with every goal whose `gx` was dropped in training;
 //! - obstacle: a disc of radius 0.35 at the origin, right between start and
 //!   goals, so a trajectory passes it on the left or on the right.
 //!
@@ -53,10 +56,11 @@ pub const START: Vec2 = Vec2::new(0.0, -1.0);
 /// Half-width of the start jitter the demo scripts draw per axis.
 pub const START_JITTER: f32 = 0.05;
 /// Goal positions, by goal index.
-pub const GOALS: [Vec2; 3] = [
-    Vec2::new(-0.3, 1.0),
-    Vec2::new(0.0, 1.0),
-    Vec2::new(0.3, 1.0),
+pub const GOALS: [Vec2; 4] = [
+    Vec2::new(-0.45, 1.0),
+    Vec2::new(-0.15, 1.0),
+    Vec2::new(0.15, 1.0),
+    Vec2::new(0.45, 1.0),
 ];
 /// Centre of the disc obstacle.
 pub const OBSTACLE_CENTER: Vec2 = Vec2::ZERO;
@@ -213,7 +217,7 @@ impl PointMass {
             Vec2::from_array(action).clamp(Vec2::splat(-ACTION_LIMIT), Vec2::splat(ACTION_LIMIT));
         self.vel = self.vel * DAMPING + a * ACCEL_GAIN;
         let prev_y = self.pos.y;
-        self.pos = self.pos + self.vel * DT;
+        self.pos += self.vel * DT;
         self.steps += 1;
         if (self.pos - OBSTACLE_CENTER).length_squared() < OBSTACLE_RADIUS * OBSTACLE_RADIUS {
             self.collided = true;
@@ -452,9 +456,9 @@ mod tests {
 
     #[test]
     fn bad_goal_index_is_an_error() {
-        assert!(PointMass::new(3, Vec2::ZERO).is_err());
+        assert!(PointMass::new(4, Vec2::ZERO).is_err());
         assert!(goal_state(7).is_err());
-        assert_eq!(goal_state(2).unwrap(), [0.3, 1.0, 0.0, 0.0]);
+        assert_eq!(goal_state(2).unwrap(), [0.15, 1.0, 0.0, 0.0]);
     }
 
     #[test]
