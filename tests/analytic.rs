@@ -173,3 +173,84 @@ fn stochastic_samplers_reproduce_the_mixture() {
         }
     }
 }
+
+/// k-diffusion's own samplers (PyPI k-diffusion, see
+/// tests/fixtures/kdiff/README.md) on the same kind of mixture, with the
+/// noise they drew replayed as `step_noise`.
+#[test]
+fn samplers_match_k_diffusion_on_the_mixture() {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/kdiff");
+    let mix = read(&dir.join("mixture.safetensors"));
+    let cases: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("cases.json")).unwrap()).unwrap();
+    let diffusion = DiffusionDefaults {
+        sigma_data: 1.0,
+        sigma_min: 0.01,
+        sigma_max: 10.0,
+        rho: 7.0,
+        sampler: "euler".into(),
+        schedule: "karras".into(),
+        steps: 5,
+        guidance: 1.0,
+    };
+    let (meta, tensors) = scoreflow::model::gmm::model(
+        &mix["pi"].data,
+        &mix["mu"].data,
+        &mix["s"].data,
+        2,
+        3,
+        diffusion,
+    );
+    let bytes = model_bytes(&meta, &tensors).unwrap();
+    let model = Model::from_file(
+        gpu(),
+        &ModelFile::from_bytes("kdiff".into(), &bytes).unwrap(),
+    )
+    .unwrap();
+    let mut worst = 0f32;
+    for c in cases["cases"].as_array().unwrap() {
+        let name = c["name"].as_str().unwrap();
+        let run = read_floats(&dir.join(c["file"].as_str().unwrap()));
+        let n = c["n"].as_u64().unwrap() as usize;
+        let sampler = c["sampler"].as_str().unwrap();
+        let info = sampler
+            .parse::<scoreflow::diffusion::samplers::Sampler>()
+            .unwrap()
+            .info();
+        // Our given noise has draws_per_step rows for every step; k-diffusion
+        // draws none on the last step, whose rows stay 0 (weight 0 anyway).
+        let per_row = 16 * 2 * 3;
+        let mut noise = vec![0f32; n * info.draws_per_step * per_row];
+        if let Some(drawn) = run.get("noise") {
+            noise[..drawn.data.len()].copy_from_slice(&drawn.data);
+        }
+        let out = model
+            .sample(&SampleRequest {
+                obs: &[],
+                goal: &[],
+                batch: 16,
+                x_init: Some(&run["x_init"].data),
+                step_noise: Some(&noise),
+                settings: Settings {
+                    sampler: Some(sampler.into()),
+                    schedule: Some(c["schedule"].as_str().unwrap().into()),
+                    steps: Some(n),
+                    sigma_min: Some(0.01),
+                    sigma_max: Some(10.0),
+                    rho: Some(7.0),
+                    ..Default::default()
+                },
+            })
+            .unwrap();
+        let sig = max_abs_diff(&out.sigmas, &run["sigmas"].data);
+        let err = max_abs_diff(&out.x0, &run["x0"].data);
+        let scale = run["x0"].data.iter().fold(1f32, |m, v| m.max(v.abs()));
+        println!(
+            "{name:<32} sigmas {sig:.1e}  max |x0 - k-diffusion| {err:.2e} (|x0| <= {scale:.1})"
+        );
+        assert!(sig <= 1e-6 * 10.0, "{name}: schedule differs by {sig}");
+        assert!(err <= 1e-4 * scale, "{name}: {err}");
+        worst = worst.max(err / scale);
+    }
+    println!("worst relative error {worst:.2e}");
+}

@@ -15,6 +15,30 @@ pub fn read(path: &Path) -> HashMap<String, Tensor> {
     read_safetensors(path, &bytes).unwrap().0
 }
 
+/// Like [`read`], skipping tensors of integer dtypes (index bookkeeping).
+pub fn read_floats(path: &Path) -> HashMap<String, Tensor> {
+    let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    st.tensors()
+        .into_iter()
+        .filter(|(_, v)| v.dtype() == safetensors::Dtype::F32)
+        .map(|(k, v)| {
+            let data = v
+                .data()
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                .collect();
+            (
+                k,
+                Tensor {
+                    shape: v.shape().to_vec(),
+                    data,
+                },
+            )
+        })
+        .collect()
+}
+
 pub fn gpu() -> Arc<scoreflow::Gpu> {
     static GPU: OnceLock<Arc<scoreflow::Gpu>> = OnceLock::new();
     GPU.get_or_init(|| scoreflow::Gpu::new().expect("a GPU adapter (install mesa-vulkan-drivers)"))
