@@ -34,7 +34,8 @@ def main():
                            "--batch", a.batches, "--guidance", a.guidances, "--seconds", a.seconds])
         cmd = [sys.executable, os.path.join(HERE, "pytorch_baseline.py"), "--device", a.device,
                "--models", model, "--batches", a.batches, "--guidances", a.guidances,
-               "--min-seconds", a.seconds]
+               "--min-seconds", a.seconds,
+               "--out", os.path.join(HERE, "results", f"side_by_side_{a.device}_{model}.peer.jsonl")]
         if a.onnx:
             cmd.append("--onnx")
         rows += run_lines(cmd)
