@@ -57,7 +57,7 @@ fn main() {
     let mut accepted = 0u64;
     let start = Instant::now();
     while n < execs && start.elapsed().as_secs_f64() < seconds {
-        let seed = &seeds[(m.next() % seeds.len() as u64) as usize];
+        let seed = &seeds[(m.next_u64() % seeds.len() as u64) as usize];
         let input = m.mutate(seed);
         let t0 = Instant::now();
         let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| match target {

@@ -51,11 +51,12 @@ pub fn request(model: &Model, data: &[u8]) -> bool {
     let d = model.dims();
     let flags = r.byte();
     let broken = flags & 0x80 != 0;
-    let batch = 1 + r.byte() as usize % 8 - usize::from(broken && r.byte() % 4 == 0);
-    let t = 1 + r.byte() as usize % d.obs_seq_len + usize::from(broken && r.byte() % 4 == 0);
+    let batch = 1 + r.byte() as usize % 8 - usize::from(broken && r.byte().is_multiple_of(4));
+    let t =
+        1 + r.byte() as usize % d.obs_seq_len + usize::from(broken && r.byte().is_multiple_of(4));
     let len = |r: &mut Reader, base: usize| {
         let j = r.byte();
-        if broken && j % 3 == 0 {
+        if broken && j.is_multiple_of(3) {
             base.saturating_add(j as usize % 5).saturating_sub(2)
         } else {
             base
@@ -65,7 +66,7 @@ pub fn request(model: &Model, data: &[u8]) -> bool {
     let n_goal = len(&mut r, batch * d.goal_seq_len * d.obs_dim);
     let samplers = crate::diffusion::samplers::SAMPLERS;
     let info = &samplers[r.byte() as usize % samplers.len()];
-    let steps = 1 + r.byte() as usize % 6 - usize::from(broken && r.byte() % 5 == 0);
+    let steps = 1 + r.byte() as usize % 6 - usize::from(broken && r.byte().is_multiple_of(5));
     let n_x = len(&mut r, batch * t * d.action_dim);
     let n_noise = len(
         &mut r,
@@ -84,7 +85,7 @@ pub fn request(model: &Model, data: &[u8]) -> bool {
     let noise: Vec<f32> = (0..n_noise).map(|_| value(&mut r)).collect();
     let schedules = crate::diffusion::schedule::Schedule::ALL;
     let mut settings = Settings {
-        sampler: Some(if broken && r.byte() % 7 == 0 {
+        sampler: Some(if broken && r.byte().is_multiple_of(7) {
             "nonsense".into()
         } else {
             info.name.into()
@@ -121,7 +122,7 @@ pub fn request(model: &Model, data: &[u8]) -> bool {
         goal: &goal,
         batch,
         x_init: (flags & 32 != 0).then_some(x_init.as_slice()),
-        step_noise: (r.byte() % 2 == 0).then_some(noise.as_slice()),
+        step_noise: r.byte().is_multiple_of(2).then_some(noise.as_slice()),
         settings,
     };
     match model.sample(&req) {
@@ -174,7 +175,7 @@ impl Mutator {
         }
     }
 
-    pub fn next(&mut self) -> u64 {
+    pub fn next_u64(&mut self) -> u64 {
         self.state ^= self.state >> 12;
         self.state ^= self.state << 25;
         self.state ^= self.state >> 27;
@@ -182,7 +183,7 @@ impl Mutator {
     }
 
     fn below(&mut self, n: usize) -> usize {
-        (self.next() % n.max(1) as u64) as usize
+        (self.next_u64() % n.max(1) as u64) as usize
     }
 
     /// A mutated copy of `input`: 1 to 4 edits.
@@ -203,7 +204,7 @@ impl Mutator {
                 3 => {
                     let i = self.below(n + 1);
                     let k = 1 + self.below(16);
-                    let bytes: Vec<u8> = (0..k).map(|_| self.next() as u8).collect();
+                    let bytes: Vec<u8> = (0..k).map(|_| self.next_u64() as u8).collect();
                     v.splice(i..i, bytes);
                 }
                 4 if n >= 8 => {
@@ -232,7 +233,7 @@ impl Mutator {
                     let i = self.below(n - 1);
                     v.remove(i);
                 }
-                _ => v.push(self.next() as u8),
+                _ => v.push(self.next_u64() as u8),
             }
         }
         v

@@ -107,7 +107,7 @@ fn moments(x: &[f32]) -> (Vec<f64>, Vec<[f64; D]>, Vec<f64>) {
     let mu = means();
     let n = x.len() / D;
     let mut count = [0usize; 3];
-    let mut sum = vec![[0f64; D]; 3];
+    let mut sum = [[0f64; D]; 3];
     let mut sq = [0f64; 3];
     for r in x.chunks(D) {
         let k = (0..3)

@@ -140,8 +140,7 @@ fn a_lost_device_is_an_error_and_a_new_engine_works() {
     gpu.device.destroy();
     let e = model
         .sample(&case.request())
-        .err()
-        .expect("error after device loss");
+        .expect_err("error after device loss");
     assert!(matches!(e, Error::Gpu { .. }), "{e}");
     // Recreate without restarting the process.
     let fresh = Model::from_file(Gpu::new().unwrap(), &fixture_model("tiny")).unwrap();
