@@ -1,4 +1,4 @@
-//! Long fuzz runs: `cargo run --release --example fuzz -- TARGET [EXECS] [SECONDS]`
+//! Long fuzz runs: `cargo run --release --example fuzz -- TARGET [EXECS] [SECONDS] [SEED]`
 //! (TARGET: model_file, request, torch_zip, hydra_config, or `init` to write
 //! the generated seeds into fuzz/corpus). Mutates the corpus, catches
 //! panics, flags executions over 10 s as hangs, saves findings to
@@ -52,7 +52,8 @@ fn main() {
     )
     .unwrap();
     std::panic::set_hook(Box::new(|_| {}));
-    let mut m = Mutator::new(0x5EED);
+    let seed: u64 = args.get(3).and_then(|v| v.parse().ok()).unwrap_or(0x5EED);
+    let mut m = Mutator::new(seed);
     let (mut n, mut crashes, mut hangs, mut slowest) = (0u64, 0u64, 0u64, Duration::ZERO);
     let mut accepted = 0u64;
     let start = Instant::now();
