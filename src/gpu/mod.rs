@@ -109,6 +109,8 @@ pub struct Gpu {
     /// Subgroup operations are enabled, with this (min, max) subgroup size.
     pub subgroups: Option<(u32, u32)>,
     pipelines: Vec<(wgpu::ComputePipeline, wgpu::BindGroupLayout)>,
+    /// Linear-layer pipelines of this adapter's GEMM family, by tile rows.
+    linear: Vec<(u32, wgpu::ComputePipeline)>,
     lost: Arc<std::sync::atomic::AtomicBool>,
     /// Buffers and bind groups created so far (a repeated call must add none).
     pub created: Counters,
@@ -222,6 +224,7 @@ impl Gpu {
                 .contains(wgpu::Features::SUBGROUP)
                 .then_some((info.subgroup_min_size, info.subgroup_max_size)),
             pipelines,
+            linear: Vec::new(),
             lost,
             created: Counters::default(),
             binding_cap: max_binding,
@@ -236,6 +239,16 @@ impl Gpu {
 
     pub fn pipeline(&self, k: Kernel) -> &wgpu::ComputePipeline {
         &self.pipelines[k as usize].0
+    }
+
+    /// The pipeline of `variant` (a linear tile shape) within kernel `k`.
+    pub fn pipeline_variant(&self, k: Kernel, variant: u32) -> &wgpu::ComputePipeline {
+        if k == Kernel::Linear {
+            if let Some((_, p)) = self.linear.iter().find(|(v, _)| *v == variant) {
+                return p;
+            }
+        }
+        self.pipeline(k)
     }
 
     pub fn layout(&self, k: Kernel) -> &wgpu::BindGroupLayout {

@@ -12,6 +12,8 @@ pub const PARAM_STRIDE: u64 = 256;
 
 pub struct Dispatch {
     pub kernel: Kernel,
+    /// Which pipeline of the kernel's family (linear tile shapes); 0 otherwise.
+    pub variant: u32,
     /// Index into the caller's bind groups.
     pub bind_group: usize,
     pub params: [u32; 64],
@@ -25,6 +27,7 @@ impl Dispatch {
         p[..params.len()].copy_from_slice(params);
         Dispatch {
             kernel,
+            variant: 0,
             bind_group,
             params: p,
             invocations,
@@ -144,11 +147,11 @@ impl Recorder {
                 timestamp_writes: None,
             });
             let max_dim = gpu.limits.max_compute_workgroups_per_dimension;
-            let mut current: Option<Kernel> = None;
+            let mut current: Option<(Kernel, u32)> = None;
             for (i, d) in dispatches.iter().enumerate() {
-                if current != Some(d.kernel) {
-                    pass.set_pipeline(gpu.pipeline(d.kernel));
-                    current = Some(d.kernel);
+                if current != Some((d.kernel, d.variant)) {
+                    pass.set_pipeline(gpu.pipeline_variant(d.kernel, d.variant));
+                    current = Some((d.kernel, d.variant));
                 }
                 pass.set_bind_group(
                     0,
