@@ -16,6 +16,8 @@ struct Params {
     _pad1: u32,
     _pad2: u32,
     sigma: f32,
+    update_x: f32, // out = update_x * x + update_d * D (the fused solver step)
+    update_d: f32,
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
@@ -61,6 +63,6 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
             let mu = mix[mu0 + k * p.dim + j];
             acc += (logit[k] / sum) * (mu + s2 / (s2 + sig2) * (x - mu));
         }
-        state[p.out_off + b * p.dim + j] = acc;
+        state[p.out_off + b * p.dim + j] = p.update_x * x + p.update_d * acc;
     }
 }

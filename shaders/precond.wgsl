@@ -1,6 +1,8 @@
 // The denoiser output: the action head on each action token, Karras
 // preconditioning D = F * c_out + x * c_skip, and classifier-free guidance
-// D = D_uncond + guidance * (D_cond - D_uncond) when the batch was doubled.
+// D = D_uncond + guidance * (D_cond - D_uncond) when the batch was doubled,
+// then the solver update that follows it when it is linear in (x, D):
+// out = update_x * x + update_d * D (plain D: 0 and 1).
 // One invocation per element of the sampler state x [batch, t, A].
 
 struct Params {
@@ -19,7 +21,8 @@ struct Params {
     c_skip: f32,
     c_out: f32,
     guidance: f32,
-    _pad2: f32,
+    update_x: f32,
+    update_d: f32,
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
@@ -53,5 +56,5 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
         let uncond = action_pred(b + p.batch, i, a) * p.c_out + skip;
         den = uncond + p.guidance * (den - uncond);
     }
-    state[p.out_off + e] = den;
+    state[p.out_off + e] = p.update_x * x + p.update_d * den;
 }

@@ -402,6 +402,7 @@ impl Model {
         }
 
         // Dispatches, chunk after chunk.
+        let fused = program.fused();
         plan.dispatches.clear();
         let sigma_max = res.sigmas[0];
         for (ci, ch) in plan.chunks.iter().enumerate() {
@@ -420,7 +421,7 @@ impl Model {
                     sigma_max,
                 ));
             }
-            for op in &program.ops {
+            for (op, update) in &fused {
                 match op {
                     Op::Denoise { x, sigma, out } => self.net.encode(
                         &EvalArgs {
@@ -434,6 +435,7 @@ impl Model {
                             sigma: *sigma,
                             sigma_data: self.meta.diffusion.sigma_data,
                             guidance: res.guidance,
+                            update: *update,
                             chunk_bg: net_bg,
                             layers_bg: plan.layers,
                         },

@@ -199,3 +199,15 @@ fn adapter_selection_errors_name_the_choices() {
         "{m}"
     );
 }
+
+#[test]
+fn ddim_updates_are_fused_into_the_denoiser_output() {
+    let case = cases()
+        .into_iter()
+        .find(|c| c.name == "tiny_cfg15_ddim_exp3")
+        .unwrap();
+    let out = load_model("tiny").sample(&case.request()).unwrap();
+    // 3 evaluations of 3 + 7 * 2 dispatches, and no separate solver update.
+    assert_eq!(out.stats.network_dispatches, 3 * (3 + 7 * 2));
+    assert_eq!(out.stats.dispatches, out.stats.network_dispatches);
+}

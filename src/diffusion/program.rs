@@ -110,6 +110,69 @@ impl Program {
         }
     }
 
+    /// The ops with each solver update that is linear in (x, D) folded into
+    /// the denoiser evaluation before it: `Denoise { x, out: d }` followed by
+    /// `Combine { out: x, terms: [(a, x), (b, d)] }` becomes one evaluation
+    /// writing `a x + b D` into x, when nothing reads `d` afterwards. Returns
+    /// (op, fused update) pairs; unfused evaluations carry (0, 1).
+    pub fn fused(&self) -> Vec<(Op, (f32, f32))> {
+        let mut out = Vec::with_capacity(self.ops.len());
+        let mut i = 0;
+        while i < self.ops.len() {
+            if let (Op::Denoise { x, sigma, out: d }, Some(Op::Combine { out: to, terms })) =
+                (&self.ops[i], self.ops.get(i + 1))
+            {
+                if let [(a, s0), (b, s1)] = terms.as_slice() {
+                    if to == x && s0 == x && s1 == d && d != x && !self.read_later(*d, i + 2) {
+                        out.push((
+                            Op::Denoise {
+                                x: *x,
+                                sigma: *sigma,
+                                out: *x,
+                            },
+                            (*a, *b),
+                        ));
+                        i += 2;
+                        continue;
+                    }
+                }
+            }
+            out.push((self.ops[i].clone(), (0.0, 1.0)));
+            i += 1;
+        }
+        out
+    }
+
+    /// Whether `slot` is read from op `from` on before it is next written.
+    fn read_later(&self, slot: Slot, from: usize) -> bool {
+        for op in &self.ops[from..] {
+            match op {
+                Op::Denoise { x, out, .. } => {
+                    if *x == slot {
+                        return true;
+                    }
+                    if *out == slot {
+                        return false;
+                    }
+                }
+                Op::Combine { out, terms } => {
+                    if terms.iter().any(|(_, s)| *s == slot) {
+                        return true;
+                    }
+                    if *out == slot {
+                        return false;
+                    }
+                }
+                Op::Noise { out, .. } => {
+                    if *out == slot {
+                        return false;
+                    }
+                }
+            }
+        }
+        false
+    }
+
     /// Network evaluations this program makes.
     pub fn evaluations(&self) -> usize {
         self.ops

@@ -516,7 +516,8 @@ impl Network for BesoGpt {
                 f(pre.c_skip),
                 f(pre.c_out),
                 f(e.guidance),
-                0,
+                f(e.update.0),
+                f(e.update.1),
             ],
             (e.batch * e.t * c.action_dim) as u64,
         ));

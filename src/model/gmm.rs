@@ -129,6 +129,8 @@ impl Network for Gmm {
             0,
             0,
             e.sigma.to_bits(),
+            e.update.0.to_bits(),
+            e.update.1.to_bits(),
         ];
         out.push(Dispatch::new(Kernel::Gmm, e.chunk_bg, &p, e.batch as u64));
     }

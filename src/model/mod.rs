@@ -46,6 +46,8 @@ pub struct EvalArgs {
     pub sigma: f32,
     pub sigma_data: f32,
     pub guidance: f32,
+    /// The solver update fused into the output: out = .0 * x + .1 * D.
+    pub update: (f32, f32),
     /// First of this chunk's bind groups (from `bind_chunk`).
     pub chunk_bg: usize,
     /// First of the shared layer bind groups (from `bind_layers`).
