@@ -1,0 +1,448 @@
+// Linear layer Y = epilogue(X W^T + b) for CPU adapters (lavapipe) whose
+// subgroups have exactly 8 lanes; W in PyTorch layout [N, K] padded to K4*4
+// columns with zeros. Same bindings as linear.wgsl; Params adds wg_tiles
+// and rows. The tile_rR functions are one template unrolled for each R:
+// change them together.
+//
+// Why: on llvmpipe a storage load whose address differs per lane is a loop
+// over the 8 lanes, while subgroupBroadcast with a constant lane is nearly
+// free. So each lane loads one X row (4 k values) per 8 rows of the tile and
+// its own 4 W rows, and the X vectors are broadcast to all lanes: each
+// per-lane W load feeds R x 4 FMAs (docs/lavapipe-gemm.md). A subgroup
+// computes R rows x 32 columns, lane l columns 4l..4l+3; R (12, 24 or 32)
+// is picked per dispatch by src/gpu/gemm.rs. The planner only uses this
+// file when the adapter's subgroup size is fixed at 8 (min == max == 8).
+//
+// Summation order: every output is one fma chain over k = 0, 1, ...,
+// 4*k4-1 starting from 0, then + bias, then the epilogue: the same for every
+// R, every M and linear_tiled.wgsl, so a row's result does not depend on the
+// batch size or on the tile the planner chose.
+
+struct Params {
+    m: u32,        // rows of X and Y
+    n: u32,        // output features
+    k4: u32,       // padded K / 4: the row stride of W in vec4s
+    ldx4: u32,     // row stride of X in vec4s
+    ldy: u32,      // row stride of Y in floats
+    tiles_n: u32,  // ceil(n / columns per tile)
+    epilogue: u32, // 0: +bias, 1: gelu(+bias), 2: Y += (+bias)
+    wg_tiles: u32, // tiles (busy subgroups) per workgroup, 1..8
+    rows: u32,     // tile height R: 12, 24 or 32 (unless ROWS is set)
+}
+
+@group(0) @binding(0) var<uniform> p: Params;
+@group(0) @binding(1) var<storage, read> x: array<vec4<f32>>;
+@group(0) @binding(2) var<storage, read> w: array<vec4<f32>>;
+@group(0) @binding(3) var<storage, read> bias: array<f32>;
+// Y viewed as vec4s so a row's 4 columns go out in one store; scalar
+// elements are written as components. The binding must be a multiple of 16
+// bytes long (Gpu::storage rounds every buffer up to 16).
+@group(0) @binding(4) var<storage, read_write> y: array<vec4<f32>>;
+
+// erf with ~1 ulp error (the polynomials of linear.wgsl), on 4 values with
+// both ranges evaluated and selected, as SIMD code runs both sides anyway.
+// WGSL has no erf, and nn.GELU() is the exact-erf form.
+fn erf4(a: vec4<f32>) -> vec4<f32> {
+    let t = abs(a);
+    let s = a * a;
+    var r = fma(vec4<f32>(-1.72853470e-5), t, vec4<f32>(3.83197126e-4));
+    let u = fma(vec4<f32>(-3.88396438e-3), t, vec4<f32>(2.42546219e-2));
+    r = fma(r, s, u);
+    r = fma(r, t, vec4<f32>(-1.06777877e-1));
+    r = fma(r, t, vec4<f32>(-6.34846687e-1));
+    r = fma(r, t, vec4<f32>(-1.28717512e-1));
+    r = fma(r, t, -t);
+    r = 1.0 - exp(r);
+    let big = select(r, -r, a < vec4<f32>(0.0));
+    var q = vec4<f32>(-5.96761703e-4);
+    q = fma(q, s, vec4<f32>(4.99119423e-3));
+    q = fma(q, s, vec4<f32>(-2.67681349e-2));
+    q = fma(q, s, vec4<f32>(1.12819925e-1));
+    q = fma(q, s, vec4<f32>(-3.76125336e-1));
+    q = fma(q, s, vec4<f32>(1.28379166e-1));
+    let small = fma(q, a, a);
+    return select(small, big, t > vec4<f32>(0.927734375));
+}
+
+fn gelu4(v: vec4<f32>) -> vec4<f32> {
+    return 0.5 * v * (1.0 + erf4(v * 0.70710678118654752));
+}
+
+// Bias of columns col0..col0+3, clamped at the last column (those results
+// are dropped).
+fn bias4(col0: u32) -> vec4<f32> {
+    let last = p.n - 1u;
+    return vec4<f32>(
+        bias[min(col0, last)],
+        bias[min(col0 + 1u, last)],
+        bias[min(col0 + 2u, last)],
+        bias[min(col0 + 3u, last)],
+    );
+}
+
+// Applies the epilogue to v = row `row`, columns col0..col0+3 of X W^T + b
+// and writes what is inside Y's M x N. Paths are guarded by loop trip
+// counts, not ifs: llvmpipe executes both sides of an if under a lane mask
+// (a masked load or store still walks all 8 lanes), but leaves a loop at
+// once when no lane is in it, so an unused path costs one check.
+fn store_row(row: u32, col0: u32, v: vec4<f32>) {
+    let live = row < p.m && col0 < p.n;
+    var r = v;
+    for (var t = u32(live && p.epilogue == 1u); t > 0u; t--) {
+        r = gelu4(r);
+    }
+    let at = row * p.ldy + col0;
+    // Whole vec4: n and ldy multiples of 4 (the engine's padded layout).
+    let whole = live && ((p.n | p.ldy) & 3u) == 0u;
+    var old = vec4<f32>(0.0);
+    for (var t = u32(whole && p.epilogue == 2u); t > 0u; t--) {
+        old = y[at >> 2u];
+    }
+    for (var t = u32(whole); t > 0u; t--) {
+        y[at >> 2u] = old + r;
+    }
+    // Anything else element by element.
+    let count = select(0u, min(4u, p.n - min(col0, p.n)), live && !whole);
+    for (var j = 0u; j < count; j++) {
+        let a = at + j;
+        var s = r[j];
+        if (p.epilogue == 2u) {
+            s = y[a >> 2u][a & 3u] + s;
+        }
+        y[a >> 2u][a & 3u] = s;
+    }
+}
+
+// a[j] += x . w_j for the lane's 4 columns j, as 4 sequential fmas per
+// column in k order. wt is the transpose of the 4 W vectors, wt[c] = k
+// component c of each column (free in llvmpipe's SoA registers).
+fn step(a: vec4<f32>, x: vec4<f32>, wt: mat4x4<f32>) -> vec4<f32> {
+    var r = fma(vec4<f32>(x.x), wt[0], a);
+    r = fma(vec4<f32>(x.y), wt[1], r);
+    r = fma(vec4<f32>(x.z), wt[2], r);
+    return fma(vec4<f32>(x.w), wt[3], r);
+}
+
+// @tile 12
+// Rows m0..m0+11, the lane's columns n0..n0+3.
+fn tile_r12(m0: u32, n0: u32, lane: u32) {
+    // Rows and columns past the edge re-read the last valid one; their
+    // results are dropped in store_row(), so loads stay in the buffers.
+    let last_m = p.m - 1u;
+    let last_n = p.n - 1u;
+    let xr0 = min(m0 + lane, last_m) * p.ldx4;
+    let xr1 = min(m0 + 8u + lane, last_m) * p.ldx4;
+    let wr0 = min(n0, last_n) * p.k4;
+    let wr1 = min(n0 + 1u, last_n) * p.k4;
+    let wr2 = min(n0 + 2u, last_n) * p.k4;
+    let wr3 = min(n0 + 3u, last_n) * p.k4;
+    var a0 = vec4<f32>(0.0);
+    var a1 = vec4<f32>(0.0);
+    var a2 = vec4<f32>(0.0);
+    var a3 = vec4<f32>(0.0);
+    var a4 = vec4<f32>(0.0);
+    var a5 = vec4<f32>(0.0);
+    var a6 = vec4<f32>(0.0);
+    var a7 = vec4<f32>(0.0);
+    var a8 = vec4<f32>(0.0);
+    var a9 = vec4<f32>(0.0);
+    var a10 = vec4<f32>(0.0);
+    var a11 = vec4<f32>(0.0);
+    for (var k = 0u; k < p.k4; k++) {
+        let x0 = x[xr0 + k];
+        let x1 = x[xr1 + k];
+        let wt = transpose(mat4x4<f32>(w[wr0 + k], w[wr1 + k], w[wr2 + k], w[wr3 + k]));
+        a0 = step(a0, subgroupBroadcast(x0, 0u), wt);
+        a1 = step(a1, subgroupBroadcast(x0, 1u), wt);
+        a2 = step(a2, subgroupBroadcast(x0, 2u), wt);
+        a3 = step(a3, subgroupBroadcast(x0, 3u), wt);
+        a4 = step(a4, subgroupBroadcast(x0, 4u), wt);
+        a5 = step(a5, subgroupBroadcast(x0, 5u), wt);
+        a6 = step(a6, subgroupBroadcast(x0, 6u), wt);
+        a7 = step(a7, subgroupBroadcast(x0, 7u), wt);
+        a8 = step(a8, subgroupBroadcast(x1, 0u), wt);
+        a9 = step(a9, subgroupBroadcast(x1, 1u), wt);
+        a10 = step(a10, subgroupBroadcast(x1, 2u), wt);
+        a11 = step(a11, subgroupBroadcast(x1, 3u), wt);
+    }
+    let b = bias4(n0);
+    store_row(m0, n0, a0 + b);
+    store_row(m0 + 1u, n0, a1 + b);
+    store_row(m0 + 2u, n0, a2 + b);
+    store_row(m0 + 3u, n0, a3 + b);
+    store_row(m0 + 4u, n0, a4 + b);
+    store_row(m0 + 5u, n0, a5 + b);
+    store_row(m0 + 6u, n0, a6 + b);
+    store_row(m0 + 7u, n0, a7 + b);
+    store_row(m0 + 8u, n0, a8 + b);
+    store_row(m0 + 9u, n0, a9 + b);
+    store_row(m0 + 10u, n0, a10 + b);
+    store_row(m0 + 11u, n0, a11 + b);
+}
+// @end
+
+// @tile 24
+// Rows m0..m0+23, the lane's columns n0..n0+3.
+fn tile_r24(m0: u32, n0: u32, lane: u32) {
+    // Rows and columns past the edge re-read the last valid one; their
+    // results are dropped in store_row(), so loads stay in the buffers.
+    let last_m = p.m - 1u;
+    let last_n = p.n - 1u;
+    let xr0 = min(m0 + lane, last_m) * p.ldx4;
+    let xr1 = min(m0 + 8u + lane, last_m) * p.ldx4;
+    let xr2 = min(m0 + 16u + lane, last_m) * p.ldx4;
+    let wr0 = min(n0, last_n) * p.k4;
+    let wr1 = min(n0 + 1u, last_n) * p.k4;
+    let wr2 = min(n0 + 2u, last_n) * p.k4;
+    let wr3 = min(n0 + 3u, last_n) * p.k4;
+    var a0 = vec4<f32>(0.0);
+    var a1 = vec4<f32>(0.0);
+    var a2 = vec4<f32>(0.0);
+    var a3 = vec4<f32>(0.0);
+    var a4 = vec4<f32>(0.0);
+    var a5 = vec4<f32>(0.0);
+    var a6 = vec4<f32>(0.0);
+    var a7 = vec4<f32>(0.0);
+    var a8 = vec4<f32>(0.0);
+    var a9 = vec4<f32>(0.0);
+    var a10 = vec4<f32>(0.0);
+    var a11 = vec4<f32>(0.0);
+    var a12 = vec4<f32>(0.0);
+    var a13 = vec4<f32>(0.0);
+    var a14 = vec4<f32>(0.0);
+    var a15 = vec4<f32>(0.0);
+    var a16 = vec4<f32>(0.0);
+    var a17 = vec4<f32>(0.0);
+    var a18 = vec4<f32>(0.0);
+    var a19 = vec4<f32>(0.0);
+    var a20 = vec4<f32>(0.0);
+    var a21 = vec4<f32>(0.0);
+    var a22 = vec4<f32>(0.0);
+    var a23 = vec4<f32>(0.0);
+    for (var k = 0u; k < p.k4; k++) {
+        let x0 = x[xr0 + k];
+        let x1 = x[xr1 + k];
+        let x2 = x[xr2 + k];
+        let wt = transpose(mat4x4<f32>(w[wr0 + k], w[wr1 + k], w[wr2 + k], w[wr3 + k]));
+        a0 = step(a0, subgroupBroadcast(x0, 0u), wt);
+        a1 = step(a1, subgroupBroadcast(x0, 1u), wt);
+        a2 = step(a2, subgroupBroadcast(x0, 2u), wt);
+        a3 = step(a3, subgroupBroadcast(x0, 3u), wt);
+        a4 = step(a4, subgroupBroadcast(x0, 4u), wt);
+        a5 = step(a5, subgroupBroadcast(x0, 5u), wt);
+        a6 = step(a6, subgroupBroadcast(x0, 6u), wt);
+        a7 = step(a7, subgroupBroadcast(x0, 7u), wt);
+        a8 = step(a8, subgroupBroadcast(x1, 0u), wt);
+        a9 = step(a9, subgroupBroadcast(x1, 1u), wt);
+        a10 = step(a10, subgroupBroadcast(x1, 2u), wt);
+        a11 = step(a11, subgroupBroadcast(x1, 3u), wt);
+        a12 = step(a12, subgroupBroadcast(x1, 4u), wt);
+        a13 = step(a13, subgroupBroadcast(x1, 5u), wt);
+        a14 = step(a14, subgroupBroadcast(x1, 6u), wt);
+        a15 = step(a15, subgroupBroadcast(x1, 7u), wt);
+        a16 = step(a16, subgroupBroadcast(x2, 0u), wt);
+        a17 = step(a17, subgroupBroadcast(x2, 1u), wt);
+        a18 = step(a18, subgroupBroadcast(x2, 2u), wt);
+        a19 = step(a19, subgroupBroadcast(x2, 3u), wt);
+        a20 = step(a20, subgroupBroadcast(x2, 4u), wt);
+        a21 = step(a21, subgroupBroadcast(x2, 5u), wt);
+        a22 = step(a22, subgroupBroadcast(x2, 6u), wt);
+        a23 = step(a23, subgroupBroadcast(x2, 7u), wt);
+    }
+    let b = bias4(n0);
+    store_row(m0, n0, a0 + b);
+    store_row(m0 + 1u, n0, a1 + b);
+    store_row(m0 + 2u, n0, a2 + b);
+    store_row(m0 + 3u, n0, a3 + b);
+    store_row(m0 + 4u, n0, a4 + b);
+    store_row(m0 + 5u, n0, a5 + b);
+    store_row(m0 + 6u, n0, a6 + b);
+    store_row(m0 + 7u, n0, a7 + b);
+    store_row(m0 + 8u, n0, a8 + b);
+    store_row(m0 + 9u, n0, a9 + b);
+    store_row(m0 + 10u, n0, a10 + b);
+    store_row(m0 + 11u, n0, a11 + b);
+    store_row(m0 + 12u, n0, a12 + b);
+    store_row(m0 + 13u, n0, a13 + b);
+    store_row(m0 + 14u, n0, a14 + b);
+    store_row(m0 + 15u, n0, a15 + b);
+    store_row(m0 + 16u, n0, a16 + b);
+    store_row(m0 + 17u, n0, a17 + b);
+    store_row(m0 + 18u, n0, a18 + b);
+    store_row(m0 + 19u, n0, a19 + b);
+    store_row(m0 + 20u, n0, a20 + b);
+    store_row(m0 + 21u, n0, a21 + b);
+    store_row(m0 + 22u, n0, a22 + b);
+    store_row(m0 + 23u, n0, a23 + b);
+}
+// @end
+
+// @tile 32
+// Rows m0..m0+31, the lane's columns n0..n0+3.
+fn tile_r32(m0: u32, n0: u32, lane: u32) {
+    // Rows and columns past the edge re-read the last valid one; their
+    // results are dropped in store_row(), so loads stay in the buffers.
+    let last_m = p.m - 1u;
+    let last_n = p.n - 1u;
+    let xr0 = min(m0 + lane, last_m) * p.ldx4;
+    let xr1 = min(m0 + 8u + lane, last_m) * p.ldx4;
+    let xr2 = min(m0 + 16u + lane, last_m) * p.ldx4;
+    let xr3 = min(m0 + 24u + lane, last_m) * p.ldx4;
+    let wr0 = min(n0, last_n) * p.k4;
+    let wr1 = min(n0 + 1u, last_n) * p.k4;
+    let wr2 = min(n0 + 2u, last_n) * p.k4;
+    let wr3 = min(n0 + 3u, last_n) * p.k4;
+    var a0 = vec4<f32>(0.0);
+    var a1 = vec4<f32>(0.0);
+    var a2 = vec4<f32>(0.0);
+    var a3 = vec4<f32>(0.0);
+    var a4 = vec4<f32>(0.0);
+    var a5 = vec4<f32>(0.0);
+    var a6 = vec4<f32>(0.0);
+    var a7 = vec4<f32>(0.0);
+    var a8 = vec4<f32>(0.0);
+    var a9 = vec4<f32>(0.0);
+    var a10 = vec4<f32>(0.0);
+    var a11 = vec4<f32>(0.0);
+    var a12 = vec4<f32>(0.0);
+    var a13 = vec4<f32>(0.0);
+    var a14 = vec4<f32>(0.0);
+    var a15 = vec4<f32>(0.0);
+    var a16 = vec4<f32>(0.0);
+    var a17 = vec4<f32>(0.0);
+    var a18 = vec4<f32>(0.0);
+    var a19 = vec4<f32>(0.0);
+    var a20 = vec4<f32>(0.0);
+    var a21 = vec4<f32>(0.0);
+    var a22 = vec4<f32>(0.0);
+    var a23 = vec4<f32>(0.0);
+    var a24 = vec4<f32>(0.0);
+    var a25 = vec4<f32>(0.0);
+    var a26 = vec4<f32>(0.0);
+    var a27 = vec4<f32>(0.0);
+    var a28 = vec4<f32>(0.0);
+    var a29 = vec4<f32>(0.0);
+    var a30 = vec4<f32>(0.0);
+    var a31 = vec4<f32>(0.0);
+    for (var k = 0u; k < p.k4; k++) {
+        let x0 = x[xr0 + k];
+        let x1 = x[xr1 + k];
+        let x2 = x[xr2 + k];
+        let x3 = x[xr3 + k];
+        let wt = transpose(mat4x4<f32>(w[wr0 + k], w[wr1 + k], w[wr2 + k], w[wr3 + k]));
+        a0 = step(a0, subgroupBroadcast(x0, 0u), wt);
+        a1 = step(a1, subgroupBroadcast(x0, 1u), wt);
+        a2 = step(a2, subgroupBroadcast(x0, 2u), wt);
+        a3 = step(a3, subgroupBroadcast(x0, 3u), wt);
+        a4 = step(a4, subgroupBroadcast(x0, 4u), wt);
+        a5 = step(a5, subgroupBroadcast(x0, 5u), wt);
+        a6 = step(a6, subgroupBroadcast(x0, 6u), wt);
+        a7 = step(a7, subgroupBroadcast(x0, 7u), wt);
+        a8 = step(a8, subgroupBroadcast(x1, 0u), wt);
+        a9 = step(a9, subgroupBroadcast(x1, 1u), wt);
+        a10 = step(a10, subgroupBroadcast(x1, 2u), wt);
+        a11 = step(a11, subgroupBroadcast(x1, 3u), wt);
+        a12 = step(a12, subgroupBroadcast(x1, 4u), wt);
+        a13 = step(a13, subgroupBroadcast(x1, 5u), wt);
+        a14 = step(a14, subgroupBroadcast(x1, 6u), wt);
+        a15 = step(a15, subgroupBroadcast(x1, 7u), wt);
+        a16 = step(a16, subgroupBroadcast(x2, 0u), wt);
+        a17 = step(a17, subgroupBroadcast(x2, 1u), wt);
+        a18 = step(a18, subgroupBroadcast(x2, 2u), wt);
+        a19 = step(a19, subgroupBroadcast(x2, 3u), wt);
+        a20 = step(a20, subgroupBroadcast(x2, 4u), wt);
+        a21 = step(a21, subgroupBroadcast(x2, 5u), wt);
+        a22 = step(a22, subgroupBroadcast(x2, 6u), wt);
+        a23 = step(a23, subgroupBroadcast(x2, 7u), wt);
+        a24 = step(a24, subgroupBroadcast(x3, 0u), wt);
+        a25 = step(a25, subgroupBroadcast(x3, 1u), wt);
+        a26 = step(a26, subgroupBroadcast(x3, 2u), wt);
+        a27 = step(a27, subgroupBroadcast(x3, 3u), wt);
+        a28 = step(a28, subgroupBroadcast(x3, 4u), wt);
+        a29 = step(a29, subgroupBroadcast(x3, 5u), wt);
+        a30 = step(a30, subgroupBroadcast(x3, 6u), wt);
+        a31 = step(a31, subgroupBroadcast(x3, 7u), wt);
+    }
+    let b = bias4(n0);
+    store_row(m0, n0, a0 + b);
+    store_row(m0 + 1u, n0, a1 + b);
+    store_row(m0 + 2u, n0, a2 + b);
+    store_row(m0 + 3u, n0, a3 + b);
+    store_row(m0 + 4u, n0, a4 + b);
+    store_row(m0 + 5u, n0, a5 + b);
+    store_row(m0 + 6u, n0, a6 + b);
+    store_row(m0 + 7u, n0, a7 + b);
+    store_row(m0 + 8u, n0, a8 + b);
+    store_row(m0 + 9u, n0, a9 + b);
+    store_row(m0 + 10u, n0, a10 + b);
+    store_row(m0 + 11u, n0, a11 + b);
+    store_row(m0 + 12u, n0, a12 + b);
+    store_row(m0 + 13u, n0, a13 + b);
+    store_row(m0 + 14u, n0, a14 + b);
+    store_row(m0 + 15u, n0, a15 + b);
+    store_row(m0 + 16u, n0, a16 + b);
+    store_row(m0 + 17u, n0, a17 + b);
+    store_row(m0 + 18u, n0, a18 + b);
+    store_row(m0 + 19u, n0, a19 + b);
+    store_row(m0 + 20u, n0, a20 + b);
+    store_row(m0 + 21u, n0, a21 + b);
+    store_row(m0 + 22u, n0, a22 + b);
+    store_row(m0 + 23u, n0, a23 + b);
+    store_row(m0 + 24u, n0, a24 + b);
+    store_row(m0 + 25u, n0, a25 + b);
+    store_row(m0 + 26u, n0, a26 + b);
+    store_row(m0 + 27u, n0, a27 + b);
+    store_row(m0 + 28u, n0, a28 + b);
+    store_row(m0 + 29u, n0, a29 + b);
+    store_row(m0 + 30u, n0, a30 + b);
+    store_row(m0 + 31u, n0, a31 + b);
+}
+// @end
+
+// The tile height. src/gpu/gemm.rs builds one pipeline per height: it sets
+// ROWS and drops the other heights' "@tile" blocks from the source, so only
+// that tile is compiled (LLVM takes ~3x longer on all of them together) and
+// runs. Left at 0 with the whole file, Params.rows picks the tile at run
+// time: one pipeline for all, but ~10% slower on llvmpipe, which executes
+// every tile's code (masked off, on rows past the end so it skips quickly).
+override ROWS: u32 = 0u;
+
+@compute @workgroup_size(64)
+fn main(
+    @builtin(workgroup_id) wg: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+    @builtin(subgroup_id) sg: u32,
+    @builtin(subgroup_invocation_id) lane: u32,
+) {
+    let per_wg = clamp(p.wg_tiles, 1u, 8u);
+    let tile = (wg.x + wg.y * nwg.x) * per_wg + sg;
+    let rows = select(p.rows, ROWS, ROWS != 0u);
+    // Idle subgroups (beyond wg_tiles) get rows past the end: their masked-off
+    // epilogue then skips its stores (see store_row).
+    let m0 = select((tile / p.tiles_n) * rows, p.m, sg >= per_wg);
+    let n0 = (tile % p.tiles_n) * 32u + lane * 4u;
+    if (m0 >= p.m) {
+        return;
+    }
+    // @tile 12
+    if (ROWS == 0u || ROWS == 12u) {
+        if (rows == 12u) {
+            tile_r12(select(p.m, m0, rows == 12u), n0, lane);
+        }
+    }
+    // @end
+    // @tile 24
+    if (ROWS == 0u || ROWS == 24u) {
+        if (rows == 24u) {
+            tile_r24(select(p.m, m0, rows == 24u), n0, lane);
+        }
+    }
+    // @end
+    // @tile 32
+    if (ROWS == 0u || ROWS == 32u) {
+        if (rows == 32u) {
+            tile_r32(select(p.m, m0, rows == 32u), n0, lane);
+        }
+    }
+    // @end
+}

@@ -1,0 +1,230 @@
+// Linear layer Y = epilogue(X W^T + b) for hardware GPUs: workgroup-memory
+// tiles with a register block per thread. W in PyTorch layout [N, K] padded
+// to K4*4 columns with zeros. Same bindings as linear.wgsl; Params adds
+// rows. 64 invocations per workgroup (the engine's grid()), one 64-column
+// tile per workgroup.
+//
+// Why: on a GPU the X and W tiles are read from global memory once per
+// workgroup instead of once per thread, and each thread's block of outputs
+// reuses every workgroup-memory read several times. (On llvmpipe this is
+// the worst choice, see linear_sg8.wgsl.) rows = 64 for large M; rows = 16
+// gives 4x the workgroups when M is small (a batch-1 policy has M = 11).
+//
+// Summation order: every output is one fma chain over k = 0, 1, ...,
+// 4*k4-1 starting from 0, then + bias, then the epilogue: the same for both
+// tile heights, every M and linear_sg8.wgsl, so a row's result does not
+// depend on the batch size or on the tile the planner chose.
+
+struct Params {
+    m: u32,        // rows of X and Y
+    n: u32,        // output features
+    k4: u32,       // padded K / 4: the row stride of W in vec4s
+    ldx4: u32,     // row stride of X in vec4s
+    ldy: u32,      // row stride of Y in floats
+    tiles_n: u32,  // ceil(n / columns per tile)
+    epilogue: u32, // 0: +bias, 1: gelu(+bias), 2: Y += (+bias)
+    wg_tiles: u32, // unused here (linear_sg8.wgsl)
+    rows: u32,     // tile height: 64 (8x8 per thread) or 16 (4x4 per thread)
+}
+
+@group(0) @binding(0) var<uniform> p: Params;
+@group(0) @binding(1) var<storage, read> x: array<vec4<f32>>;
+@group(0) @binding(2) var<storage, read> w: array<vec4<f32>>;
+@group(0) @binding(3) var<storage, read> bias: array<f32>;
+// Y viewed as vec4s so a row's 4 columns go out in one store; scalar
+// elements are written as components. The binding must be a multiple of 16
+// bytes long (Gpu::storage rounds every buffer up to 16).
+@group(0) @binding(4) var<storage, read_write> y: array<vec4<f32>>;
+
+// erf with ~1 ulp error (the polynomials of linear.wgsl), on 4 values with
+// both ranges evaluated and selected, as SIMD code runs both sides anyway.
+// WGSL has no erf, and nn.GELU() is the exact-erf form.
+fn erf4(a: vec4<f32>) -> vec4<f32> {
+    let t = abs(a);
+    let s = a * a;
+    var r = fma(vec4<f32>(-1.72853470e-5), t, vec4<f32>(3.83197126e-4));
+    let u = fma(vec4<f32>(-3.88396438e-3), t, vec4<f32>(2.42546219e-2));
+    r = fma(r, s, u);
+    r = fma(r, t, vec4<f32>(-1.06777877e-1));
+    r = fma(r, t, vec4<f32>(-6.34846687e-1));
+    r = fma(r, t, vec4<f32>(-1.28717512e-1));
+    r = fma(r, t, -t);
+    r = 1.0 - exp(r);
+    let big = select(r, -r, a < vec4<f32>(0.0));
+    var q = vec4<f32>(-5.96761703e-4);
+    q = fma(q, s, vec4<f32>(4.99119423e-3));
+    q = fma(q, s, vec4<f32>(-2.67681349e-2));
+    q = fma(q, s, vec4<f32>(1.12819925e-1));
+    q = fma(q, s, vec4<f32>(-3.76125336e-1));
+    q = fma(q, s, vec4<f32>(1.28379166e-1));
+    let small = fma(q, a, a);
+    return select(small, big, t > vec4<f32>(0.927734375));
+}
+
+fn gelu4(v: vec4<f32>) -> vec4<f32> {
+    return 0.5 * v * (1.0 + erf4(v * 0.70710678118654752));
+}
+
+// Bias of columns col0..col0+3, clamped at the last column (those results
+// are dropped).
+fn bias4(col0: u32) -> vec4<f32> {
+    let last = p.n - 1u;
+    return vec4<f32>(
+        bias[min(col0, last)],
+        bias[min(col0 + 1u, last)],
+        bias[min(col0 + 2u, last)],
+        bias[min(col0 + 3u, last)],
+    );
+}
+
+// Applies the epilogue to v = row `row`, columns col0..col0+3 of X W^T + b
+// and writes what is inside Y's M x N. Paths are guarded by loop trip
+// counts, not ifs: llvmpipe executes both sides of an if under a lane mask
+// (a masked load or store still walks all 8 lanes), but leaves a loop at
+// once when no lane is in it, so an unused path costs one check.
+fn store_row(row: u32, col0: u32, v: vec4<f32>) {
+    let live = row < p.m && col0 < p.n;
+    var r = v;
+    for (var t = u32(live && p.epilogue == 1u); t > 0u; t--) {
+        r = gelu4(r);
+    }
+    let at = row * p.ldy + col0;
+    // Whole vec4: n and ldy multiples of 4 (the engine's padded layout).
+    let whole = live && ((p.n | p.ldy) & 3u) == 0u;
+    var old = vec4<f32>(0.0);
+    for (var t = u32(whole && p.epilogue == 2u); t > 0u; t--) {
+        old = y[at >> 2u];
+    }
+    for (var t = u32(whole); t > 0u; t--) {
+        y[at >> 2u] = old + r;
+    }
+    // Anything else element by element.
+    let count = select(0u, min(4u, p.n - min(col0, p.n)), live && !whole);
+    for (var j = 0u; j < count; j++) {
+        let a = at + j;
+        var s = r[j];
+        if (p.epilogue == 2u) {
+            s = y[a >> 2u][a & 3u] + s;
+        }
+        y[a >> 2u][a & 3u] = s;
+    }
+}
+
+// K tile: 16 k values (4 vec4s). Workgroup arrays hold the tile transposed,
+// [k][row] as vec4s of 4 consecutive rows (or W columns), so the inner loop
+// reads a thread's 4 rows with one load.
+const BK: u32 = 16u;
+var<workgroup> xs: array<vec4<f32>, 256>; // BK x 64 rows, at k * 16 + row / 4
+var<workgroup> ws: array<vec4<f32>, 256>; // BK x 64 columns
+
+// One vec4 (4 k values) of a row of X or W, the row index already clamped
+// to a valid row; vec4s past the end of K read as zero.
+fn ld_x(row: u32, kq: u32) -> vec4<f32> {
+    return select(vec4<f32>(0.0), x[row * p.ldx4 + min(kq, p.k4 - 1u)], kq < p.k4);
+}
+
+fn ld_w(row: u32, kq: u32) -> vec4<f32> {
+    return select(vec4<f32>(0.0), w[row * p.k4 + min(kq, p.k4 - 1u)], kq < p.k4);
+}
+
+// Stores the 4 k values v (k = 4q..4q+3 of the tile) of tile row r.
+fn put_x(r: u32, q: u32, v: vec4<f32>) {
+    let i = q * 64u + r / 4u;
+    xs[i][r % 4u] = v.x;
+    xs[i + 16u][r % 4u] = v.y;
+    xs[i + 32u][r % 4u] = v.z;
+    xs[i + 48u][r % 4u] = v.w;
+}
+
+fn put_w(r: u32, q: u32, v: vec4<f32>) {
+    let i = q * 64u + r / 4u;
+    ws[i][r % 4u] = v.x;
+    ws[i + 16u][r % 4u] = v.y;
+    ws[i + 32u][r % 4u] = v.z;
+    ws[i + 48u][r % 4u] = v.w;
+}
+
+@compute @workgroup_size(64)
+fn main(
+    @builtin(workgroup_id) wg: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+    @builtin(local_invocation_index) t: u32,
+) {
+    let tile = wg.x + wg.y * nwg.x;
+    let m0 = (tile / p.tiles_n) * p.rows;
+    // Uniform per workgroup, so every barrier below is reached by all or none.
+    if (m0 >= p.m) {
+        return;
+    }
+    let n0 = (tile % p.tiles_n) * 64u;
+    // Loader role: 4 threads read one row's 4 consecutive vec4s (coalesced),
+    // 16 rows per pass.
+    let lr = t / 4u;
+    let lq = t % 4u;
+    if (p.rows == 64u) {
+        // 8 x 8 outputs per thread: rows 4ty.. and 32+4ty.., columns 4tx..
+        // and 32+4tx.. (ty, tx in 0..8).
+        let ty = t / 8u;
+        let tx = t % 8u;
+        var acc: array<vec4<f32>, 16>; // row i (0..8) of the block, column half h, at 2i + h
+        for (var k0 = 0u; k0 < p.k4; k0 += 4u) {
+            for (var i = 0u; i < 4u; i++) {
+                let r = lr + 16u * i;
+                put_x(r, lq, ld_x(min(m0 + r, p.m - 1u), k0 + lq));
+                put_w(r, lq, ld_w(min(n0 + r, p.n - 1u), k0 + lq));
+            }
+            workgroupBarrier();
+            // The last tile stops at K: zero-filled steps would turn a -0
+            // sum into +0, unlike linear_sg8.wgsl.
+            for (var kk = 0u; kk < min(BK, 4u * (p.k4 - k0)); kk++) {
+                let xa = xs[kk * 16u + ty];
+                let xb = xs[kk * 16u + 8u + ty];
+                let wa = ws[kk * 16u + tx];
+                let wb = ws[kk * 16u + 8u + tx];
+                for (var i = 0u; i < 4u; i++) {
+                    acc[2u * i] = fma(vec4<f32>(xa[i]), wa, acc[2u * i]);
+                    acc[2u * i + 1u] = fma(vec4<f32>(xa[i]), wb, acc[2u * i + 1u]);
+                    acc[8u + 2u * i] = fma(vec4<f32>(xb[i]), wa, acc[8u + 2u * i]);
+                    acc[9u + 2u * i] = fma(vec4<f32>(xb[i]), wb, acc[9u + 2u * i]);
+                }
+            }
+            workgroupBarrier();
+        }
+        let ba = bias4(n0 + 4u * tx);
+        let bb = bias4(n0 + 32u + 4u * tx);
+        for (var i = 0u; i < 4u; i++) {
+            store_row(m0 + 4u * ty + i, n0 + 4u * tx, acc[2u * i] + ba);
+            store_row(m0 + 4u * ty + i, n0 + 32u + 4u * tx, acc[2u * i + 1u] + bb);
+            store_row(m0 + 32u + 4u * ty + i, n0 + 4u * tx, acc[8u + 2u * i] + ba);
+            store_row(m0 + 32u + 4u * ty + i, n0 + 32u + 4u * tx, acc[9u + 2u * i] + bb);
+        }
+    } else {
+        // 4 x 4 outputs per thread: rows 4ty.. (ty in 0..4), columns 4tx..
+        // (tx in 0..16). Only the first 4 of each k's 16 xs vec4s are used.
+        let ty = t / 16u;
+        let tx = t % 16u;
+        var acc: array<vec4<f32>, 4>;
+        for (var k0 = 0u; k0 < p.k4; k0 += 4u) {
+            put_x(lr, lq, ld_x(min(m0 + lr, p.m - 1u), k0 + lq));
+            for (var i = 0u; i < 4u; i++) {
+                let r = lr + 16u * i;
+                put_w(r, lq, ld_w(min(n0 + r, p.n - 1u), k0 + lq));
+            }
+            workgroupBarrier();
+            // The last tile stops at K: zero-filled steps would turn a -0
+            // sum into +0, unlike linear_sg8.wgsl.
+            for (var kk = 0u; kk < min(BK, 4u * (p.k4 - k0)); kk++) {
+                let xa = xs[kk * 16u + ty];
+                let wa = ws[kk * 16u + tx];
+                for (var i = 0u; i < 4u; i++) {
+                    acc[i] = fma(vec4<f32>(xa[i]), wa, acc[i]);
+                }
+            }
+            workgroupBarrier();
+        }
+        let b = bias4(n0 + 4u * tx);
+        for (var i = 0u; i < 4u; i++) {
+            store_row(m0 + 4u * ty + i, n0 + 4u * tx, acc[i] + b);
+        }
+    }
+}
