@@ -1,5 +1,6 @@
 //! Device and adapter choice, kernels, buffers and the one-pass recorder.
 
+pub mod gemm;
 mod kernels;
 mod recorder;
 
@@ -111,6 +112,8 @@ pub struct Gpu {
     pipelines: Vec<(wgpu::ComputePipeline, wgpu::BindGroupLayout)>,
     /// Linear-layer pipelines of this adapter's GEMM family, by tile rows.
     linear: Vec<(u32, wgpu::ComputePipeline)>,
+    /// What the GEMM variant choice depends on (see gemm.rs).
+    pub gemm: gemm::GemmCaps,
     lost: Arc<std::sync::atomic::AtomicBool>,
     /// Buffers and bind groups created so far (a repeated call must add none).
     pub created: Counters,
@@ -207,7 +210,9 @@ impl Gpu {
             eprintln!("scoreflow: uncaptured wgpu error: {e}");
         }));
         let scope = device.push_error_scope(wgpu::ErrorFilter::Validation);
-        let pipelines = Kernel::ALL.iter().map(|k| k.build(&device)).collect();
+        let pipelines: Vec<_> = Kernel::ALL.iter().map(|k| k.build(&device)).collect();
+        let gemm = gemm::GemmCaps::from_adapter(&info, features, &limits);
+        let linear = gemm.build_pipelines(&device, &pipelines[Kernel::Linear as usize].1);
         if let Some(e) = pollster::block_on(scope.pop()) {
             return Err(Error::Gpu {
                 during: "pipeline creation".into(),
@@ -224,7 +229,8 @@ impl Gpu {
                 .contains(wgpu::Features::SUBGROUP)
                 .then_some((info.subgroup_min_size, info.subgroup_max_size)),
             pipelines,
-            linear: Vec::new(),
+            linear,
+            gemm,
             lost,
             created: Counters::default(),
             binding_cap: max_binding,

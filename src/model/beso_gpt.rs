@@ -134,6 +134,7 @@ pub struct BesoGpt {
     head_off_b: u32,
     /// Bytes of weights resident on the device.
     pub weight_bytes: u64,
+    gemm: crate::gpu::gemm::GemmCaps,
 }
 
 use super::{Activations, ChunkInputs, Dims, EvalArgs, Network};
@@ -285,6 +286,7 @@ impl BesoGpt {
             head,
             head_off_b,
             weight_bytes,
+            gemm: gpu.gemm.clone(),
         })
     }
 
@@ -452,23 +454,18 @@ impl Network for BesoGpt {
                 m as u64,
             ));
         };
+        // The adapter's GEMM family; only the tile shape follows the sizes.
         let lin = |bg: usize, l: &Linear, epilogue: u32, out: &mut Vec<Dispatch>| {
-            let tiles_n = l.n.div_ceil(4) as u32;
-            out.push(Dispatch::new(
+            let plan = crate::gpu::gemm::plan(&self.gemm, m as usize, l.n, l.k);
+            let params = plan.params(m as usize, l.n, l.k, pad4(l.k) / 4, pad4(l.n), epilogue);
+            let mut d = Dispatch::new(
                 Kernel::Linear,
                 bg,
-                &[
-                    m,
-                    l.n as u32,
-                    (pad4(l.k) / 4) as u32,
-                    (pad4(l.k) / 4) as u32,
-                    pad4(l.n) as u32,
-                    tiles_n,
-                    epilogue,
-                    0,
-                ],
-                (m as u64).div_ceil(4) * tiles_n as u64,
-            ));
+                &params,
+                plan.invocations(m as usize, l.n),
+            );
+            d.variant = crate::gpu::gemm::pipeline_key(&params);
+            out.push(d);
         };
         let hs = d / c.n_heads;
         let scale = (1.0f64 / (hs as f64).sqrt()) as f32;
