@@ -22,17 +22,6 @@ pub const SHADERS: &[(&str, &str)] = &[
     ("gmm.wgsl", include_str!("../../shaders/gmm.wgsl")),
 ];
 
-/// Linear-layer variants, built per adapter by `gemm.rs`.
-pub const GEMM_SHADERS: &[(&str, &str)] = &[
-    (
-        "linear_sg8.wgsl",
-        include_str!("../../shaders/linear_sg8.wgsl"),
-    ),
-    (
-        "linear_tiled.wgsl",
-        include_str!("../../shaders/linear_tiled.wgsl"),
-    ),
-];
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum Kernel {
