@@ -127,3 +127,41 @@ fn cli_errors_go_to_stderr_with_nonzero_exit() {
     assert!(e.contains("beso"), "{e}");
     assert!(!out.exists(), "no output is written on error");
 }
+
+#[test]
+fn integer_inputs_are_refused_with_the_tensor_named() {
+    let dir = scratch("cli-dtype");
+    let tiny = convert(&dir, "tiny");
+    // obs as int64: a dtype the engine does not take.
+    let data: Vec<u8> = (0..4 * 3 * 6).flat_map(|i: i64| i.to_le_bytes()).collect();
+    let goal: Vec<u8> = (0..4 * 6)
+        .flat_map(|i: i32| (i as f32).to_le_bytes())
+        .collect();
+    let views = vec![
+        (
+            "obs",
+            safetensors::tensor::TensorView::new(safetensors::Dtype::I64, vec![4, 3, 6], &data)
+                .unwrap(),
+        ),
+        (
+            "goal",
+            safetensors::tensor::TensorView::new(safetensors::Dtype::F32, vec![4, 1, 6], &goal)
+                .unwrap(),
+        ),
+    ];
+    let input = dir.join("int.safetensors");
+    std::fs::write(&input, safetensors::serialize(views, None).unwrap()).unwrap();
+    let e = run_err(
+        scoreflow()
+            .arg("sample")
+            .arg(&tiny)
+            .arg("--input")
+            .arg(&input)
+            .arg("--output")
+            .arg(dir.join("o")),
+    );
+    assert!(
+        e.contains("`obs`") && e.contains("I64") && e.contains("floating-point"),
+        "{e}"
+    );
+}
