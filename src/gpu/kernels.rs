@@ -22,7 +22,6 @@ pub const SHADERS: &[(&str, &str)] = &[
     ("gmm.wgsl", include_str!("../../shaders/gmm.wgsl")),
 ];
 
-
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum Kernel {
     Linear = 0,
