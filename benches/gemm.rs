@@ -10,116 +10,17 @@
 //! CPU-second of this process (on a shared machine the wall clock also
 //! counts other jobs), max abs and relative error. Exits 1 if a check fails.
 //!
-//! It opens its own device (with `Features::SUBGROUP` when the adapter has
-//! it) and builds the pipelines from the WGSL files through gemm.rs, so it
-//! needs nothing else of the engine.
+//! It uses the engine's device (`Features::SUBGROUP` when the adapter has
+//! it) and builds every family's pipelines through gemm.rs.
 //!
 //! Env: GEMM_ADAPTER (part of the adapter name, or a backend name),
 //! GEMM_PLANS (`all`, or names such as `sg8_r12_w6,tiled16x64`),
 //! GEMM_SHAPES (`M:K:N,...`), GEMM_SECONDS (per timing, default 0.25),
 //! GEMM_RUNS (best of, default 3), GEMM_CHECKS=0 (timings only).
 
-// Until Cargo.toml declares `harness = false` for this bench, cargo builds
-// it as a libtest bench, where `main` goes unused.
-#![cfg_attr(test, allow(dead_code))]
-
-#[path = "../src/gpu/gemm.rs"]
-#[allow(dead_code)]
-mod gemm;
-
-use gemm::{GemmCaps, LinearFamily, LinearPlan};
+use scoreflow::gpu::gemm::{self, GemmCaps, LinearFamily, LinearPlan};
+use scoreflow::gpu::{grid, Gpu, Kernel};
 use std::time::Instant;
-
-/// Stand-ins for what gemm.rs, and its unit tests (cargo compiles benches
-/// with `--cfg test` too), use of the engine's `gpu` module.
-pub struct Gpu {
-    pub device: wgpu::Device,
-    pub queue: wgpu::Queue,
-    pub adapter: Summary,
-    pub is_cpu: bool,
-    pub subgroups: Option<(u32, u32)>,
-    pub limits: wgpu::Limits,
-    layout: wgpu::BindGroupLayout,
-    name: String,
-}
-
-pub struct Summary {
-    pub device_type: String,
-}
-
-pub enum Kernel {
-    Linear,
-}
-
-impl Gpu {
-    /// The adapter GEMM_ADAPTER names, else the engine's first choice.
-    pub fn new() -> Result<std::sync::Arc<Gpu>, String> {
-        let mut desc = wgpu::InstanceDescriptor::new_without_display_handle_from_env();
-        if std::env::var_os("WGPU_BACKEND").is_none() {
-            desc.backends = wgpu::Backends::VULKAN
-                | wgpu::Backends::METAL
-                | wgpu::Backends::DX12
-                | wgpu::Backends::GL;
-        }
-        let instance = wgpu::Instance::new(desc);
-        let mut adapters = pollster::block_on(instance.enumerate_adapters(wgpu::Backends::all()));
-        // Hardware before software, Vulkan before GL (the engine's order).
-        adapters.sort_by_key(|a| {
-            let i = a.get_info();
-            (
-                i.device_type == wgpu::DeviceType::Cpu,
-                i.backend == wgpu::Backend::Gl,
-            )
-        });
-        let wanted = std::env::var("GEMM_ADAPTER")
-            .unwrap_or_default()
-            .to_lowercase();
-        let adapter = adapters
-            .into_iter()
-            .find(|a| {
-                let i = a.get_info();
-                wanted.is_empty()
-                    || i.name.to_lowercase().contains(&wanted)
-                    || format!("{:?}", i.backend).to_lowercase() == wanted
-            })
-            .ok_or("no adapter (GEMM_ADAPTER?)")?;
-        let info = adapter.get_info();
-        let limits = adapter.limits();
-        let features = adapter.features() & wgpu::Features::SUBGROUP;
-        let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
-            label: Some("gemm bench"),
-            required_features: features,
-            required_limits: limits.clone(),
-            experimental_features: wgpu::ExperimentalFeatures::disabled(),
-            memory_hints: wgpu::MemoryHints::Performance,
-            trace: wgpu::Trace::Off,
-        }))
-        .map_err(|e| e.to_string())?;
-        let subgroups = features
-            .contains(wgpu::Features::SUBGROUP)
-            .then_some((info.subgroup_min_size, info.subgroup_max_size));
-        let layout = linear_layout(&device);
-        Ok(std::sync::Arc::new(Gpu {
-            name: format!(
-                "{} ({:?}, {:?}, subgroups {:?}, {} {})",
-                info.name, info.backend, info.device_type, subgroups, info.driver, info.driver_info
-            ),
-            device,
-            queue,
-            adapter: Summary {
-                device_type: format!("{:?}", info.device_type),
-            },
-            is_cpu: info.device_type == wgpu::DeviceType::Cpu,
-            subgroups,
-            limits,
-            layout,
-        }))
-    }
-
-    pub fn layout(&self, _: Kernel) -> &wgpu::BindGroupLayout {
-        &self.layout
-    }
-}
 
 /// Deterministic uniform values in [-1, 1) (xorshift; no rand dependency).
 fn fill(seed: u64, len: usize, scale: f32) -> Vec<f32> {
@@ -291,14 +192,6 @@ fn bind(gpu: &Gpu, layout: &wgpu::BindGroupLayout, p: &Problem) -> Bound {
     }
 }
 
-/// Splits invocations into a 2-D grid of 64-invocation workgroups (as the
-/// engine's `grid()`).
-pub fn grid(invocations: u64, max_dim: u32) -> (u32, u32) {
-    let groups = invocations.div_ceil(64).max(1);
-    let x = groups.min(max_dim as u64);
-    (x as u32, groups.div_ceil(x) as u32)
-}
-
 /// CPU seconds this process (all its threads, llvmpipe's included) has used,
 /// from /proc (Linux; None elsewhere). Other jobs on a shared machine slow
 /// the wall clock but not this, so GFLOP per CPU-second is load-independent.
@@ -372,31 +265,6 @@ struct Pipe {
     layout: wgpu::BindGroupLayout,
 }
 
-/// The bind group layout of `Kernel::Linear`.
-fn linear_layout(device: &wgpu::Device) -> wgpu::BindGroupLayout {
-    let entry = |binding, ty| wgpu::BindGroupLayoutEntry {
-        binding,
-        visibility: wgpu::ShaderStages::COMPUTE,
-        ty: wgpu::BindingType::Buffer {
-            ty,
-            has_dynamic_offset: binding == 0,
-            min_binding_size: None,
-        },
-        count: None,
-    };
-    let read = wgpu::BufferBindingType::Storage { read_only: true };
-    device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
-        label: Some("linear"),
-        entries: &[
-            entry(0, wgpu::BufferBindingType::Uniform),
-            entry(1, read),
-            entry(2, read),
-            entry(3, read),
-            entry(4, wgpu::BufferBindingType::Storage { read_only: false }),
-        ],
-    })
-}
-
 fn env_f64(name: &str, default: f64) -> f64 {
     std::env::var(name)
         .ok()
@@ -405,12 +273,13 @@ fn env_f64(name: &str, default: f64) -> f64 {
 }
 
 fn main() {
-    let gpu = Gpu::new().expect("adapter");
+    // The engine's device: GEMM_ADAPTER picks one as SCOREFLOW_ADAPTER does.
+    let gpu = Gpu::with_adapter(std::env::var("GEMM_ADAPTER").ok().as_deref()).expect("adapter");
     let gpu = &*gpu;
     let caps = GemmCaps::of(gpu);
     println!(
         "{{\"adapter\":{:?},\"family\":\"{:?}\",\"threads\":{}}}",
-        gpu.name,
+        format!("{} (subgroups {:?})", gpu.adapter, gpu.subgroups),
         caps.family(),
         caps.threads
     );

@@ -411,9 +411,8 @@ pub fn plan_linear(gpu: &Gpu, m: usize, n: usize, k: usize) -> LinearPlan {
 
 #[cfg(test)]
 mod tests {
-    use super::*;
-    // The engine's gpu module (in benches/gemm.rs, its stand-ins).
     use super::super::{grid, Kernel};
+    use super::*;
 
     fn validate(file: &str, source: &str) -> naga::Module {
         let module = naga::front::wgsl::parse_str(source)
