@@ -189,7 +189,7 @@ impl BesoGpt {
         file.check(&expected)?;
         let t =
             |name: &str| -> Result<&[f32]> { Ok(&file.get(&format!("inner_model.{name}"))?.data) };
-        let (s, a, d) = (cfg.obs_dim, cfg.action_dim, cfg.embed_dim);
+        let (a, d) = (cfg.action_dim, cfg.embed_dim);
 
         // Packed embedding weights: tok_emb W [D,S] at 0, then the rest.
         let mut emb: Vec<f32> = t("tok_emb.weight")?.to_vec();
@@ -266,17 +266,20 @@ impl BesoGpt {
         let mut head = padded_rows(t("action_pred.weight")?, a, d);
         let head_off_b = head.len() as u32;
         head.extend_from_slice(t("action_pred.bias")?);
-        let head_bytes = head.len() as u64 * 4;
         let head = gpu.upload_weights("action_pred", &head)?;
-        let pd = pad4(d) as u64;
-        let per_block = 4 * d as u64
-            + (3 * d as u64 + d as u64 + 4 * d as u64) * pd
-            + (d * 4 * d) as u64
-            + 9 * d as u64;
-        let weight_bytes = emb.len() as u64 * 4
-            + head_bytes
-            + 4 * (per_block * cfg.n_layers as u64 + 2 * d as u64);
-        let _ = s;
+        // What is resident is what was allocated.
+        let weight_bytes = [&embed, &head, &ln_f].iter().map(|b| b.size()).sum::<u64>()
+            + blocks
+                .iter()
+                .flat_map(|b| {
+                    [&b.ln1, &b.ln2].into_iter().chain(
+                        [&b.qkv, &b.proj, &b.fc1, &b.fc2]
+                            .into_iter()
+                            .flat_map(|l| [&l.weight, &l.bias]),
+                    )
+                })
+                .map(|b| b.size())
+                .sum::<u64>();
         Ok(BesoGpt {
             cfg,
             embed,
