@@ -24,27 +24,8 @@ pub fn bench(
     max_iters: usize,
     min_seconds: f64,
 ) -> Result<serde_json::Value> {
-    let c = model.dims();
-    let t = c.obs_seq_len;
-    let obs: Vec<f32> = (0..s.batch * t * c.obs_dim)
-        .map(|i| ((i % 97) as f32 / 48.5) - 1.0)
-        .collect();
-    let goal: Vec<f32> = (0..s.batch * c.goal_seq_len * c.obs_dim)
-        .map(|i| ((i % 89) as f32 / 44.5) - 1.0)
-        .collect();
-    let req = SampleRequest {
-        obs: &obs,
-        goal: &goal,
-        batch: s.batch,
-        x_init: None,
-        step_noise: None,
-        settings: Settings {
-            sampler: Some(s.sampler.clone()),
-            steps: Some(s.steps),
-            guidance: Some(s.guidance),
-            ..Default::default()
-        },
-    };
+    let (obs, goal) = inputs(model, s.batch);
+    let req = request(&obs, &goal, s);
     let mut out = model.sample(&req)?;
     for _ in 1..warmup {
         out = model.sample(&req)?;
@@ -83,4 +64,73 @@ pub fn bench(
         "chunks": st.chunks,
         "layers": model.net.layers(),
     }))
+}
+
+/// Device time per kernel for one setting: `calls` profiled calls (after
+/// one warm-up), the per-call sum of each kernel's dispatches, median over
+/// calls, in milliseconds; null where the adapter has no timestamps.
+pub fn profile(model: &Model, s: &BenchSetting, calls: usize) -> Result<serde_json::Value> {
+    if !model.gpu().timestamps {
+        return Ok(serde_json::Value::Null);
+    }
+    let (obs, goal) = inputs(model, s.batch);
+    let req = request(&obs, &goal, s);
+    model.sample(&req)?;
+    model.set_profiling(true);
+    let mut per_kernel: std::collections::BTreeMap<String, Vec<f64>> = Default::default();
+    let mut totals = Vec::new();
+    let result = (|| {
+        for _ in 0..calls.max(1) {
+            let out = model.sample(&req)?;
+            let mut sums: std::collections::BTreeMap<String, f64> = Default::default();
+            for (kernel, _, secs) in &out.profile {
+                *sums.entry(format!("{kernel:?}")).or_default() += secs;
+            }
+            totals.push(out.profile.iter().map(|p| p.2).sum::<f64>());
+            for (k, v) in sums {
+                per_kernel.entry(k).or_default().push(v);
+            }
+        }
+        Ok(())
+    })();
+    model.set_profiling(false);
+    result?;
+    let median_ms = |mut v: Vec<f64>| {
+        v.sort_by(|a, b| a.partial_cmp(b).unwrap());
+        v[v.len() / 2] * 1e3
+    };
+    let mut kernels = serde_json::Map::new();
+    for (k, v) in per_kernel {
+        kernels.insert(k, median_ms(v).into());
+    }
+    Ok(serde_json::json!({ "device_ms": median_ms(totals), "kernel_ms": kernels }))
+}
+
+/// Deterministic observation and goal inputs in [-1, 1) for `batch` rows.
+fn inputs(model: &Model, batch: usize) -> (Vec<f32>, Vec<f32>) {
+    let c = model.dims();
+    let t = c.obs_seq_len;
+    let obs: Vec<f32> = (0..batch * t * c.obs_dim)
+        .map(|i| ((i % 97) as f32 / 48.5) - 1.0)
+        .collect();
+    let goal: Vec<f32> = (0..batch * c.goal_seq_len * c.obs_dim)
+        .map(|i| ((i % 89) as f32 / 44.5) - 1.0)
+        .collect();
+    (obs, goal)
+}
+
+fn request<'a>(obs: &'a [f32], goal: &'a [f32], s: &BenchSetting) -> SampleRequest<'a> {
+    SampleRequest {
+        obs,
+        goal,
+        batch: s.batch,
+        x_init: None,
+        step_noise: None,
+        settings: Settings {
+            sampler: Some(s.sampler.clone()),
+            steps: Some(s.steps),
+            guidance: Some(s.guidance),
+            ..Default::default()
+        },
+    }
 }

@@ -26,6 +26,8 @@ pub struct Model {
     plans: Mutex<HashMap<PlanKey, Arc<Mutex<Plan>>>>,
     /// Caps the rows of one chunk below what the device allows (tests).
     max_chunk_rows: Option<usize>,
+    /// Time every dispatch of later calls (`SampleOutput::profile`).
+    profiling: std::sync::atomic::AtomicBool,
 }
 
 /// Everything a sample call takes. Tensors are row-major f32 in model space.
@@ -67,6 +69,8 @@ pub struct SampleOutput {
     pub t: usize,
     pub sigmas: Vec<f32>,
     pub stats: CallStats,
+    /// With profiling on: (kernel, variant, seconds) per dispatch, in order.
+    pub profile: Vec<(Kernel, u32, f64)>,
 }
 
 /// The resolved settings of one call.
@@ -148,6 +152,7 @@ impl Model {
             normalizer,
             plans: Mutex::new(HashMap::new()),
             max_chunk_rows: None,
+            profiling: Default::default(),
         })
     }
 
@@ -155,6 +160,13 @@ impl Model {
     pub fn set_max_chunk_rows(&mut self, rows: Option<usize>) {
         self.max_chunk_rows = rows;
         self.plans.lock().unwrap().clear();
+    }
+
+    /// Later calls also time each dispatch on the device, where the adapter
+    /// offers timestamps inside passes (`Gpu::timestamps`); it costs a little.
+    pub fn set_profiling(&self, on: bool) {
+        self.profiling
+            .store(on, std::sync::atomic::Ordering::Relaxed);
     }
 
     pub fn gpu(&self) -> &Arc<Gpu> {
@@ -479,9 +491,14 @@ impl Model {
             .iter()
             .map(|ch| (&ch.state, 0, (ch.rows * n_row) as u64 * 4))
             .collect();
+        plan.recorder.profiling = self.profiling.load(std::sync::atomic::Ordering::Relaxed);
         let x0 = plan
             .recorder
             .run(&plan.bind_groups, &plan.dispatches, &outputs)?;
+        let profile = (plan.dispatches.iter())
+            .zip(&plan.recorder.profile)
+            .map(|(d, s)| (d.kernel, d.variant, *s))
+            .collect();
         let actions = self.normalizer.actions(&x0, r.batch, t);
         let mut stats = plan.recorder.stats;
         stats.evals = program.evaluations();
@@ -492,6 +509,7 @@ impl Model {
             t,
             sigmas: res.sigmas,
             stats,
+            profile,
         })
     }
 

@@ -137,6 +137,10 @@ enum Command {
         /// ...and until this many seconds have passed.
         #[arg(long, default_value_t = 2.0)]
         seconds: f64,
+        /// Also time each kernel on the device (timestamp queries): adds
+        /// `device_ms` and `kernel_ms` (per call, by kernel) to each line.
+        #[arg(long)]
+        profile: bool,
     },
     /// Roll out the bundled policy on the point-mass task: success rate, mode
     /// split, time per action, and a picture of the trajectories.
@@ -213,6 +217,7 @@ fn run(cli: Cli) -> Result<()> {
             steps,
             min_iters,
             seconds,
+            profile,
         } => {
             let gpu = Gpu::new()?;
             let m = match scoreflow::model::beso_gpt::preset(&model) {
@@ -233,7 +238,17 @@ fn run(cli: Cli) -> Result<()> {
                         sampler: sampler.clone(),
                         steps,
                     };
-                    let row = scoreflow::bench::bench(&m, &model, &s, 2, min_iters, 1000, seconds)?;
+                    let mut row =
+                        scoreflow::bench::bench(&m, &model, &s, 2, min_iters, 1000, seconds)?;
+                    if profile {
+                        match scoreflow::bench::profile(&m, &s, 5)? {
+                            serde_json::Value::Object(p) => row
+                                .as_object_mut()
+                                .expect("bench rows are objects")
+                                .extend(p),
+                            _ => eprintln!("--profile: this adapter has no timestamp queries"),
+                        }
+                    }
                     println!("{row}");
                 }
             }

@@ -112,7 +112,7 @@ impl LinearFamily {
     }
 }
 
-fn build(
+pub(super) fn build(
     device: &wgpu::Device,
     layout: &wgpu::BindGroupLayout,
     file: &str,

@@ -22,6 +22,47 @@ pub const SHADERS: &[(&str, &str)] = &[
     ("gmm.wgsl", include_str!("../../shaders/gmm.wgsl")),
 ];
 
+/// Faster kernels for some adapters, each a variant of a family above with
+/// the same bindings and Params: (family, variant number, file, source).
+/// `Gpu` builds the ones its adapter qualifies for ([`Variant::fits`]).
+pub const VARIANTS: &[Variant] = &[
+    Variant {
+        kernel: Kernel::LayerNorm,
+        variant: LAYERNORM_SUBGROUP,
+        file: "layernorm_sg.wgsl",
+        source: include_str!("../../shaders/layernorm_sg.wgsl"),
+    },
+    Variant {
+        kernel: Kernel::Attention,
+        variant: ATTENTION_SG8,
+        file: "attention_sg8.wgsl",
+        source: include_str!("../../shaders/attention_sg8.wgsl"),
+    },
+];
+
+/// LayerNorm with one subgroup per row (any subgroup size).
+pub const LAYERNORM_SUBGROUP: u32 = 1;
+/// Attention for at most [`ATTENTION_SG8_TOKENS`] tokens, subgroups of exactly 8.
+pub const ATTENTION_SG8: u32 = 1;
+pub const ATTENTION_SG8_TOKENS: usize = 16;
+
+pub struct Variant {
+    pub kernel: Kernel,
+    pub variant: u32,
+    pub file: &'static str,
+    pub source: &'static str,
+}
+
+impl Variant {
+    /// Whether an adapter with these subgroup sizes (min, max) can run it.
+    pub fn fits(&self, subgroups: Option<(u32, u32)>) -> bool {
+        matches!(
+            (self.kernel, subgroups),
+            (Kernel::LayerNorm, Some(_)) | (Kernel::Attention, Some((8, 8)))
+        )
+    }
+}
+
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum Kernel {
     Linear = 0,

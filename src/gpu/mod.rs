@@ -1,7 +1,7 @@
 //! Device and adapter choice, kernels, buffers and the one-pass recorder.
 
 pub mod gemm;
-mod kernels;
+pub mod kernels;
 mod recorder;
 
 pub use kernels::{Kernel, SHADERS};
@@ -109,9 +109,13 @@ pub struct Gpu {
     pub is_cpu: bool,
     /// Subgroup operations are enabled, with this (min, max) subgroup size.
     pub subgroups: Option<(u32, u32)>,
+    /// Timestamps can be written between dispatches (profiling).
+    pub timestamps: bool,
     pipelines: Vec<(wgpu::ComputePipeline, wgpu::BindGroupLayout)>,
     /// Linear-layer pipelines of this adapter's GEMM family, by tile rows.
     linear: Vec<(u32, wgpu::ComputePipeline)>,
+    /// The kernel variants this adapter qualifies for (kernels::VARIANTS).
+    variants: Vec<((Kernel, u32), wgpu::ComputePipeline)>,
     /// What the GEMM variant choice depends on (see gemm.rs).
     pub gemm: gemm::GemmCaps,
     lost: Arc<std::sync::atomic::AtomicBool>,
@@ -181,11 +185,13 @@ impl Gpu {
         let info = adapter.get_info();
         let limits = adapter.limits();
         // Subgroup operations feed the fast GEMM variants; SCOREFLOW_NO_SUBGROUPS=1 turns them off.
-        let want = if std::env::var_os("SCOREFLOW_NO_SUBGROUPS").is_some() {
+        let mut want = if std::env::var_os("SCOREFLOW_NO_SUBGROUPS").is_some() {
             wgpu::Features::empty()
         } else {
             wgpu::Features::SUBGROUP
         };
+        // Per-dispatch timestamps for `scoreflow bench --profile`, where offered.
+        want |= wgpu::Features::TIMESTAMP_QUERY | wgpu::Features::TIMESTAMP_QUERY_INSIDE_PASSES;
         let features = adapter.features() & want;
         let desc = wgpu::DeviceDescriptor {
             label: Some("scoreflow"),
@@ -213,6 +219,18 @@ impl Gpu {
         let pipelines: Vec<_> = Kernel::ALL.iter().map(|k| k.build(&device)).collect();
         let gemm = gemm::GemmCaps::from_adapter(&info, features, &limits);
         let linear = gemm.build_pipelines(&device, &pipelines[Kernel::Linear as usize].1);
+        let subgroups = features
+            .contains(wgpu::Features::SUBGROUP)
+            .then_some((info.subgroup_min_size, info.subgroup_max_size));
+        let variants = kernels::VARIANTS
+            .iter()
+            .filter(|v| v.fits(subgroups) && std::env::var_os("SCOREFLOW_NO_VARIANTS").is_none())
+            .map(|v| {
+                let layout = &pipelines[v.kernel as usize].1;
+                let p = gemm::build(&device, layout, v.file, v.source, &[]);
+                ((v.kernel, v.variant), p)
+            })
+            .collect();
         if let Some(e) = pollster::block_on(scope.pop()) {
             return Err(Error::Gpu {
                 during: "pipeline creation".into(),
@@ -225,11 +243,13 @@ impl Gpu {
             adapter: summary(index, adapter),
             limits,
             is_cpu: info.device_type == wgpu::DeviceType::Cpu,
-            subgroups: features
-                .contains(wgpu::Features::SUBGROUP)
-                .then_some((info.subgroup_min_size, info.subgroup_max_size)),
+            subgroups,
+            timestamps: features.contains(
+                wgpu::Features::TIMESTAMP_QUERY | wgpu::Features::TIMESTAMP_QUERY_INSIDE_PASSES,
+            ),
             pipelines,
             linear,
+            variants,
             gemm,
             lost,
             created: Counters::default(),
@@ -253,8 +273,20 @@ impl Gpu {
             if let Some((_, p)) = self.linear.iter().find(|(v, _)| *v == variant) {
                 return p;
             }
+        } else if variant != 0 {
+            // Callers ask only for what `has_variant` offered: a variant's
+            // Params differ from the family's own, so no silent fallback.
+            let (_, p) = (self.variants.iter())
+                .find(|(key, _)| *key == (k, variant))
+                .unwrap_or_else(|| panic!("{k:?} variant {variant} was not built"));
+            return p;
         }
         self.pipeline(k)
+    }
+
+    /// Whether this adapter has variant `variant` of kernel `k` (kernels::VARIANTS).
+    pub fn has_variant(&self, k: Kernel, variant: u32) -> bool {
+        self.variants.iter().any(|(key, _)| *key == (k, variant))
     }
 
     pub fn layout(&self, k: Kernel) -> &wgpu::BindGroupLayout {

@@ -44,7 +44,23 @@ pub struct Recorder {
     readback: Option<(wgpu::Buffer, u64)>,
     staging: Vec<u8>,
     pub stats: CallStats,
+    /// When set (and the device has timestamps), the next calls also time
+    /// each dispatch: `profile` then holds seconds per dispatch.
+    pub profiling: bool,
+    pub profile: Vec<f64>,
+    timer: Option<Timer>,
 }
+
+/// Timestamp queries and their resolve/readback buffers, kept across calls.
+struct Timer {
+    queries: wgpu::QuerySet,
+    resolve: wgpu::Buffer,
+    readback: wgpu::Buffer,
+    count: u32,
+}
+
+/// wgpu's limit on queries in one set.
+const MAX_QUERIES: u32 = 4096;
 
 /// Structural counters of the last call (benchmarks report them).
 #[derive(Clone, Copy, Debug, Default)]
@@ -71,6 +87,9 @@ impl Recorder {
             readback: None,
             staging: Vec::new(),
             stats: CallStats::default(),
+            profiling: false,
+            profile: Vec::new(),
+            timer: None,
         }
     }
 
@@ -132,6 +151,42 @@ impl Recorder {
             self.readback = Some((buf, size));
         }
         let readback = &self.readback.as_ref().unwrap().0;
+        // Timestamp i is written before dispatch i, the last after the last
+        // one; dispatches past the query limit go untimed.
+        let timed = if self.profiling && gpu.timestamps {
+            (dispatches.len() as u32).min(MAX_QUERIES - 1)
+        } else {
+            0
+        };
+        if timed > 0 && self.timer.as_ref().is_none_or(|t| t.count < timed + 1) {
+            let count = (timed + 1).next_power_of_two().min(MAX_QUERIES);
+            let bytes = count as u64 * 8;
+            let buffer = |label, usage| {
+                gpu.device.create_buffer(&wgpu::BufferDescriptor {
+                    label: Some(label),
+                    size: bytes,
+                    usage,
+                    mapped_at_creation: false,
+                })
+            };
+            self.timer = Some(Timer {
+                queries: gpu.device.create_query_set(&wgpu::QuerySetDescriptor {
+                    label: Some("profile"),
+                    ty: wgpu::QueryType::Timestamp,
+                    count,
+                }),
+                resolve: buffer(
+                    "profile resolve",
+                    wgpu::BufferUsages::QUERY_RESOLVE | wgpu::BufferUsages::COPY_SRC,
+                ),
+                readback: buffer(
+                    "profile readback",
+                    wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+                ),
+                count,
+            });
+        }
+        let timer = self.timer.as_ref().filter(|_| timed > 0);
 
         let validation = gpu.device.push_error_scope(wgpu::ErrorFilter::Validation);
         let oom = gpu.device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
@@ -158,9 +213,19 @@ impl Recorder {
                     &bind_groups[d.bind_group],
                     &[(i as u64 * PARAM_STRIDE) as u32],
                 );
+                if let Some(t) = timer.filter(|_| (i as u32) < timed) {
+                    pass.write_timestamp(&t.queries, i as u32);
+                }
                 let (x, y) = grid(d.invocations, max_dim);
                 pass.dispatch_workgroups(x, y, 1);
             }
+            if let Some(t) = timer {
+                pass.write_timestamp(&t.queries, timed);
+            }
+        }
+        if let Some(t) = timer {
+            encoder.resolve_query_set(&t.queries, 0..timed + 1, &t.resolve, 0);
+            encoder.copy_buffer_to_buffer(&t.resolve, 0, &t.readback, 0, (timed as u64 + 1) * 8);
         }
         let mut at = 0;
         for (buf, offset, bytes) in outputs {
@@ -173,6 +238,11 @@ impl Recorder {
         slice.map_async(wgpu::MapMode::Read, move |r| {
             let _ = tx.send(r);
         });
+        if let Some(t) = timer {
+            t.readback
+                .slice(0..(timed as u64 + 1) * 8)
+                .map_async(wgpu::MapMode::Read, |_| {});
+        }
         let poll = gpu.device.poll(wgpu::PollType::wait_indefinitely());
         let oom = pollster::block_on(oom.pop());
         let validation = pollster::block_on(validation.pop());
@@ -209,6 +279,19 @@ impl Recorder {
             bytemuck::pod_collect_to_vec::<u8, f32>(&view[..total as usize])
         };
         readback.unmap();
+        self.profile.clear();
+        if let Some(t) = timer {
+            let slice = t.readback.slice(0..(timed as u64 + 1) * 8);
+            if let Ok(view) = slice.get_mapped_range() {
+                let ticks: Vec<u64> = bytemuck::pod_collect_to_vec(&view[..]);
+                let period = gpu.queue.get_timestamp_period() as f64 * 1e-9;
+                self.profile = ticks
+                    .windows(2)
+                    .map(|w| w[1].saturating_sub(w[0]) as f64 * period)
+                    .collect();
+            }
+            t.readback.unmap();
+        }
         self.stats = CallStats {
             dispatches: dispatches.len(),
             passes: 1,

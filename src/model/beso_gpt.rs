@@ -135,10 +135,15 @@ pub struct BesoGpt {
     /// Bytes of weights resident on the device.
     pub weight_bytes: u64,
     gemm: crate::gpu::gemm::GemmCaps,
+    /// Rows per workgroup of the subgroup LayerNorm (None: portable kernel).
+    ln_rows_per_wg: Option<u32>,
+    /// The 8-lane subgroup attention kernel runs here (up to 16 tokens).
+    attention_sg8: bool,
 }
 
 use super::{Activations, ChunkInputs, Dims, EvalArgs, Network};
 use crate::diffusion::coeffs::{karras_precond, ln_cr};
+use crate::gpu::kernels::{ATTENTION_SG8, ATTENTION_SG8_TOKENS, LAYERNORM_SUBGROUP};
 use crate::gpu::{Dispatch, Gpu, Kernel};
 use crate::weights::ModelFile;
 use crate::{Error, Result};
@@ -290,6 +295,12 @@ impl BesoGpt {
             head_off_b,
             weight_bytes,
             gemm: gpu.gemm.clone(),
+            // At least 64 / (largest subgroup) subgroups share a workgroup.
+            ln_rows_per_wg: gpu
+                .subgroups
+                .filter(|_| gpu.has_variant(Kernel::LayerNorm, LAYERNORM_SUBGROUP))
+                .map(|(_, max)| (64 / max.clamp(1, 64)).max(1)),
+            attention_sg8: gpu.has_variant(Kernel::Attention, ATTENTION_SG8),
         })
     }
 
@@ -450,12 +461,17 @@ impl Network for BesoGpt {
             (m as u64) * d as u64,
         ));
         let ln = |bg: usize, out: &mut Vec<Dispatch>| {
-            out.push(Dispatch::new(
+            let mut dispatch = Dispatch::new(
                 Kernel::LayerNorm,
                 bg,
                 &[m, d as u32, pad4(d) as u32, f(1e-5)],
                 m as u64,
-            ));
+            );
+            if let Some(rows) = self.ln_rows_per_wg {
+                dispatch.variant = LAYERNORM_SUBGROUP;
+                dispatch.invocations = (m as u64).div_ceil(rows as u64) * 64;
+            }
+            out.push(dispatch);
         };
         // The adapter's GEMM family; only the tile shape follows the sizes.
         let lin = |bg: usize, l: &Linear, epilogue: u32, out: &mut Vec<Dispatch>| {
@@ -476,7 +492,7 @@ impl Network for BesoGpt {
             let bg = e.layers_bg + 7 * i;
             ln(bg, out);
             lin(bg + 1, &b.qkv, 0, out);
-            out.push(Dispatch::new(
+            let mut attention = Dispatch::new(
                 Kernel::Attention,
                 bg + 2,
                 &[
@@ -490,7 +506,13 @@ impl Network for BesoGpt {
                     f(scale),
                 ],
                 (e.rows * c.n_heads * tokens) as u64,
-            ));
+            );
+            if self.attention_sg8 && tokens <= ATTENTION_SG8_TOKENS {
+                // One (row, head) per 8-lane subgroup.
+                attention.variant = ATTENTION_SG8;
+                attention.invocations = (e.rows * c.n_heads * 8) as u64;
+            }
+            out.push(attention);
             lin(bg + 3, &b.proj, 2, out);
             ln(bg + 4, out);
             lin(bg + 5, &b.fc1, 1, out);
