@@ -9,15 +9,15 @@ struct Params {
     batch: u32,
     t: u32,
     a_dim: u32,
-    g: u32,
-    tokens: u32,
+    first: u32,    // token of action 0 in a row of h; action i at first + step * i
+    tokens: u32,   // tokens per row of h
     d: u32,
     ld_h: u32,
     passes: u32,   // 1: rows are the batch; 2: rows [batch, 2 batch) are unconditional
     x_off: u32,
     out_off: u32,
     off_b: u32,    // head weight [A, ld_h] at 0, bias after it
-    _pad: u32,
+    step: u32,
     c_skip: f32,
     c_out: f32,
     guidance: f32,
@@ -31,8 +31,7 @@ struct Params {
 @group(0) @binding(3) var<storage, read_write> state: array<f32>;
 
 fn action_pred(row: u32, i: u32, a: u32) -> f32 {
-    // Action token of step i sits at position G + 2 + 2i.
-    let src = (row * p.tokens + p.g + 2u + 2u * i) * p.ld_h;
+    let src = (row * p.tokens + p.first + p.step * i) * p.ld_h;
     var acc = 0.0;
     for (var c = 0u; c < p.d; c++) {
         acc += h[src + c] * head[a * p.ld_h + c];

@@ -207,7 +207,9 @@ fn ddim_updates_are_fused_into_the_denoiser_output() {
         .find(|c| c.name == "tiny_cfg15_ddim_exp3")
         .unwrap();
     let out = load_model("tiny").sample(&case.request()).unwrap();
-    // 3 evaluations of 3 + 7 * 2 dispatches, and no separate solver update.
-    assert_eq!(out.stats.network_dispatches, 3 * (3 + 7 * 2));
+    // 3 evaluations of 4 + 7 * 2 dispatches (embedding, 7 per block, the
+    // last block's action-token gather, final LayerNorm, head), and no
+    // separate solver update.
+    assert_eq!(out.stats.network_dispatches, 3 * (4 + 7 * 2));
     assert_eq!(out.stats.dispatches, out.stats.network_dispatches);
 }

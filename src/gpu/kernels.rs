@@ -20,6 +20,10 @@ pub const SHADERS: &[(&str, &str)] = &[
     ("solver.wgsl", include_str!("../../shaders/solver.wgsl")),
     ("rng.wgsl", include_str!("../../shaders/rng.wgsl")),
     ("gmm.wgsl", include_str!("../../shaders/gmm.wgsl")),
+    (
+        "gather_rows.wgsl",
+        include_str!("../../shaders/gather_rows.wgsl"),
+    ),
 ];
 
 /// Faster kernels for some adapters, each a variant of a family above with
@@ -73,10 +77,11 @@ pub enum Kernel {
     Solver,
     Rng,
     Gmm,
+    GatherRows,
 }
 
 impl Kernel {
-    pub const ALL: [Kernel; 8] = [
+    pub const ALL: [Kernel; 9] = [
         Kernel::Linear,
         Kernel::LayerNorm,
         Kernel::Attention,
@@ -85,6 +90,7 @@ impl Kernel {
         Kernel::Solver,
         Kernel::Rng,
         Kernel::Gmm,
+        Kernel::GatherRows,
     ];
 
     pub fn name(self) -> &'static str {
@@ -105,6 +111,7 @@ impl Kernel {
             Kernel::Precond => &[true, true, false],
             Kernel::Solver | Kernel::Rng => &[false],
             Kernel::Gmm => &[true, false],
+            Kernel::GatherRows => &[true, true, false, false],
         }
     }
 

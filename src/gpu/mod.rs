@@ -151,6 +151,17 @@ impl Gpu {
     /// `max_binding` lowers the largest storage binding the engine uses
     /// below the device's (to exercise chunking and size errors).
     pub fn with_options(wanted: Option<&str>, max_binding: Option<u64>) -> Result<Arc<Gpu>> {
+        let subgroups = std::env::var_os("SCOREFLOW_NO_SUBGROUPS").is_none();
+        Self::build(wanted, max_binding, subgroups)
+    }
+
+    /// The adapter with subgroup operations off: the portable kernels only
+    /// (what adapters without subgroups run; tests compare the two paths).
+    pub fn portable(wanted: Option<&str>) -> Result<Arc<Gpu>> {
+        Self::build(wanted, None, false)
+    }
+
+    fn build(wanted: Option<&str>, max_binding: Option<u64>, subgroups: bool) -> Result<Arc<Gpu>> {
         let adapters = enumerate();
         if adapters.is_empty() {
             return Err(Error::NoAdapter(
@@ -185,10 +196,10 @@ impl Gpu {
         let info = adapter.get_info();
         let limits = adapter.limits();
         // Subgroup operations feed the fast GEMM variants; SCOREFLOW_NO_SUBGROUPS=1 turns them off.
-        let mut want = if std::env::var_os("SCOREFLOW_NO_SUBGROUPS").is_some() {
-            wgpu::Features::empty()
-        } else {
+        let mut want = if subgroups {
             wgpu::Features::SUBGROUP
+        } else {
+            wgpu::Features::empty()
         };
         // Per-dispatch timestamps for `scoreflow bench --profile`, where offered.
         want |= wgpu::Features::TIMESTAMP_QUERY | wgpu::Features::TIMESTAMP_QUERY_INSIDE_PASSES;

@@ -332,10 +332,11 @@ impl Network for BesoGpt {
     fn activation_bytes(&self, rows: usize, t: usize) -> u64 {
         let d = self.cfg.embed_dim;
         let m = (rows * self.tokens(t)) as u64;
-        m * 4 * (3 * pad4(d) + pad4(3 * d) + pad4(4 * d)) as u64
+        m * 4 * (3 * pad4(d) + pad4(3 * d) + pad4(4 * d)) as u64 + (rows * t * pad4(d) * 4) as u64
     }
 
-    /// resid, h (LayerNorm output), qkv, att (attention output), mlp.
+    /// resid, h (LayerNorm output), qkv, att (attention output), mlp, and
+    /// the last block's compact residual (action tokens only).
     fn activations(&self, gpu: &Gpu, rows: usize, t: usize) -> Activations {
         let d = self.cfg.embed_dim;
         let m = (rows * self.tokens(t)) as u64;
@@ -348,6 +349,7 @@ impl Network for BesoGpt {
                 buf("qkv", 3 * d),
                 buf("att", d),
                 buf("mlp", 4 * d),
+                gpu.storage("resid (action tokens)", (rows * t * pad4(d) * 4) as u64),
             ],
         }
     }
@@ -360,8 +362,9 @@ impl Network for BesoGpt {
         out: &mut Vec<wgpu::BindGroup>,
     ) -> usize {
         let first = out.len();
-        let [resid, h, qkv, att, mlp] = [0, 1, 2, 3, 4].map(|i| &act.buffers[i]);
-        for b in &self.blocks {
+        let [resid, h, qkv, att, mlp, resid_c] = [0, 1, 2, 3, 4, 5].map(|i| &act.buffers[i]);
+        let last = self.blocks.len() - 1;
+        for (i, b) in self.blocks.iter().enumerate() {
             out.push(gpu.bind(Kernel::LayerNorm, params, &[resid, &b.ln1, h]));
             out.push(gpu.bind(
                 Kernel::Linear,
@@ -369,6 +372,15 @@ impl Network for BesoGpt {
                 &[h, &b.qkv.weight, &b.qkv.bias, qkv],
             ));
             out.push(gpu.bind(Kernel::Attention, params, &[qkv, att]));
+            // The last block goes on with the action tokens only: its
+            // attention output and residual are gathered, the attention
+            // output into qkv (no longer needed), the residual into resid_c.
+            let (att, resid) = if i == last {
+                out.push(gpu.bind(Kernel::GatherRows, params, &[att, resid, qkv, resid_c]));
+                (qkv, resid_c)
+            } else {
+                (att, resid)
+            };
             out.push(gpu.bind(
                 Kernel::Linear,
                 params,
@@ -386,7 +398,7 @@ impl Network for BesoGpt {
                 &[mlp, &b.fc2.weight, &b.fc2.bias, resid],
             ));
         }
-        out.push(gpu.bind(Kernel::LayerNorm, params, &[resid, &self.ln_f, h]));
+        out.push(gpu.bind(Kernel::LayerNorm, params, &[resid_c, &self.ln_f, h]));
         first
     }
 
@@ -423,8 +435,9 @@ impl Network for BesoGpt {
         self.cfg.n_layers
     }
 
-    /// Embedding, the blocks, the final LayerNorm, then head +
-    /// preconditioning + guidance: 3 + 7 per layer dispatches.
+    /// Embedding, the blocks (the last one narrowed to the action tokens
+    /// after its attention), the final LayerNorm, then head +
+    /// preconditioning + guidance: 4 + 7 per layer dispatches.
     fn encode(&self, e: &EvalArgs, out: &mut Vec<Dispatch>) {
         let c = &self.cfg;
         let d = c.embed_dim;
@@ -460,7 +473,7 @@ impl Network for BesoGpt {
             ],
             (m as u64) * d as u64,
         ));
-        let ln = |bg: usize, out: &mut Vec<Dispatch>| {
+        let ln = |bg: usize, m: u32, out: &mut Vec<Dispatch>| {
             let mut dispatch = Dispatch::new(
                 Kernel::LayerNorm,
                 bg,
@@ -474,7 +487,7 @@ impl Network for BesoGpt {
             out.push(dispatch);
         };
         // The adapter's GEMM family; only the tile shape follows the sizes.
-        let lin = |bg: usize, l: &Linear, epilogue: u32, out: &mut Vec<Dispatch>| {
+        let lin = |bg: usize, m: u32, l: &Linear, epilogue: u32, out: &mut Vec<Dispatch>| {
             let plan = crate::gpu::gemm::plan(&self.gemm, m as usize, l.n, l.k);
             let params = plan.params(m as usize, l.n, l.k, pad4(l.k) / 4, pad4(l.n), epilogue);
             let mut d = Dispatch::new(
@@ -488,10 +501,13 @@ impl Network for BesoGpt {
         };
         let hs = d / c.n_heads;
         let scale = (1.0f64 / (hs as f64).sqrt()) as f32;
+        // Rows of the last block after its attention: the action tokens.
+        let m_actions = (e.rows * e.t) as u32;
+        let last = self.blocks.len() - 1;
         for (i, b) in self.blocks.iter().enumerate() {
             let bg = e.layers_bg + 7 * i;
-            ln(bg, out);
-            lin(bg + 1, &b.qkv, 0, out);
+            ln(bg, m, out);
+            lin(bg + 1, m, &b.qkv, 0, out);
             let mut attention = Dispatch::new(
                 Kernel::Attention,
                 bg + 2,
@@ -513,12 +529,33 @@ impl Network for BesoGpt {
                 attention.invocations = (e.rows * c.n_heads * 8) as u64;
             }
             out.push(attention);
-            lin(bg + 3, &b.proj, 2, out);
-            ln(bg + 4, out);
-            lin(bg + 5, &b.fc1, 1, out);
-            lin(bg + 6, &b.fc2, 2, out);
+            let (bg, m) = if i == last {
+                // Action token j of row r sits at r * tokens + G + 2 + 2j.
+                out.push(Dispatch::new(
+                    Kernel::GatherRows,
+                    bg + 3,
+                    &[
+                        m_actions,
+                        d as u32,
+                        pad4(d) as u32,
+                        e.t as u32,
+                        tokens as u32,
+                        c.goal_seq_len as u32 + 2,
+                        2,
+                    ],
+                    m_actions as u64 * d as u64,
+                ));
+                (bg + 1, m_actions)
+            } else {
+                (bg, m)
+            };
+            lin(bg + 3, m, &b.proj, 2, out);
+            ln(bg + 4, m, out);
+            lin(bg + 5, m, &b.fc1, 1, out);
+            lin(bg + 6, m, &b.fc2, 2, out);
         }
-        ln(e.layers_bg + 7 * self.blocks.len(), out);
+        // h now holds the action tokens only, t per row, in order.
+        ln(e.layers_bg + 7 * self.blocks.len() + 1, m_actions, out);
         out.push(Dispatch::new(
             Kernel::Precond,
             e.chunk_bg + 1,
@@ -526,15 +563,15 @@ impl Network for BesoGpt {
                 e.batch as u32,
                 e.t as u32,
                 c.action_dim as u32,
-                c.goal_seq_len as u32,
-                tokens as u32,
+                0,
+                e.t as u32,
                 d as u32,
                 pad4(d) as u32,
                 e.passes as u32,
                 e.x_off,
                 e.out_off,
                 self.head_off_b,
-                0,
+                1,
                 f(pre.c_skip),
                 f(pre.c_out),
                 f(e.guidance),
