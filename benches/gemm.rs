@@ -140,7 +140,7 @@ fn storage(gpu: &Gpu, data: &[f32]) -> wgpu::Buffer {
     buf
 }
 
-fn bind(gpu: &Gpu, layout: &wgpu::BindGroupLayout, p: &Problem) -> Bound {
+fn bind(gpu: &Gpu, layout: &wgpu::BindGroupLayout, p: &Problem, family: LinearFamily) -> Bound {
     let params = gpu.device.create_buffer(&wgpu::BufferDescriptor {
         label: Some("params"),
         size: 256,
@@ -149,7 +149,7 @@ fn bind(gpu: &Gpu, layout: &wgpu::BindGroupLayout, p: &Problem) -> Bound {
     });
     let (x, w, b, y) = (
         storage(gpu, &p.x),
-        storage(gpu, &p.w),
+        storage(gpu, &gemm::pack_weights(family, &p.w, p.n, p.k.div_ceil(4))),
         storage(gpu, &p.b),
         storage(gpu, &p.y0),
     );
@@ -252,7 +252,7 @@ fn once(
     p: &Problem,
     epilogue: u32,
 ) -> (Vec<f32>, Bound) {
-    let bound = bind(gpu, &pipe.layout, p);
+    let bound = bind(gpu, &pipe.layout, p, plan.family);
     let params = plan.params(p.m, p.n, p.k, p.ldx4, p.ldy, epilogue);
     gpu.queue
         .write_buffer(&bound.params, 0, bytemuck::cast_slice(&params));

@@ -1,6 +1,7 @@
 // Linear layer Y = epilogue(X W^T + b) for CPU adapters (lavapipe) whose
-// subgroups have exactly 8 lanes; W in PyTorch layout [N, K] padded to K4*4
-// columns with zeros. Same bindings as linear.wgsl; Params adds wg_tiles
+// subgroups have exactly 8 lanes; W packed by gemm::pack_weights: per
+// 32-column tile, the 32 rows' vec4 at k side by side (vec4 index
+// (tile K4 + k) 32 + column), K padded to K4*4 with zeros. Same bindings as linear.wgsl; Params adds wg_tiles
 // and rows. The tile_rR functions are one template unrolled for each R:
 // change them together.
 //
@@ -132,10 +133,8 @@ fn tile_r12(m0: u32, n0: u32, lane: u32) {
     let last_n = p.n - 1u;
     let xr0 = min(m0 + lane, last_m) * p.ldx4;
     let xr1 = min(m0 + 8u + lane, last_m) * p.ldx4;
-    let wr0 = min(n0, last_n) * p.k4;
-    let wr1 = min(n0 + 1u, last_n) * p.k4;
-    let wr2 = min(n0 + 2u, last_n) * p.k4;
-    let wr3 = min(n0 + 3u, last_n) * p.k4;
+    // The lane's 4 columns at k sit at wp + 32 k (the packed layout).
+    let wp = (n0 >> 5u) * p.k4 * 32u + (n0 & 31u);
     var a0 = vec4<f32>(0.0);
     var a1 = vec4<f32>(0.0);
     var a2 = vec4<f32>(0.0);
@@ -151,7 +150,8 @@ fn tile_r12(m0: u32, n0: u32, lane: u32) {
     for (var k = 0u; k < p.k4; k++) {
         let x0 = x[xr0 + k];
         let x1 = x[xr1 + k];
-        let wt = transpose(mat4x4<f32>(w[wr0 + k], w[wr1 + k], w[wr2 + k], w[wr3 + k]));
+        let wk = wp + 32u * k;
+        let wt = transpose(mat4x4<f32>(w[wk], w[wk + 1u], w[wk + 2u], w[wk + 3u]));
         a0 = step(a0, subgroupBroadcast(x0, 0u), wt);
         a1 = step(a1, subgroupBroadcast(x0, 1u), wt);
         a2 = step(a2, subgroupBroadcast(x0, 2u), wt);
@@ -191,10 +191,8 @@ fn tile_r24(m0: u32, n0: u32, lane: u32) {
     let xr0 = min(m0 + lane, last_m) * p.ldx4;
     let xr1 = min(m0 + 8u + lane, last_m) * p.ldx4;
     let xr2 = min(m0 + 16u + lane, last_m) * p.ldx4;
-    let wr0 = min(n0, last_n) * p.k4;
-    let wr1 = min(n0 + 1u, last_n) * p.k4;
-    let wr2 = min(n0 + 2u, last_n) * p.k4;
-    let wr3 = min(n0 + 3u, last_n) * p.k4;
+    // The lane's 4 columns at k sit at wp + 32 k (the packed layout).
+    let wp = (n0 >> 5u) * p.k4 * 32u + (n0 & 31u);
     var a0 = vec4<f32>(0.0);
     var a1 = vec4<f32>(0.0);
     var a2 = vec4<f32>(0.0);
@@ -223,7 +221,8 @@ fn tile_r24(m0: u32, n0: u32, lane: u32) {
         let x0 = x[xr0 + k];
         let x1 = x[xr1 + k];
         let x2 = x[xr2 + k];
-        let wt = transpose(mat4x4<f32>(w[wr0 + k], w[wr1 + k], w[wr2 + k], w[wr3 + k]));
+        let wk = wp + 32u * k;
+        let wt = transpose(mat4x4<f32>(w[wk], w[wk + 1u], w[wk + 2u], w[wk + 3u]));
         a0 = step(a0, subgroupBroadcast(x0, 0u), wt);
         a1 = step(a1, subgroupBroadcast(x0, 1u), wt);
         a2 = step(a2, subgroupBroadcast(x0, 2u), wt);
@@ -288,10 +287,8 @@ fn tile_r32(m0: u32, n0: u32, lane: u32) {
     let xr1 = min(m0 + 8u + lane, last_m) * p.ldx4;
     let xr2 = min(m0 + 16u + lane, last_m) * p.ldx4;
     let xr3 = min(m0 + 24u + lane, last_m) * p.ldx4;
-    let wr0 = min(n0, last_n) * p.k4;
-    let wr1 = min(n0 + 1u, last_n) * p.k4;
-    let wr2 = min(n0 + 2u, last_n) * p.k4;
-    let wr3 = min(n0 + 3u, last_n) * p.k4;
+    // The lane's 4 columns at k sit at wp + 32 k (the packed layout).
+    let wp = (n0 >> 5u) * p.k4 * 32u + (n0 & 31u);
     var a0 = vec4<f32>(0.0);
     var a1 = vec4<f32>(0.0);
     var a2 = vec4<f32>(0.0);
@@ -329,7 +326,8 @@ fn tile_r32(m0: u32, n0: u32, lane: u32) {
         let x1 = x[xr1 + k];
         let x2 = x[xr2 + k];
         let x3 = x[xr3 + k];
-        let wt = transpose(mat4x4<f32>(w[wr0 + k], w[wr1 + k], w[wr2 + k], w[wr3 + k]));
+        let wk = wp + 32u * k;
+        let wt = transpose(mat4x4<f32>(w[wk], w[wk + 1u], w[wk + 2u], w[wk + 3u]));
         a0 = step(a0, subgroupBroadcast(x0, 0u), wt);
         a1 = step(a1, subgroupBroadcast(x0, 1u), wt);
         a2 = step(a2, subgroupBroadcast(x0, 2u), wt);

@@ -211,10 +211,7 @@ fn check_on(
         },
     };
     let out = model.sample(&req).unwrap();
-    let net = Net {
-        cfg,
-        w: &tensors,
-    };
+    let net = Net { cfg, w: &tensors };
     let (sd, sg) = (0.5f64, sigma_max as f64);
     let c_skip = sd * sd / (sg * sg + sd * sd);
     let c_out = sg * sd / (sg * sg + sd * sd).sqrt();

@@ -217,7 +217,15 @@ impl BesoGpt {
 
         let linear = |w: &[f32], b: &[f32], n: usize, k: usize, label: &str| -> Result<Linear> {
             Ok(Linear {
-                weight: gpu.upload_weights(label, &padded_rows(w, n, k))?,
+                weight: gpu.upload_weights(
+                    label,
+                    &crate::gpu::gemm::pack_weights(
+                        gpu.gemm.family(),
+                        &padded_rows(w, n, k),
+                        n,
+                        pad4(k) / 4,
+                    ),
+                )?,
                 bias: gpu.upload_weights(label, b)?,
                 n,
                 k,
