@@ -8,6 +8,7 @@
 
 pub mod bench;
 pub mod convert;
+pub mod dd;
 pub mod demo;
 pub mod diffusion;
 pub mod engine;

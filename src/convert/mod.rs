@@ -1,10 +1,12 @@
 //! Converters from upstream checkpoints to scoreflow model files.
 
 pub mod beso;
+pub mod dd;
 pub mod hydra;
 pub mod pickle;
 
 pub use beso::convert_beso;
+pub use dd::convert_dd;
 pub use hydra::HydraConfig;
 pub use pickle::read_state_dict;
 
@@ -12,7 +14,7 @@ use crate::error::{Error, Result};
 use std::path::Path;
 
 /// Checkpoint kinds `convert_main` understands.
-pub const SUPPORTED_KINDS: &[&str] = &["beso"];
+pub const SUPPORTED_KINDS: &[&str] = &["beso", "dd"];
 
 /// `scoreflow convert KIND DIR -o OUTPUT [--normalizer FILE]`: converts and
 /// writes one model file.
@@ -24,6 +26,17 @@ pub fn convert_main(
 ) -> Result<()> {
     let (meta, tensors) = match kind {
         "beso" => convert_beso(dir, normalizer)?,
+        "dd" => {
+            if let Some(n) = normalizer {
+                return Err(Error::Checkpoint {
+                    path: n.to_path_buf(),
+                    reason: "dd models take no normaliser file (their CDF normaliser is not \
+                             supported; inputs and outputs are in normalised space)"
+                        .into(),
+                });
+            }
+            convert_dd(dir, &dd::DdOverrides::default())?
+        }
         _ => {
             return Err(Error::Checkpoint {
                 path: dir.to_path_buf(),

@@ -69,6 +69,17 @@ pub fn read_torch_zip(path: &Path, bytes: &[u8]) -> Result<BTreeMap<String, Tens
     read_zip_inner(bytes).map_err(|reason| fail(path, reason))
 }
 
+/// Reads the state_dict stored under `key` of a torch zip checkpoint whose
+/// top level is a dict of several entries (e.g. a training checkpoint's
+/// `{'step', 'model', 'ema'}`); other entries are never loaded.
+pub fn read_torch_zip_entry(
+    path: &Path,
+    bytes: &[u8],
+    key: &str,
+) -> Result<BTreeMap<String, Tensor>> {
+    read_zip_with(bytes, Some(key)).map_err(|reason| fail(path, reason))
+}
+
 fn fail(path: &Path, reason: impl Into<String>) -> Error {
     Error::Checkpoint {
         path: path.to_path_buf(),
@@ -79,6 +90,13 @@ fn fail(path: &Path, reason: impl Into<String>) -> Error {
 type Archive<'a> = zip::ZipArchive<Cursor<&'a [u8]>>;
 
 fn read_zip_inner(bytes: &[u8]) -> std::result::Result<BTreeMap<String, Tensor>, String> {
+    read_zip_with(bytes, None)
+}
+
+fn read_zip_with(
+    bytes: &[u8],
+    entry: Option<&str>,
+) -> std::result::Result<BTreeMap<String, Tensor>, String> {
     let mut zip = zip::ZipArchive::new(Cursor::new(bytes))
         .map_err(|e| format!("not a readable zip archive (truncated or corrupt?): {e}"))?;
     let prefix = find_prefix(&zip)?;
@@ -99,7 +117,10 @@ fn read_zip_inner(bytes: &[u8]) -> std::result::Result<BTreeMap<String, Tensor>,
             },
         };
     let mut machine = Machine::new(&pkl);
-    let top = machine.run().map_err(|e| format!("`{pkl_name}`: {e}"))?;
+    let mut top = machine.run().map_err(|e| format!("`{pkl_name}`: {e}"))?;
+    if let Some(key) = entry {
+        top = machine.entry(top, key)?;
+    }
     let mut loader = StorageLoader {
         zip: &mut zip,
         prefix: &prefix,
@@ -970,6 +991,29 @@ impl<'a> Machine<'a> {
         }
         let numel = self.usize_arg(*numel, "storage numel")?;
         Ok(self.alloc(Obj::Storage(StorageRef { dtype, key, numel })))
+    }
+
+    /// The value under string key `key` of the dict `top`.
+    fn entry(&self, top: V, key: &str) -> R<V> {
+        let Some(Obj::Dict(items)) = self.obj(top) else {
+            return Err(format!(
+                "the pickle holds {}, not a dict with a `{key}` entry",
+                self.describe(top)
+            ));
+        };
+        // Later keys win, as in a Python dict.
+        let found = items
+            .iter()
+            .rev()
+            .find(|(k, _)| self.str_of(*k) == Some(key))
+            .map(|&(_, v)| v);
+        found.ok_or_else(|| {
+            let keys: Vec<&str> = items.iter().filter_map(|(k, _)| self.str_of(*k)).collect();
+            format!(
+                "the checkpoint has no `{key}` entry (its keys: {})",
+                keys.join(", ")
+            )
+        })
     }
 
     /// Turns the unpickled top-level dict into named f32 tensors.

@@ -20,6 +20,17 @@ pub const SHADERS: &[(&str, &str)] = &[
     ("solver.wgsl", include_str!("../../shaders/solver.wgsl")),
     ("rng.wgsl", include_str!("../../shaders/rng.wgsl")),
     ("gmm.wgsl", include_str!("../../shaders/gmm.wgsl")),
+    // Decision Diffuser (TemporalUnet and its DDPM step).
+    ("conv1d.wgsl", include_str!("../../shaders/conv1d.wgsl")),
+    (
+        "groupnorm.wgsl",
+        include_str!("../../shaders/groupnorm.wgsl"),
+    ),
+    (
+        "temporal_embed.wgsl",
+        include_str!("../../shaders/temporal_embed.wgsl"),
+    ),
+    ("ddpm.wgsl", include_str!("../../shaders/ddpm.wgsl")),
 ];
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -32,10 +43,14 @@ pub enum Kernel {
     Solver,
     Rng,
     Gmm,
+    Conv1d,
+    GroupNorm,
+    TemporalEmbed,
+    Ddpm,
 }
 
 impl Kernel {
-    pub const ALL: [Kernel; 8] = [
+    pub const ALL: [Kernel; 12] = [
         Kernel::Linear,
         Kernel::LayerNorm,
         Kernel::Attention,
@@ -44,6 +59,10 @@ impl Kernel {
         Kernel::Solver,
         Kernel::Rng,
         Kernel::Gmm,
+        Kernel::Conv1d,
+        Kernel::GroupNorm,
+        Kernel::TemporalEmbed,
+        Kernel::Ddpm,
     ];
 
     pub fn name(self) -> &'static str {
@@ -64,6 +83,10 @@ impl Kernel {
             Kernel::Precond => &[true, true, false],
             Kernel::Solver | Kernel::Rng => &[false],
             Kernel::Gmm => &[true, false],
+            Kernel::Conv1d => &[true, false],
+            Kernel::GroupNorm => &[true, true, false],
+            Kernel::TemporalEmbed => &[true, true, true, false],
+            Kernel::Ddpm => &[false],
         }
     }
 

@@ -4,6 +4,7 @@
 
 pub mod beso_gpt;
 pub mod gmm;
+pub mod temporal_unet;
 
 use crate::gpu::{Dispatch, Gpu};
 
@@ -89,6 +90,14 @@ pub fn load(gpu: &Gpu, file: &crate::weights::ModelFile) -> crate::Result<Box<dy
     match file.meta.architecture.as_str() {
         "beso_gpt" => Ok(Box::new(beso_gpt::BesoGpt::load(gpu, file)?)),
         "gmm" => Ok(Box::new(gmm::Gmm::load(gpu, file)?)),
+        crate::dd::ARCHITECTURE => Err(crate::Error::BadMetadata {
+            path: file.path.clone(),
+            reason: format!(
+                "{} is a Decision Diffuser (DDPM planner) model: load it with \
+                 scoreflow::dd::DecisionDiffuser",
+                crate::dd::ARCHITECTURE
+            ),
+        }),
         other => Err(crate::Error::UnknownArchitecture {
             found: other.to_string(),
             expected: ARCHITECTURES.join(", "),

@@ -1,0 +1,350 @@
+//! Decision Diffuser (`anuragajay/decision-diffuser`) checkpoints to
+//! `dd_temporal_unet` model files.
+//!
+//! Input: a run folder holding `checkpoint/state.pt` (what upstream's
+//! `Trainer.save()` writes: `{'step', 'model', 'ema'}`; evaluation uses
+//! `'ema'`, and so does this), or a flat `state_dict.safetensors` of
+//! `ckpt['ema']`, or either file itself. The network shape is inferred from
+//! the tensor shapes. The horizon, guidance w and test return are not in the
+//! checkpoint (docs/decision-diffuser.md §5): they come from an optional
+//! `config.json` beside it (the fixtures' format: `model_kwargs_eval`,
+//! `diffusion_kwargs_eval`, `Config`), else the horizon from the training
+//! loss weights `loss_fn.weights` [H, O] and upstream's defaults w = 1.2,
+//! test_ret = 0.9.
+
+use super::pickle::{read_safetensors_state_dict, read_torch_zip_entry};
+use crate::dd::{DdConfig, ARCHITECTURE};
+use crate::error::{Error, Result};
+use crate::weights::{DiffusionDefaults, ModelFile, ModelMeta, Tensor, FORMAT_VERSION};
+use serde_json::Value;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+/// Upstream `condition_guidance_w` and `test_ret` defaults (locomotion config).
+pub const DEFAULT_GUIDANCE: f32 = 1.2;
+pub const DEFAULT_TEST_RET: f32 = 0.9;
+
+/// Settings the checkpoint does not hold; `None` takes config.json, then the defaults.
+#[derive(Clone, Debug, Default)]
+pub struct DdOverrides {
+    pub horizon: Option<usize>,
+    pub guidance: Option<f32>,
+    pub test_ret: Option<f32>,
+}
+
+fn fail(path: &Path, reason: impl Into<String>) -> Error {
+    Error::Checkpoint {
+        path: path.to_path_buf(),
+        reason: reason.into(),
+    }
+}
+
+/// The checkpoint file and the folder to look for config.json in.
+fn find_checkpoint(path: &Path) -> Result<(PathBuf, PathBuf)> {
+    if path.is_file() {
+        let dir = path.parent().unwrap_or(Path::new(".")).to_path_buf();
+        // checkpoint/state.pt sits one level below the run folder.
+        let dir = if dir.file_name().is_some_and(|n| n == "checkpoint") {
+            dir.parent().unwrap_or(Path::new(".")).to_path_buf()
+        } else {
+            dir
+        };
+        return Ok((path.to_path_buf(), dir));
+    }
+    if !path.is_dir() {
+        return Err(fail(path, "no such file or folder"));
+    }
+    for name in ["checkpoint/state.pt", "state.pt", "state_dict.safetensors"] {
+        let p = path.join(name);
+        if p.is_file() {
+            return Ok((p, path.to_path_buf()));
+        }
+    }
+    Err(fail(
+        path,
+        "no checkpoint/state.pt, state.pt or state_dict.safetensors in this folder",
+    ))
+}
+
+/// Reads `ckpt['ema']` of a torch checkpoint, or a flat safetensors state_dict.
+pub fn read_dd_state_dict(path: &Path) -> Result<BTreeMap<String, Tensor>> {
+    let bytes = std::fs::read(path).map_err(|source| Error::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    if bytes.starts_with(b"PK") {
+        read_torch_zip_entry(path, &bytes, "ema")
+    } else {
+        read_safetensors_state_dict(path, &bytes)
+    }
+}
+
+/// First of `keys` (paths like `a.b`) present in `v`.
+fn lookup<'v>(v: &'v Value, keys: &[&str]) -> Option<&'v Value> {
+    keys.iter().find_map(|k| {
+        k.split('.')
+            .try_fold(v, |v, part| v.get(part))
+            .filter(|x| !x.is_null())
+    })
+}
+
+/// Converts a Decision Diffuser checkpoint into model metadata and tensors.
+pub fn convert_dd(
+    path: &Path,
+    overrides: &DdOverrides,
+) -> Result<(ModelMeta, BTreeMap<String, Tensor>)> {
+    let (ckpt, dir) = find_checkpoint(path)?;
+    let config_path = dir.join("config.json");
+    let config: Option<Value> = if config_path.is_file() {
+        let text = std::fs::read_to_string(&config_path).map_err(|source| Error::Io {
+            path: config_path.clone(),
+            source,
+        })?;
+        Some(
+            serde_json::from_str(&text)
+                .map_err(|e| fail(&config_path, format!("not valid JSON: {e}")))?,
+        )
+    } else {
+        None
+    };
+    let mut tensors = read_dd_state_dict(&ckpt)?;
+    let shape = |name: &str| -> Result<Vec<usize>> {
+        tensors.get(name).map(|t| t.shape.clone()).ok_or_else(|| {
+            fail(
+                &ckpt,
+                format!(
+                    "missing tensor `{name}`: not a GaussianInvDynDiffusion state_dict \
+                     with a returns-conditioned TemporalUnet"
+                ),
+            )
+        })
+    };
+    let dim_of = |name: &str, s: &[usize], rank: usize| -> Result<()> {
+        if s.len() == rank {
+            Ok(())
+        } else {
+            Err(fail(
+                &ckpt,
+                format!("tensor `{name}` has shape {s:?}: expected {rank} dimensions"),
+            ))
+        }
+    };
+    let t1 = shape("model.time_mlp.1.weight")?;
+    dim_of("model.time_mlp.1.weight", &t1, 2)?;
+    let dim = t1[1];
+    let f1 = shape("model.final_conv.1.weight")?;
+    dim_of("model.final_conv.1.weight", &f1, 3)?;
+    let obs_dim = f1[0];
+    let inv4 = shape("inv_model.4.weight")?;
+    dim_of("inv_model.4.weight", &inv4, 2)?;
+    let (action_dim, inv_hidden) = (inv4[0], inv4[1]);
+    let betas = shape("betas")?;
+    dim_of("betas", &betas, 1)?;
+    let n_timesteps = betas[0];
+    let mut dim_mults = Vec::new();
+    while let Some(t) = tensors.get(&format!(
+        "model.downs.{}.0.blocks.0.block.0.weight",
+        dim_mults.len()
+    )) {
+        let co = t.shape.first().copied().unwrap_or(0);
+        if dim == 0 || co % dim != 0 {
+            return Err(fail(
+                &ckpt,
+                format!(
+                    "down level {} has width {co}, not a multiple of dim {dim}",
+                    dim_mults.len()
+                ),
+            ));
+        }
+        dim_mults.push(co / dim);
+    }
+    if dim_mults.is_empty() {
+        return Err(fail(
+            &ckpt,
+            "no `model.downs.0.*` tensors: not a TemporalUnet",
+        ));
+    }
+    if !tensors.contains_key("model.returns_mlp.0.weight") {
+        return Err(fail(
+            &ckpt,
+            "no `model.returns_mlp.*`: only returns-conditioned models (returns_condition=True) \
+             are supported",
+        ));
+    }
+
+    let cfg_usize = |keys: &[&str]| -> Option<usize> {
+        config
+            .as_ref()
+            .and_then(|c| lookup(c, keys))
+            .and_then(Value::as_u64)
+            .map(|v| v as usize)
+    };
+    let cfg_f32 = |keys: &[&str]| -> Option<f32> {
+        config
+            .as_ref()
+            .and_then(|c| lookup(c, keys))
+            .and_then(Value::as_f64)
+            .map(|v| v as f32)
+    };
+    // Whatever config.json says must agree with the tensors.
+    let mut problems = Vec::new();
+    for (what, keys, inferred) in [
+        ("dim", &["model_kwargs_eval.dim", "Config.dim"][..], dim),
+        (
+            "observation_dim",
+            &[
+                "diffusion_kwargs_eval.observation_dim",
+                "observation_dim",
+                "Config.observation_dim",
+            ][..],
+            obs_dim,
+        ),
+        (
+            "action_dim",
+            &[
+                "diffusion_kwargs_eval.action_dim",
+                "action_dim",
+                "Config.action_dim",
+            ][..],
+            action_dim,
+        ),
+        (
+            "hidden_dim",
+            &["diffusion_kwargs_eval.hidden_dim", "Config.hidden_dim"][..],
+            inv_hidden,
+        ),
+        (
+            "n_timesteps",
+            &[
+                "diffusion_kwargs_eval.n_timesteps",
+                "Config.n_diffusion_steps",
+            ][..],
+            n_timesteps,
+        ),
+    ] {
+        if let Some(v) = cfg_usize(keys) {
+            if v != inferred {
+                problems.push(format!(
+                    "{what} is {v} in config.json but {inferred} in the tensors"
+                ));
+            }
+        }
+    }
+    if let Some(m) = config
+        .as_ref()
+        .and_then(|c| lookup(c, &["model_kwargs_eval.dim_mults", "Config.dim_mults"]))
+    {
+        let listed: Option<Vec<usize>> = m.as_array().map(|a| {
+            a.iter()
+                .filter_map(|v| v.as_u64().map(|x| x as usize))
+                .collect()
+        });
+        if listed.as_ref() != Some(&dim_mults) {
+            problems.push(format!(
+                "dim_mults is {m} in config.json but {dim_mults:?} in the tensors"
+            ));
+        }
+    }
+    let loss_h = tensors
+        .get("loss_fn.weights")
+        .and_then(|t| (t.shape.len() == 2).then_some(t.shape[0]));
+    let cfg_h = cfg_usize(&[
+        "model_kwargs_eval.horizon",
+        "diffusion_kwargs_eval.horizon",
+        "Config.horizon",
+    ]);
+    let horizon = match (overrides.horizon, cfg_h, loss_h) {
+        (Some(h), _, _) | (None, Some(h), _) | (None, None, Some(h)) => h,
+        (None, None, None) => {
+            return Err(fail(
+                &ckpt,
+                "the horizon is not in the checkpoint: give it (--horizon) or a config.json",
+            ))
+        }
+    };
+    if let Some(lh) = loss_h {
+        if lh != horizon {
+            problems.push(format!(
+                "horizon {horizon} disagrees with loss_fn.weights, which has {lh} rows"
+            ));
+        }
+    }
+    if !problems.is_empty() {
+        return Err(fail(
+            &ckpt,
+            format!(
+                "the checkpoint and {} disagree:\n  {}",
+                config_path.display(),
+                problems.join("\n  ")
+            ),
+        ));
+    }
+    let guidance = overrides
+        .guidance
+        .or_else(|| {
+            cfg_f32(&[
+                "diffusion_kwargs_eval.condition_guidance_w",
+                "condition_guidance_w",
+                "Config.condition_guidance_w",
+            ])
+        })
+        .unwrap_or(DEFAULT_GUIDANCE);
+    let test_ret = overrides
+        .test_ret
+        .or_else(|| cfg_f32(&["test_ret", "Config.test_ret"]))
+        .unwrap_or(DEFAULT_TEST_RET);
+    let cfg = DdConfig {
+        obs_dim,
+        action_dim,
+        horizon,
+        dim,
+        dim_mults,
+        inv_hidden,
+        n_timesteps,
+        test_ret,
+    };
+    cfg.validate().map_err(|e| fail(&ckpt, e))?;
+    if !guidance.is_finite() {
+        return Err(fail(&ckpt, format!("guidance {guidance} must be finite")));
+    }
+    // The training-only mask buffer of a different horizon would be flagged;
+    // every other tensor must be what the architecture expects.
+    let srm1 = tensors
+        .get("sqrt_recipm1_alphas_cumprod")
+        .map(|t| t.data.clone())
+        .unwrap_or_default();
+    let meta = ModelMeta {
+        format_version: FORMAT_VERSION,
+        architecture: ARCHITECTURE.into(),
+        config: serde_json::to_value(&cfg).expect("config serialises"),
+        // The DDPM expressed as its equivalent VE sigma range
+        // (sigma_t = sqrt(1/alphabar_t - 1)); sampling uses the tables.
+        diffusion: DiffusionDefaults {
+            sigma_data: 1.0,
+            sigma_min: srm1.first().copied().unwrap_or(1.0),
+            sigma_max: srm1.last().copied().unwrap_or(1.0),
+            rho: 7.0,
+            sampler: "ddpm".into(),
+            schedule: "cosine".into(),
+            steps: n_timesteps,
+            guidance,
+        },
+        normalizer: Default::default(),
+        source: Some(format!(
+            "Decision Diffuser checkpoint `{}` ({}), converted by scoreflow",
+            ckpt.display(),
+            if ckpt.extension().is_some_and(|e| e == "pt") {
+                "'ema' weights"
+            } else {
+                "state_dict"
+            }
+        )),
+    };
+    let file = ModelFile {
+        path: ckpt.clone(),
+        meta,
+        tensors: std::mem::take(&mut tensors).into_iter().collect(),
+    };
+    file.check(&cfg.expected_tensors())?;
+    Ok((file.meta, file.tensors.into_iter().collect()))
+}
