@@ -116,6 +116,16 @@ impl Model {
     }
 
     pub fn from_file(gpu: Arc<Gpu>, file: &ModelFile) -> Result<Model> {
+        if file.meta.architecture == crate::dd::ARCHITECTURE {
+            // A DDPM planner with its own sampling loop, not a k-diffusion denoiser.
+            return Err(Error::BadMetadata {
+                path: file.path.clone(),
+                reason: format!(
+                    "{} is a Decision Diffuser model: load it with scoreflow::dd::DecisionDiffuser",
+                    crate::dd::ARCHITECTURE
+                ),
+            });
+        }
         let d = &file.meta.diffusion;
         let bad = |reason: String| Error::BadMetadata {
             path: file.path.clone(),

@@ -105,9 +105,10 @@ enum Command {
     },
     /// Convert an upstream checkpoint folder into a scoreflow model file.
     Convert {
-        /// Upstream family: beso.
+        /// Upstream family: beso, or dd (Decision Diffuser).
         kind: String,
-        /// The checkpoint folder (model_state_dict.pth + .hydra/config.yaml).
+        /// The checkpoint folder (beso: model_state_dict.pth + .hydra/config.yaml;
+        /// dd: checkpoint/state.pt or state_dict.safetensors, + config.json).
         checkpoint: PathBuf,
         #[arg(short, long)]
         output: PathBuf,
@@ -320,6 +321,10 @@ fn info(path: &Path, memory: bool) -> Result<()> {
 }
 
 fn sample(model_path: &Path, input: &Path, output: &Path, args: &SamplingArgs) -> Result<()> {
+    let file = scoreflow::weights::ModelFile::open(model_path)?;
+    if file.meta.architecture == scoreflow::dd::ARCHITECTURE {
+        return sample_dd(&file, input, output, args);
+    }
     let bytes = std::fs::read(input).map_err(|source| Error::Io {
         path: input.to_path_buf(),
         source,
@@ -355,7 +360,7 @@ fn sample(model_path: &Path, input: &Path, output: &Path, args: &SamplingArgs) -
     }
     let batch = obs.shape[0];
     let gpu = Gpu::new()?;
-    let model = Model::open(gpu, model_path)?;
+    let model = Model::from_file(gpu, &file)?;
     let c = model.dims();
     if obs.shape[2] != c.obs_dim {
         return Err(Error::input(
@@ -381,6 +386,96 @@ fn sample(model_path: &Path, input: &Path, output: &Path, args: &SamplingArgs) -
         Tensor {
             shape: vec![batch, out.t, c.action_dim],
             data: out.x0,
+        },
+    );
+    result.insert(
+        "actions".to_string(),
+        Tensor {
+            shape: vec![batch, c.action_dim],
+            data: out.actions,
+        },
+    );
+    let bytes = safetensors_bytes(&result, None)?;
+    std::fs::write(output, bytes).map_err(|source| Error::Io {
+        path: output.to_path_buf(),
+        source,
+    })
+}
+
+/// `sample` for Decision Diffuser models: IN holds `cond_obs` [B, O] and
+/// optionally `returns` [B] or [B, 1] (else the model's test_ret), `x_noise`
+/// [B, H, O] and `step_noise` [N, B, H, O] (else drawn from the seed); OUT
+/// gets `samples` [B, H, O] (the planned trajectory) and `actions` [B, A],
+/// both in normalised space.
+fn sample_dd(
+    file: &scoreflow::weights::ModelFile,
+    input: &Path,
+    output: &Path,
+    args: &SamplingArgs,
+) -> Result<()> {
+    for (name, given) in [
+        ("sampler", args.sampler.is_some()),
+        ("schedule", args.schedule.is_some()),
+        ("steps", args.steps.is_some()),
+        ("sigma_min", args.sigma_min.is_some()),
+        ("sigma_max", args.sigma_max.is_some()),
+        ("rho", args.rho.is_some()),
+    ] {
+        if given {
+            return Err(Error::option(
+                name,
+                "does not apply to a Decision Diffuser model (a fixed DDPM chain over its \
+                 own schedule); only --guidance and --seed do",
+            ));
+        }
+    }
+    let bytes = std::fs::read(input).map_err(|source| Error::Io {
+        path: input.to_path_buf(),
+        source,
+    })?;
+    let (tensors, _) = read_safetensors(input, &bytes)?;
+    for k in tensors.keys() {
+        if !["cond_obs", "returns", "x_noise", "step_noise"].contains(&k.as_str()) {
+            return Err(Error::input(
+                k,
+                "is not an input of a Decision Diffuser model: expected cond_obs, returns, \
+                 x_noise, step_noise",
+            ));
+        }
+    }
+    let cond = tensors
+        .get("cond_obs")
+        .ok_or_else(|| Error::input("cond_obs", format!("missing from {}", input.display())))?;
+    if cond.shape.len() != 2 {
+        return Err(Error::input(
+            "cond_obs",
+            format!("has shape {:?}: expected [B, O]", cond.shape),
+        ));
+    }
+    let gpu = Gpu::new()?;
+    let dd = scoreflow::dd::DecisionDiffuser::from_file(gpu, file)?;
+    let batch = cond.shape[0];
+    let returns = match tensors.get("returns") {
+        Some(r) => r.data.clone(),
+        None => vec![dd.cfg.test_ret; batch],
+    };
+    let out = dd.sample(&scoreflow::dd::DdRequest {
+        cond_obs: &cond.data,
+        returns: &returns,
+        batch,
+        guidance: args.guidance,
+        x_noise: tensors.get("x_noise").map(|t| t.data.as_slice()),
+        step_noise: tensors.get("step_noise").map(|t| t.data.as_slice()),
+        seed: args.seed,
+        return_chain: false,
+    })?;
+    let c = &dd.cfg;
+    let mut result = BTreeMap::new();
+    result.insert(
+        "samples".to_string(),
+        Tensor {
+            shape: vec![batch, c.horizon, c.obs_dim],
+            data: out.samples,
         },
     );
     result.insert(

@@ -1,0 +1,384 @@
+//! Decision Diffuser loading, conversion, errors and the GPU-noise path
+//! (parity with upstream is tests/dd_parity.rs).
+
+mod common;
+use common::*;
+use scoreflow::dd::{DdRequest, DecisionDiffuser, ARCHITECTURE};
+use scoreflow::weights::{model_bytes, ModelFile, ModelMeta, Tensor};
+use scoreflow::Error;
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::process::Command;
+
+fn dd_dir(name: &str) -> PathBuf {
+    fixtures().join("decision_diffuser").join(name)
+}
+
+fn converted(name: &str) -> (ModelMeta, BTreeMap<String, Tensor>) {
+    scoreflow::convert::convert_dd(&dd_dir(name), &Default::default()).unwrap()
+}
+
+fn file_of(meta: &ModelMeta, tensors: &BTreeMap<String, Tensor>) -> ModelFile {
+    let bytes = model_bytes(meta, tensors).unwrap();
+    ModelFile::from_bytes(PathBuf::from("test.safetensors"), &bytes).unwrap()
+}
+
+fn load(
+    meta: &ModelMeta,
+    tensors: &BTreeMap<String, Tensor>,
+) -> scoreflow::Result<DecisionDiffuser> {
+    DecisionDiffuser::from_file(gpu(), &file_of(meta, tensors))
+}
+
+#[test]
+fn config_is_inferred_from_the_tensors_and_config_json() {
+    for (name, o, a, h, dim, mults, hidden, n) in [
+        ("tiny", 4, 2, 12, 16, vec![1, 4, 8], 32, 20),
+        ("odd", 7, 3, 24, 24, vec![1, 2, 3, 4], 40, 50),
+    ] {
+        let (meta, tensors) = converted(name);
+        assert_eq!(meta.architecture, ARCHITECTURE);
+        let cfg: scoreflow::dd::DdConfig = serde_json::from_value(meta.config.clone()).unwrap();
+        assert_eq!(
+            (
+                cfg.obs_dim,
+                cfg.action_dim,
+                cfg.horizon,
+                cfg.dim,
+                cfg.inv_hidden,
+                cfg.n_timesteps
+            ),
+            (o, a, h, dim, hidden, n),
+            "{name}"
+        );
+        assert_eq!(cfg.dim_mults, mults, "{name}");
+        assert_eq!(cfg.test_ret, 0.9);
+        assert_eq!(meta.diffusion.guidance, 1.2);
+        assert_eq!(meta.diffusion.steps, n);
+        // The parameter count of the fixtures' README (buffers and loss weights aside).
+        let params: usize = tensors
+            .iter()
+            .filter(|(k, _)| k.starts_with("model.") || k.starts_with("inv_model."))
+            .map(|(_, t)| t.data.len())
+            .sum();
+        let want = if name == "tiny" { 940_726 } else { 897_762 };
+        assert_eq!(params, want, "{name}: parameters");
+    }
+}
+
+#[test]
+fn the_torch_checkpoint_gives_its_ema_weights() {
+    let dir = dd_dir("tiny");
+    let (_, from_pt) =
+        scoreflow::convert::convert_dd(&dir.join("checkpoint/state.pt"), &Default::default())
+            .unwrap();
+    let (_, from_st) =
+        scoreflow::convert::convert_dd(&dir.join("state_dict.safetensors"), &Default::default())
+            .unwrap();
+    assert_eq!(from_pt.len(), from_st.len());
+    for (k, t) in &from_st {
+        let p = &from_pt[k];
+        assert_eq!(p.shape, t.shape, "{k}");
+        assert!(
+            p.data
+                .iter()
+                .zip(&t.data)
+                .all(|(a, b)| a.to_bits() == b.to_bits()),
+            "{k}: state.pt['ema'] differs from state_dict.safetensors"
+        );
+    }
+    // 'model' (the raw weights) is a different dict: reading it would fail the cases.
+    let path = dir.join("checkpoint/state.pt");
+    let bytes = std::fs::read(&path).unwrap();
+    let raw = scoreflow::convert::pickle::read_torch_zip_entry(&path, &bytes, "model").unwrap();
+    let bias = "model.final_conv.1.bias";
+    assert_ne!(raw[bias].data, from_st[bias].data);
+    match scoreflow::convert::pickle::read_torch_zip_entry(&path, &bytes, "nope") {
+        Err(Error::Checkpoint { reason, .. }) => {
+            assert!(
+                reason.contains("no `nope` entry") && reason.contains("ema"),
+                "{reason}"
+            )
+        }
+        other => panic!(
+            "expected a checkpoint error, got {:?}",
+            other.map(|m| m.len())
+        ),
+    }
+}
+
+#[test]
+fn missing_and_misshapen_tensors_are_all_named() {
+    let (meta, mut tensors) = converted("tiny");
+    tensors.remove("model.ups.0.2.conv.bias");
+    tensors.remove("posterior_mean_coef2");
+    tensors
+        .get_mut("model.mid_block1.blocks.0.block.0.weight")
+        .unwrap()
+        .shape = vec![128, 640];
+    tensors.insert(
+        "model.extra".into(),
+        Tensor {
+            shape: vec![1],
+            data: vec![0.0],
+        },
+    );
+    match load(&meta, &tensors) {
+        Err(Error::Tensors { problems, .. }) => {
+            let all = problems.join("\n");
+            for needle in [
+                "missing tensor `model.ups.0.2.conv.bias`",
+                "missing tensor `posterior_mean_coef2` (expected shape [20])",
+                "`model.mid_block1.blocks.0.block.0.weight` has shape [128, 640], expected [128, 128, 5]",
+                "unexpected tensor `model.extra`",
+            ] {
+                assert!(all.contains(needle), "{needle:?} not in:\n{all}");
+            }
+        }
+        Err(e) => panic!("expected Error::Tensors, got {e}"),
+        Ok(_) => panic!("loaded a broken model"),
+    }
+    // The converter checks the same before writing anything.
+    let dir = scratch("dd-broken");
+    let (_, mut t) = converted("tiny");
+    t.remove("inv_model.2.weight");
+    let bytes = scoreflow::weights::safetensors_bytes(&t, None).unwrap();
+    std::fs::write(dir.join("state_dict.safetensors"), bytes).unwrap();
+    match scoreflow::convert::convert_dd(&dir, &Default::default()) {
+        Err(Error::Tensors { problems, .. }) => {
+            assert!(
+                problems.iter().any(|p| p.contains("inv_model.2.weight")),
+                "{problems:?}"
+            )
+        }
+        other => panic!("expected Error::Tensors, got {:?}", other.err()),
+    }
+}
+
+#[test]
+fn bad_configs_are_typed_errors() {
+    let (meta, tensors) = converted("tiny");
+    let with = |f: &dyn Fn(&mut serde_json::Value)| {
+        let mut m = meta.clone();
+        f(&mut m.config);
+        load(&m, &tensors)
+    };
+    let reason = |r: scoreflow::Result<DecisionDiffuser>| match r {
+        Err(Error::BadMetadata { reason, .. }) => reason,
+        Err(e) => panic!("expected BadMetadata, got {e}"),
+        Ok(_) => panic!("accepted a bad config"),
+    };
+    // Three levels: the horizon must be divisible by 4.
+    let r = reason(with(&|c| c["horizon"] = 10.into()));
+    assert!(r.contains("divisible by 2^(levels-1) = 4"), "{r}");
+    let r = reason(with(&|c| c["dim_mults"] = serde_json::json!([])));
+    assert!(r.contains("dim_mults"), "{r}");
+    let r = reason(with(&|c| {
+        c.as_object_mut().unwrap().remove("horizon");
+    }));
+    assert!(r.contains("missing field `horizon`"), "{r}");
+    // GroupNorm's 8 groups must divide every width.
+    let cfg = scoreflow::model::temporal_unet::TemporalUnetConfig {
+        obs_dim: 3,
+        horizon: 8,
+        dim: 12,
+        dim_mults: vec![1, 2],
+    };
+    assert!(cfg.validate().unwrap_err().contains("8 GroupNorm groups"));
+    // A horizon in config.json that disagrees with the loss weights.
+    let dir = scratch("dd-horizon");
+    std::fs::copy(
+        dd_dir("tiny").join("state_dict.safetensors"),
+        dir.join("state_dict.safetensors"),
+    )
+    .unwrap();
+    std::fs::write(
+        dir.join("config.json"),
+        r#"{"model_kwargs_eval": {"horizon": 16, "dim": 16}}"#,
+    )
+    .unwrap();
+    match scoreflow::convert::convert_dd(&dir, &Default::default()) {
+        Err(Error::Checkpoint { reason, .. }) => {
+            assert!(
+                reason.contains("horizon 16 disagrees with loss_fn.weights"),
+                "{reason}"
+            )
+        }
+        other => panic!("expected a checkpoint error, got {:?}", other.err()),
+    }
+    // The k-diffusion engine refuses a DD file with a pointer to the right type.
+    match scoreflow::Model::from_file(gpu(), &file_of(&meta, &tensors)) {
+        Err(Error::BadMetadata { reason, .. }) => assert!(reason.contains("DecisionDiffuser")),
+        Err(e) => panic!("unexpected error {e}"),
+        Ok(_) => panic!("the engine loaded a DD model"),
+    }
+}
+
+fn request<'a>(cond: &'a [f32], returns: &'a [f32], batch: usize, seed: u64) -> DdRequest<'a> {
+    DdRequest {
+        cond_obs: cond,
+        returns,
+        batch,
+        guidance: None,
+        x_noise: None,
+        step_noise: None,
+        seed,
+        return_chain: true,
+    }
+}
+
+#[test]
+fn bad_requests_are_typed_errors() {
+    let (meta, tensors) = converted("tiny");
+    let dd = load(&meta, &tensors).unwrap();
+    let cond = vec![0.1f32; 8];
+    let ret = vec![0.9f32; 2];
+    let name = |r: scoreflow::Result<scoreflow::dd::DdOutput>| match r {
+        Err(Error::BadInput { name, .. }) => name,
+        Err(Error::BadOption { name, .. }) => name,
+        Err(e) => panic!("unexpected error {e}"),
+        Ok(_) => panic!("accepted a bad request"),
+    };
+    assert_eq!(name(dd.sample(&request(&cond, &ret, 0, 0))), "batch");
+    assert_eq!(
+        name(dd.sample(&request(&cond[..7], &ret, 2, 0))),
+        "cond_obs"
+    );
+    assert_eq!(name(dd.sample(&request(&cond, &ret[..1], 2, 0))), "returns");
+    let nan = [0.9, f32::NAN];
+    assert_eq!(name(dd.sample(&request(&cond, &nan, 2, 0))), "returns");
+    let x = vec![0.0f32; 2 * 12 * 4];
+    let mut r = request(&cond, &ret, 2, 0);
+    r.x_noise = Some(&x);
+    assert_eq!(name(dd.sample(&r)), "step_noise");
+    let z = vec![0.0f32; 19 * 2 * 12 * 4];
+    r.step_noise = Some(&z);
+    assert_eq!(name(dd.sample(&r)), "step_noise");
+    let mut r = request(&cond, &ret, 2, 0);
+    r.guidance = Some(f32::INFINITY);
+    assert_eq!(name(dd.sample(&r)), "guidance");
+    assert!(matches!(
+        dd.eps(&x, &[0, 20], &ret),
+        Err(Error::BadInput { name, .. }) if name == "t"
+    ));
+}
+
+#[test]
+fn gpu_noise_is_reproducible_per_seed_and_per_row() {
+    let (meta, tensors) = converted("tiny");
+    let dd = load(&meta, &tensors).unwrap();
+    let (h, o) = (12, 4);
+    let cond: Vec<f32> = (0..12).map(|i| (i as f32 * 0.37).sin() * 0.8).collect();
+    let ret = vec![0.9f32; 3];
+    let a = dd.sample(&request(&cond, &ret, 3, 7)).unwrap();
+    let b = dd.sample(&request(&cond, &ret, 3, 7)).unwrap();
+    let c = dd.sample(&request(&cond, &ret, 3, 8)).unwrap();
+    assert_eq!(a.samples, b.samples, "same seed, same plan");
+    assert_ne!(a.samples, c.samples, "another seed, another plan");
+    assert_eq!(
+        (a.stats.submits, a.stats.readbacks, a.stats.passes),
+        (1, 1, 1)
+    );
+    // Noise is keyed by (element, row, draw): row 0 alone plans the same.
+    let one = dd.sample(&request(&cond[..o], &ret[..1], 1, 7)).unwrap();
+    let err = max_abs_diff(&one.samples, &a.samples[..h * o]);
+    assert!(err <= 1e-6, "row 0 depends on the batch: {err:e}");
+    for row in 0..3 {
+        assert_eq!(
+            &a.samples[row * h * o..row * h * o + o],
+            &cond[row * o..(row + 1) * o]
+        );
+    }
+    // The chain starts at 0.5 x a standard normal (upstream's low temperature).
+    let chain = a.chain.as_ref().unwrap();
+    let per = h * o;
+    let start: Vec<f32> = (0..3)
+        .flat_map(|row| chain[row * 21 * per + o..row * 21 * per + per].to_vec())
+        .collect();
+    let n = start.len() as f32;
+    let mean = start.iter().sum::<f32>() / n;
+    let std = (start.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / n).sqrt();
+    assert!(
+        mean.abs() < 0.15 && (std - 0.5).abs() < 0.12,
+        "start mean {mean}, std {std}"
+    );
+    assert!(a.samples.iter().all(|v| v.is_finite()));
+    assert!(a.actions.iter().all(|v| v.is_finite()) && a.actions.len() == 3 * 2);
+}
+
+fn scoreflow_bin() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_scoreflow"))
+}
+
+#[test]
+fn cli_converts_and_samples_a_dd_model() {
+    let dir = scratch("dd-cli");
+    let model = dir.join("tiny_dd.safetensors");
+    let out = scoreflow_bin()
+        .args(["convert", "dd"])
+        .arg(dd_dir("tiny"))
+        .arg("-o")
+        .arg(&model)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let info = scoreflow_bin().arg("info").arg(&model).output().unwrap();
+    let info = String::from_utf8(info.stdout).unwrap();
+    assert!(
+        info.contains(ARCHITECTURE) && info.contains("\"parameters\""),
+        "{info}"
+    );
+
+    let case = fixtures().join("decision_diffuser/cases/tiny_sample_cfg_w1p2");
+    let input = read_floats(&case.join("input.safetensors"));
+    let expected = read_floats(&case.join("expected.safetensors"));
+    let inp: BTreeMap<String, Tensor> = input.into_iter().collect();
+    let in_path = dir.join("in.safetensors");
+    std::fs::write(
+        &in_path,
+        scoreflow::weights::safetensors_bytes(&inp, None).unwrap(),
+    )
+    .unwrap();
+    let out_path = dir.join("out.safetensors");
+    let out = scoreflow_bin()
+        .arg("sample")
+        .arg(&model)
+        .arg("--input")
+        .arg(&in_path)
+        .arg("--output")
+        .arg(&out_path)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let got = read(&out_path);
+    assert_eq!(got["samples"].shape, vec![3, 12, 4]);
+    assert_eq!(got["actions"].shape, vec![3, 2]);
+    let err = max_abs_diff(&got["samples"].data, &expected["samples"].data);
+    assert!(err < 2.5e-5, "samples {err:e}");
+    let err = max_abs_diff(&got["actions"].data, &expected["action"].data);
+    assert!(err < 1e-5, "actions {err:e}");
+
+    let bad = scoreflow_bin()
+        .arg("sample")
+        .arg(&model)
+        .args(["--steps", "3", "--input"])
+        .arg(&in_path)
+        .arg("--output")
+        .arg(&out_path)
+        .output()
+        .unwrap();
+    assert!(!bad.status.success());
+    let msg = String::from_utf8_lossy(&bad.stderr);
+    assert!(
+        msg.contains("steps") && msg.contains("Decision Diffuser"),
+        "{msg}"
+    );
+}
