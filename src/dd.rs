@@ -586,44 +586,8 @@ impl DecisionDiffuser {
                 plan.noise_off
             }
         };
-        let step = |mode: u32, t: usize, noise: u32, chain: u32| -> Dispatch {
-            let s = &self.sched;
-            let (sr, srm1, c1, c2, std) = if mode == 0 {
-                (0.0, 0.0, 0.0, 0.0, 0.0)
-            } else {
-                (
-                    s.sqrt_recip[t],
-                    s.sqrt_recipm1[t],
-                    s.coef1[t],
-                    s.coef2[t],
-                    s.std(t),
-                )
-            };
-            Dispatch::new(
-                Kernel::Ddpm,
-                plan.ddpm_bg,
-                &[
-                    n as u32,
-                    (o * h) as u32,
-                    h as u32,
-                    o as u32,
-                    b as u32,
-                    passes as u32,
-                    mode,
-                    plan.x_off,
-                    self.net.eps_offset(rows),
-                    noise,
-                    plan.cond_off,
-                    chain,
-                    w.to_bits(),
-                    sr.to_bits(),
-                    srm1.to_bits(),
-                    c1.to_bits(),
-                    c2.to_bits(),
-                    std.to_bits(),
-                ],
-                n as u64,
-            )
+        let step = |mode: u32, t: usize, noise: u32, chain: u32| {
+            self.step_dispatch(plan, b, passes, w, (mode, t), noise, chain)
         };
         let z0 = noise_at(0, &mut ds);
         ds.push(step(0, 0, z0, chain_at(0)));
@@ -690,6 +654,147 @@ impl DecisionDiffuser {
             chain,
             stats,
         })
+    }
+
+    /// The fused DDPM update (mode 1) at timestep t, or the chain's start
+    /// (mode 0), for `batch` rows whose eps the network wrote for `passes` halves.
+    #[allow(clippy::too_many_arguments)]
+    fn step_dispatch(
+        &self,
+        plan: &Plan,
+        batch: usize,
+        passes: usize,
+        w: f32,
+        (mode, t): (u32, usize),
+        noise: u32,
+        chain: u32,
+    ) -> Dispatch {
+        let (h, o) = (self.cfg.horizon, self.cfg.obs_dim);
+        let n = batch * h * o;
+        let s = &self.sched;
+        let (sr, srm1, c1, c2, std) = if mode == 0 {
+            (0.0, 0.0, 0.0, 0.0, 0.0)
+        } else {
+            (
+                s.sqrt_recip[t],
+                s.sqrt_recipm1[t],
+                s.coef1[t],
+                s.coef2[t],
+                s.std(t),
+            )
+        };
+        Dispatch::new(
+            Kernel::Ddpm,
+            plan.ddpm_bg,
+            &[
+                n as u32,
+                (o * h) as u32,
+                h as u32,
+                o as u32,
+                batch as u32,
+                passes as u32,
+                mode,
+                plan.x_off,
+                self.net.eps_offset(batch * passes),
+                noise,
+                plan.cond_off,
+                chain,
+                w.to_bits(),
+                sr.to_bits(),
+                srm1.to_bits(),
+                c1.to_bits(),
+                c2.to_bits(),
+                std.to_bits(),
+            ],
+            n as u64,
+        )
+    }
+
+    /// One upstream `p_sample` at timestep `t` from `x_t` [B, H, O] with the
+    /// step's standard-normal draw `noise` [B, H, O], then the inpainting of
+    /// row 0 with `cond_obs` (`x_prev` of the p_sample_step fixtures), both
+    /// CFG passes at guidance `w`. One submit.
+    pub fn p_sample(
+        &self,
+        x_t: &[f32],
+        cond_obs: &[f32],
+        returns: &[f32],
+        t: usize,
+        noise: &[f32],
+        w: f32,
+    ) -> Result<Vec<f32>> {
+        let c = &self.cfg;
+        let (h, o) = (c.horizon, c.obs_dim);
+        let b = returns.len();
+        self.check_common(("cond_obs", cond_obs, o), returns, b)?;
+        for (name, v) in [("x_t", x_t), ("noise", noise)] {
+            if v.len() != b * h * o {
+                return Err(Error::input(
+                    name,
+                    format!("has {} values: expected [B={b}, H={h}, O={o}]", v.len()),
+                ));
+            }
+            finite(name, v)?;
+        }
+        if t >= c.n_timesteps {
+            return Err(Error::input(
+                "t",
+                format!("timestep {t}: expected 0 to {}", c.n_timesteps - 1),
+            ));
+        }
+        if !w.is_finite() {
+            return Err(Error::option(
+                "guidance",
+                format!("{w}: expected a finite number"),
+            ));
+        }
+        let key = PlanKey {
+            batch: b,
+            passes: 2,
+            noise_slots: 1,
+            chain: false,
+        };
+        let plan = self.plan(key)?;
+        let mut plan = plan.lock().unwrap();
+        let plan = &mut *plan;
+        let q = &self.gpu.queue;
+        q.write_buffer(
+            &plan.remb,
+            0,
+            bytemuck::cast_slice(&self.net.returns_table(returns)),
+        );
+        q.write_buffer(
+            &plan.arena,
+            plan.cond_off as u64 * 4,
+            bytemuck::cast_slice(cond_obs),
+        );
+        let mut state = to_channels_first(x_t, b, h, o);
+        state.extend(to_channels_first(noise, b, h, o));
+        q.write_buffer(
+            &plan.arena,
+            plan.x_off as u64 * 4,
+            bytemuck::cast_slice(&state),
+        );
+        debug_assert_eq!(plan.noise_off as usize, plan.x_off as usize + b * h * o);
+        let mut ds = Vec::new();
+        let input = Input {
+            off: plan.x_off,
+            batch: b,
+        };
+        self.net
+            .encode(&self.gemm, plan.net_bg, 2 * b, b, t, false, input, &mut ds);
+        ds.push(self.step_dispatch(plan, b, 2, w, (1, t), plan.noise_off, u32::MAX));
+        plan.dispatches = ds;
+        if !plan.recorder.ensure_capacity(plan.dispatches.len() as u64) {
+            self.rebind(plan);
+        }
+        let n = b * h * o;
+        let out = plan.recorder.run(
+            &plan.bind_groups,
+            &plan.dispatches,
+            &[(&plan.arena, plan.x_off as u64 * 4, n as u64 * 4)],
+        )?;
+        Ok(to_channels_last(&out, b, o, h))
     }
 
     /// The two network passes of a guided step on `x` [B, H, O], row i at

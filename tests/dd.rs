@@ -266,12 +266,17 @@ fn bad_requests_are_typed_errors() {
 #[test]
 fn gpu_noise_is_reproducible_per_seed_and_per_row() {
     let (meta, tensors) = converted("tiny");
-    let dd = load(&meta, &tensors).unwrap();
+    // A device of its own: its creation counters see no other test.
+    let own = scoreflow::Gpu::new().unwrap();
+    let dd = DecisionDiffuser::from_file(own, &file_of(&meta, &tensors)).unwrap();
     let (h, o) = (12, 4);
     let cond: Vec<f32> = (0..12).map(|i| (i as f32 * 0.37).sin() * 0.8).collect();
     let ret = vec![0.9f32; 3];
     let a = dd.sample(&request(&cond, &ret, 3, 7)).unwrap();
+    // Build once, run many: a repeated call creates no buffers or bind groups.
+    let before = dd.gpu().created.snapshot();
     let b = dd.sample(&request(&cond, &ret, 3, 7)).unwrap();
+    assert_eq!(dd.gpu().created.snapshot(), before, "the second call allocated");
     let c = dd.sample(&request(&cond, &ret, 3, 8)).unwrap();
     assert_eq!(a.samples, b.samples, "same seed, same plan");
     assert_ne!(a.samples, c.samples, "another seed, another plan");

@@ -195,3 +195,37 @@ fn inverse_dynamics_matches_upstream() {
     }
     assert!(failures.is_empty(), "above tolerance: {failures:#?}");
 }
+
+#[test]
+fn single_steps_match_upstream_p_sample() {
+    let mut failures = Vec::new();
+    for (m, name) in [("tiny", "tiny_p_sample_step"), ("odd", "odd_p_sample_step")] {
+        let dd = model(m);
+        let case = DdCase::load(name);
+        let t = timesteps(&case);
+        let w = case.json["condition_guidance_w"].as_f64().unwrap() as f32;
+        let n = case.input["x_t"].data.len() / t.len();
+        let mut line = format!("{name:<20} x_prev");
+        for (k, &tk) in t.iter().enumerate() {
+            let got = dd
+                .p_sample(
+                    &case.input["x_t"].data[k * n..(k + 1) * n],
+                    &case.input["cond_obs"].data,
+                    &case.input["returns"].data,
+                    tk,
+                    &case.input["noise"].data[k * n..(k + 1) * n],
+                    w,
+                )
+                .unwrap();
+            let want = &case.expected["x_prev"].data[k * n..(k + 1) * n];
+            let err = max_abs_diff(&got, want);
+            let tol = case.json["suggested_atol"]["x_prev"][k].as_f64().unwrap() as f32;
+            line += &format!(" t={tk}: {err:.2e}");
+            if err.is_nan() || err > tol {
+                failures.push(format!("{name} t={tk}: {err:.3e} > {tol:.1e}"));
+            }
+        }
+        println!("{line}");
+    }
+    assert!(failures.is_empty(), "above tolerance: {failures:#?}");
+}
