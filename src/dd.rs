@@ -180,17 +180,21 @@ impl Schedule {
 struct PlanKey {
     batch: usize,
     passes: usize,
+    /// Noise draws held at once: N + 1 when given, else 1 (drawn per step).
     noise_slots: usize,
     chain: bool,
 }
 
-/// Buffers and bind groups of one (batch, passes, noise source, chain).
-struct Plan {
+/// One chunk of a batch: batch rows `b0..b0 + batch`, with an arena that
+/// fits one storage binding.
+struct Chunk {
+    b0: usize,
+    batch: usize,
     arena: wgpu::Buffer,
     remb: wgpu::Buffer,
     rowt: wgpu::Buffer,
-    recorder: Recorder,
-    bind_groups: Vec<wgpu::BindGroup>,
+    /// Mish(e) rows and time biases.
+    buffers: (wgpu::Buffer, wgpu::Buffer),
     net_bg: usize,
     ddpm_bg: usize,
     rng_bg: usize,
@@ -198,9 +202,15 @@ struct Plan {
     noise_off: u32,
     cond_off: u32,
     chain_off: u32,
+}
+
+/// Buffers and bind groups of one (batch, passes, noise source, chain),
+/// built on first use and reused by every later call with the same key.
+struct Plan {
+    chunks: Vec<Chunk>,
+    recorder: Recorder,
+    bind_groups: Vec<wgpu::BindGroup>,
     dispatches: Vec<Dispatch>,
-    #[allow(dead_code)]
-    buffers: (wgpu::Buffer, wgpu::Buffer),
 }
 
 /// A Decision Diffuser model loaded onto a device.
@@ -349,6 +359,36 @@ impl DecisionDiffuser {
             .collect()
     }
 
+    /// Arena floats of a chunk of `batch` rows: the network's rows, then x,
+    /// the noise slots, the current state and the optional chain.
+    fn arena_floats(&self, key: &PlanKey, batch: usize) -> usize {
+        let n = batch * self.cfg.obs_dim * self.cfg.horizon;
+        self.net.arena_floats(batch * key.passes)
+            + (1 + key.noise_slots) * n
+            + batch * self.cfg.obs_dim
+            + if key.chain {
+                (self.cfg.n_timesteps + 1) * n
+            } else {
+                0
+            }
+    }
+
+    /// Batch rows per chunk: the most whose arena fits one binding.
+    fn chunk_rows(&self, key: &PlanKey) -> Result<usize> {
+        let per_row = self.arena_floats(key, 1) as u64 * 4;
+        let limit = self.gpu.max_binding().min(u32::MAX as u64 / 2);
+        let rows = (limit / per_row) as usize;
+        if rows == 0 {
+            return Err(Error::TooLarge(format!(
+                "one batch row needs a {per_row}-byte activation arena; this device binds at \
+                 most {} bytes ({})",
+                self.gpu.max_binding(),
+                self.gpu.adapter.name
+            )));
+        }
+        Ok(rows.min(key.batch))
+    }
+
     fn plan(&self, key: PlanKey) -> Result<Arc<Mutex<Plan>>> {
         let mut plans = self.plans.lock().unwrap();
         if let Some(p) = plans.get(&key) {
@@ -356,46 +396,40 @@ impl DecisionDiffuser {
         }
         let gpu = &self.gpu;
         let c = &self.cfg;
-        let b = key.batch;
-        let rows = b * key.passes;
-        let n = b * c.obs_dim * c.horizon;
-        let steps = c.n_timesteps;
-        let net_floats = self.net.arena_floats(rows);
-        let x_off = net_floats;
-        let noise_off = x_off + n;
-        let cond_off = noise_off + key.noise_slots * n;
-        let chain_off = cond_off + b * c.obs_dim;
-        let total = chain_off + if key.chain { (steps + 1) * n } else { 0 };
-        let bytes = total as u64 * 4;
-        if bytes > gpu.max_binding() || total > u32::MAX as usize / 2 {
-            return Err(Error::TooLarge(format!(
-                "a batch of {b} ({} network rows) needs a {bytes}-byte activation arena; this \
-                 device binds at most {} bytes: use a smaller batch",
-                rows,
-                gpu.max_binding()
-            )));
+        let per_chunk = self.chunk_rows(&key)?;
+        let mut chunks = Vec::new();
+        let mut b0 = 0;
+        while b0 < key.batch {
+            let b = per_chunk.min(key.batch - b0);
+            let n = b * c.obs_dim * c.horizon;
+            let x_off = self.net.arena_floats(b * key.passes);
+            let noise_off = x_off + n;
+            let cond_off = noise_off + key.noise_slots * n;
+            let chain_off = cond_off + b * c.obs_dim;
+            chunks.push(Chunk {
+                b0,
+                batch: b,
+                arena: gpu.storage("dd arena", self.arena_floats(&key, b) as u64 * 4),
+                remb: gpu.storage("returns embedding", (b * c.dim * 4) as u64),
+                rowt: gpu.storage("row timesteps", (b * key.passes * 4) as u64),
+                buffers: self.net.plan_buffers(gpu, b * key.passes),
+                net_bg: 0,
+                ddpm_bg: 0,
+                rng_bg: 0,
+                x_off: x_off as u32,
+                noise_off: noise_off as u32,
+                cond_off: cond_off as u32,
+                chain_off: chain_off as u32,
+            });
+            b0 += b;
         }
-        let arena = gpu.storage("dd arena", bytes);
-        let remb = gpu.storage("returns embedding", (b * c.dim * 4) as u64);
-        let rowt = gpu.storage("row timesteps", (rows * 4) as u64);
-        let buffers = self.net.plan_buffers(gpu, rows);
-        let records = (steps * (self.net.dispatches_per_eval() + 2) + 2) as u64;
-        let recorder = Recorder::new(gpu.clone(), records);
+        let per_chain = c.n_timesteps * (self.net.dispatches_per_eval() + 2) + 2;
+        let recorder = Recorder::new(gpu.clone(), (per_chain * chunks.len()) as u64);
         let mut plan = Plan {
-            arena,
-            remb,
-            rowt,
+            chunks,
             recorder,
             bind_groups: Vec::new(),
-            net_bg: 0,
-            ddpm_bg: 0,
-            rng_bg: 0,
-            x_off: x_off as u32,
-            noise_off: noise_off as u32,
-            cond_off: cond_off as u32,
-            chain_off: chain_off as u32,
             dispatches: Vec::new(),
-            buffers,
         };
         self.rebind(&mut plan);
         let plan = Arc::new(Mutex::new(plan));
@@ -403,30 +437,98 @@ impl DecisionDiffuser {
         Ok(plan)
     }
 
+    /// (Re)creates every bind group; only when buffers were (re)allocated.
     fn rebind(&self, plan: &mut Plan) {
         let gpu = &self.gpu;
         let params = &plan.recorder.params;
         plan.bind_groups.clear();
-        plan.net_bg = self.net.bind(
-            gpu,
-            params,
-            &NetBuffers {
-                arena: &plan.arena,
-                e: &plan.buffers.0,
-                tb: &plan.buffers.1,
-                remb: &plan.remb,
-                rowt: &plan.rowt,
-            },
-            &mut plan.bind_groups,
-        );
-        plan.ddpm_bg = plan.bind_groups.len();
-        plan.bind_groups
-            .push(gpu.bind(Kernel::Ddpm, params, &[&plan.arena]));
-        plan.rng_bg = plan.bind_groups.len();
-        plan.bind_groups
-            .push(gpu.bind(Kernel::Rng, params, &[&plan.arena]));
+        for ch in &mut plan.chunks {
+            ch.net_bg = self.net.bind(
+                gpu,
+                params,
+                &NetBuffers {
+                    arena: &ch.arena,
+                    e: &ch.buffers.0,
+                    tb: &ch.buffers.1,
+                    remb: &ch.remb,
+                    rowt: &ch.rowt,
+                },
+                &mut plan.bind_groups,
+            );
+            ch.ddpm_bg = plan.bind_groups.len();
+            plan.bind_groups
+                .push(gpu.bind(Kernel::Ddpm, params, &[&ch.arena]));
+            ch.rng_bg = plan.bind_groups.len();
+            plan.bind_groups
+                .push(gpu.bind(Kernel::Rng, params, &[&ch.arena]));
+        }
     }
 
+    /// Runs the plan's dispatches with one submit; returns, per chunk, the
+    /// regions `region(chunk)` names as (offset, floats), read back once.
+    fn run(
+        &self,
+        plan: &mut Plan,
+        region: impl Fn(&Chunk) -> Vec<(u32, usize)>,
+    ) -> Result<Vec<Vec<Vec<f32>>>> {
+        if !plan.recorder.ensure_capacity(plan.dispatches.len() as u64) {
+            self.rebind(plan);
+        }
+        let mut outputs = Vec::new();
+        let mut sizes = Vec::new();
+        for ch in &plan.chunks {
+            let regions = region(ch);
+            for &(off, floats) in &regions {
+                outputs.push((&ch.arena, off as u64 * 4, floats as u64 * 4));
+            }
+            sizes.push(regions.iter().map(|r| r.1).collect::<Vec<_>>());
+        }
+        let flat = plan
+            .recorder
+            .run(&plan.bind_groups, &plan.dispatches, &outputs)?;
+        let mut at = 0;
+        Ok(sizes
+            .into_iter()
+            .map(|s| {
+                s.into_iter()
+                    .map(|floats| {
+                        at += floats;
+                        flat[at - floats..at].to_vec()
+                    })
+                    .collect()
+            })
+            .collect())
+    }
+
+    /// Writes each chunk's rows of `returns` (as Mish(returns_emb)) and
+    /// `cond_obs`, and `state(chunk)` at x_off.
+    fn upload(
+        &self,
+        plan: &Plan,
+        returns: &[f32],
+        cond_obs: &[f32],
+        state: impl Fn(&Chunk) -> Vec<f32>,
+    ) {
+        let q = &self.gpu.queue;
+        let o = self.cfg.obs_dim;
+        for ch in &plan.chunks {
+            let rows = ch.b0..ch.b0 + ch.batch;
+            q.write_buffer(
+                &ch.remb,
+                0,
+                bytemuck::cast_slice(&self.net.returns_table(&returns[rows.clone()])),
+            );
+            q.write_buffer(
+                &ch.arena,
+                ch.cond_off as u64 * 4,
+                bytemuck::cast_slice(&cond_obs[rows.start * o..rows.end * o]),
+            );
+            let s = state(ch);
+            if !s.is_empty() {
+                q.write_buffer(&ch.arena, ch.x_off as u64 * 4, bytemuck::cast_slice(&s));
+            }
+        }
+    }
     fn check_common(
         &self,
         cond_or_x: (&str, &[f32], usize),
@@ -461,13 +563,14 @@ impl DecisionDiffuser {
     }
 
     /// One planning run (upstream `conditional_sample` + the evaluation's
-    /// inverse dynamics): one submit, one readback.
+    /// inverse dynamics): one submit, one readback, whatever the chunking.
     pub fn sample(&self, r: &DdRequest) -> Result<DdOutput> {
         let c = &self.cfg;
         let (b, h, o) = (r.batch, c.horizon, c.obs_dim);
         let steps = c.n_timesteps;
         self.check_common(("cond_obs", r.cond_obs, o), r.returns, b)?;
-        let n = b * h * o;
+        let per = h * o;
+        let n = b * per;
         if let Some(x) = r.x_noise {
             if x.len() != n {
                 return Err(Error::input(
@@ -512,157 +615,145 @@ impl DecisionDiffuser {
         }
         // w = 1 is the conditional pass alone, w = 0 the unconditional one
         // (upstream runs both and combines; the results differ by rounding).
-        let (passes, cond_rows) = if w == 1.0 {
-            (1, b)
+        let (passes, cond) = if w == 1.0 {
+            (1, true)
         } else if w == 0.0 {
-            (1, 0)
+            (1, false)
         } else {
-            (2, b)
+            (2, true)
         };
-        let injected = r.x_noise.is_some();
         let key = PlanKey {
             batch: b,
             passes,
-            noise_slots: if injected { steps + 1 } else { 1 },
+            noise_slots: if r.x_noise.is_some() { steps + 1 } else { 1 },
             chain: r.return_chain,
         };
         let plan = self.plan(key)?;
         let mut plan = plan.lock().unwrap();
         let plan = &mut *plan;
 
-        let q = &self.gpu.queue;
-        q.write_buffer(
-            &plan.remb,
-            0,
-            bytemuck::cast_slice(&self.net.returns_table(r.returns)),
-        );
-        q.write_buffer(
-            &plan.arena,
-            plan.cond_off as u64 * 4,
-            bytemuck::cast_slice(r.cond_obs),
-        );
-        if let (Some(x), Some(z)) = (r.x_noise, r.step_noise) {
-            let mut all = to_channels_first(x, b, h, o);
+        // Given noise: this chunk's rows of every draw, channels-first, in
+        // the slots after x (the first is x_K's).
+        let noise = |ch: &Chunk| -> Vec<f32> {
+            let (Some(x), Some(z)) = (r.x_noise, r.step_noise) else {
+                return Vec::new();
+            };
+            let rows = ch.b0 * per..(ch.b0 + ch.batch) * per;
+            let mut all = vec![0.0; ch.batch * per];
+            all.extend(to_channels_first(&x[rows.clone()], ch.batch, h, o));
             for k in 0..steps {
-                all.extend(to_channels_first(&z[k * n..(k + 1) * n], b, h, o));
+                let zk = &z[k * n..(k + 1) * n];
+                all.extend(to_channels_first(&zk[rows.clone()], ch.batch, h, o));
             }
-            q.write_buffer(
-                &plan.arena,
-                plan.noise_off as u64 * 4,
-                bytemuck::cast_slice(&all),
-            );
-        }
-
-        plan.dispatches.clear();
-        let rows = b * passes;
-        let no_chain = u32::MAX;
-        let chain_at = |k: usize| {
-            if r.return_chain {
-                plan.chain_off + (k * n) as u32
-            } else {
-                no_chain
-            }
+            all
         };
-        let mut ds = Vec::with_capacity(plan.recorder_capacity_hint(steps, &self.net));
-        let noise_at = |k: usize, ds: &mut Vec<Dispatch>| -> u32 {
-            if injected {
-                plan.noise_off + (k * n) as u32
-            } else {
+        self.upload(plan, r.returns, r.cond_obs, noise);
+
+        let mut ds = std::mem::take(&mut plan.dispatches);
+        ds.clear();
+        for ch in &plan.chunks {
+            let nc = (ch.batch * per) as u32;
+            let chain_at = |k: usize| {
+                if r.return_chain {
+                    ch.chain_off + k as u32 * nc
+                } else {
+                    u32::MAX
+                }
+            };
+            // Draw k (0: x_K, k + 1: loop iteration k) for this chunk's rows.
+            let noise_at = |k: usize, ds: &mut Vec<Dispatch>| -> u32 {
+                if r.x_noise.is_some() {
+                    return ch.noise_off + k as u32 * nc;
+                }
                 ds.push(Dispatch::new(
                     Kernel::Rng,
-                    plan.rng_bg,
+                    ch.rng_bg,
                     &[
-                        n as u32,
-                        (h * o) as u32,
-                        0,
+                        nc,
+                        per as u32,
+                        ch.b0 as u32,
                         k as u32,
                         r.seed as u32,
                         (r.seed >> 32) as u32,
-                        plan.noise_off,
+                        ch.noise_off,
                         1f32.to_bits(),
                     ],
-                    n as u64,
+                    nc as u64,
                 ));
-                plan.noise_off
+                ch.noise_off
+            };
+            let z0 = noise_at(0, &mut ds);
+            ds.push(self.step_dispatch(ch, passes, w, (0, 0), z0, chain_at(0)));
+            let input = Input {
+                off: ch.x_off,
+                batch: ch.batch,
+            };
+            let cond_rows = if cond { ch.batch } else { 0 };
+            for k in 0..steps {
+                let t = steps - 1 - k;
+                self.net.encode(
+                    &self.gemm,
+                    ch.net_bg,
+                    ch.batch * passes,
+                    cond_rows,
+                    t,
+                    false,
+                    input,
+                    &mut ds,
+                );
+                let z = noise_at(k + 1, &mut ds);
+                ds.push(self.step_dispatch(ch, passes, w, (1, t), z, chain_at(k + 1)));
             }
-        };
-        let step = |mode: u32, t: usize, noise: u32, chain: u32| {
-            self.step_dispatch(plan, b, passes, w, (mode, t), noise, chain)
-        };
-        let z0 = noise_at(0, &mut ds);
-        ds.push(step(0, 0, z0, chain_at(0)));
-        let input = Input {
-            off: plan.x_off,
-            batch: b,
-        };
-        for k in 0..steps {
-            let t = steps - 1 - k;
-            self.net.encode(
-                &self.gemm,
-                plan.net_bg,
-                rows,
-                cond_rows,
-                t,
-                false,
-                input,
-                &mut ds,
-            );
-            let z = noise_at(k + 1, &mut ds);
-            ds.push(step(1, t, z, chain_at(k + 1)));
         }
         plan.dispatches = ds;
-        if !plan.recorder.ensure_capacity(plan.dispatches.len() as u64) {
-            self.rebind(plan);
-        }
-        let mut outputs = vec![(&plan.arena, plan.x_off as u64 * 4, n as u64 * 4)];
-        if r.return_chain {
-            outputs.push((
-                &plan.arena,
-                plan.chain_off as u64 * 4,
-                ((steps + 1) * n) as u64 * 4,
-            ));
-        }
-        let out = plan
-            .recorder
-            .run(&plan.bind_groups, &plan.dispatches, &outputs)?;
+        let chain = r.return_chain;
+        let out = self.run(plan, |ch| {
+            let nc = ch.batch * per;
+            let mut v = vec![(ch.x_off, nc)];
+            if chain {
+                v.push((ch.chain_off, (steps + 1) * nc));
+            }
+            v
+        })?;
         let mut stats = plan.recorder.stats;
         stats.evals = steps;
-        stats.chunks = 1;
-        stats.network_dispatches = steps * self.net.dispatches_per_eval();
-        let samples = to_channels_last(&out[..n], b, o, h);
-        let chain = r.return_chain.then(|| {
-            // [N+1, B, O, H] -> [B, N+1, H, O].
-            let per = h * o;
-            let mut ch = vec![0.0; (steps + 1) * n];
-            for k in 0..=steps {
-                let s = to_channels_last(&out[n + k * n..n + (k + 1) * n], b, o, h);
-                for row in 0..b {
-                    ch[(row * (steps + 1) + k) * per..(row * (steps + 1) + k + 1) * per]
-                        .copy_from_slice(&s[row * per..(row + 1) * per]);
+        stats.chunks = plan.chunks.len();
+        stats.network_dispatches = plan.chunks.len() * steps * self.net.dispatches_per_eval();
+
+        let mut samples = Vec::with_capacity(n);
+        let mut chain_out = r.return_chain.then(|| vec![0.0; (steps + 1) * n]);
+        for (ch, regions) in plan.chunks.iter().zip(&out) {
+            samples.extend(to_channels_last(&regions[0], ch.batch, o, h));
+            if let Some(all) = chain_out.as_mut() {
+                // [N+1, b, O, H] -> [B, N+1, H, O].
+                let nc = ch.batch * per;
+                for k in 0..=steps {
+                    let s = to_channels_last(&regions[1][k * nc..(k + 1) * nc], ch.batch, o, h);
+                    for row in 0..ch.batch {
+                        let at = ((ch.b0 + row) * (steps + 1) + k) * per;
+                        all[at..at + per].copy_from_slice(&s[row * per..(row + 1) * per]);
+                    }
                 }
             }
-            ch
-        });
+        }
         let obs_comb: Vec<f32> = (0..b)
-            .flat_map(|row| samples[row * h * o..row * h * o + 2 * o].to_vec())
+            .flat_map(|row| samples[row * per..row * per + 2 * o].to_vec())
             .collect();
         let actions = self.inverse_dynamics(&obs_comb);
         Ok(DdOutput {
             samples,
             obs_comb,
             actions,
-            chain,
+            chain: chain_out,
             stats,
         })
     }
 
     /// The fused DDPM update (mode 1) at timestep t, or the chain's start
-    /// (mode 0), for `batch` rows whose eps the network wrote for `passes` halves.
-    #[allow(clippy::too_many_arguments)]
+    /// (mode 0), for a chunk whose eps the network wrote for `passes` halves.
     fn step_dispatch(
         &self,
-        plan: &Plan,
-        batch: usize,
+        ch: &Chunk,
         passes: usize,
         w: f32,
         (mode, t): (u32, usize),
@@ -670,7 +761,7 @@ impl DecisionDiffuser {
         chain: u32,
     ) -> Dispatch {
         let (h, o) = (self.cfg.horizon, self.cfg.obs_dim);
-        let n = batch * h * o;
+        let n = ch.batch * h * o;
         let s = &self.sched;
         let (sr, srm1, c1, c2, std) = if mode == 0 {
             (0.0, 0.0, 0.0, 0.0, 0.0)
@@ -685,19 +776,19 @@ impl DecisionDiffuser {
         };
         Dispatch::new(
             Kernel::Ddpm,
-            plan.ddpm_bg,
+            ch.ddpm_bg,
             &[
                 n as u32,
                 (o * h) as u32,
                 h as u32,
                 o as u32,
-                batch as u32,
+                ch.batch as u32,
                 passes as u32,
                 mode,
-                plan.x_off,
-                self.net.eps_offset(batch * passes),
+                ch.x_off,
+                self.net.eps_offset(ch.batch * passes),
                 noise,
-                plan.cond_off,
+                ch.cond_off,
                 chain,
                 w.to_bits(),
                 sr.to_bits(),
@@ -725,10 +816,11 @@ impl DecisionDiffuser {
     ) -> Result<Vec<f32>> {
         let c = &self.cfg;
         let (h, o) = (c.horizon, c.obs_dim);
+        let per = h * o;
         let b = returns.len();
         self.check_common(("cond_obs", cond_obs, o), returns, b)?;
         for (name, v) in [("x_t", x_t), ("noise", noise)] {
-            if v.len() != b * h * o {
+            if v.len() != b * per {
                 return Err(Error::input(
                     name,
                     format!("has {} values: expected [B={b}, H={h}, O={o}]", v.len()),
@@ -757,44 +849,39 @@ impl DecisionDiffuser {
         let plan = self.plan(key)?;
         let mut plan = plan.lock().unwrap();
         let plan = &mut *plan;
-        let q = &self.gpu.queue;
-        q.write_buffer(
-            &plan.remb,
-            0,
-            bytemuck::cast_slice(&self.net.returns_table(returns)),
-        );
-        q.write_buffer(
-            &plan.arena,
-            plan.cond_off as u64 * 4,
-            bytemuck::cast_slice(cond_obs),
-        );
-        let mut state = to_channels_first(x_t, b, h, o);
-        state.extend(to_channels_first(noise, b, h, o));
-        q.write_buffer(
-            &plan.arena,
-            plan.x_off as u64 * 4,
-            bytemuck::cast_slice(&state),
-        );
-        debug_assert_eq!(plan.noise_off as usize, plan.x_off as usize + b * h * o);
+        // x then its noise slot, which follows it.
+        self.upload(plan, returns, cond_obs, |ch| {
+            let rows = ch.b0 * per..(ch.b0 + ch.batch) * per;
+            let mut s = to_channels_first(&x_t[rows.clone()], ch.batch, h, o);
+            s.extend(to_channels_first(&noise[rows], ch.batch, h, o));
+            s
+        });
         let mut ds = Vec::new();
-        let input = Input {
-            off: plan.x_off,
-            batch: b,
-        };
-        self.net
-            .encode(&self.gemm, plan.net_bg, 2 * b, b, t, false, input, &mut ds);
-        ds.push(self.step_dispatch(plan, b, 2, w, (1, t), plan.noise_off, u32::MAX));
-        plan.dispatches = ds;
-        if !plan.recorder.ensure_capacity(plan.dispatches.len() as u64) {
-            self.rebind(plan);
+        for ch in &plan.chunks {
+            let input = Input {
+                off: ch.x_off,
+                batch: ch.batch,
+            };
+            self.net.encode(
+                &self.gemm,
+                ch.net_bg,
+                2 * ch.batch,
+                ch.batch,
+                t,
+                false,
+                input,
+                &mut ds,
+            );
+            ds.push(self.step_dispatch(ch, 2, w, (1, t), ch.noise_off, u32::MAX));
         }
-        let n = b * h * o;
-        let out = plan.recorder.run(
-            &plan.bind_groups,
-            &plan.dispatches,
-            &[(&plan.arena, plan.x_off as u64 * 4, n as u64 * 4)],
-        )?;
-        Ok(to_channels_last(&out, b, o, h))
+        plan.dispatches = ds;
+        let out = self.run(plan, |ch| vec![(ch.x_off, ch.batch * per)])?;
+        Ok(plan
+            .chunks
+            .iter()
+            .zip(&out)
+            .flat_map(|(ch, r)| to_channels_last(&r[0], ch.batch, o, h))
+            .collect())
     }
 
     /// The two network passes of a guided step on `x` [B, H, O], row i at
@@ -803,8 +890,9 @@ impl DecisionDiffuser {
     pub fn eps(&self, x: &[f32], t: &[usize], returns: &[f32]) -> Result<EpsOutput> {
         let c = &self.cfg;
         let (h, o) = (c.horizon, c.obs_dim);
+        let per = h * o;
         let b = t.len();
-        self.check_common(("x", x, h * o), returns, b)?;
+        self.check_common(("x", x, per), returns, b)?;
         if let Some(&bad) = t.iter().find(|&&v| v >= c.n_timesteps) {
             return Err(Error::input(
                 "t",
@@ -820,61 +908,62 @@ impl DecisionDiffuser {
         let plan = self.plan(key)?;
         let mut plan = plan.lock().unwrap();
         let plan = &mut *plan;
-        let rows = 2 * b;
+        let cond_obs = vec![0.0; b * o];
+        self.upload(plan, returns, &cond_obs, |ch| {
+            to_channels_first(&x[ch.b0 * per..(ch.b0 + ch.batch) * per], ch.batch, h, o)
+        });
         let q = &self.gpu.queue;
-        q.write_buffer(
-            &plan.remb,
-            0,
-            bytemuck::cast_slice(&self.net.returns_table(returns)),
-        );
-        let rowt: Vec<u32> = t.iter().chain(t).map(|&v| v as u32).collect();
-        q.write_buffer(&plan.rowt, 0, bytemuck::cast_slice(&rowt));
-        q.write_buffer(
-            &plan.arena,
-            plan.x_off as u64 * 4,
-            bytemuck::cast_slice(&to_channels_first(x, b, h, o)),
-        );
         let mut ds = Vec::new();
-        let input = Input {
-            off: plan.x_off,
-            batch: b,
-        };
-        self.net
-            .encode(&self.gemm, plan.net_bg, rows, b, 0, true, input, &mut ds);
-        plan.dispatches = ds;
-        if !plan.recorder.ensure_capacity(plan.dispatches.len() as u64) {
-            self.rebind(plan);
+        for ch in &plan.chunks {
+            // Both halves of row i at t[i].
+            let rt = &t[ch.b0..ch.b0 + ch.batch];
+            let rowt: Vec<u32> = rt.iter().chain(rt).map(|&v| v as u32).collect();
+            q.write_buffer(&ch.rowt, 0, bytemuck::cast_slice(&rowt));
+            let input = Input {
+                off: ch.x_off,
+                batch: ch.batch,
+            };
+            self.net.encode(
+                &self.gemm,
+                ch.net_bg,
+                2 * ch.batch,
+                ch.batch,
+                0,
+                true,
+                input,
+                &mut ds,
+            );
         }
-        let floats = self.net.arena_floats(rows);
-        let out = plan.recorder.run(
-            &plan.bind_groups,
-            &plan.dispatches,
-            &[(&plan.arena, 0, floats as u64 * 4)],
-        )?;
-        let view = |off: usize, bs: usize, c: usize, l: usize, half: usize| -> Vec<f32> {
-            (half * b..(half + 1) * b)
-                .flat_map(|row| out[off + row * bs..off + row * bs + c * l].to_vec())
-                .collect()
-        };
-        let e = self.net.eps_offset(rows) as usize;
-        let eps_cond = to_channels_last(&view(e, h * o, o, h, 0), b, o, h);
-        let eps_uncond = to_channels_last(&view(e, h * o, o, h, 1), b, o, h);
-        let activations = self
-            .net
-            .module_outputs(rows)
-            .into_iter()
-            .map(|(name, off, bs, c, l)| (name, view(off, bs, c, l, 0), view(off, bs, c, l, 1)))
-            .collect();
+        plan.dispatches = ds;
+        let out = self.run(plan, |ch| vec![(0, self.net.arena_floats(2 * ch.batch))])?;
+        // (off, bs, c, l) views of one chunk's arena, its cond or uncond half.
+        let mut eps_cond = Vec::new();
+        let mut eps_uncond = Vec::new();
+        let mut acts: Vec<(String, Vec<f32>, Vec<f32>)> = Vec::new();
+        for (ch, r) in plan.chunks.iter().zip(&out) {
+            let arena = &r[0];
+            let rows = 2 * ch.batch;
+            let view = |off: usize, bs: usize, c: usize, l: usize, half: usize| -> Vec<f32> {
+                (half * ch.batch..(half + 1) * ch.batch)
+                    .flat_map(|row| arena[off + row * bs..off + row * bs + c * l].to_vec())
+                    .collect()
+            };
+            let e = self.net.eps_offset(rows) as usize;
+            eps_cond.extend(to_channels_last(&view(e, per, o, h, 0), ch.batch, o, h));
+            eps_uncond.extend(to_channels_last(&view(e, per, o, h, 1), ch.batch, o, h));
+            for (i, (name, off, bs, c, l)) in self.net.module_outputs(rows).into_iter().enumerate()
+            {
+                if acts.len() <= i {
+                    acts.push((name, Vec::new(), Vec::new()));
+                }
+                acts[i].1.extend(view(off, bs, c, l, 0));
+                acts[i].2.extend(view(off, bs, c, l, 1));
+            }
+        }
         Ok(EpsOutput {
             eps_cond,
             eps_uncond,
-            activations,
+            activations: acts,
         })
-    }
-}
-
-impl Plan {
-    fn recorder_capacity_hint(&self, steps: usize, net: &TemporalUnet) -> usize {
-        steps * (net.dispatches_per_eval() + 2) + 2
     }
 }

@@ -276,7 +276,11 @@ fn gpu_noise_is_reproducible_per_seed_and_per_row() {
     // Build once, run many: a repeated call creates no buffers or bind groups.
     let before = dd.gpu().created.snapshot();
     let b = dd.sample(&request(&cond, &ret, 3, 7)).unwrap();
-    assert_eq!(dd.gpu().created.snapshot(), before, "the second call allocated");
+    assert_eq!(
+        dd.gpu().created.snapshot(),
+        before,
+        "the second call allocated"
+    );
     let c = dd.sample(&request(&cond, &ret, 3, 8)).unwrap();
     assert_eq!(a.samples, b.samples, "same seed, same plan");
     assert_ne!(a.samples, c.samples, "another seed, another plan");
@@ -386,4 +390,81 @@ fn cli_converts_and_samples_a_dd_model() {
         msg.contains("steps") && msg.contains("Decision Diffuser"),
         "{msg}"
     );
+}
+
+#[test]
+fn batches_past_one_binding_run_in_chunks_in_one_submit() {
+    let (meta, tensors) = converted("tiny");
+    let file = file_of(&meta, &tensors);
+    let whole = DecisionDiffuser::from_file(gpu(), &file).unwrap();
+    let case = fixtures().join("decision_diffuser/cases/tiny_sample_cfg_w1p2");
+    let input = read_floats(&case.join("input.safetensors"));
+    let expected = read_floats(&case.join("expected.safetensors"));
+    // A binding that holds the largest weight tensor (plus its bias) but
+    // only `per_chunk` batch rows' arenas (2 network rows, x, 21 noise
+    // slots, the state, the 21-state chain).
+    let per = 12 * 4;
+    let one_row = 2 * whole.net.floats_per_row() + 22 * per + 4 + 21 * per;
+    let largest = tensors.values().map(|t| t.data.len()).max().unwrap() + 1024;
+    let per_chunk = largest / one_row;
+    assert!(per_chunk >= 1);
+    let small = scoreflow::Gpu::with_options(None, Some(largest as u64 * 4)).unwrap();
+    let chunked = DecisionDiffuser::from_file(small, &file).unwrap();
+    // The case's 3 rows repeated past two chunks.
+    let reps = (2 * per_chunk + 1).div_ceil(3);
+    let batch = 3 * reps;
+    let rep = |v: &[f32], k: usize| -> Vec<f32> {
+        (0..k)
+            .flat_map(|s| {
+                (0..reps).flat_map(move |_| v[s * v.len() / k..(s + 1) * v.len() / k].to_vec())
+            })
+            .collect()
+    };
+    // [B, ...] tensors tile along B; step_noise tiles inside each step.
+    let tile = |v: &[f32]| -> Vec<f32> { (0..reps).flat_map(|_| v.to_vec()).collect() };
+    let cond = tile(&input["cond_obs"].data);
+    let returns = tile(&input["returns"].data);
+    let x_noise = tile(&input["x_noise"].data);
+    let step_noise = rep(&input["step_noise"].data, 20);
+    let req = DdRequest {
+        cond_obs: &cond,
+        returns: &returns,
+        batch,
+        guidance: Some(1.2),
+        x_noise: Some(&x_noise),
+        step_noise: Some(&step_noise),
+        seed: 3,
+        return_chain: true,
+    };
+    let b = chunked.sample(&req).unwrap();
+    assert!(b.stats.chunks >= 3, "{} chunks", b.stats.chunks);
+    assert_eq!((b.stats.submits, b.stats.readbacks), (1, 1));
+    // Every repetition reproduces upstream, chain included.
+    assert!(max_abs_diff(&b.samples, &tile(&expected["samples"].data)) <= 2.5e-5);
+    let chain = b.chain.as_ref().unwrap();
+    assert!(max_abs_diff(chain, &tile(&expected["diffusion"].data)) <= 3.2e-5);
+    assert!(max_abs_diff(&b.actions, &tile(&expected["action"].data)) <= 1e-5);
+    // GPU noise is keyed by the global row, so chunking does not change it.
+    let mut gen = req.clone();
+    gen.x_noise = None;
+    gen.step_noise = None;
+    gen.return_chain = false;
+    let a = whole.sample(&gen).unwrap();
+    let b = chunked.sample(&gen).unwrap();
+    assert!(b.stats.chunks > 1);
+    assert!(max_abs_diff(&a.samples, &b.samples) <= 1e-6);
+    // The network diagnostics chunk too.
+    let x = tile(&expected["samples"].data);
+    let t: Vec<usize> = (0..batch).map(|i| i % 20).collect();
+    let e1 = whole.eps(&x, &t, &returns).unwrap();
+    let e2 = chunked.eps(&x, &t, &returns).unwrap();
+    assert!(max_abs_diff(&e1.eps_cond, &e2.eps_cond) <= 1e-6);
+    assert!(max_abs_diff(&e1.eps_uncond, &e2.eps_uncond) <= 1e-6);
+    // A device whose binding cannot hold a weight tensor: a typed error.
+    let cramped = scoreflow::Gpu::with_options(None, Some(4096)).unwrap();
+    match DecisionDiffuser::from_file(cramped, &file) {
+        Err(Error::TooLarge(msg)) => assert!(msg.contains("in one binding"), "{msg}"),
+        Err(e) => panic!("expected TooLarge, got {e}"),
+        Ok(_) => panic!("loaded past the binding limit"),
+    }
 }
