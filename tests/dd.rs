@@ -337,10 +337,10 @@ fn cli_converts_and_samples_a_dd_model() {
     );
     let info = scoreflow_bin().arg("info").arg(&model).output().unwrap();
     let info = String::from_utf8(info.stdout).unwrap();
-    assert!(
-        info.contains(ARCHITECTURE) && info.contains("\"parameters\""),
-        "{info}"
-    );
+    let info: serde_json::Value = serde_json::from_str(&info).unwrap();
+    assert_eq!(info["architecture"], ARCHITECTURE);
+    assert_eq!(info["parameters"], 940_726, "the fixtures' README count");
+    assert_eq!(info["config"]["horizon"], 12);
 
     let case = fixtures().join("decision_diffuser/cases/tiny_sample_cfg_w1p2");
     let input = read_floats(&case.join("input.safetensors"));

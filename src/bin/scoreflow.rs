@@ -297,6 +297,10 @@ fn info(path: &Path, memory: bool) -> Result<()> {
         .tensors
         .iter()
         .filter(|(k, _)| !k.starts_with("normalizer.") && !k.ends_with("attn.mask"))
+        // Decision Diffuser: schedule tables and training loss weights are not parameters.
+        .filter(|(k, _)| {
+            !scoreflow::dd::SCHEDULE_BUFFERS.contains(&k.as_str()) && !k.starts_with("loss_fn.")
+        })
         .map(|(_, t)| t.data.len())
         .sum();
     let info = serde_json::json!({
