@@ -998,6 +998,8 @@ impl TemporalUnet {
                     output,
                     ..
                 } => {
+                    // conv1d.wgsl's input window holds 3 stride + k values.
+                    debug_assert!(*transposed || 3 * stride + k <= 12);
                     let x = self.view(src, rows, Some(input));
                     let y = self.view(output, rows, Some(input));
                     out.push(Dispatch::new(
@@ -1020,7 +1022,8 @@ impl TemporalUnet {
                             y.bs,
                             (co * ci * k) as u32,
                         ],
-                        (rows * co * lout) as u64,
+                        // 4 output positions per invocation.
+                        (rows * co * lout.div_ceil(4)) as u64,
                     ));
                 }
                 Op::Norm {
