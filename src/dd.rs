@@ -128,6 +128,10 @@ pub struct DdRequest<'a> {
     pub x_noise: Option<&'a [f32]>,
     /// [N, B, H, O]: row k is the draw of loop iteration k (t = N-1-k); else drawn.
     pub step_noise: Option<&'a [f32]>,
+    /// Keys the GPU's Philox draws when no noise is given: counter (element
+    /// of the row in [O, H] order, global batch row, draw), draw 0 for x_K
+    /// and k + 1 for loop iteration k, so a row's plan does not depend on
+    /// the batch size or the chunking.
     pub seed: u64,
     /// Also return every state of the chain (upstream `return_diffusion`).
     pub return_chain: bool,

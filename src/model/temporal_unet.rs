@@ -349,7 +349,8 @@ enum Stage {
     },
 }
 
-/// A region of the arena: `per_row` floats per batch row, `channels` x `len`.
+/// A region of the arena: `channels` x `len` floats per network row, for all
+/// rows, after the regions laid out before it.
 #[derive(Clone, Copy, Debug)]
 struct Region {
     /// Floats per row of every region before this one.
