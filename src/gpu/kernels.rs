@@ -24,6 +24,17 @@ pub const SHADERS: &[(&str, &str)] = &[
         "gather_rows.wgsl",
         include_str!("../../shaders/gather_rows.wgsl"),
     ),
+    // Decision Diffuser (TemporalUnet and its DDPM step).
+    ("conv1d.wgsl", include_str!("../../shaders/conv1d.wgsl")),
+    (
+        "groupnorm.wgsl",
+        include_str!("../../shaders/groupnorm.wgsl"),
+    ),
+    (
+        "temporal_embed.wgsl",
+        include_str!("../../shaders/temporal_embed.wgsl"),
+    ),
+    ("ddpm.wgsl", include_str!("../../shaders/ddpm.wgsl")),
 ];
 
 /// Faster kernels for some adapters, each a variant of a family above with
@@ -78,10 +89,14 @@ pub enum Kernel {
     Rng,
     Gmm,
     GatherRows,
+    Conv1d,
+    GroupNorm,
+    TemporalEmbed,
+    Ddpm,
 }
 
 impl Kernel {
-    pub const ALL: [Kernel; 9] = [
+    pub const ALL: [Kernel; 13] = [
         Kernel::Linear,
         Kernel::LayerNorm,
         Kernel::Attention,
@@ -91,6 +106,10 @@ impl Kernel {
         Kernel::Rng,
         Kernel::Gmm,
         Kernel::GatherRows,
+        Kernel::Conv1d,
+        Kernel::GroupNorm,
+        Kernel::TemporalEmbed,
+        Kernel::Ddpm,
     ];
 
     pub fn name(self) -> &'static str {
@@ -112,6 +131,10 @@ impl Kernel {
             Kernel::Solver | Kernel::Rng => &[false],
             Kernel::Gmm => &[true, false],
             Kernel::GatherRows => &[true, true, false, false],
+            Kernel::Conv1d => &[true, false],
+            Kernel::GroupNorm => &[true, true, false],
+            Kernel::TemporalEmbed => &[true, true, true, false],
+            Kernel::Ddpm => &[false],
         }
     }
 

@@ -1,0 +1,973 @@
+//! Decision Diffuser (upstream `anuragajay/decision-diffuser`,
+//! `GaussianInvDynDiffusion`; docs/decision-diffuser.md): a returns-
+//! conditioned DDPM planner over observation trajectories with an
+//! inverse-dynamics head giving the action.
+//!
+//! A discrete-time DDPM with its own schedule tables, so it is a model type
+//! of its own rather than another sampler of the sigma-parametrised
+//! [`crate::engine`]. One `sample` call records the whole chain (initial
+//! draw, N steps of both CFG halves as one doubled batch, the fused step
+//! update and inpainting) as one encoder, one compute pass, one submit and
+//! one readback; the inverse-dynamics MLP (three small layers on two rows of
+//! the plan) then runs on the host.
+
+use crate::error::{Error, Result};
+use crate::gpu::{gemm::GemmCaps, CallStats, Dispatch, Gpu, Kernel, Recorder};
+use crate::model::temporal_unet::{Input, NetBuffers, TemporalUnet, TemporalUnetConfig};
+use crate::weights::{Expected, ModelFile, ModelMeta};
+use serde::{Deserialize, Serialize};
+use std::collections::HashMap;
+use std::path::Path;
+use std::sync::{Arc, Mutex};
+
+/// `__metadata__.architecture` of a Decision Diffuser model file.
+pub const ARCHITECTURE: &str = "dd_temporal_unet";
+
+/// The diffusion buffers of `GaussianInvDynDiffusion`, all `[N]`.
+pub const SCHEDULE_BUFFERS: &[&str] = &[
+    "betas",
+    "alphas_cumprod",
+    "alphas_cumprod_prev",
+    "sqrt_alphas_cumprod",
+    "sqrt_one_minus_alphas_cumprod",
+    "log_one_minus_alphas_cumprod",
+    "sqrt_recip_alphas_cumprod",
+    "sqrt_recipm1_alphas_cumprod",
+    "posterior_variance",
+    "posterior_log_variance_clipped",
+    "posterior_mean_coef1",
+    "posterior_mean_coef2",
+];
+
+/// `__metadata__.config` of a `dd_temporal_unet` model file.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct DdConfig {
+    /// `observation_dim` (O).
+    pub obs_dim: usize,
+    /// `action_dim` (A).
+    pub action_dim: usize,
+    /// `horizon` (H), not in the checkpoint.
+    pub horizon: usize,
+    pub dim: usize,
+    pub dim_mults: Vec<usize>,
+    /// `hidden_dim` of the inverse-dynamics MLP.
+    pub inv_hidden: usize,
+    /// `n_timesteps` (N).
+    pub n_timesteps: usize,
+    /// The returns value upstream's evaluation conditions on (`test_ret`).
+    #[serde(default = "default_returns")]
+    pub test_ret: f32,
+}
+
+fn default_returns() -> f32 {
+    0.9
+}
+
+impl DdConfig {
+    pub fn unet(&self) -> TemporalUnetConfig {
+        TemporalUnetConfig {
+            obs_dim: self.obs_dim,
+            horizon: self.horizon,
+            dim: self.dim,
+            dim_mults: self.dim_mults.clone(),
+        }
+    }
+
+    /// Shape problems upstream would fail on, one message.
+    pub fn validate(&self) -> std::result::Result<(), String> {
+        let mut bad: Vec<String> = self.unet().validate().err().into_iter().collect();
+        if self.action_dim == 0 || self.inv_hidden == 0 {
+            bad.push("action_dim and inv_hidden must be positive".into());
+        }
+        if self.n_timesteps == 0 {
+            bad.push("n_timesteps must be positive".into());
+        }
+        if !self.test_ret.is_finite() {
+            bad.push(format!("test_ret {} must be finite", self.test_ret));
+        }
+        if bad.is_empty() {
+            Ok(())
+        } else {
+            Err(bad.join("; "))
+        }
+    }
+
+    /// Every tensor of `GaussianInvDynDiffusion.state_dict()`.
+    pub fn expected_tensors(&self) -> Vec<Expected> {
+        let (o, a, h) = (self.obs_dim, self.action_dim, self.inv_hidden);
+        let mut e = self.unet().expected_tensors();
+        for (name, n, k) in [
+            ("inv_model.0", h, 2 * o),
+            ("inv_model.2", h, h),
+            ("inv_model.4", a, h),
+        ] {
+            e.push(Expected::required(format!("{name}.weight"), &[n, k]));
+            e.push(Expected::required(format!("{name}.bias"), &[n]));
+        }
+        for b in SCHEDULE_BUFFERS {
+            e.push(Expected::required(*b, &[self.n_timesteps]));
+        }
+        // Training-only loss weights; converters may drop them.
+        e.push(Expected::optional("loss_fn.weights", &[self.horizon, o]));
+        e
+    }
+}
+
+/// One planning call. Tensors are row-major f32 in the model's normalised space.
+#[derive(Clone, Debug)]
+pub struct DdRequest<'a> {
+    /// [B, O]: the current state, imposed at horizon position 0.
+    pub cond_obs: &'a [f32],
+    /// [B] (or [B, 1]): the returns each row is conditioned on.
+    pub returns: &'a [f32],
+    pub batch: usize,
+    /// Classifier-free guidance w; `None`: the model's default.
+    pub guidance: Option<f32>,
+    /// [B, H, O] standard-normal start (scaled by 0.5 here); else drawn from the seed.
+    pub x_noise: Option<&'a [f32]>,
+    /// [N, B, H, O]: row k is the draw of loop iteration k (t = N-1-k); else drawn.
+    pub step_noise: Option<&'a [f32]>,
+    /// Keys the GPU's Philox draws when no noise is given: counter (element
+    /// of the row in [O, H] order, global batch row, draw), draw 0 for x_K
+    /// and k + 1 for loop iteration k, so a row's plan does not depend on
+    /// the batch size or the chunking.
+    pub seed: u64,
+    /// Also return every state of the chain (upstream `return_diffusion`).
+    pub return_chain: bool,
+}
+
+/// What a planning call returns.
+#[derive(Clone, Debug)]
+pub struct DdOutput {
+    /// [B, H, O]: the planned trajectory (row 0 equals `cond_obs`).
+    pub samples: Vec<f32>,
+    /// [B, 2 O]: `cat[samples[:, 0], samples[:, 1]]`.
+    pub obs_comb: Vec<f32>,
+    /// [B, A]: the inverse-dynamics action (normalised space).
+    pub actions: Vec<f32>,
+    /// [B, N + 1, H, O] when asked: the inpainted start, then each step's state.
+    pub chain: Option<Vec<f32>>,
+    pub stats: CallStats,
+}
+
+/// Both network passes of one guided step, with every module's output.
+#[derive(Clone, Debug)]
+pub struct EpsOutput {
+    /// [B, H, O] each.
+    pub eps_cond: Vec<f32>,
+    pub eps_uncond: Vec<f32>,
+    /// (upstream module name under `model.`, cond [B, C, L], uncond [B, C, L]).
+    pub activations: Vec<(String, Vec<f32>, Vec<f32>)>,
+}
+
+struct Schedule {
+    sqrt_recip: Vec<f32>,
+    sqrt_recipm1: Vec<f32>,
+    coef1: Vec<f32>,
+    coef2: Vec<f32>,
+    log_var: Vec<f32>,
+}
+
+impl Schedule {
+    /// The step's noise std, `(t > 0) * exp(0.5 * log_var[t])` as torch (f32).
+    fn std(&self, t: usize) -> f32 {
+        if t == 0 {
+            0.0
+        } else {
+            ((0.5 * self.log_var[t]) as f64).exp() as f32
+        }
+    }
+}
+
+#[derive(Clone, Copy, PartialEq, Eq, Hash)]
+struct PlanKey {
+    batch: usize,
+    passes: usize,
+    /// Noise draws held at once: N + 1 when given, else 1 (drawn per step).
+    noise_slots: usize,
+    chain: bool,
+}
+
+/// One chunk of a batch: batch rows `b0..b0 + batch`, with an arena that
+/// fits one storage binding.
+struct Chunk {
+    b0: usize,
+    batch: usize,
+    arena: wgpu::Buffer,
+    remb: wgpu::Buffer,
+    rowt: wgpu::Buffer,
+    /// Mish(e) rows and time biases.
+    buffers: (wgpu::Buffer, wgpu::Buffer),
+    net_bg: usize,
+    ddpm_bg: usize,
+    rng_bg: usize,
+    x_off: u32,
+    noise_off: u32,
+    cond_off: u32,
+    chain_off: u32,
+}
+
+/// Buffers and bind groups of one (batch, passes, noise source, chain),
+/// built on first use and reused by every later call with the same key.
+struct Plan {
+    chunks: Vec<Chunk>,
+    recorder: Recorder,
+    bind_groups: Vec<wgpu::BindGroup>,
+    dispatches: Vec<Dispatch>,
+}
+
+/// A Decision Diffuser model loaded onto a device.
+pub struct DecisionDiffuser {
+    gpu: Arc<Gpu>,
+    pub meta: ModelMeta,
+    pub cfg: DdConfig,
+    pub net: TemporalUnet,
+    sched: Schedule,
+    inv: Vec<(Vec<f32>, Vec<f32>, usize, usize)>,
+    gemm: GemmCaps,
+    plans: Mutex<HashMap<PlanKey, Arc<Mutex<Plan>>>>,
+}
+
+fn finite(name: &str, v: &[f32]) -> Result<()> {
+    match v.iter().position(|x| !x.is_finite()) {
+        None => Ok(()),
+        Some(i) => Err(Error::input(
+            name,
+            format!(
+                "value at flat index {i} is {}: expected finite numbers",
+                v[i]
+            ),
+        )),
+    }
+}
+
+/// [B, H, O] -> [B, O, H] (the network's channels-first rows).
+fn to_channels_first(x: &[f32], b: usize, h: usize, o: usize) -> Vec<f32> {
+    let mut out = vec![0.0; x.len()];
+    for r in 0..b {
+        for t in 0..h {
+            for c in 0..o {
+                out[(r * o + c) * h + t] = x[(r * h + t) * o + c];
+            }
+        }
+    }
+    out
+}
+
+/// [B, C, L] -> [B, L, C].
+fn to_channels_last(x: &[f32], b: usize, c: usize, l: usize) -> Vec<f32> {
+    let mut out = vec![0.0; x.len()];
+    for r in 0..b {
+        for ch in 0..c {
+            for t in 0..l {
+                out[(r * l + t) * c + ch] = x[(r * c + ch) * l + t];
+            }
+        }
+    }
+    out
+}
+
+impl DecisionDiffuser {
+    pub fn open(gpu: Arc<Gpu>, path: impl AsRef<Path>) -> Result<Self> {
+        let file = ModelFile::open(path)?;
+        Self::from_file(gpu, &file)
+    }
+
+    pub fn from_file(gpu: Arc<Gpu>, file: &ModelFile) -> Result<Self> {
+        let bad = |reason: String| Error::BadMetadata {
+            path: file.path.clone(),
+            reason,
+        };
+        if file.meta.architecture != ARCHITECTURE {
+            return Err(bad(format!(
+                "architecture {:?} is not a Decision Diffuser model ({ARCHITECTURE:?})",
+                file.meta.architecture
+            )));
+        }
+        let cfg: DdConfig = serde_json::from_value(file.meta.config.clone())
+            .map_err(|e| bad(format!("config of a {ARCHITECTURE} model: {e}")))?;
+        cfg.validate().map_err(bad)?;
+        let g = file.meta.diffusion.guidance;
+        if !g.is_finite() {
+            return Err(bad(format!("default guidance {g} must be finite")));
+        }
+        file.check(&cfg.expected_tensors())?;
+        let get = |n: &str| -> Result<Vec<f32>> { Ok(file.get(n)?.data.clone()) };
+        let sched = Schedule {
+            sqrt_recip: get("sqrt_recip_alphas_cumprod")?,
+            sqrt_recipm1: get("sqrt_recipm1_alphas_cumprod")?,
+            coef1: get("posterior_mean_coef1")?,
+            coef2: get("posterior_mean_coef2")?,
+            log_var: get("posterior_log_variance_clipped")?,
+        };
+        let (o, a, h) = (cfg.obs_dim, cfg.action_dim, cfg.inv_hidden);
+        let mut inv = Vec::new();
+        for (name, n, k) in [
+            ("inv_model.0", h, 2 * o),
+            ("inv_model.2", h, h),
+            ("inv_model.4", a, h),
+        ] {
+            inv.push((
+                get(&format!("{name}.weight"))?,
+                get(&format!("{name}.bias"))?,
+                n,
+                k,
+            ));
+        }
+        let net = TemporalUnet::load(&gpu, file, cfg.unet(), cfg.n_timesteps)?;
+        Ok(DecisionDiffuser {
+            gemm: GemmCaps::of(&gpu),
+            gpu,
+            meta: file.meta.clone(),
+            cfg,
+            net,
+            sched,
+            inv,
+            plans: Mutex::new(HashMap::new()),
+        })
+    }
+
+    pub fn gpu(&self) -> &Arc<Gpu> {
+        &self.gpu
+    }
+
+    /// `inv_model(obs_comb)`: [B, 2 O] -> [B, A]. Linear, ReLU, Linear,
+    /// ReLU, Linear with f64 accumulation, f32 between layers as torch.
+    pub fn inverse_dynamics(&self, obs_comb: &[f32]) -> Vec<f32> {
+        let k0 = 2 * self.cfg.obs_dim;
+        obs_comb
+            .chunks(k0)
+            .flat_map(|row| {
+                let mut x: Vec<f32> = row.to_vec();
+                for (i, (w, b, n, k)) in self.inv.iter().enumerate() {
+                    x = (0..*n)
+                        .map(|r| {
+                            let s = b[r] as f64
+                                + w[r * k..(r + 1) * k]
+                                    .iter()
+                                    .zip(&x)
+                                    .map(|(&a, &v)| a as f64 * v as f64)
+                                    .sum::<f64>();
+                            let s = s as f32;
+                            if i + 1 < self.inv.len() {
+                                s.max(0.0)
+                            } else {
+                                s
+                            }
+                        })
+                        .collect();
+                }
+                x
+            })
+            .collect()
+    }
+
+    /// Arena floats of a chunk of `batch` rows: the network's rows, then x,
+    /// the noise slots, the current state and the optional chain.
+    fn arena_floats(&self, key: &PlanKey, batch: usize) -> usize {
+        let n = batch * self.cfg.obs_dim * self.cfg.horizon;
+        self.net.arena_floats(batch * key.passes)
+            + (1 + key.noise_slots) * n
+            + batch * self.cfg.obs_dim
+            + if key.chain {
+                (self.cfg.n_timesteps + 1) * n
+            } else {
+                0
+            }
+    }
+
+    /// Batch rows per chunk: the most whose arena fits one binding.
+    fn chunk_rows(&self, key: &PlanKey) -> Result<usize> {
+        let per_row = self.arena_floats(key, 1) as u64 * 4;
+        let limit = self.gpu.max_binding().min(u32::MAX as u64 / 2);
+        let rows = (limit / per_row) as usize;
+        if rows == 0 {
+            return Err(Error::TooLarge(format!(
+                "one batch row needs a {per_row}-byte activation arena; this device binds at \
+                 most {} bytes ({})",
+                self.gpu.max_binding(),
+                self.gpu.adapter.name
+            )));
+        }
+        Ok(rows.min(key.batch))
+    }
+
+    fn plan(&self, key: PlanKey) -> Result<Arc<Mutex<Plan>>> {
+        let mut plans = self.plans.lock().unwrap();
+        if let Some(p) = plans.get(&key) {
+            return Ok(p.clone());
+        }
+        let gpu = &self.gpu;
+        let c = &self.cfg;
+        let per_chunk = self.chunk_rows(&key)?;
+        let mut chunks = Vec::new();
+        let mut b0 = 0;
+        while b0 < key.batch {
+            let b = per_chunk.min(key.batch - b0);
+            let n = b * c.obs_dim * c.horizon;
+            let x_off = self.net.arena_floats(b * key.passes);
+            let noise_off = x_off + n;
+            let cond_off = noise_off + key.noise_slots * n;
+            let chain_off = cond_off + b * c.obs_dim;
+            chunks.push(Chunk {
+                b0,
+                batch: b,
+                arena: gpu.storage("dd arena", self.arena_floats(&key, b) as u64 * 4),
+                remb: gpu.storage("returns embedding", (b * c.dim * 4) as u64),
+                rowt: gpu.storage("row timesteps", (b * key.passes * 4) as u64),
+                buffers: self.net.plan_buffers(gpu, b * key.passes),
+                net_bg: 0,
+                ddpm_bg: 0,
+                rng_bg: 0,
+                x_off: x_off as u32,
+                noise_off: noise_off as u32,
+                cond_off: cond_off as u32,
+                chain_off: chain_off as u32,
+            });
+            b0 += b;
+        }
+        let per_chain = c.n_timesteps * (self.net.dispatches_per_eval() + 2) + 2;
+        let recorder = Recorder::new(gpu.clone(), (per_chain * chunks.len()) as u64);
+        let mut plan = Plan {
+            chunks,
+            recorder,
+            bind_groups: Vec::new(),
+            dispatches: Vec::new(),
+        };
+        self.rebind(&mut plan);
+        let plan = Arc::new(Mutex::new(plan));
+        plans.insert(key, plan.clone());
+        Ok(plan)
+    }
+
+    /// (Re)creates every bind group; only when buffers were (re)allocated.
+    fn rebind(&self, plan: &mut Plan) {
+        let gpu = &self.gpu;
+        let params = &plan.recorder.params;
+        plan.bind_groups.clear();
+        for ch in &mut plan.chunks {
+            ch.net_bg = self.net.bind(
+                gpu,
+                params,
+                &NetBuffers {
+                    arena: &ch.arena,
+                    e: &ch.buffers.0,
+                    tb: &ch.buffers.1,
+                    remb: &ch.remb,
+                    rowt: &ch.rowt,
+                },
+                &mut plan.bind_groups,
+            );
+            ch.ddpm_bg = plan.bind_groups.len();
+            plan.bind_groups
+                .push(gpu.bind(Kernel::Ddpm, params, &[&ch.arena]));
+            ch.rng_bg = plan.bind_groups.len();
+            plan.bind_groups
+                .push(gpu.bind(Kernel::Rng, params, &[&ch.arena]));
+        }
+    }
+
+    /// Runs the plan's dispatches with one submit; returns, per chunk, the
+    /// regions `region(chunk)` names as (offset, floats), read back once.
+    fn run(
+        &self,
+        plan: &mut Plan,
+        region: impl Fn(&Chunk) -> Vec<(u32, usize)>,
+    ) -> Result<Vec<Vec<Vec<f32>>>> {
+        if !plan.recorder.ensure_capacity(plan.dispatches.len() as u64) {
+            self.rebind(plan);
+        }
+        let mut outputs = Vec::new();
+        let mut sizes = Vec::new();
+        for ch in &plan.chunks {
+            let regions = region(ch);
+            for &(off, floats) in &regions {
+                outputs.push((&ch.arena, off as u64 * 4, floats as u64 * 4));
+            }
+            sizes.push(regions.iter().map(|r| r.1).collect::<Vec<_>>());
+        }
+        let flat = plan
+            .recorder
+            .run(&plan.bind_groups, &plan.dispatches, &outputs)?;
+        let mut at = 0;
+        Ok(sizes
+            .into_iter()
+            .map(|s| {
+                s.into_iter()
+                    .map(|floats| {
+                        at += floats;
+                        flat[at - floats..at].to_vec()
+                    })
+                    .collect()
+            })
+            .collect())
+    }
+
+    /// Writes each chunk's rows of `returns` (as Mish(returns_emb)) and
+    /// `cond_obs`, and `state(chunk)` at x_off.
+    fn upload(
+        &self,
+        plan: &Plan,
+        returns: &[f32],
+        cond_obs: &[f32],
+        state: impl Fn(&Chunk) -> Vec<f32>,
+    ) {
+        let q = &self.gpu.queue;
+        let o = self.cfg.obs_dim;
+        for ch in &plan.chunks {
+            let rows = ch.b0..ch.b0 + ch.batch;
+            q.write_buffer(
+                &ch.remb,
+                0,
+                bytemuck::cast_slice(&self.net.returns_table(&returns[rows.clone()])),
+            );
+            q.write_buffer(
+                &ch.arena,
+                ch.cond_off as u64 * 4,
+                bytemuck::cast_slice(&cond_obs[rows.start * o..rows.end * o]),
+            );
+            let s = state(ch);
+            if !s.is_empty() {
+                q.write_buffer(&ch.arena, ch.x_off as u64 * 4, bytemuck::cast_slice(&s));
+            }
+        }
+    }
+    fn check_common(
+        &self,
+        cond_or_x: (&str, &[f32], usize),
+        returns: &[f32],
+        batch: usize,
+    ) -> Result<()> {
+        if batch == 0 {
+            return Err(Error::input("batch", "is 0: expected at least one row"));
+        }
+        let (name, v, per) = cond_or_x;
+        if v.len() != batch * per {
+            return Err(Error::input(
+                name,
+                format!(
+                    "has {} values: expected {} (batch {batch} x {per})",
+                    v.len(),
+                    batch * per
+                ),
+            ));
+        }
+        finite(name, v)?;
+        if returns.len() != batch {
+            return Err(Error::input(
+                "returns",
+                format!(
+                    "has {} values: expected one per batch row ({batch})",
+                    returns.len()
+                ),
+            ));
+        }
+        finite("returns", returns)
+    }
+
+    /// One planning run (upstream `conditional_sample` + the evaluation's
+    /// inverse dynamics): one submit, one readback, whatever the chunking.
+    pub fn sample(&self, r: &DdRequest) -> Result<DdOutput> {
+        let c = &self.cfg;
+        let (b, h, o) = (r.batch, c.horizon, c.obs_dim);
+        let steps = c.n_timesteps;
+        self.check_common(("cond_obs", r.cond_obs, o), r.returns, b)?;
+        let per = h * o;
+        let n = b * per;
+        if let Some(x) = r.x_noise {
+            if x.len() != n {
+                return Err(Error::input(
+                    "x_noise",
+                    format!(
+                        "has {} values: expected [B={b}, H={h}, O={o}] = {n}",
+                        x.len()
+                    ),
+                ));
+            }
+            finite("x_noise", x)?;
+        }
+        if let Some(z) = r.step_noise {
+            if z.len() != steps * n {
+                return Err(Error::input(
+                    "step_noise",
+                    format!(
+                        "has {} values: expected [N={steps}, B={b}, H={h}, O={o}] = {}",
+                        z.len(),
+                        steps * n
+                    ),
+                ));
+            }
+            finite("step_noise", z)?;
+        }
+        if r.x_noise.is_some() != r.step_noise.is_some() {
+            return Err(Error::input(
+                if r.x_noise.is_some() {
+                    "step_noise"
+                } else {
+                    "x_noise"
+                },
+                "give both x_noise and step_noise, or neither (then both are drawn from the seed)",
+            ));
+        }
+        let w = r.guidance.unwrap_or(self.meta.diffusion.guidance);
+        if !w.is_finite() || w.abs() > 1e3 {
+            return Err(Error::option(
+                "guidance",
+                format!("{w}: expected a finite number within +-1000"),
+            ));
+        }
+        // w = 1 is the conditional pass alone, w = 0 the unconditional one
+        // (upstream runs both and combines; the results differ by rounding).
+        let (passes, cond) = if w == 1.0 {
+            (1, true)
+        } else if w == 0.0 {
+            (1, false)
+        } else {
+            (2, true)
+        };
+        let key = PlanKey {
+            batch: b,
+            passes,
+            noise_slots: if r.x_noise.is_some() { steps + 1 } else { 1 },
+            chain: r.return_chain,
+        };
+        let plan = self.plan(key)?;
+        let mut plan = plan.lock().unwrap();
+        let plan = &mut *plan;
+
+        // Given noise: this chunk's rows of every draw, channels-first, in
+        // the slots after x (the first is x_K's).
+        let noise = |ch: &Chunk| -> Vec<f32> {
+            let (Some(x), Some(z)) = (r.x_noise, r.step_noise) else {
+                return Vec::new();
+            };
+            let rows = ch.b0 * per..(ch.b0 + ch.batch) * per;
+            let mut all = vec![0.0; ch.batch * per];
+            all.extend(to_channels_first(&x[rows.clone()], ch.batch, h, o));
+            for k in 0..steps {
+                let zk = &z[k * n..(k + 1) * n];
+                all.extend(to_channels_first(&zk[rows.clone()], ch.batch, h, o));
+            }
+            all
+        };
+        self.upload(plan, r.returns, r.cond_obs, noise);
+
+        let mut ds = std::mem::take(&mut plan.dispatches);
+        ds.clear();
+        for ch in &plan.chunks {
+            let nc = (ch.batch * per) as u32;
+            let chain_at = |k: usize| {
+                if r.return_chain {
+                    ch.chain_off + k as u32 * nc
+                } else {
+                    u32::MAX
+                }
+            };
+            // Draw k (0: x_K, k + 1: loop iteration k) for this chunk's rows.
+            let noise_at = |k: usize, ds: &mut Vec<Dispatch>| -> u32 {
+                if r.x_noise.is_some() {
+                    return ch.noise_off + k as u32 * nc;
+                }
+                ds.push(Dispatch::new(
+                    Kernel::Rng,
+                    ch.rng_bg,
+                    &[
+                        nc,
+                        per as u32,
+                        ch.b0 as u32,
+                        k as u32,
+                        r.seed as u32,
+                        (r.seed >> 32) as u32,
+                        ch.noise_off,
+                        1f32.to_bits(),
+                    ],
+                    nc as u64,
+                ));
+                ch.noise_off
+            };
+            let z0 = noise_at(0, &mut ds);
+            ds.push(self.step_dispatch(ch, passes, w, (0, 0), z0, chain_at(0)));
+            let input = Input {
+                off: ch.x_off,
+                batch: ch.batch,
+            };
+            let cond_rows = if cond { ch.batch } else { 0 };
+            for k in 0..steps {
+                let t = steps - 1 - k;
+                self.net.encode(
+                    &self.gemm,
+                    ch.net_bg,
+                    ch.batch * passes,
+                    cond_rows,
+                    t,
+                    false,
+                    input,
+                    &mut ds,
+                );
+                let z = noise_at(k + 1, &mut ds);
+                ds.push(self.step_dispatch(ch, passes, w, (1, t), z, chain_at(k + 1)));
+            }
+        }
+        plan.dispatches = ds;
+        let chain = r.return_chain;
+        let out = self.run(plan, |ch| {
+            let nc = ch.batch * per;
+            let mut v = vec![(ch.x_off, nc)];
+            if chain {
+                v.push((ch.chain_off, (steps + 1) * nc));
+            }
+            v
+        })?;
+        let mut stats = plan.recorder.stats;
+        stats.evals = steps;
+        stats.chunks = plan.chunks.len();
+        stats.network_dispatches = plan.chunks.len() * steps * self.net.dispatches_per_eval();
+
+        let mut samples = Vec::with_capacity(n);
+        let mut chain_out = r.return_chain.then(|| vec![0.0; (steps + 1) * n]);
+        for (ch, regions) in plan.chunks.iter().zip(&out) {
+            samples.extend(to_channels_last(&regions[0], ch.batch, o, h));
+            if let Some(all) = chain_out.as_mut() {
+                // [N+1, b, O, H] -> [B, N+1, H, O].
+                let nc = ch.batch * per;
+                for k in 0..=steps {
+                    let s = to_channels_last(&regions[1][k * nc..(k + 1) * nc], ch.batch, o, h);
+                    for row in 0..ch.batch {
+                        let at = ((ch.b0 + row) * (steps + 1) + k) * per;
+                        all[at..at + per].copy_from_slice(&s[row * per..(row + 1) * per]);
+                    }
+                }
+            }
+        }
+        let obs_comb: Vec<f32> = (0..b)
+            .flat_map(|row| samples[row * per..row * per + 2 * o].to_vec())
+            .collect();
+        let actions = self.inverse_dynamics(&obs_comb);
+        Ok(DdOutput {
+            samples,
+            obs_comb,
+            actions,
+            chain: chain_out,
+            stats,
+        })
+    }
+
+    /// The fused DDPM update (mode 1) at timestep t, or the chain's start
+    /// (mode 0), for a chunk whose eps the network wrote for `passes` halves.
+    fn step_dispatch(
+        &self,
+        ch: &Chunk,
+        passes: usize,
+        w: f32,
+        (mode, t): (u32, usize),
+        noise: u32,
+        chain: u32,
+    ) -> Dispatch {
+        let (h, o) = (self.cfg.horizon, self.cfg.obs_dim);
+        let n = ch.batch * h * o;
+        let s = &self.sched;
+        let (sr, srm1, c1, c2, std) = if mode == 0 {
+            (0.0, 0.0, 0.0, 0.0, 0.0)
+        } else {
+            (
+                s.sqrt_recip[t],
+                s.sqrt_recipm1[t],
+                s.coef1[t],
+                s.coef2[t],
+                s.std(t),
+            )
+        };
+        Dispatch::new(
+            Kernel::Ddpm,
+            ch.ddpm_bg,
+            &[
+                n as u32,
+                (o * h) as u32,
+                h as u32,
+                o as u32,
+                ch.batch as u32,
+                passes as u32,
+                mode,
+                ch.x_off,
+                self.net.eps_offset(ch.batch * passes),
+                noise,
+                ch.cond_off,
+                chain,
+                w.to_bits(),
+                sr.to_bits(),
+                srm1.to_bits(),
+                c1.to_bits(),
+                c2.to_bits(),
+                std.to_bits(),
+            ],
+            n as u64,
+        )
+    }
+
+    /// One upstream `p_sample` at timestep `t` from `x_t` [B, H, O] with the
+    /// step's standard-normal draw `noise` [B, H, O], then the inpainting of
+    /// row 0 with `cond_obs` (`x_prev` of the p_sample_step fixtures), both
+    /// CFG passes at guidance `w`. One submit.
+    pub fn p_sample(
+        &self,
+        x_t: &[f32],
+        cond_obs: &[f32],
+        returns: &[f32],
+        t: usize,
+        noise: &[f32],
+        w: f32,
+    ) -> Result<Vec<f32>> {
+        let c = &self.cfg;
+        let (h, o) = (c.horizon, c.obs_dim);
+        let per = h * o;
+        let b = returns.len();
+        self.check_common(("cond_obs", cond_obs, o), returns, b)?;
+        for (name, v) in [("x_t", x_t), ("noise", noise)] {
+            if v.len() != b * per {
+                return Err(Error::input(
+                    name,
+                    format!("has {} values: expected [B={b}, H={h}, O={o}]", v.len()),
+                ));
+            }
+            finite(name, v)?;
+        }
+        if t >= c.n_timesteps {
+            return Err(Error::input(
+                "t",
+                format!("timestep {t}: expected 0 to {}", c.n_timesteps - 1),
+            ));
+        }
+        if !w.is_finite() {
+            return Err(Error::option(
+                "guidance",
+                format!("{w}: expected a finite number"),
+            ));
+        }
+        let key = PlanKey {
+            batch: b,
+            passes: 2,
+            noise_slots: 1,
+            chain: false,
+        };
+        let plan = self.plan(key)?;
+        let mut plan = plan.lock().unwrap();
+        let plan = &mut *plan;
+        // x then its noise slot, which follows it.
+        self.upload(plan, returns, cond_obs, |ch| {
+            let rows = ch.b0 * per..(ch.b0 + ch.batch) * per;
+            let mut s = to_channels_first(&x_t[rows.clone()], ch.batch, h, o);
+            s.extend(to_channels_first(&noise[rows], ch.batch, h, o));
+            s
+        });
+        let mut ds = Vec::new();
+        for ch in &plan.chunks {
+            let input = Input {
+                off: ch.x_off,
+                batch: ch.batch,
+            };
+            self.net.encode(
+                &self.gemm,
+                ch.net_bg,
+                2 * ch.batch,
+                ch.batch,
+                t,
+                false,
+                input,
+                &mut ds,
+            );
+            ds.push(self.step_dispatch(ch, 2, w, (1, t), ch.noise_off, u32::MAX));
+        }
+        plan.dispatches = ds;
+        let out = self.run(plan, |ch| vec![(ch.x_off, ch.batch * per)])?;
+        Ok(plan
+            .chunks
+            .iter()
+            .zip(&out)
+            .flat_map(|(ch, r)| to_channels_last(&r[0], ch.batch, o, h))
+            .collect())
+    }
+
+    /// The two network passes of a guided step on `x` [B, H, O], row i at
+    /// timestep `t[i]` with returns `returns[i]`, and every module's output
+    /// (a diagnostic of the network alone; one submit).
+    pub fn eps(&self, x: &[f32], t: &[usize], returns: &[f32]) -> Result<EpsOutput> {
+        let c = &self.cfg;
+        let (h, o) = (c.horizon, c.obs_dim);
+        let per = h * o;
+        let b = t.len();
+        self.check_common(("x", x, per), returns, b)?;
+        if let Some(&bad) = t.iter().find(|&&v| v >= c.n_timesteps) {
+            return Err(Error::input(
+                "t",
+                format!("timestep {bad}: expected 0 to {}", c.n_timesteps - 1),
+            ));
+        }
+        let key = PlanKey {
+            batch: b,
+            passes: 2,
+            noise_slots: 1,
+            chain: false,
+        };
+        let plan = self.plan(key)?;
+        let mut plan = plan.lock().unwrap();
+        let plan = &mut *plan;
+        let cond_obs = vec![0.0; b * o];
+        self.upload(plan, returns, &cond_obs, |ch| {
+            to_channels_first(&x[ch.b0 * per..(ch.b0 + ch.batch) * per], ch.batch, h, o)
+        });
+        let q = &self.gpu.queue;
+        let mut ds = Vec::new();
+        for ch in &plan.chunks {
+            // Both halves of row i at t[i].
+            let rt = &t[ch.b0..ch.b0 + ch.batch];
+            let rowt: Vec<u32> = rt.iter().chain(rt).map(|&v| v as u32).collect();
+            q.write_buffer(&ch.rowt, 0, bytemuck::cast_slice(&rowt));
+            let input = Input {
+                off: ch.x_off,
+                batch: ch.batch,
+            };
+            self.net.encode(
+                &self.gemm,
+                ch.net_bg,
+                2 * ch.batch,
+                ch.batch,
+                0,
+                true,
+                input,
+                &mut ds,
+            );
+        }
+        plan.dispatches = ds;
+        let out = self.run(plan, |ch| vec![(0, self.net.arena_floats(2 * ch.batch))])?;
+        // (off, bs, c, l) views of one chunk's arena, its cond or uncond half.
+        let mut eps_cond = Vec::new();
+        let mut eps_uncond = Vec::new();
+        let mut acts: Vec<(String, Vec<f32>, Vec<f32>)> = Vec::new();
+        for (ch, r) in plan.chunks.iter().zip(&out) {
+            let arena = &r[0];
+            let rows = 2 * ch.batch;
+            let view = |off: usize, bs: usize, c: usize, l: usize, half: usize| -> Vec<f32> {
+                (half * ch.batch..(half + 1) * ch.batch)
+                    .flat_map(|row| arena[off + row * bs..off + row * bs + c * l].to_vec())
+                    .collect()
+            };
+            let e = self.net.eps_offset(rows) as usize;
+            eps_cond.extend(to_channels_last(&view(e, per, o, h, 0), ch.batch, o, h));
+            eps_uncond.extend(to_channels_last(&view(e, per, o, h, 1), ch.batch, o, h));
+            for (i, (name, off, bs, c, l)) in self.net.module_outputs(rows).into_iter().enumerate()
+            {
+                if acts.len() <= i {
+                    acts.push((name, Vec::new(), Vec::new()));
+                }
+                acts[i].1.extend(view(off, bs, c, l, 0));
+                acts[i].2.extend(view(off, bs, c, l, 1));
+            }
+        }
+        Ok(EpsOutput {
+            eps_cond,
+            eps_uncond,
+            activations: acts,
+        })
+    }
+}
