@@ -165,3 +165,59 @@ fn integer_inputs_are_refused_with_the_tensor_named() {
         "{e}"
     );
 }
+
+#[test]
+fn bench_prints_the_contract_fields_and_a_kernel_profile() {
+    let dir = scratch("cli_bench");
+    let tiny = convert(&dir, "tiny");
+    let out = run_ok(
+        scoreflow()
+            .arg("bench")
+            .arg(&tiny)
+            .args(["--batch", "1,3", "--guidance", "1,1.25"])
+            .args(["--min-iters", "2", "--seconds", "0", "--profile"]),
+    );
+    let rows: Vec<serde_json::Value> = out
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(rows.len(), 4, "{out}");
+    for (r, (batch, guidance)) in rows.iter().zip([(1, 1.0), (1, 1.25), (3, 1.0), (3, 1.25)]) {
+        for key in [
+            "adapter",
+            "model",
+            "sampler",
+            "median_s",
+            "p99_s",
+            "actions_per_s",
+        ] {
+            assert!(!r[key].is_null(), "{key} missing: {r}");
+        }
+        assert_eq!(r["batch"], batch);
+        assert_eq!(r["guidance"].as_f64(), Some(guidance));
+        assert_eq!(r["steps"], 3);
+        assert!(r["p99_s"].as_f64() >= r["median_s"].as_f64());
+        assert_eq!(r["submits_per_call"], 1);
+        assert_eq!(r["readbacks_per_call"], 1);
+        assert_eq!(r["passes_per_call"], 1);
+        // tiny has 2 layers: 7 each plus embedding, gather, LayerNorm, head.
+        assert_eq!(r["layers"], 2);
+        assert_eq!(r["dispatches_per_eval"].as_f64(), Some(18.0));
+        // Where the adapter has timestamps: every kernel the call ran, in ms.
+        if let Some(kernels) = r["kernel_ms"].as_object() {
+            for k in [
+                "Linear",
+                "LayerNorm",
+                "Attention",
+                "BesoEmbed",
+                "Precond",
+                "GatherRows",
+            ] {
+                let ms = kernels[k].as_f64().unwrap_or(-1.0);
+                assert!(ms >= 0.0 && ms.is_finite(), "{k}: {ms}");
+            }
+            let sum: f64 = kernels.values().map(|v| v.as_f64().unwrap()).sum();
+            assert!(sum > 0.0 && r["device_ms"].as_f64().unwrap() > 0.0);
+        }
+    }
+}

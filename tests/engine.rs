@@ -213,3 +213,24 @@ fn ddim_updates_are_fused_into_the_denoiser_output() {
     assert_eq!(out.stats.network_dispatches, 3 * (4 + 7 * 2));
     assert_eq!(out.stats.dispatches, out.stats.network_dispatches);
 }
+
+#[test]
+fn profiling_times_every_dispatch_and_changes_no_result() {
+    let case = cases()
+        .into_iter()
+        .find(|c| c.name == "tiny_cfg15_ddim_exp3")
+        .unwrap();
+    let model = load_model("tiny");
+    let plain = model.sample(&case.request()).unwrap();
+    assert!(plain.profile.is_empty());
+    model.set_profiling(true);
+    let timed = model.sample(&case.request()).unwrap();
+    model.set_profiling(false);
+    assert_eq!(plain.x0, timed.x0);
+    if model.gpu().timestamps {
+        assert_eq!(timed.profile.len(), timed.stats.dispatches);
+        assert!(timed.profile.iter().all(|p| p.2.is_finite() && p.2 >= 0.0));
+        assert!(timed.profile.iter().map(|p| p.2).sum::<f64>() > 0.0);
+    }
+    assert!(model.sample(&case.request()).unwrap().profile.is_empty());
+}
