@@ -53,6 +53,12 @@ pub const VARIANTS: &[Variant] = &[
         file: "attention_sg8.wgsl",
         source: include_str!("../../shaders/attention_sg8.wgsl"),
     },
+    Variant {
+        kernel: Kernel::Conv1d,
+        variant: CONV1D_SG8,
+        file: "conv1d_sg8.wgsl",
+        source: include_str!("../../shaders/conv1d_sg8.wgsl"),
+    },
 ];
 
 /// LayerNorm with one subgroup per row (any subgroup size).
@@ -60,6 +66,9 @@ pub const LAYERNORM_SUBGROUP: u32 = 1;
 /// Attention for at most [`ATTENTION_SG8_TOKENS`] tokens, subgroups of exactly 8.
 pub const ATTENTION_SG8: u32 = 1;
 pub const ATTENTION_SG8_TOKENS: usize = 16;
+/// Conv1d with stride 1 and at most [`CONV1D_SG8_TAPS`] taps, subgroups of exactly 8.
+pub const CONV1D_SG8: u32 = 1;
+pub const CONV1D_SG8_TAPS: usize = 5;
 
 pub struct Variant {
     pub kernel: Kernel,
@@ -73,7 +82,7 @@ impl Variant {
     pub fn fits(&self, subgroups: Option<(u32, u32)>) -> bool {
         matches!(
             (self.kernel, subgroups),
-            (Kernel::LayerNorm, Some(_)) | (Kernel::Attention, Some((8, 8)))
+            (Kernel::LayerNorm, Some(_)) | (Kernel::Attention | Kernel::Conv1d, Some((8, 8)))
         )
     }
 }

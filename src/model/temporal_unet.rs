@@ -14,6 +14,7 @@
 //! time and returns MLPs run on the host in f64 (they depend only on t and on
 //! the returns value): the time MLP is tabulated for every t at load.
 
+use crate::gpu::kernels::{CONV1D_SG8, CONV1D_SG8_TAPS};
 use crate::gpu::{gemm, Dispatch, Gpu, Kernel};
 use crate::weights::{Expected, ModelFile};
 use crate::{Error, Result};
@@ -425,6 +426,8 @@ pub struct NetBuffers<'a> {
 /// TemporalUnet weights resident on the GPU, and the op list of one pass.
 pub struct TemporalUnet {
     pub cfg: TemporalUnetConfig,
+    /// Stride-1 convs run conv1d_sg8.wgsl (8-lane subgroups).
+    conv_sg8: bool,
     /// Per conv: [W (co, ci, k); bias]; per GroupNorm: [weight; bias].
     layers: Vec<wgpu::Buffer>,
     ops: Vec<Op>,
@@ -811,6 +814,7 @@ impl TemporalUnet {
             + time_b.size()
             + temb.size();
         Ok(TemporalUnet {
+            conv_sg8: gpu.has_variant(Kernel::Conv1d, CONV1D_SG8),
             cfg,
             layers,
             ops,
@@ -1005,7 +1009,7 @@ impl TemporalUnet {
                     debug_assert!(*transposed || 3 * stride + k <= 12);
                     let x = self.view(src, rows, Some(input));
                     let y = self.view(output, rows, Some(input));
-                    out.push(Dispatch::new(
+                    let mut conv = Dispatch::new(
                         Kernel::Conv1d,
                         bg,
                         &[
@@ -1027,7 +1031,13 @@ impl TemporalUnet {
                         ],
                         // 4 output positions per invocation.
                         (rows * co * lout.div_ceil(4)) as u64,
-                    ));
+                    );
+                    if self.conv_sg8 && *stride == 1 && !*transposed && *k <= CONV1D_SG8_TAPS {
+                        // 8 channels x 8 positions per 8-lane subgroup.
+                        conv.variant = CONV1D_SG8;
+                        conv.invocations = (rows * co.div_ceil(8) * lout.div_ceil(8) * 8) as u64;
+                    }
+                    out.push(conv);
                 }
                 Op::Norm {
                     c,

@@ -1,0 +1,125 @@
+// Conv1d with stride 1 and k <= 5 (TemporalUnet's k=5 pad 2 and k=1 convs)
+// on adapters whose subgroups have exactly 8 lanes (lavapipe). Same Params
+// and bindings as conv1d.wgsl, whose other cases (stride 2, transposed) it
+// leaves to that kernel.
+//
+// Why: on llvmpipe a storage load whose address differs per lane is a loop
+// over the lanes, while subgroupBroadcast with a constant lane is nearly
+// free (docs/lavapipe-gemm.md). One subgroup computes 8 output channels x 8
+// positions: per input channel, lanes load the 12-value input window once
+// (two loads each) and broadcast it, and each lane loads its channel's k
+// taps, so 7 loads per lane feed 8 k FMAs. Sums run over ci, then the taps,
+// as conv1d.wgsl.
+
+struct Params {
+    rows: u32,      // batch rows
+    ci: u32,
+    co: u32,
+    lin: u32,
+    lout: u32,
+    k: u32,
+    stride: u32,    // 1 here
+    pad: u32,
+    transposed: u32, // 0 here
+    in_off: u32,
+    in_bs: u32,
+    in_mod: u32,     // input row = b % in_mod (both CFG halves read one x)
+    out_off: u32,
+    out_bs: u32,
+    bias_off: u32,   // where the bias starts in w
+}
+
+@group(0) @binding(0) var<uniform> p: Params;
+@group(0) @binding(1) var<storage, read> w: array<f32>;
+@group(0) @binding(2) var<storage, read_write> act: array<f32>;
+
+// Input position l0 - pad + j of channel row `xrow`, zero outside [0, lin).
+fn input(xrow: u32, first: i32, j: u32) -> f32 {
+    let pos = first + i32(j);
+    var v = 0.0;
+    if (pos >= 0 && pos < i32(p.lin)) {
+        v = act[xrow + u32(pos)];
+    }
+    return v;
+}
+
+fn taps4(v: array<f32, 12>, at: u32) -> vec4<f32> {
+    return vec4<f32>(v[at], v[at + 1u], v[at + 2u], v[at + 3u]);
+}
+
+@compute @workgroup_size(64)
+fn main(
+    @builtin(workgroup_id) wg: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+    @builtin(subgroup_id) sg: u32,
+    @builtin(subgroup_invocation_id) lane: u32,
+) {
+    // One (row, 8 channels, 8 positions) unit per subgroup, 8 per workgroup.
+    let unit = (wg.x + wg.y * nwg.x) * 8u + sg;
+    let cblocks = (p.co + 7u) / 8u;
+    let lblocks = (p.lout + 7u) / 8u;
+    if (unit >= p.rows * cblocks * lblocks) {
+        return;
+    }
+    let b = unit / (cblocks * lblocks);
+    let c = ((unit / lblocks) % cblocks) * 8u + lane;
+    let l0 = (unit % lblocks) * 8u;
+    let cw = min(c, p.co - 1u); // channels past co load the last one's taps
+    let x0 = p.in_off + (b % p.in_mod) * p.in_bs;
+    let first = i32(l0) - i32(p.pad);
+    var lo = vec4<f32>(0.0);
+    var hi = vec4<f32>(0.0);
+    for (var i = 0u; i < p.ci; i++) {
+        let xrow = x0 + i * p.lin;
+        let xa = input(xrow, first, lane);
+        let xb = input(xrow, first, 8u + (lane & 3u));
+        let v = array<f32, 12>(
+            subgroupBroadcast(xa, 0u), subgroupBroadcast(xa, 1u),
+            subgroupBroadcast(xa, 2u), subgroupBroadcast(xa, 3u),
+            subgroupBroadcast(xa, 4u), subgroupBroadcast(xa, 5u),
+            subgroupBroadcast(xa, 6u), subgroupBroadcast(xa, 7u),
+            subgroupBroadcast(xb, 0u), subgroupBroadcast(xb, 1u),
+            subgroupBroadcast(xb, 2u), subgroupBroadcast(xb, 3u),
+        );
+        let wrow = (cw * p.ci + i) * p.k;
+        // Taps unrolled with uniform guards: k is the same for every lane.
+        if (p.k > 0u) {
+            let t = w[wrow];
+            lo = fma(vec4<f32>(t), taps4(v, 0u), lo);
+            hi = fma(vec4<f32>(t), taps4(v, 4u), hi);
+        }
+        if (p.k > 1u) {
+            let t = w[wrow + 1u];
+            lo = fma(vec4<f32>(t), taps4(v, 1u), lo);
+            hi = fma(vec4<f32>(t), taps4(v, 5u), hi);
+        }
+        if (p.k > 2u) {
+            let t = w[wrow + 2u];
+            lo = fma(vec4<f32>(t), taps4(v, 2u), lo);
+            hi = fma(vec4<f32>(t), taps4(v, 6u), hi);
+        }
+        if (p.k > 3u) {
+            let t = w[wrow + 3u];
+            lo = fma(vec4<f32>(t), taps4(v, 3u), lo);
+            hi = fma(vec4<f32>(t), taps4(v, 7u), hi);
+        }
+        if (p.k > 4u) {
+            let t = w[wrow + 4u];
+            lo = fma(vec4<f32>(t), taps4(v, 4u), lo);
+            hi = fma(vec4<f32>(t), taps4(v, 8u), hi);
+        }
+    }
+    if (c >= p.co) {
+        return;
+    }
+    let bias = w[p.bias_off + c];
+    let out = p.out_off + b * p.out_bs + c * p.lout + l0;
+    for (var j = 0u; j < 4u; j++) {
+        if (l0 + j < p.lout) {
+            act[out + j] = lo[j] + bias;
+        }
+        if (l0 + 4u + j < p.lout) {
+            act[out + 4u + j] = hi[j] + bias;
+        }
+    }
+}
