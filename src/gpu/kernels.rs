@@ -59,6 +59,12 @@ pub const VARIANTS: &[Variant] = &[
         file: "conv1d_sg8.wgsl",
         source: include_str!("../../shaders/conv1d_sg8.wgsl"),
     },
+    Variant {
+        kernel: Kernel::GroupNorm,
+        variant: GROUPNORM_SUBGROUP,
+        file: "groupnorm_sg.wgsl",
+        source: include_str!("../../shaders/groupnorm_sg.wgsl"),
+    },
 ];
 
 /// LayerNorm with one subgroup per row (any subgroup size).
@@ -69,6 +75,8 @@ pub const ATTENTION_SG8_TOKENS: usize = 16;
 /// Conv1d with stride 1 and at most [`CONV1D_SG8_TAPS`] taps, subgroups of exactly 8.
 pub const CONV1D_SG8: u32 = 1;
 pub const CONV1D_SG8_TAPS: usize = 5;
+/// GroupNorm with one subgroup per (row, group), subgroups of exactly 8.
+pub const GROUPNORM_SUBGROUP: u32 = 1;
 
 pub struct Variant {
     pub kernel: Kernel,
@@ -82,7 +90,11 @@ impl Variant {
     pub fn fits(&self, subgroups: Option<(u32, u32)>) -> bool {
         matches!(
             (self.kernel, subgroups),
-            (Kernel::LayerNorm, Some(_)) | (Kernel::Attention | Kernel::Conv1d, Some((8, 8)))
+            (Kernel::LayerNorm, Some(_))
+                | (
+                    Kernel::Attention | Kernel::Conv1d | Kernel::GroupNorm,
+                    Some((8, 8))
+                )
         )
     }
 }

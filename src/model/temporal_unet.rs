@@ -14,7 +14,7 @@
 //! time and returns MLPs run on the host in f64 (they depend only on t and on
 //! the returns value): the time MLP is tabulated for every t at load.
 
-use crate::gpu::kernels::{CONV1D_SG8, CONV1D_SG8_TAPS};
+use crate::gpu::kernels::{CONV1D_SG8, CONV1D_SG8_TAPS, GROUPNORM_SUBGROUP};
 use crate::gpu::{gemm, Dispatch, Gpu, Kernel};
 use crate::weights::{Expected, ModelFile};
 use crate::{Error, Result};
@@ -428,6 +428,8 @@ pub struct TemporalUnet {
     pub cfg: TemporalUnetConfig,
     /// Stride-1 convs run conv1d_sg8.wgsl (8-lane subgroups).
     conv_sg8: bool,
+    /// (row, group) units per workgroup of groupnorm_sg.wgsl (None: groupnorm.wgsl).
+    gn_units_per_wg: Option<u32>,
     /// Per conv: [W (co, ci, k); bias]; per GroupNorm: [weight; bias].
     layers: Vec<wgpu::Buffer>,
     ops: Vec<Op>,
@@ -815,6 +817,10 @@ impl TemporalUnet {
             + temb.size();
         Ok(TemporalUnet {
             conv_sg8: gpu.has_variant(Kernel::Conv1d, CONV1D_SG8),
+            // 8 subgroups of 8 lanes per workgroup.
+            gn_units_per_wg: gpu
+                .has_variant(Kernel::GroupNorm, GROUPNORM_SUBGROUP)
+                .then_some(8),
             cfg,
             layers,
             ops,
@@ -1064,7 +1070,7 @@ impl TemporalUnet {
                             modulo: 1,
                         },
                     };
-                    out.push(Dispatch::new(
+                    let mut norm = Dispatch::new(
                         Kernel::GroupNorm,
                         bg,
                         &[
@@ -1085,7 +1091,13 @@ impl TemporalUnet {
                             GN_EPS.to_bits(),
                         ],
                         (rows * GROUPS * 64) as u64,
-                    ));
+                    );
+                    if let Some(units) = self.gn_units_per_wg {
+                        // One (row, group) per subgroup.
+                        norm.variant = GROUPNORM_SUBGROUP;
+                        norm.invocations = ((rows * GROUPS) as u64).div_ceil(units as u64) * 64;
+                    }
+                    out.push(norm);
                 }
             }
         }
