@@ -1,7 +1,7 @@
 // Conv1d with stride 1 and k <= 5 (TemporalUnet's k=5 pad 2 and k=1 convs)
-// on adapters whose subgroups have exactly 8 lanes (lavapipe). Same Params
-// and bindings as conv1d.wgsl, whose other cases (stride 2, transposed) it
-// leaves to that kernel.
+// and ConvTranspose1d with k=4 stride 2 pad 1 (its upsampling) on adapters
+// whose subgroups have exactly 8 lanes (lavapipe). Same Params and bindings
+// as conv1d.wgsl, which keeps the other cases (the stride-2 downsampling).
 //
 // Why: on llvmpipe a storage load whose address differs per lane is a loop
 // over the lanes, while subgroupBroadcast with a constant lane is nearly
@@ -47,6 +47,73 @@ fn taps4(v: array<f32, 12>, at: u32) -> vec4<f32> {
     return vec4<f32>(v[at], v[at + 1u], v[at + 2u], v[at + 3u]);
 }
 
+// ConvTranspose1d k=4 stride 2 pad 1 (weights as [co, ci, 4]): output 2m
+// gathers taps 1 (input m) and 3 (input m - 1), output 2m + 1 taps 0 (input
+// m + 1) and 2 (input m), each in conv1d.wgsl's tap order. The unit is 8
+// channels x inputs m0..m0+7, i.e. outputs 2 m0 .. 2 m0 + 15.
+fn up(unit: u32, lane: u32) {
+    let cblocks = (p.co + 7u) / 8u;
+    let mblocks = (p.lin + 7u) / 8u;
+    let b = unit / (cblocks * mblocks);
+    let c = ((unit / mblocks) % cblocks) * 8u + lane;
+    let m0 = (unit % mblocks) * 8u;
+    let cw = min(c, p.co - 1u);
+    let x0 = p.in_off + (b % p.in_mod) * p.in_bs;
+    let first = i32(m0) - 1;
+    var even_lo = vec4<f32>(0.0);
+    var even_hi = vec4<f32>(0.0);
+    var odd_lo = vec4<f32>(0.0);
+    var odd_hi = vec4<f32>(0.0);
+    for (var i = 0u; i < p.ci; i++) {
+        let xrow = x0 + i * p.lin;
+        // v[j] = input m0 - 1 + j, j = 0..9 (zero outside the row).
+        let xa = input(xrow, first, lane);
+        let xb = input(xrow, first, 8u + (lane & 1u));
+        let v = array<f32, 12>(
+            subgroupBroadcast(xa, 0u), subgroupBroadcast(xa, 1u),
+            subgroupBroadcast(xa, 2u), subgroupBroadcast(xa, 3u),
+            subgroupBroadcast(xa, 4u), subgroupBroadcast(xa, 5u),
+            subgroupBroadcast(xa, 6u), subgroupBroadcast(xa, 7u),
+            subgroupBroadcast(xb, 0u), subgroupBroadcast(xb, 1u),
+            0.0, 0.0,
+        );
+        let wrow = (cw * p.ci + i) * 4u;
+        let t0 = vec4<f32>(w[wrow]);
+        let t1 = vec4<f32>(w[wrow + 1u]);
+        let t2 = vec4<f32>(w[wrow + 2u]);
+        let t3 = vec4<f32>(w[wrow + 3u]);
+        // Even outputs of inputs m: tap 1 on v[q + 1], then tap 3 on v[q].
+        even_lo = fma(t1, taps4(v, 1u), even_lo);
+        even_hi = fma(t1, taps4(v, 5u), even_hi);
+        even_lo = fma(t3, taps4(v, 0u), even_lo);
+        even_hi = fma(t3, taps4(v, 4u), even_hi);
+        // Odd outputs: tap 0 on v[q + 2], then tap 2 on v[q + 1].
+        odd_lo = fma(t0, taps4(v, 2u), odd_lo);
+        odd_hi = fma(t0, taps4(v, 6u), odd_hi);
+        odd_lo = fma(t2, taps4(v, 1u), odd_lo);
+        odd_hi = fma(t2, taps4(v, 5u), odd_hi);
+    }
+    if (c >= p.co) {
+        return;
+    }
+    let bias = w[p.bias_off + c];
+    let out = p.out_off + b * p.out_bs + c * p.lout + 2u * m0;
+    for (var j = 0u; j < 4u; j++) {
+        if (2u * (m0 + j) < p.lout) {
+            act[out + 2u * j] = even_lo[j] + bias;
+        }
+        if (2u * (m0 + j) + 1u < p.lout) {
+            act[out + 2u * j + 1u] = odd_lo[j] + bias;
+        }
+        if (2u * (m0 + 4u + j) < p.lout) {
+            act[out + 2u * (4u + j)] = even_hi[j] + bias;
+        }
+        if (2u * (m0 + 4u + j) + 1u < p.lout) {
+            act[out + 2u * (4u + j) + 1u] = odd_hi[j] + bias;
+        }
+    }
+}
+
 @compute @workgroup_size(64)
 fn main(
     @builtin(workgroup_id) wg: vec3<u32>,
@@ -57,8 +124,13 @@ fn main(
     // One (row, 8 channels, 8 positions) unit per subgroup, 8 per workgroup.
     let unit = (wg.x + wg.y * nwg.x) * 8u + sg;
     let cblocks = (p.co + 7u) / 8u;
-    let lblocks = (p.lout + 7u) / 8u;
+    // Blocks of 8 outputs (8 inputs, 16 outputs when transposed).
+    let lblocks = (select(p.lout, p.lin, p.transposed == 1u) + 7u) / 8u;
     if (unit >= p.rows * cblocks * lblocks) {
+        return;
+    }
+    if (p.transposed == 1u) {
+        up(unit, lane);
         return;
     }
     let b = unit / (cblocks * lblocks);

@@ -1038,10 +1038,14 @@ impl TemporalUnet {
                         // 4 output positions per invocation.
                         (rows * co * lout.div_ceil(4)) as u64,
                     );
-                    if self.conv_sg8 && *stride == 1 && !*transposed && *k <= CONV1D_SG8_TAPS {
-                        // 8 channels x 8 positions per 8-lane subgroup.
+                    let plain = *stride == 1 && !*transposed && *k <= CONV1D_SG8_TAPS;
+                    let upsample = *transposed && (*k, *stride, *pad) == (4, 2, 1);
+                    if self.conv_sg8 && (plain || upsample) {
+                        // 8 channels x 8 positions (inputs when upsampling)
+                        // per 8-lane subgroup.
+                        let blocks = if upsample { lin } else { lout }.div_ceil(8);
                         conv.variant = CONV1D_SG8;
-                        conv.invocations = (rows * co.div_ceil(8) * lout.div_ceil(8) * 8) as u64;
+                        conv.invocations = (rows * co.div_ceil(8) * blocks * 8) as u64;
                     }
                     out.push(conv);
                 }
