@@ -468,3 +468,39 @@ fn batches_past_one_binding_run_in_chunks_in_one_submit() {
         Ok(_) => panic!("loaded past the binding limit"),
     }
 }
+
+#[test]
+fn subgroup_kernels_match_the_portable_ones() {
+    // Where the adapter has the subgroup conv/GroupNorm variants, every
+    // module output of both passes equals the portable kernels' (same
+    // addition order; the GEMM family may differ, hence a tolerance).
+    for name in ["tiny", "odd"] {
+        let (meta, tensors) = converted(name);
+        let file = file_of(&meta, &tensors);
+        let fast = DecisionDiffuser::from_file(gpu(), &file).unwrap();
+        let adapter = std::env::var("SCOREFLOW_ADAPTER").ok();
+        let portable = scoreflow::Gpu::portable(adapter.as_deref()).unwrap();
+        let portable = DecisionDiffuser::from_file(portable, &file).unwrap();
+        let (h, o) = (fast.net.cfg.horizon, fast.net.cfg.obs_dim);
+        let batch = 3;
+        let x: Vec<f32> = (0..batch * h * o)
+            .map(|i| (i as f32 * 0.61).sin())
+            .collect();
+        let t = [0usize, 7, 19];
+        let ret = [0.9f32, 0.5, -0.2];
+        let a = fast.eps(&x, &t, &ret).unwrap();
+        let b = portable.eps(&x, &t, &ret).unwrap();
+        let mut worst =
+            max_abs_diff(&a.eps_cond, &b.eps_cond).max(max_abs_diff(&a.eps_uncond, &b.eps_uncond));
+        assert!(worst <= 1e-5, "{name} eps: {worst:e}");
+        // Relative to each module output's scale (the deep blocks reach ~10).
+        let mut worst_rel = 0f32;
+        for ((m, c1, u1), (_, c2, u2)) in a.activations.iter().zip(&b.activations) {
+            let scale = c1.iter().chain(u1).fold(1f32, |s, v| s.max(v.abs()));
+            let e = max_abs_diff(c1, c2).max(max_abs_diff(u1, u2)) / scale;
+            assert!(e <= 1e-5, "{name} {m}: {e:e} relative");
+            worst_rel = worst_rel.max(e);
+        }
+        println!("{name}: fast vs portable kernels, eps max abs {worst:.2e}, modules max rel {worst_rel:.2e}");
+    }
+}
