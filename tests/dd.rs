@@ -490,7 +490,7 @@ fn subgroup_kernels_match_the_portable_ones() {
         let ret = [0.9f32, 0.5, -0.2];
         let a = fast.eps(&x, &t, &ret).unwrap();
         let b = portable.eps(&x, &t, &ret).unwrap();
-        let mut worst =
+        let worst =
             max_abs_diff(&a.eps_cond, &b.eps_cond).max(max_abs_diff(&a.eps_uncond, &b.eps_uncond));
         assert!(worst <= 1e-5, "{name} eps: {worst:e}");
         // Relative to each module output's scale (the deep blocks reach ~10).
