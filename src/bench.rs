@@ -134,3 +134,73 @@ fn request<'a>(obs: &'a [f32], goal: &'a [f32], s: &BenchSetting) -> SampleReque
         },
     }
 }
+
+/// [`bench`] for a Decision Diffuser model: the whole N-step guided DDPM
+/// chain plus the inverse dynamics per call (`sampler` "ddpm", `steps` N),
+/// with the same fields; `dispatches_per_eval` counts one doubled-batch
+/// network evaluation and `layers` the U-Net's levels.
+#[allow(clippy::too_many_arguments)]
+pub fn bench_dd(
+    dd: &crate::dd::DecisionDiffuser,
+    model_name: &str,
+    batch: usize,
+    guidance: f32,
+    warmup: usize,
+    min_iters: usize,
+    max_iters: usize,
+    min_seconds: f64,
+) -> Result<serde_json::Value> {
+    let o = dd.cfg.obs_dim;
+    let cond: Vec<f32> = (0..batch * o)
+        .map(|i| ((i % 97) as f32 / 48.5) - 1.0)
+        .collect();
+    let returns = vec![dd.cfg.test_ret; batch];
+    let req = crate::dd::DdRequest {
+        cond_obs: &cond,
+        returns: &returns,
+        batch,
+        guidance: Some(guidance),
+        x_noise: None,
+        step_noise: None,
+        seed: 0,
+        return_chain: false,
+    };
+    let mut out = dd.sample(&req)?;
+    for _ in 1..warmup {
+        out = dd.sample(&req)?;
+    }
+    let mut times = Vec::new();
+    let start = Instant::now();
+    while times.len() < max_iters
+        && (times.len() < min_iters || start.elapsed().as_secs_f64() < min_seconds)
+    {
+        let t0 = Instant::now();
+        out = dd.sample(&req)?;
+        times.push(t0.elapsed().as_secs_f64());
+    }
+    times.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    let median = times[times.len() / 2];
+    let p99 = times[((times.len() as f64 * 0.99).ceil() as usize).clamp(1, times.len()) - 1];
+    let st = out.stats;
+    let steps = dd.cfg.n_timesteps;
+    Ok(serde_json::json!({
+        "adapter": dd.gpu().adapter.to_string(),
+        "model": model_name,
+        "batch": batch,
+        "guidance": guidance,
+        "sampler": "ddpm",
+        "steps": steps,
+        "median_s": median,
+        "p99_s": p99,
+        "actions_per_s": batch as f64 / median,
+        "iters": times.len(),
+        "submits_per_call": st.submits,
+        "readbacks_per_call": st.readbacks,
+        "passes_per_call": st.passes,
+        "dispatches_per_call": st.dispatches,
+        "dispatches_per_eval": st.network_dispatches as f64 / (steps * st.chunks.max(1)) as f64,
+        "chunks": st.chunks,
+        // U-Net levels (dim_mults), the nearest thing to a layer count.
+        "layers": dd.cfg.dim_mults.len(),
+    }))
+}

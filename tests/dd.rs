@@ -504,3 +504,62 @@ fn subgroup_kernels_match_the_portable_ones() {
         println!("{name}: fast vs portable kernels, eps max abs {worst:.2e}, modules max rel {worst_rel:.2e}");
     }
 }
+
+#[test]
+fn cli_benches_a_dd_model() {
+    let dir = scratch("dd-bench");
+    let model = dir.join("tiny_dd.safetensors");
+    let out = scoreflow_bin()
+        .args(["convert", "dd"])
+        .arg(dd_dir("tiny"))
+        .arg("-o")
+        .arg(&model)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let out = scoreflow_bin()
+        .arg("bench")
+        .arg(&model)
+        .args([
+            "--batch",
+            "2",
+            "--guidance",
+            "1,1.2",
+            "--min-iters",
+            "1",
+            "--seconds",
+            "0",
+        ])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let rows: Vec<serde_json::Value> = String::from_utf8(out.stdout)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(rows.len(), 2);
+    for r in &rows {
+        assert_eq!(r["sampler"], "ddpm");
+        assert_eq!(r["steps"], 20);
+        assert_eq!(r["batch"], 2);
+        assert_eq!(
+            (
+                &r["submits_per_call"],
+                &r["readbacks_per_call"],
+                &r["passes_per_call"]
+            ),
+            (&1.into(), &1.into(), &1.into())
+        );
+        assert!(r["median_s"].as_f64().unwrap() > 0.0);
+        assert!(r["dispatches_per_eval"].as_f64().unwrap() > 0.0);
+    }
+}

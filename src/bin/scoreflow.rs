@@ -221,6 +221,21 @@ fn run(cli: Cli) -> Result<()> {
             profile,
         } => {
             let gpu = Gpu::new()?;
+            if scoreflow::model::beso_gpt::preset(&model).is_none() {
+                let file = scoreflow::weights::ModelFile::open(&model)?;
+                if file.meta.architecture == scoreflow::dd::ARCHITECTURE {
+                    let dd = scoreflow::dd::DecisionDiffuser::from_file(gpu, &file)?;
+                    for b in parse_list::<usize>("batch", &batch)? {
+                        for g in parse_list::<f32>("guidance", &guidance)? {
+                            let row = scoreflow::bench::bench_dd(
+                                &dd, &model, b, g, 1, min_iters, 1000, seconds,
+                            )?;
+                            println!("{row}");
+                        }
+                    }
+                    return Ok(());
+                }
+            }
             let m = match scoreflow::model::beso_gpt::preset(&model) {
                 Some(cfg) => {
                     let (meta, tensors) = scoreflow::model::beso_gpt::random_model(&cfg, 0);
