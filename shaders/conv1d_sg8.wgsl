@@ -27,6 +27,7 @@ struct Params {
     out_off: u32,
     out_bs: u32,
     bias_off: u32,   // where the bias starts in w
+    wide: u32,       // stride 1: 16 positions per unit instead of 8 (this kernel only)
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
@@ -45,6 +46,82 @@ fn input(xrow: u32, first: i32, j: u32) -> f32 {
 
 fn taps4(v: array<f32, 12>, at: u32) -> vec4<f32> {
     return vec4<f32>(v[at], v[at + 1u], v[at + 2u], v[at + 3u]);
+}
+
+fn taps4w(v: array<f32, 24>, at: u32) -> vec4<f32> {
+    return vec4<f32>(v[at], v[at + 1u], v[at + 2u], v[at + 3u]);
+}
+
+fn tap16(a: array<vec4<f32>, 4>, t: vec4<f32>, v: array<f32, 24>, kk: u32) -> array<vec4<f32>, 4> {
+    return array<vec4<f32>, 4>(
+        fma(t, taps4w(v, kk), a[0]),
+        fma(t, taps4w(v, 4u + kk), a[1]),
+        fma(t, taps4w(v, 8u + kk), a[2]),
+        fma(t, taps4w(v, 12u + kk), a[3]),
+    );
+}
+
+// Stride 1 with 16 positions per unit (long rows): a 20-value window in
+// three loads per lane feeds 16 k FMAs, against 8 k for two loads.
+fn plain16(unit: u32, lane: u32) {
+    let cblocks = (p.co + 7u) / 8u;
+    let lblocks = (p.lout + 15u) / 16u;
+    let b = unit / (cblocks * lblocks);
+    let c = ((unit / lblocks) % cblocks) * 8u + lane;
+    let l0 = (unit % lblocks) * 16u;
+    let cw = min(c, p.co - 1u);
+    let x0 = p.in_off + (b % p.in_mod) * p.in_bs;
+    let first = i32(l0) - i32(p.pad);
+    var a = array<vec4<f32>, 4>(vec4<f32>(0.0), vec4<f32>(0.0), vec4<f32>(0.0), vec4<f32>(0.0));
+    for (var i = 0u; i < p.ci; i++) {
+        let xrow = x0 + i * p.lin;
+        let xa = input(xrow, first, lane);
+        let xb = input(xrow, first, 8u + lane);
+        let xc = input(xrow, first, 16u + (lane & 3u));
+        let v = array<f32, 24>(
+            subgroupBroadcast(xa, 0u), subgroupBroadcast(xa, 1u),
+            subgroupBroadcast(xa, 2u), subgroupBroadcast(xa, 3u),
+            subgroupBroadcast(xa, 4u), subgroupBroadcast(xa, 5u),
+            subgroupBroadcast(xa, 6u), subgroupBroadcast(xa, 7u),
+            subgroupBroadcast(xb, 0u), subgroupBroadcast(xb, 1u),
+            subgroupBroadcast(xb, 2u), subgroupBroadcast(xb, 3u),
+            subgroupBroadcast(xb, 4u), subgroupBroadcast(xb, 5u),
+            subgroupBroadcast(xb, 6u), subgroupBroadcast(xb, 7u),
+            subgroupBroadcast(xc, 0u), subgroupBroadcast(xc, 1u),
+            subgroupBroadcast(xc, 2u), subgroupBroadcast(xc, 3u),
+            0.0, 0.0, 0.0, 0.0,
+        );
+        let wrow = (cw * p.ci + i) * p.k;
+        // Taps unrolled with uniform guards, so every index is a constant
+        // (a runtime index into v would go through scratch memory).
+        if (p.k > 0u) {
+            a = tap16(a, vec4<f32>(w[wrow]), v, 0u);
+        }
+        if (p.k > 1u) {
+            a = tap16(a, vec4<f32>(w[wrow + 1u]), v, 1u);
+        }
+        if (p.k > 2u) {
+            a = tap16(a, vec4<f32>(w[wrow + 2u]), v, 2u);
+        }
+        if (p.k > 3u) {
+            a = tap16(a, vec4<f32>(w[wrow + 3u]), v, 3u);
+        }
+        if (p.k > 4u) {
+            a = tap16(a, vec4<f32>(w[wrow + 4u]), v, 4u);
+        }
+    }
+    if (c >= p.co) {
+        return;
+    }
+    let bias = w[p.bias_off + c];
+    let out = p.out_off + b * p.out_bs + c * p.lout + l0;
+    for (var q = 0u; q < 4u; q++) {
+        for (var j = 0u; j < 4u; j++) {
+            if (l0 + 4u * q + j < p.lout) {
+                act[out + 4u * q + j] = a[q][j] + bias;
+            }
+        }
+    }
 }
 
 // ConvTranspose1d k=4 stride 2 pad 1 (weights as [co, ci, 4]): output 2m
@@ -124,13 +201,18 @@ fn main(
     // One (row, 8 channels, 8 positions) unit per subgroup, 8 per workgroup.
     let unit = (wg.x + wg.y * nwg.x) * 8u + sg;
     let cblocks = (p.co + 7u) / 8u;
-    // Blocks of 8 outputs (8 inputs, 16 outputs when transposed).
-    let lblocks = (select(p.lout, p.lin, p.transposed == 1u) + 7u) / 8u;
+    // Blocks of 8 outputs (16 when wide; 8 inputs, 16 outputs when transposed).
+    let width = select(8u, 16u, p.wide == 1u);
+    let lblocks = (select(p.lout, p.lin, p.transposed == 1u) + width - 1u) / width;
     if (unit >= p.rows * cblocks * lblocks) {
         return;
     }
     if (p.transposed == 1u) {
         up(unit, lane);
+        return;
+    }
+    if (p.wide == 1u) {
+        plain16(unit, lane);
         return;
     }
     let b = unit / (cblocks * lblocks);

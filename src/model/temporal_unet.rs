@@ -1043,8 +1043,12 @@ impl TemporalUnet {
                     if self.conv_sg8 && (plain || upsample) {
                         // 8 channels x 8 positions (inputs when upsampling)
                         // per 8-lane subgroup.
-                        let blocks = if upsample { lin } else { lout }.div_ceil(8);
+                        // Rows of 16 or more: 16 positions per unit.
+                        let wide = plain && *lout >= 16;
+                        let width = if wide { 16 } else { 8 };
+                        let blocks = if upsample { lin } else { lout }.div_ceil(width);
                         conv.variant = CONV1D_SG8;
+                        conv.params[15] = wide as u32;
                         conv.invocations = (rows * co.div_ceil(8) * blocks * 8) as u64;
                     }
                     out.push(conv);
