@@ -10,7 +10,7 @@ struct Params {
     ldx4: u32,     // row stride of X in vec4s
     ldy: u32,      // row stride of Y in floats
     tiles_n: u32,  // ceil(n / 4)
-    epilogue: u32, // 0: +bias, 1: gelu(+bias), 2: Y += (+bias)
+    epilogue: u32, // 0: +bias, 1: gelu(+bias), 2: Y += (+bias), 3: mish(+bias)
     _pad: u32,
 }
 
@@ -49,6 +49,13 @@ fn gelu(v: f32) -> f32 {
     return 0.5 * v * (1.0 + erf(v * 0.70710678118654752));
 }
 
+// nn.Mish x tanh(softplus(x)) = x n / (n + 2) with n = e^x (e^x + 2).
+fn mish(v: f32) -> f32 {
+    let e = exp(min(v, 20.0));
+    let n = e * (e + 2.0);
+    return select(v * n / (n + 2.0), v, v > 20.0);
+}
+
 fn store(row: u32, n0: u32, acc: vec4<f32>) {
     if (row >= p.m) {
         return;
@@ -62,6 +69,8 @@ fn store(row: u32, n0: u32, acc: vec4<f32>) {
                 y[at] = gelu(v);
             } else if (p.epilogue == 2u) {
                 y[at] = y[at] + v;
+            } else if (p.epilogue == 3u) {
+                y[at] = mish(v);
             } else {
                 y[at] = v;
             }

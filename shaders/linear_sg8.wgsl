@@ -26,7 +26,7 @@ struct Params {
     ldx4: u32,     // row stride of X in vec4s
     ldy: u32,      // row stride of Y in floats
     tiles_n: u32,  // ceil(n / columns per tile)
-    epilogue: u32, // 0: +bias, 1: gelu(+bias), 2: Y += (+bias)
+    epilogue: u32, // 0: +bias, 1: gelu(+bias), 2: Y += (+bias), 3: mish(+bias)
     wg_tiles: u32, // tiles (busy subgroups) per workgroup, 1..8
     rows: u32,     // tile height R: 12, 24 or 32 (unless ROWS is set)
 }
@@ -69,6 +69,14 @@ fn gelu4(v: vec4<f32>) -> vec4<f32> {
     return 0.5 * v * (1.0 + erf4(v * 0.70710678118654752));
 }
 
+// nn.Mish x tanh(softplus(x)) = x n / (n + 2) with n = e^x (e^x + 2): no
+// log or tanh to overflow; above 20 it is x in f32 (and e^x could overflow).
+fn mish4(v: vec4<f32>) -> vec4<f32> {
+    let e = exp(min(v, vec4<f32>(20.0)));
+    let n = e * (e + 2.0);
+    return select(v * n / (n + 2.0), v, v > vec4<f32>(20.0));
+}
+
 // Bias of columns col0..col0+3, clamped at the last column (those results
 // are dropped).
 fn bias4(col0: u32) -> vec4<f32> {
@@ -91,6 +99,9 @@ fn store_row(row: u32, col0: u32, v: vec4<f32>) {
     var r = v;
     for (var t = u32(live && p.epilogue == 1u); t > 0u; t--) {
         r = gelu4(r);
+    }
+    for (var t = u32(live && p.epilogue == 3u); t > 0u; t--) {
+        r = mish4(r);
     }
     let at = row * p.ldy + col0;
     // Whole vec4: n and ldy multiples of 4 (the engine's padded layout).

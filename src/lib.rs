@@ -7,6 +7,7 @@
 //! ```
 
 pub mod bench;
+pub mod cd;
 pub mod convert;
 pub mod dd;
 pub mod demo;

@@ -4,7 +4,7 @@
 //! All compute `Y[M,N] = epilogue(X[M,K] W[N,K]^T + b)` with the bindings of
 //! `linear.wgsl` (0 params at a dynamic offset, 1 X, 2 W padded to `k4`
 //! vec4s per row, 3 bias, 4 Y read_write; epilogue 0 bias, 1 exact-erf GELU,
-//! 2 residual `Y += ...`). Each family is one WGSL file with one entry point
+//! 2 residual `Y += ...`, 3 Mish). Each family is one WGSL file with one entry point
 //! `main`; the tile shape travels in the parameter record (word 8, `rows`),
 //! and Sg8 also compiles one pipeline per tile height (`override ROWS`).
 //! [`GemmCaps::build_pipelines`] makes an adapter's set, keyed by `rows`;
@@ -752,7 +752,7 @@ mod tests {
         };
         let mut first: Option<Vec<f32>> = None;
         for plan in &plans {
-            for epilogue in 0..3 {
+            for epilogue in 0..4 {
                 let y = run(
                     &gpu,
                     pipeline(plan),
@@ -782,6 +782,7 @@ mod tests {
                         let want = match epilogue {
                             1 => 0.5 * s * (1.0 + erf(s / std::f64::consts::SQRT_2)),
                             2 => y0[r * ldy + c] as f64 + s,
+                            3 => s * (s.exp().ln_1p()).tanh(),
                             _ => s,
                         };
                         assert!(

@@ -35,6 +35,8 @@ pub const SHADERS: &[(&str, &str)] = &[
         include_str!("../../shaders/temporal_embed.wgsl"),
     ),
     ("ddpm.wgsl", include_str!("../../shaders/ddpm.wgsl")),
+    // CleanDiffuser (DiffusionSDE sampler step).
+    ("cd_sde.wgsl", include_str!("../../shaders/cd_sde.wgsl")),
 ];
 
 /// Faster kernels for some adapters, each a variant of a family above with
@@ -93,10 +95,11 @@ pub enum Kernel {
     GroupNorm,
     TemporalEmbed,
     Ddpm,
+    CdSde,
 }
 
 impl Kernel {
-    pub const ALL: [Kernel; 13] = [
+    pub const ALL: [Kernel; 14] = [
         Kernel::Linear,
         Kernel::LayerNorm,
         Kernel::Attention,
@@ -110,6 +113,7 @@ impl Kernel {
         Kernel::GroupNorm,
         Kernel::TemporalEmbed,
         Kernel::Ddpm,
+        Kernel::CdSde,
     ];
 
     pub fn name(self) -> &'static str {
@@ -135,6 +139,7 @@ impl Kernel {
             Kernel::GroupNorm => &[true, true, false],
             Kernel::TemporalEmbed => &[true, true, true, false],
             Kernel::Ddpm => &[false],
+            Kernel::CdSde => &[true, true, false, false],
         }
     }
 

@@ -3,6 +3,7 @@
 //! one denoiser evaluation D(x, sigma) written into a sampler slot.
 
 pub mod beso_gpt;
+pub mod cd_mlp;
 pub mod gmm;
 pub mod temporal_unet;
 
@@ -96,6 +97,13 @@ pub fn load(gpu: &Gpu, file: &crate::weights::ModelFile) -> crate::Result<Box<dy
                 "{} is a Decision Diffuser (DDPM planner) model: load it with \
                  scoreflow::dd::DecisionDiffuser",
                 crate::dd::ARCHITECTURE
+            ),
+        }),
+        a if crate::cd::ARCHITECTURES.contains(&a) => Err(crate::Error::BadMetadata {
+            path: file.path.clone(),
+            reason: format!(
+                "{a} is a CleanDiffuser (DiscreteDiffusionSDE) policy: load it with \
+                 scoreflow::cd::CleanDiffuser"
             ),
         }),
         other => Err(crate::Error::UnknownArchitecture {

@@ -1,0 +1,115 @@
+// CleanDiffuser DiffusionSDE sampler step (cleandiffuser/diffusion/
+// diffusionsde.py, docs/cleandiffuser.md §5.3), one element per invocation.
+//
+// mode 0 (start): x = c_x * ref + c_z * z (cold start: ref absent, c_z the
+//   temperature; warm start: alpha[k] and sigma[k]), then the fix_mask blend.
+// mode 1 (update): the network's prediction (CFG-combined when it ran both
+//   halves), clipped as upstream's clip_prediction, gives eps and x0; then
+//   x = c_x x + c_eps eps + c_x0 x0 + c_prev x0_prev + c_z z (the host puts
+//   each solver's coefficients in), the blend, and the final clamp.
+// Both modes then copy x and the next step's time embedding into the
+// network's input rows (every CFG half), so no other kernel touches them.
+
+struct Params {
+    n: u32,         // elements of x: rows * per
+    per: u32,       // elements per sample
+    mode: u32,
+    passes: u32,    // network rows = passes * rows (conditional half first)
+    rows: u32,
+    ldo: u32,       // row stride of the network output
+    ldx: u32,       // row stride of the network input
+    emb: u32,       // time-embedding width (written at columns per..per+emb)
+    t_row: u32,     // row of the time-embedding table for the next evaluation
+    x_off: u32,
+    ref_off: u32,   // NONE: no reference
+    z_off: u32,     // NONE: no noise term
+    prev_off: u32,  // x0 of the previous step (2M solvers)
+    prior_off: u32, // prior (n) then fix_mask (per); NONE: no fix_mask
+    lo_off: u32,    // x_min then x_max (per each); NONE: no bounds
+    flags: u32,     // 1 predict_noise, 2 final clamp, 4 store x0 in prev
+    w: f32,         // CFG weight (passes == 2)
+    a: f32,         // alpha_i
+    s: f32,         // sigma_i
+    c_x: f32,
+    c_eps: f32,
+    c_x0: f32,
+    c_prev: f32,
+    c_z: f32,
+}
+
+const NONE: u32 = 0xffffffffu;
+
+@group(0) @binding(0) var<uniform> p: Params;
+@group(0) @binding(1) var<storage, read> pred: array<f32>;
+@group(0) @binding(2) var<storage, read> temb: array<f32>;
+@group(0) @binding(3) var<storage, read_write> state: array<f32>;
+@group(0) @binding(4) var<storage, read_write> xin: array<f32>;
+
+@compute @workgroup_size(64)
+fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let e = gid.x + gid.y * nwg.x * 64u;
+    if (e >= p.n) {
+        return;
+    }
+    let row = e / p.per;
+    let j = e % p.per;
+    var x = state[p.x_off + e];
+    if (p.mode == 0u) {
+        var v = p.c_z * state[p.z_off + e];
+        if (p.ref_off != NONE) {
+            v = p.c_x * state[p.ref_off + e] + v;
+        }
+        x = v;
+    } else {
+        var out = pred[row * p.ldo + j];
+        if (p.passes == 2u) {
+            let un = pred[(p.rows + row) * p.ldo + j];
+            out = p.w * out + (1.0 - p.w) * un;
+        }
+        var eps: f32;
+        var x0: f32;
+        let bounded = p.lo_off != NONE;
+        if ((p.flags & 1u) != 0u) {
+            eps = out;
+            if (bounded) {
+                let lo = state[p.lo_off + j];
+                let hi = state[p.lo_off + p.per + j];
+                eps = min(max(eps, (x - p.a * hi) / p.s), (x - p.a * lo) / p.s);
+            }
+            x0 = (x - p.s * eps) / p.a;
+        } else {
+            x0 = out;
+            if (bounded) {
+                x0 = min(max(x0, state[p.lo_off + j]), state[p.lo_off + p.per + j]);
+            }
+            eps = (x - p.a * x0) / p.s;
+        }
+        var v = p.c_x * x + p.c_eps * eps;
+        v = v + p.c_x0 * x0;
+        if (p.c_prev != 0.0) {
+            v = v + p.c_prev * state[p.prev_off + e];
+        }
+        if (p.z_off != NONE) {
+            v = v + p.c_z * state[p.z_off + e];
+        }
+        if ((p.flags & 4u) != 0u) {
+            state[p.prev_off + e] = x0;
+        }
+        x = v;
+    }
+    if (p.prior_off != NONE) {
+        let m = state[p.prior_off + p.n + j];
+        x = x * (1.0 - m) + state[p.prior_off + e] * m;
+    }
+    if ((p.flags & 2u) != 0u && p.lo_off != NONE) {
+        x = min(max(x, state[p.lo_off + j]), state[p.lo_off + p.per + j]);
+    }
+    state[p.x_off + e] = x;
+    for (var h = 0u; h < p.passes; h++) {
+        let r = h * p.rows + row;
+        xin[r * p.ldx + j] = x;
+        for (var c = j; c < p.emb; c += p.per) {
+            xin[r * p.ldx + p.per + c] = temb[p.t_row * p.emb + c];
+        }
+    }
+}

@@ -1,0 +1,745 @@
+//! CleanDiffuser policies (CleanDiffuserTeam/CleanDiffuser; docs/
+//! cleandiffuser.md): an MLP backbone ([`crate::model::cd_mlp`], IDQL's or
+//! DQL's) with `IdentityCondition`, sampled by `DiscreteDiffusionSDE`
+//! ([`sde`]). A model type of its own, like [`crate::dd`]: discrete-time
+//! alpha/sigma tables rather than the engine's sigma parametrisation.
+//!
+//! One `sample` call records the whole chain (the start, every network
+//! evaluation with both CFG halves as one doubled batch, each fused
+//! clip + solver update + blend) as one encoder, one compute pass, one
+//! submit and one readback.
+
+pub mod sde;
+
+use crate::error::{Error, Result};
+use crate::gpu::{gemm::GemmCaps, CallStats, Dispatch, Gpu, Kernel, Recorder};
+use crate::model::cd_mlp::{CdMlp, CdMlpConfig, MlpBuffers, MlpKind};
+use crate::weights::{Expected, ModelFile, ModelMeta};
+use sde::{Coeffs, NoiseSchedule, Op, Solver, Steps};
+use serde::{Deserialize, Serialize};
+use std::collections::HashMap;
+use std::path::Path;
+use std::sync::{Arc, Mutex};
+
+/// `__metadata__.architecture` of an IDQL (`IDQLMlp`) policy.
+pub const ARCH_IDQL: &str = "cd_idql_mlp";
+/// `__metadata__.architecture` of a DQL / EDP (`DQLMlp`) policy.
+pub const ARCH_DQL: &str = "cd_dql_mlp";
+pub const ARCHITECTURES: &[&str] = &[ARCH_IDQL, ARCH_DQL];
+
+/// The most sampling steps or Diffusion-X repeats a call may ask for.
+pub const MAX_STEPS: usize = 10_000;
+
+/// `DiscreteDiffusionSDE`'s constructor arguments that inference uses.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct SdeConfig {
+    pub diffusion_steps: usize,
+    pub predict_noise: bool,
+    /// `linear` or `cosine`.
+    pub noise_schedule: String,
+    /// Clip bounds per sample element (`x_min`, `x_max` broadcast over the
+    /// batch); both or neither.
+    #[serde(default)]
+    pub x_min: Option<Vec<f32>>,
+    #[serde(default)]
+    pub x_max: Option<Vec<f32>>,
+}
+
+/// `__metadata__.config` of a CleanDiffuser model file.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct CdConfig {
+    pub backbone: CdMlpConfig,
+    pub diffusion: SdeConfig,
+    /// The pipeline's sampling temperature (scales the initial noise only).
+    #[serde(default = "one")]
+    pub temperature: f32,
+}
+
+fn one() -> f32 {
+    1.0
+}
+
+impl CdConfig {
+    pub fn validate(&self) -> std::result::Result<(), String> {
+        let mut bad: Vec<String> = self.backbone.validate().err().into_iter().collect();
+        let d = &self.diffusion;
+        if d.diffusion_steps < 2 {
+            bad.push(format!(
+                "diffusion_steps {} must be at least 2",
+                d.diffusion_steps
+            ));
+        }
+        if let Err(e) = d.noise_schedule.parse::<NoiseSchedule>() {
+            bad.push(e.to_string());
+        }
+        let per = self.backbone.act_dim;
+        match (&d.x_min, &d.x_max) {
+            (None, None) => {}
+            (Some(lo), Some(hi)) => {
+                if lo.len() != per || hi.len() != per {
+                    bad.push(format!(
+                        "x_min/x_max have {}/{} values: expected {per} (one per action element)",
+                        lo.len(),
+                        hi.len()
+                    ));
+                } else if lo.iter().zip(hi).any(|(l, h)| !(l <= h) || !l.is_finite() || !h.is_finite()) {
+                    bad.push("x_min/x_max must be finite with x_min <= x_max".into());
+                }
+            }
+            _ => bad.push("give both x_min and x_max, or neither".into()),
+        }
+        if !self.temperature.is_finite() {
+            bad.push(format!("temperature {} must be finite", self.temperature));
+        }
+        if bad.is_empty() {
+            Ok(())
+        } else {
+            Err(bad.join("; "))
+        }
+    }
+
+    pub fn architecture(&self) -> &'static str {
+        match self.backbone.class {
+            MlpKind::Idql => ARCH_IDQL,
+            MlpKind::Dql => ARCH_DQL,
+        }
+    }
+
+    pub fn expected_tensors(&self) -> Vec<Expected> {
+        self.backbone.expected_tensors()
+    }
+}
+
+/// Warm start (`warm_start_reference`, `warm_start_forward_level`).
+#[derive(Clone, Copy, Debug)]
+pub struct WarmStart<'a> {
+    /// [n, act]: the previous plan.
+    pub reference: &'a [f32],
+    pub level: f64,
+}
+
+/// One sampling call. Tensors are row-major f32 in model space.
+#[derive(Clone, Debug, Default)]
+pub struct CdRequest<'a> {
+    /// [n, obs]: `condition_cfg` (IdentityCondition passes it through).
+    pub condition: &'a [f32],
+    /// Samples (`n_samples`: states x candidates).
+    pub n: usize,
+    /// Defaults: the file's sampler, steps and guidance, the config's temperature.
+    pub solver: Option<Solver>,
+    pub steps: Option<usize>,
+    pub temperature: Option<f32>,
+    pub w_cfg: Option<f32>,
+    pub diffusion_x: usize,
+    pub warm_start: Option<WarmStart<'a>>,
+    /// [n, act] and [act]: the `prior` kept where `fix_mask` is 1.
+    pub prior: Option<&'a [f32]>,
+    pub fix_mask: Option<&'a [f32]>,
+    /// [n, act]: draw 0 (unscaled), and [draws - 1, n, act] the later draws
+    /// in the order the solver consumes them; both or neither.
+    pub init_noise: Option<&'a [f32]>,
+    pub step_noise: Option<&'a [f32]>,
+    /// Keys the GPU's Philox draws when no noise is given: counter (element
+    /// of the sample, sample row, draw number).
+    pub seed: u64,
+}
+
+#[derive(Clone, Debug)]
+pub struct CdOutput {
+    /// [n, act]: the sampled actions (after the final clamp).
+    pub x0: Vec<f32>,
+    /// The step schedule used (`sample_step_schedule`).
+    pub schedule: Vec<usize>,
+    pub stats: CallStats,
+}
+
+#[derive(Clone, Copy, PartialEq, Eq, Hash)]
+struct PlanKey {
+    n: usize,
+    passes: usize,
+    noise_slots: usize,
+}
+
+/// Offsets (floats) into the state buffer.
+#[derive(Clone, Copy)]
+struct Layout {
+    x: u32,
+    prev: u32,
+    prior: u32,
+    bounds: u32,
+    reference: u32,
+    noise: u32,
+    total: usize,
+}
+
+impl Layout {
+    fn new(n: usize, per: usize, noise_slots: usize) -> Self {
+        let x = 0;
+        let prev = n;
+        let prior = 2 * n;
+        let bounds = 3 * n + per;
+        let reference = bounds + 2 * per;
+        let noise = reference + n;
+        Layout {
+            x: x as u32,
+            prev: prev as u32,
+            prior: prior as u32,
+            bounds: bounds as u32,
+            reference: reference as u32,
+            noise: noise as u32,
+            total: noise + noise_slots * n,
+        }
+    }
+}
+
+struct Plan {
+    layout: Layout,
+    rows: usize,
+    bufs: MlpBuffers,
+    state: wgpu::Buffer,
+    recorder: Recorder,
+    bind_groups: Vec<wgpu::BindGroup>,
+    net_bg: usize,
+    step_bg: usize,
+    rng_bg: usize,
+}
+
+const NONE: u32 = u32::MAX;
+const PREDICT_NOISE: u32 = 1;
+const FINAL_CLAMP: u32 = 2;
+const KEEP_X0: u32 = 4;
+
+/// A CleanDiffuser policy loaded onto a device.
+pub struct CleanDiffuser {
+    gpu: Arc<Gpu>,
+    pub meta: ModelMeta,
+    pub cfg: CdConfig,
+    pub net: CdMlp,
+    schedule: NoiseSchedule,
+    pub alpha_table: Vec<f32>,
+    pub sigma_table: Vec<f32>,
+    default_solver: Solver,
+    temb: wgpu::Buffer,
+    gemm: GemmCaps,
+    plans: Mutex<HashMap<PlanKey, Arc<Mutex<Plan>>>>,
+}
+
+fn finite(name: &str, v: &[f32]) -> Result<()> {
+    match v.iter().position(|x| !x.is_finite()) {
+        None => Ok(()),
+        Some(i) => Err(Error::input(
+            name,
+            format!(
+                "value at flat index {i} is {}: expected finite numbers",
+                v[i]
+            ),
+        )),
+    }
+}
+
+fn check_len(name: &str, v: &[f32], want: usize, shape: &str) -> Result<()> {
+    if v.len() != want {
+        return Err(Error::input(
+            name,
+            format!("has {} values: expected {shape} = {want}", v.len()),
+        ));
+    }
+    finite(name, v)
+}
+
+impl CleanDiffuser {
+    pub fn open(gpu: Arc<Gpu>, path: impl AsRef<Path>) -> Result<Self> {
+        Self::from_file(gpu, &ModelFile::open(path)?)
+    }
+
+    pub fn from_file(gpu: Arc<Gpu>, file: &ModelFile) -> Result<Self> {
+        let bad = |reason: String| Error::BadMetadata {
+            path: file.path.clone(),
+            reason,
+        };
+        if !ARCHITECTURES.contains(&file.meta.architecture.as_str()) {
+            return Err(bad(format!(
+                "architecture {:?} is not a CleanDiffuser policy ({})",
+                file.meta.architecture,
+                ARCHITECTURES.join(", ")
+            )));
+        }
+        let cfg: CdConfig = serde_json::from_value(file.meta.config.clone())
+            .map_err(|e| bad(format!("config of a {} model: {e}", file.meta.architecture)))?;
+        cfg.validate().map_err(bad)?;
+        if cfg.architecture() != file.meta.architecture {
+            return Err(bad(format!(
+                "backbone {:?} does not match architecture {:?}",
+                cfg.backbone.class, file.meta.architecture
+            )));
+        }
+        let d = &file.meta.diffusion;
+        let default_solver: Solver = d.sampler.parse()?;
+        if d.steps == 0 || d.steps > MAX_STEPS || !d.guidance.is_finite() {
+            return Err(bad(format!(
+                "default steps {} (1 to {MAX_STEPS}) and guidance {} (finite)",
+                d.steps, d.guidance
+            )));
+        }
+        file.check(&cfg.expected_tensors())?;
+        let schedule: NoiseSchedule = cfg.diffusion.noise_schedule.parse()?;
+        let (_, alpha_table, sigma_table) = sde::tables(schedule, cfg.diffusion.diffusion_steps);
+        let net = CdMlp::load(&gpu, file, cfg.backbone.clone(), cfg.diffusion.diffusion_steps)?;
+        let temb = gpu.upload("cd time embeddings", &net.temb);
+        Ok(CleanDiffuser {
+            gemm: GemmCaps::of(&gpu),
+            gpu,
+            meta: file.meta.clone(),
+            cfg,
+            net,
+            schedule,
+            alpha_table,
+            sigma_table,
+            default_solver,
+            temb,
+            plans: Mutex::new(HashMap::new()),
+        })
+    }
+
+    pub fn gpu(&self) -> &Arc<Gpu> {
+        &self.gpu
+    }
+
+    pub fn noise_schedule(&self) -> NoiseSchedule {
+        self.schedule
+    }
+
+    fn plan(&self, key: PlanKey) -> Result<Arc<Mutex<Plan>>> {
+        let mut plans = self.plans.lock().unwrap();
+        if let Some(p) = plans.get(&key) {
+            return Ok(p.clone());
+        }
+        let gpu = &self.gpu;
+        let per = self.cfg.backbone.act_dim;
+        let layout = Layout::new(key.n, per, key.noise_slots);
+        let rows = key.n * key.passes;
+        let biggest = (layout.total as u64 * 4).max(rows as u64 * self.net.bytes_per_row());
+        if biggest > gpu.max_binding() {
+            return Err(Error::TooLarge(format!(
+                "{} samples need a {biggest}-byte buffer; this device binds at most {} bytes ({})",
+                key.n,
+                gpu.max_binding(),
+                gpu.adapter.name
+            )));
+        }
+        let bufs = self.net.buffers(gpu, rows);
+        let state = gpu.storage("cd sampler state", layout.total as u64 * 4);
+        let mut plan = Plan {
+            layout,
+            rows,
+            bufs,
+            state,
+            recorder: Recorder::new(gpu.clone(), 64),
+            bind_groups: Vec::new(),
+            net_bg: 0,
+            step_bg: 0,
+            rng_bg: 0,
+        };
+        self.rebind(&mut plan);
+        let plan = Arc::new(Mutex::new(plan));
+        plans.insert(key, plan.clone());
+        Ok(plan)
+    }
+
+    fn rebind(&self, plan: &mut Plan) {
+        let gpu = &self.gpu;
+        let params = &plan.recorder.params;
+        plan.bind_groups.clear();
+        plan.net_bg = self
+            .net
+            .bind(gpu, params, &plan.bufs, &mut plan.bind_groups);
+        plan.step_bg = plan.bind_groups.len();
+        plan.bind_groups.push(gpu.bind(
+            Kernel::CdSde,
+            params,
+            &[&plan.bufs.out, &self.temb, &plan.state, &plan.bufs.input],
+        ));
+        plan.rng_bg = plan.bind_groups.len();
+        plan.bind_groups
+            .push(gpu.bind(Kernel::Rng, params, &[&plan.state]));
+    }
+
+    /// The network input rows: condition on the conditional half, zeros on
+    /// the unconditional one (CFG's null condition is zeros after the
+    /// condition net); x and the time embedding are filled by the GPU.
+    fn input_rows(&self, cond: &[f32], n: usize, passes: usize, conditional: bool) -> Vec<f32> {
+        let c = &self.cfg.backbone;
+        let ld = self.net.ld_in();
+        let at = c.act_dim + c.emb_dim;
+        let mut v = vec![0.0f32; n * passes * ld];
+        if conditional {
+            for r in 0..n {
+                v[r * ld + at..r * ld + at + c.obs_dim]
+                    .copy_from_slice(&cond[r * c.obs_dim..(r + 1) * c.obs_dim]);
+            }
+        }
+        v
+    }
+
+    /// One backbone evaluation on `x` [n, act] at integer step `k` with
+    /// condition [n, obs] (None: zeros): `trace_out` of a fixture. One submit.
+    pub fn predict(&self, x: &[f32], k: usize, condition: Option<&[f32]>) -> Result<Vec<f32>> {
+        let c = &self.cfg.backbone;
+        let n = x.len() / c.act_dim.max(1);
+        if n == 0 {
+            return Err(Error::input("x", "is empty: expected [n, act]"));
+        }
+        check_len("x", x, n * c.act_dim, "[n, act]")?;
+        if let Some(cv) = condition {
+            check_len("condition", cv, n * c.obs_dim, "[n, obs]")?;
+        }
+        if k >= self.cfg.diffusion.diffusion_steps {
+            return Err(Error::input(
+                "k",
+                format!(
+                    "step {k}: expected 0 to {}",
+                    self.cfg.diffusion.diffusion_steps - 1
+                ),
+            ));
+        }
+        let plan = self.plan(PlanKey {
+            n,
+            passes: 1,
+            noise_slots: 1,
+        })?;
+        let mut plan = plan.lock().unwrap();
+        let plan = &mut *plan;
+        let zeros = vec![0.0; n * c.obs_dim];
+        let mut input = self.input_rows(condition.unwrap_or(&zeros), n, 1, true);
+        let ld = self.net.ld_in();
+        let te = &self.net.temb[k * c.emb_dim..(k + 1) * c.emb_dim];
+        for r in 0..n {
+            input[r * ld..r * ld + c.act_dim].copy_from_slice(&x[r * c.act_dim..(r + 1) * c.act_dim]);
+            input[r * ld + c.act_dim..r * ld + c.act_dim + c.emb_dim].copy_from_slice(te);
+        }
+        self.gpu
+            .queue
+            .write_buffer(&plan.bufs.input, 0, bytemuck::cast_slice(&input));
+        let mut ds = Vec::new();
+        self.net.encode(&self.gemm, plan.net_bg, n, &mut ds);
+        if !plan.recorder.ensure_capacity(ds.len() as u64) {
+            self.rebind(plan);
+        }
+        let ldo = self.net.ld_out();
+        let out = plan.recorder.run(
+            &plan.bind_groups,
+            &ds,
+            &[(&plan.bufs.out, 0, (n * ldo * 4) as u64)],
+        )?;
+        Ok((0..n)
+            .flat_map(|r| out[r * ldo..r * ldo + c.act_dim].to_vec())
+            .collect())
+    }
+
+    /// The step schedule, coefficients and start of a call.
+    pub fn program(
+        &self,
+        solver: Solver,
+        steps: usize,
+        temperature: f32,
+        diffusion_x: usize,
+        warm_level: Option<f64>,
+    ) -> Result<(Coeffs, Steps)> {
+        let t = self.cfg.diffusion.diffusion_steps;
+        if steps == 0 || steps > MAX_STEPS {
+            return Err(Error::option(
+                "steps",
+                format!("{steps}: expected 1 to {MAX_STEPS}"),
+            ));
+        }
+        if diffusion_x > MAX_STEPS {
+            return Err(Error::option(
+                "diffusion_x",
+                format!("{diffusion_x}: expected at most {MAX_STEPS}"),
+            ));
+        }
+        if !temperature.is_finite() {
+            return Err(Error::option(
+                "temperature",
+                format!("{temperature}: expected a finite number"),
+            ));
+        }
+        let mut p = Steps::default();
+        // Warm start: k = int(level T) levels, x = ref alpha[k] + sigma[k] z.
+        let levels = match warm_level {
+            None => {
+                p.ops.push(Op::Start {
+                    ref_coef: None,
+                    noise: temperature,
+                });
+                t
+            }
+            Some(level) => {
+                let k = (level * t as f64) as i64;
+                if !level.is_finite() || k < 1 || k >= t as i64 {
+                    return Err(Error::option(
+                        "warm_start_forward_level",
+                        format!(
+                            "{level}: int(level * {t}) must be 1 to {} (a diffusion level below T)",
+                            t - 1
+                        ),
+                    ));
+                }
+                let k = k as usize;
+                p.ops.push(Op::Start {
+                    ref_coef: Some(self.alpha_table[k]),
+                    noise: self.sigma_table[k],
+                });
+                k
+            }
+        };
+        let c = Coeffs::new(
+            sde::uniform_steps(levels - 1, steps + 1),
+            &self.alpha_table,
+            &self.sigma_table,
+        );
+        sde::record(solver, &mut p, &c, diffusion_x);
+        Ok((c, p))
+    }
+
+    /// `DiscreteDiffusionSDE.sample`: one submit, one readback.
+    pub fn sample(&self, r: &CdRequest) -> Result<CdOutput> {
+        let bc = &self.cfg.backbone;
+        let (n, per) = (r.n, bc.act_dim);
+        if n == 0 {
+            return Err(Error::input("n", "is 0: expected at least one sample"));
+        }
+        check_len("condition", r.condition, n * bc.obs_dim, "[n, obs]")?;
+        let d = &self.meta.diffusion;
+        let solver = r.solver.unwrap_or(self.default_solver);
+        let w = r.w_cfg.unwrap_or(d.guidance);
+        if !w.is_finite() || w.abs() > 1e3 {
+            return Err(Error::option(
+                "w_cfg",
+                format!("{w}: expected a finite number within +-1000"),
+            ));
+        }
+        let (coeffs, prog) = self.program(
+            solver,
+            r.steps.unwrap_or(d.steps),
+            r.temperature.unwrap_or(self.cfg.temperature),
+            r.diffusion_x,
+            r.warm_start.map(|ws| ws.level),
+        )?;
+        if let Some(ws) = r.warm_start {
+            check_len("warm_start.reference", ws.reference, n * per, "[n, act]")?;
+        }
+        match (r.prior, r.fix_mask) {
+            (None, None) => {}
+            (Some(p), Some(m)) => {
+                check_len("prior", p, n * per, "[n, act]")?;
+                check_len("fix_mask", m, per, "[act]")?;
+            }
+            _ => {
+                return Err(Error::input(
+                    if r.prior.is_some() { "fix_mask" } else { "prior" },
+                    "give both prior and fix_mask, or neither",
+                ))
+            }
+        }
+        let draws = prog.draws();
+        match (r.init_noise, r.step_noise) {
+            (None, None) => {}
+            (Some(x), z) => {
+                check_len("init_noise", x, n * per, "[n, act]")?;
+                let rows = draws - 1;
+                let z = z.unwrap_or(&[]);
+                check_len("step_noise", z, rows * n * per, &format!("[{rows}, n, act]"))?;
+            }
+            (None, Some(_)) => {
+                return Err(Error::input(
+                    "init_noise",
+                    "give init_noise with step_noise, or neither (then both are drawn from the seed)",
+                ))
+            }
+        }
+        let injected = r.init_noise.is_some();
+        // w = 1: the conditional pass alone; w = 0: the unconditional one.
+        let (passes, conditional) = if w == 1.0 {
+            (1, true)
+        } else if w == 0.0 {
+            (1, false)
+        } else {
+            (2, true)
+        };
+        let key = PlanKey {
+            n,
+            passes,
+            noise_slots: if injected { draws } else { 1 },
+        };
+        let plan = self.plan(key)?;
+        let mut plan = plan.lock().unwrap();
+        let plan = &mut *plan;
+        let l = plan.layout;
+        let q = &self.gpu.queue;
+        let write = |off: u32, v: &[f32]| {
+            q.write_buffer(&plan.state, off as u64 * 4, bytemuck::cast_slice(v))
+        };
+        q.write_buffer(
+            &plan.bufs.input,
+            0,
+            bytemuck::cast_slice(&self.input_rows(r.condition, n, passes, conditional)),
+        );
+        let bounds = match (&self.cfg.diffusion.x_min, &self.cfg.diffusion.x_max) {
+            (Some(lo), Some(hi)) => {
+                write(l.bounds, lo);
+                write(l.bounds + per as u32, hi);
+                l.bounds
+            }
+            _ => NONE,
+        };
+        let prior = match (r.prior, r.fix_mask) {
+            (Some(p), Some(m)) => {
+                write(l.prior, p);
+                write(l.prior + (n * per) as u32, m);
+                l.prior
+            }
+            _ => NONE,
+        };
+        if let Some(ws) = r.warm_start {
+            write(l.reference, ws.reference);
+        }
+        if let Some(x) = r.init_noise {
+            write(l.noise, x);
+            if let Some(z) = r.step_noise {
+                write(l.noise + (n * per) as u32, z);
+            }
+        }
+
+        let nn = (n * per) as u32;
+        let mut ds = Vec::new();
+        let mut draw = 0u32;
+        // The slot of the next draw (drawn here when not injected).
+        let mut noise = |ds: &mut Vec<Dispatch>| -> u32 {
+            let d = draw;
+            draw += 1;
+            if injected {
+                return l.noise + d * nn;
+            }
+            ds.push(Dispatch::new(
+                Kernel::Rng,
+                plan.rng_bg,
+                &[
+                    nn,
+                    per as u32,
+                    0,
+                    d,
+                    r.seed as u32,
+                    (r.seed >> 32) as u32,
+                    l.noise,
+                    1f32.to_bits(),
+                ],
+                nn as u64,
+            ));
+            l.noise
+        };
+        let step_ks: Vec<usize> = prog
+            .ops
+            .iter()
+            .filter_map(|o| match o {
+                Op::Step { k, .. } => Some(*k),
+                _ => None,
+            })
+            .collect();
+        let predict_noise = self.cfg.diffusion.predict_noise;
+        let mut evals = 0;
+        let last = prog.ops.len() - 1;
+        for (j, op) in prog.ops.iter().enumerate() {
+            // The time-embedding row the next evaluation needs.
+            let next_k = step_ks.get(evals).copied().unwrap_or(0) as u32;
+            let words = |mode: u32, z: u32, flags: u32, f: [f32; 8]| -> Vec<u32> {
+                let mut v = vec![
+                    nn,
+                    per as u32,
+                    mode,
+                    passes as u32,
+                    n as u32,
+                    self.net.ld_out() as u32,
+                    self.net.ld_in() as u32,
+                    bc.emb_dim as u32,
+                    0,
+                    l.x,
+                    NONE,
+                    z,
+                    l.prev,
+                    prior,
+                    bounds,
+                    flags,
+                ];
+                v.extend(f.iter().map(|x| x.to_bits()));
+                v
+            };
+            match op {
+                Op::Start { ref_coef, noise: c_z } => {
+                    let z = noise(&mut ds);
+                    let mut p = words(0, z, 0, [w, 1.0, 1.0, ref_coef.unwrap_or(0.0), 0.0, 0.0, 0.0, *c_z]);
+                    p[8] = next_k;
+                    if ref_coef.is_some() {
+                        p[10] = l.reference;
+                    }
+                    ds.push(Dispatch::new(Kernel::CdSde, plan.step_bg, &p, nn as u64));
+                }
+                Op::Step {
+                    alpha,
+                    sigma,
+                    update: u,
+                    keep_x0,
+                    ..
+                } => {
+                    self.net.encode(&self.gemm, plan.net_bg, plan.rows, &mut ds);
+                    evals += 1;
+                    let next_k = step_ks.get(evals).copied().unwrap_or(0) as u32;
+                    let z = match u.z {
+                        Some(_) => noise(&mut ds),
+                        None => NONE,
+                    };
+                    let flags = (predict_noise as u32) * PREDICT_NOISE
+                        | if j == last { FINAL_CLAMP } else { 0 }
+                        | if *keep_x0 { KEEP_X0 } else { 0 };
+                    let mut p = words(
+                        1,
+                        z,
+                        flags,
+                        [
+                            w,
+                            *alpha,
+                            *sigma,
+                            u.x,
+                            u.eps,
+                            u.x0,
+                            u.x0_prev,
+                            u.z.unwrap_or(0.0),
+                        ],
+                    );
+                    p[8] = next_k;
+                    ds.push(Dispatch::new(Kernel::CdSde, plan.step_bg, &p, nn as u64));
+                }
+            }
+        }
+        if !plan.recorder.ensure_capacity(ds.len() as u64) {
+            self.rebind(plan);
+            // Bind group indices are stable across a rebind.
+        }
+        let x0 = plan.recorder.run(
+            &plan.bind_groups,
+            &ds,
+            &[(&plan.state, l.x as u64 * 4, nn as u64 * 4)],
+        )?;
+        let mut stats = plan.recorder.stats;
+        stats.evals = prog.evaluations();
+        stats.chunks = 1;
+        stats.network_dispatches = stats.evals * self.net.dispatches_per_eval();
+        Ok(CdOutput {
+            x0,
+            schedule: coeffs.k,
+            stats,
+        })
+    }
+}

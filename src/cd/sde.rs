@@ -1,0 +1,384 @@
+//! CleanDiffuser's `DiscreteDiffusionSDE` (cleandiffuser/diffusion/
+//! diffusionsde.py; docs/cleandiffuser.md §5.1-5.3): its schedule tables,
+//! step schedule and solvers, written against a small step API like
+//! k-diffusion's `sampling.py`. A solver never touches the GPU: it records
+//! [`Op`]s (the start, then one network evaluation plus fused update per
+//! loop iteration) that the model turns into dispatches of one pass.
+//!
+//! Host scalars are f32 in upstream's operation order (`alphas[i - 1] /
+//! alphas[i]`, `torch.expm1(-hs[i])`, ... on 0-d f32 tensors), transcendentals
+//! correctly rounded as torch's (see `diffusion::coeffs`).
+
+use crate::diffusion::coeffs::{exp_cr, expm1_cr, ln_cr};
+use crate::diffusion::schedule::linspace;
+use crate::{Error, Result};
+use std::str::FromStr;
+
+/// Upstream's `epsilon`: the first continuous time of the discrete table.
+pub const EPSILON: f32 = 1e-3;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum NoiseSchedule {
+    Linear,
+    Cosine,
+}
+
+impl FromStr for NoiseSchedule {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "linear" => Ok(NoiseSchedule::Linear),
+            "cosine" => Ok(NoiseSchedule::Cosine),
+            _ => Err(Error::UnknownSchedule {
+                found: s.into(),
+                expected: "linear, cosine".into(),
+            }),
+        }
+    }
+}
+
+/// `alpha(t), sigma(t)` of upstream's `linear_noise_schedule` (beta0 0.1,
+/// beta1 20) or `cosine_noise_schedule` (s 0.008, t clipped at 0.9946),
+/// in f32: Python-float constants rounded where they meet the tensor,
+/// `alpha ** 2` rounded before `1 - ` (no fma).
+pub fn alpha_sigma(schedule: NoiseSchedule, t: f32) -> (f32, f32) {
+    let alpha = match schedule {
+        NoiseSchedule::Linear => {
+            let log_alpha = (-(20.0f64 - 0.1) / 4.0) as f32 * (t * t) - (0.1f64 / 2.0) as f32 * t;
+            exp_cr(log_alpha)
+        }
+        NoiseSchedule::Cosine => {
+            let s = 0.008f64;
+            let arg = (std::f64::consts::PI / 2.0) as f32 * (t.clamp(0.0, 0.9946) + s as f32)
+                / (1.0 + s) as f32;
+            let num = (arg as f64).cos() as f32;
+            num / (std::f64::consts::PI / 2.0 * s / (1.0 + s)).cos() as f32
+        }
+    };
+    let a2 = alpha * alpha;
+    (alpha, (1.0 - a2).sqrt())
+}
+
+/// The discrete tables `alpha[k], sigma[k]` at `t_k = linspace(eps, 1, T)`.
+pub fn tables(schedule: NoiseSchedule, steps: usize) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    let t = linspace(EPSILON, 1.0, steps);
+    let (a, s) = t.iter().map(|&t| alpha_sigma(schedule, t)).unzip();
+    (t, a, s)
+}
+
+/// `torch.linspace(0, end, n, dtype=torch.long)`: the step in f64, the
+/// first half forwards and the second backwards, truncated toward zero;
+/// T = N = 5 gives [0, 0, 1, 2, 3, 4] (spec §5.2).
+pub fn uniform_steps(end: usize, n: usize) -> Vec<usize> {
+    if n == 1 {
+        return vec![0];
+    }
+    let step = end as f64 / (n - 1) as f64;
+    (0..n)
+        .map(|i| {
+            let v = if i < n / 2 {
+                step * i as f64
+            } else {
+                end as f64 - step * (n - 1 - i) as f64
+            };
+            v as usize
+        })
+        .collect()
+}
+
+/// `DiscreteDiffusionSDE.sample`'s `solver` strings.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Solver {
+    Ddpm,
+    Ddim,
+    OdeDpm1,
+    OdeDpmpp1,
+    OdeDpmpp2M,
+    SdeDpm1,
+    SdeDpmpp1,
+    SdeDpmpp2M,
+}
+
+impl Solver {
+    pub const ALL: [Solver; 8] = [
+        Solver::Ddpm,
+        Solver::Ddim,
+        Solver::OdeDpm1,
+        Solver::OdeDpmpp1,
+        Solver::OdeDpmpp2M,
+        Solver::SdeDpm1,
+        Solver::SdeDpmpp1,
+        Solver::SdeDpmpp2M,
+    ];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Solver::Ddpm => "ddpm",
+            Solver::Ddim => "ddim",
+            Solver::OdeDpm1 => "ode_dpmsolver_1",
+            Solver::OdeDpmpp1 => "ode_dpmsolver++_1",
+            Solver::OdeDpmpp2M => "ode_dpmsolver++_2M",
+            Solver::SdeDpm1 => "sde_dpmsolver_1",
+            Solver::SdeDpmpp1 => "sde_dpmsolver++_1",
+            Solver::SdeDpmpp2M => "sde_dpmsolver++_2M",
+        }
+    }
+}
+
+impl FromStr for Solver {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
+        Solver::ALL
+            .into_iter()
+            .find(|v| v.name() == s)
+            .ok_or_else(|| Error::UnknownSampler {
+                found: s.into(),
+                expected: Solver::ALL.map(|v| v.name()).join(", "),
+            })
+    }
+}
+
+/// The per-call coefficients over the step schedule `s[0..=N]`.
+#[derive(Clone, Debug)]
+pub struct Coeffs {
+    /// The integer steps the network sees (`sample_step_schedule`).
+    pub k: Vec<usize>,
+    pub alpha: Vec<f32>,
+    pub sigma: Vec<f32>,
+    /// `h[i] = logSNR[i - 1] - logSNR[i]` (h[0] = 0).
+    pub h: Vec<f32>,
+    /// `std[i] = sigma[i - 1] / sigma[i] * sqrt(1 - (alpha[i] / alpha[i - 1])^2)`.
+    pub std: Vec<f32>,
+}
+
+impl Coeffs {
+    pub fn new(k: Vec<usize>, alpha_table: &[f32], sigma_table: &[f32]) -> Self {
+        let alpha: Vec<f32> = k.iter().map(|&k| alpha_table[k]).collect();
+        let sigma: Vec<f32> = k.iter().map(|&k| sigma_table[k]).collect();
+        let logsnr: Vec<f32> = alpha.iter().zip(&sigma).map(|(a, s)| ln_cr(a / s)).collect();
+        let mut h = vec![0.0f32];
+        let mut std = vec![0.0f32];
+        for i in 1..k.len() {
+            h.push(logsnr[i - 1] - logsnr[i]);
+            let r = alpha[i] / alpha[i - 1];
+            std.push(sigma[i - 1] / sigma[i] * (1.0 - r * r).sqrt());
+        }
+        Coeffs {
+            k,
+            alpha,
+            sigma,
+            h,
+            std,
+        }
+    }
+
+    /// Sampling steps N.
+    pub fn steps(&self) -> usize {
+        self.k.len() - 1
+    }
+}
+
+/// `x_new = x·x + eps·eps + x0·x0 + x0_prev·prev + z·N(0, 1)`: every
+/// DiffusionSDE update is this linear form in the step's tensors.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Update {
+    pub x: f32,
+    pub eps: f32,
+    pub x0: f32,
+    pub x0_prev: f32,
+    /// Scale of a fresh standard-normal draw (None: no draw this step).
+    pub z: Option<f32>,
+}
+
+/// What the GPU does, in order.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Op {
+    /// `x = ref_coef·ref + noise·z0` (ref_coef: warm start only), then the blend.
+    Start { ref_coef: Option<f32>, noise: f32 },
+    /// Network at step `k`, CFG, clip, eps/x0 with (alpha, sigma), then
+    /// `update`; `keep_x0` stores x0 as the next step's `x0_prev`.
+    Step {
+        k: usize,
+        alpha: f32,
+        sigma: f32,
+        update: Update,
+        keep_x0: bool,
+    },
+}
+
+/// The step API solvers are written against.
+#[derive(Default, Debug)]
+pub struct Steps {
+    pub ops: Vec<Op>,
+}
+
+impl Steps {
+    /// One loop iteration at schedule index `i`.
+    pub fn step(&mut self, c: &Coeffs, i: usize, update: Update, keep_x0: bool) {
+        self.ops.push(Op::Step {
+            k: c.k[i],
+            alpha: c.alpha[i],
+            sigma: c.sigma[i],
+            update,
+            keep_x0,
+        });
+    }
+
+    /// Standard-normal draws the ops consume (the start's included).
+    pub fn draws(&self) -> usize {
+        1 + self
+            .ops
+            .iter()
+            .filter(|o| matches!(o, Op::Step { update, .. } if update.z.is_some()))
+            .count()
+    }
+
+    pub fn evaluations(&self) -> usize {
+        self.ops.iter().filter(|o| matches!(o, Op::Step { .. })).count()
+    }
+}
+
+/// `reversed([1] * diffusion_x + [1 .. N])`: N, ..., 1, then the Diffusion-X repeats of 1.
+pub fn loop_indices(n: usize, diffusion_x: usize) -> Vec<usize> {
+    let mut v: Vec<usize> = (1..=n).rev().collect();
+    v.extend(std::iter::repeat_n(1, diffusion_x));
+    v
+}
+
+/// `ddpm`: `x = (a_p/a_i)(x - s_i eps) + sqrt(s_p^2 - std_i^2 + 1e-8) eps + [i > 1] std_i z`.
+pub fn ddpm(p: &mut Steps, c: &Coeffs, loop_i: &[usize]) {
+    for &i in loop_i {
+        let (ap, ai, sp, si, std) = (c.alpha[i - 1], c.alpha[i], c.sigma[i - 1], c.sigma[i], c.std[i]);
+        let r = ap / ai;
+        let dir = (sp * sp - std * std + 1e-8).sqrt();
+        let z = (i > 1).then_some(std);
+        p.step(c, i, Update { x: r, eps: dir - r * si, z, ..Default::default() }, false);
+    }
+}
+
+/// `ddim`: `x = a_p (x - s_i eps) / a_i + s_p eps`.
+pub fn ddim(p: &mut Steps, c: &Coeffs, loop_i: &[usize]) {
+    for &i in loop_i {
+        let (ap, ai, sp, si) = (c.alpha[i - 1], c.alpha[i], c.sigma[i - 1], c.sigma[i]);
+        let r = ap / ai;
+        p.step(c, i, Update { x: r, eps: sp - r * si, ..Default::default() }, false);
+    }
+}
+
+/// `ode_dpmsolver_1` (DPM-Solver-1): `x = (a_p/a_i) x - s_p expm1(h) eps`.
+pub fn ode_dpm1(p: &mut Steps, c: &Coeffs, loop_i: &[usize]) {
+    for &i in loop_i {
+        let (ap, ai, sp) = (c.alpha[i - 1], c.alpha[i], c.sigma[i - 1]);
+        let u = Update { x: ap / ai, eps: -(sp * expm1_cr(c.h[i])), ..Default::default() };
+        p.step(c, i, u, false);
+    }
+}
+
+/// `sde_dpmsolver_1`: `x = (a_p/a_i) x - 2 s_p expm1(h) eps + s_p sqrt(expm1(2h)) z`.
+pub fn sde_dpm1(p: &mut Steps, c: &Coeffs, loop_i: &[usize]) {
+    for &i in loop_i {
+        let (ap, ai, sp, h) = (c.alpha[i - 1], c.alpha[i], c.sigma[i - 1], c.h[i]);
+        let u = Update {
+            x: ap / ai,
+            eps: -(2.0 * sp * expm1_cr(h)),
+            z: Some(sp * expm1_cr(2.0 * h).sqrt()),
+            ..Default::default()
+        };
+        p.step(c, i, u, false);
+    }
+}
+
+/// DPM-Solver++(2M)'s data term `D = (1 + 1/2r) x0 - 1/2r x0_prev`,
+/// `r = h[i+1] / h[i]`, for all but the first step (i = N): as (x0, prev)
+/// weights. Where h[i] = 0 (a duplicated step) r is inf and D = x0.
+fn multistep(c: &Coeffs, i: usize) -> (f32, f32) {
+    if i < c.steps() {
+        let r = c.h[i + 1] / c.h[i];
+        let q = 0.5 / r;
+        (1.0 + q, -q)
+    } else {
+        (1.0, 0.0)
+    }
+}
+
+/// `ode_dpmsolver++_1` / `_2M`: `x = (s_p/s_i) x - a_p expm1(-h) D`.
+pub fn ode_dpmpp(p: &mut Steps, c: &Coeffs, loop_i: &[usize], second_order: bool) {
+    for &i in loop_i {
+        let (ap, sp, si) = (c.alpha[i - 1], c.sigma[i - 1], c.sigma[i]);
+        let (d0, d1) = if second_order { multistep(c, i) } else { (1.0, 0.0) };
+        let a = -(ap * expm1_cr(-c.h[i]));
+        let u = Update { x: sp / si, x0: a * d0, x0_prev: a * d1, ..Default::default() };
+        p.step(c, i, u, second_order);
+    }
+}
+
+/// `sde_dpmsolver++_1` / `_2M`:
+/// `x = (s_p/s_i) e^-h x - a_p expm1(-2h) D + s_p sqrt(-expm1(-2h)) z`.
+pub fn sde_dpmpp(p: &mut Steps, c: &Coeffs, loop_i: &[usize], second_order: bool) {
+    for &i in loop_i {
+        let (ap, sp, si, h) = (c.alpha[i - 1], c.sigma[i - 1], c.sigma[i], c.h[i]);
+        let (d0, d1) = if second_order { multistep(c, i) } else { (1.0, 0.0) };
+        let e2 = expm1_cr(-2.0 * h);
+        let a = -(ap * e2);
+        let u = Update {
+            x: sp / si * exp_cr(-h),
+            x0: a * d0,
+            x0_prev: a * d1,
+            z: Some(sp * (-e2).sqrt()),
+            ..Default::default()
+        };
+        p.step(c, i, u, second_order);
+    }
+}
+
+/// Records the whole `sample` loop of `solver` after the start op.
+pub fn record(solver: Solver, p: &mut Steps, c: &Coeffs, diffusion_x: usize) {
+    let l = loop_indices(c.steps(), diffusion_x);
+    match solver {
+        Solver::Ddpm => ddpm(p, c, &l),
+        Solver::Ddim => ddim(p, c, &l),
+        Solver::OdeDpm1 => ode_dpm1(p, c, &l),
+        Solver::OdeDpmpp1 => ode_dpmpp(p, c, &l, false),
+        Solver::OdeDpmpp2M => ode_dpmpp(p, c, &l, true),
+        Solver::SdeDpm1 => sde_dpm1(p, c, &l),
+        Solver::SdeDpmpp1 => sde_dpmpp(p, c, &l, false),
+        Solver::SdeDpmpp2M => sde_dpmpp(p, c, &l, true),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn uniform_steps_match_torch() {
+        assert_eq!(uniform_steps(4, 6), [0, 0, 1, 2, 3, 4]);
+        assert_eq!(uniform_steps(999, 6), [0, 199, 399, 599, 799, 999]);
+        assert_eq!(uniform_steps(4, 4), [0, 1, 2, 4]);
+    }
+
+    #[test]
+    fn cosine_table_matches_spec() {
+        let (_, a, s) = tables(NoiseSchedule::Cosine, 5);
+        let want_a = [0.999979, 0.919875, 0.702186, 0.379471, 0.008416];
+        let want_s = [0.006422, 0.392212, 0.711994, 0.925204, 0.999965];
+        for k in 0..5 {
+            assert!((a[k] - want_a[k]).abs() < 1e-6, "{a:?}");
+            assert!((s[k] - want_s[k]).abs() < 1e-6, "{s:?}");
+        }
+    }
+
+    #[test]
+    fn ddpm_draws_no_noise_at_the_last_step() {
+        let (_, a, s) = tables(NoiseSchedule::Cosine, 5);
+        let c = Coeffs::new(uniform_steps(4, 6), &a, &s);
+        let mut p = Steps::default();
+        record(Solver::Ddpm, &mut p, &c, 2);
+        // 5 loop steps + 2 Diffusion-X repeats; draws only at i > 1.
+        assert_eq!(p.evaluations(), 7);
+        assert_eq!(p.draws() - 1, 4);
+        let mut q = Steps::default();
+        record(Solver::SdeDpmpp2M, &mut q, &c, 0);
+        assert_eq!(q.draws() - 1, 5);
+    }
+}
