@@ -100,7 +100,7 @@ fn store_row(row: u32, col0: u32, v: vec4<f32>) {
     for (var t = u32(live && p.epilogue == 1u); t > 0u; t--) {
         r = gelu4(r);
     }
-    for (var t = u32(live && p.epilogue == 3u); t > 0u; t--) {
+    if (p.epilogue == 3u) {
         r = mish4(r);
     }
     let at = row * p.ldy + col0;

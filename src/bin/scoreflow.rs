@@ -105,10 +105,11 @@ enum Command {
     },
     /// Convert an upstream checkpoint folder into a scoreflow model file.
     Convert {
-        /// Upstream family: beso, or dd (Decision Diffuser).
+        /// Upstream family: beso, dd (Decision Diffuser) or cleandiffuser (IDQL/DQL MLP policies).
         kind: String,
         /// The checkpoint folder (beso: model_state_dict.pth + .hydra/config.yaml;
-        /// dd: checkpoint/state.pt or state_dict.safetensors, + config.json).
+        /// dd: checkpoint/state.pt or state_dict.safetensors, + config.json;
+        /// cleandiffuser: model.json + state_dict.safetensors or diffusion_ckpt_latest.pt).
         checkpoint: PathBuf,
         #[arg(short, long)]
         output: PathBuf,

@@ -1,11 +1,13 @@
 //! Converters from upstream checkpoints to scoreflow model files.
 
 pub mod beso;
+pub mod cd;
 pub mod dd;
 pub mod hydra;
 pub mod pickle;
 
 pub use beso::convert_beso;
+pub use cd::convert_cleandiffuser;
 pub use dd::convert_dd;
 pub use hydra::HydraConfig;
 pub use pickle::read_state_dict;
@@ -14,7 +16,7 @@ use crate::error::{Error, Result};
 use std::path::Path;
 
 /// Checkpoint kinds `convert_main` understands.
-pub const SUPPORTED_KINDS: &[&str] = &["beso", "dd"];
+pub const SUPPORTED_KINDS: &[&str] = &["beso", "dd", "cleandiffuser"];
 
 /// `scoreflow convert KIND DIR -o OUTPUT [--normalizer FILE]`: converts and
 /// writes one model file.
@@ -36,6 +38,17 @@ pub fn convert_main(
                 });
             }
             convert_dd(dir, &dd::DdOverrides::default())?
+        }
+        "cleandiffuser" => {
+            if let Some(n) = normalizer {
+                return Err(Error::Checkpoint {
+                    path: n.to_path_buf(),
+                    reason: "cleandiffuser models take no normaliser file (upstream recomputes \
+                             its normalisers from the data set; inputs are in model space)"
+                        .into(),
+                });
+            }
+            convert_cleandiffuser(dir, &cd::CdOverrides::default())?
         }
         _ => {
             return Err(Error::Checkpoint {
