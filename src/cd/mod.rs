@@ -84,7 +84,11 @@ impl CdConfig {
                         lo.len(),
                         hi.len()
                     ));
-                } else if lo.iter().zip(hi).any(|(l, h)| !(l <= h) || !l.is_finite() || !h.is_finite()) {
+                } else if lo
+                    .iter()
+                    .zip(hi)
+                    .any(|(l, h)| !(l <= h) || !l.is_finite() || !h.is_finite())
+                {
                     bad.push("x_min/x_max must be finite with x_min <= x_max".into());
                 }
             }
@@ -175,6 +179,7 @@ struct Layout {
 }
 
 impl Layout {
+    /// `n` elements of x (samples x per), `per` per sample.
     fn new(n: usize, per: usize, noise_slots: usize) -> Self {
         let x = 0;
         let prev = n;
@@ -286,7 +291,12 @@ impl CleanDiffuser {
         file.check(&cfg.expected_tensors())?;
         let schedule: NoiseSchedule = cfg.diffusion.noise_schedule.parse()?;
         let (_, alpha_table, sigma_table) = sde::tables(schedule, cfg.diffusion.diffusion_steps);
-        let net = CdMlp::load(&gpu, file, cfg.backbone.clone(), cfg.diffusion.diffusion_steps)?;
+        let net = CdMlp::load(
+            &gpu,
+            file,
+            cfg.backbone.clone(),
+            cfg.diffusion.diffusion_steps,
+        )?;
         let temb = gpu.upload("cd time embeddings", &net.temb);
         Ok(CleanDiffuser {
             gemm: GemmCaps::of(&gpu),
@@ -318,7 +328,7 @@ impl CleanDiffuser {
         }
         let gpu = &self.gpu;
         let per = self.cfg.backbone.act_dim;
-        let layout = Layout::new(key.n, per, key.noise_slots);
+        let layout = Layout::new(key.n * per, per, key.noise_slots);
         let rows = key.n * key.passes;
         let biggest = (layout.total as u64 * 4).max(rows as u64 * self.net.bytes_per_row());
         if biggest > gpu.max_binding() {
@@ -416,7 +426,8 @@ impl CleanDiffuser {
         let ld = self.net.ld_in();
         let te = &self.net.temb[k * c.emb_dim..(k + 1) * c.emb_dim];
         for r in 0..n {
-            input[r * ld..r * ld + c.act_dim].copy_from_slice(&x[r * c.act_dim..(r + 1) * c.act_dim]);
+            input[r * ld..r * ld + c.act_dim]
+                .copy_from_slice(&x[r * c.act_dim..(r + 1) * c.act_dim]);
             input[r * ld + c.act_dim..r * ld + c.act_dim + c.emb_dim].copy_from_slice(te);
         }
         self.gpu
@@ -539,7 +550,11 @@ impl CleanDiffuser {
             }
             _ => {
                 return Err(Error::input(
-                    if r.prior.is_some() { "fix_mask" } else { "prior" },
+                    if r.prior.is_some() {
+                        "fix_mask"
+                    } else {
+                        "prior"
+                    },
                     "give both prior and fix_mask, or neither",
                 ))
             }
@@ -551,14 +566,17 @@ impl CleanDiffuser {
                 check_len("init_noise", x, n * per, "[n, act]")?;
                 let rows = draws - 1;
                 let z = z.unwrap_or(&[]);
-                check_len("step_noise", z, rows * n * per, &format!("[{rows}, n, act]"))?;
+                check_len(
+                    "step_noise",
+                    z,
+                    rows * n * per,
+                    &format!("[{rows}, n, act]"),
+                )?;
             }
-            (None, Some(_)) => {
-                return Err(Error::input(
-                    "init_noise",
-                    "give init_noise with step_noise, or neither (then both are drawn from the seed)",
-                ))
-            }
+            (None, Some(_)) => return Err(Error::input(
+                "init_noise",
+                "give init_noise with step_noise, or neither (then both are drawn from the seed)",
+            )),
         }
         let injected = r.init_noise.is_some();
         // w = 1: the conditional pass alone; w = 0: the unconditional one.
@@ -677,9 +695,17 @@ impl CleanDiffuser {
                 v
             };
             match op {
-                Op::Start { ref_coef, noise: c_z } => {
+                Op::Start {
+                    ref_coef,
+                    noise: c_z,
+                } => {
                     let z = noise(&mut ds);
-                    let mut p = words(0, z, 0, [w, 1.0, 1.0, ref_coef.unwrap_or(0.0), 0.0, 0.0, 0.0, *c_z]);
+                    let mut p = words(
+                        0,
+                        z,
+                        0,
+                        [w, 1.0, 1.0, ref_coef.unwrap_or(0.0), 0.0, 0.0, 0.0, *c_z],
+                    );
                     p[8] = next_k;
                     if ref_coef.is_some() {
                         p[10] = l.reference;

@@ -155,7 +155,11 @@ impl Coeffs {
     pub fn new(k: Vec<usize>, alpha_table: &[f32], sigma_table: &[f32]) -> Self {
         let alpha: Vec<f32> = k.iter().map(|&k| alpha_table[k]).collect();
         let sigma: Vec<f32> = k.iter().map(|&k| sigma_table[k]).collect();
-        let logsnr: Vec<f32> = alpha.iter().zip(&sigma).map(|(a, s)| ln_cr(a / s)).collect();
+        let logsnr: Vec<f32> = alpha
+            .iter()
+            .zip(&sigma)
+            .map(|(a, s)| ln_cr(a / s))
+            .collect();
         let mut h = vec![0.0f32];
         let mut std = vec![0.0f32];
         for i in 1..k.len() {
@@ -234,7 +238,10 @@ impl Steps {
     }
 
     pub fn evaluations(&self) -> usize {
-        self.ops.iter().filter(|o| matches!(o, Op::Step { .. })).count()
+        self.ops
+            .iter()
+            .filter(|o| matches!(o, Op::Step { .. }))
+            .count()
     }
 }
 
@@ -248,11 +255,27 @@ pub fn loop_indices(n: usize, diffusion_x: usize) -> Vec<usize> {
 /// `ddpm`: `x = (a_p/a_i)(x - s_i eps) + sqrt(s_p^2 - std_i^2 + 1e-8) eps + [i > 1] std_i z`.
 pub fn ddpm(p: &mut Steps, c: &Coeffs, loop_i: &[usize]) {
     for &i in loop_i {
-        let (ap, ai, sp, si, std) = (c.alpha[i - 1], c.alpha[i], c.sigma[i - 1], c.sigma[i], c.std[i]);
+        let (ap, ai, sp, si, std) = (
+            c.alpha[i - 1],
+            c.alpha[i],
+            c.sigma[i - 1],
+            c.sigma[i],
+            c.std[i],
+        );
         let r = ap / ai;
         let dir = (sp * sp - std * std + 1e-8).sqrt();
         let z = (i > 1).then_some(std);
-        p.step(c, i, Update { x: r, eps: dir - r * si, z, ..Default::default() }, false);
+        p.step(
+            c,
+            i,
+            Update {
+                x: r,
+                eps: dir - r * si,
+                z,
+                ..Default::default()
+            },
+            false,
+        );
     }
 }
 
@@ -261,7 +284,16 @@ pub fn ddim(p: &mut Steps, c: &Coeffs, loop_i: &[usize]) {
     for &i in loop_i {
         let (ap, ai, sp, si) = (c.alpha[i - 1], c.alpha[i], c.sigma[i - 1], c.sigma[i]);
         let r = ap / ai;
-        p.step(c, i, Update { x: r, eps: sp - r * si, ..Default::default() }, false);
+        p.step(
+            c,
+            i,
+            Update {
+                x: r,
+                eps: sp - r * si,
+                ..Default::default()
+            },
+            false,
+        );
     }
 }
 
@@ -269,7 +301,11 @@ pub fn ddim(p: &mut Steps, c: &Coeffs, loop_i: &[usize]) {
 pub fn ode_dpm1(p: &mut Steps, c: &Coeffs, loop_i: &[usize]) {
     for &i in loop_i {
         let (ap, ai, sp) = (c.alpha[i - 1], c.alpha[i], c.sigma[i - 1]);
-        let u = Update { x: ap / ai, eps: -(sp * expm1_cr(c.h[i])), ..Default::default() };
+        let u = Update {
+            x: ap / ai,
+            eps: -(sp * expm1_cr(c.h[i])),
+            ..Default::default()
+        };
         p.step(c, i, u, false);
     }
 }
@@ -305,9 +341,18 @@ fn multistep(c: &Coeffs, i: usize) -> (f32, f32) {
 pub fn ode_dpmpp(p: &mut Steps, c: &Coeffs, loop_i: &[usize], second_order: bool) {
     for &i in loop_i {
         let (ap, sp, si) = (c.alpha[i - 1], c.sigma[i - 1], c.sigma[i]);
-        let (d0, d1) = if second_order { multistep(c, i) } else { (1.0, 0.0) };
+        let (d0, d1) = if second_order {
+            multistep(c, i)
+        } else {
+            (1.0, 0.0)
+        };
         let a = -(ap * expm1_cr(-c.h[i]));
-        let u = Update { x: sp / si, x0: a * d0, x0_prev: a * d1, ..Default::default() };
+        let u = Update {
+            x: sp / si,
+            x0: a * d0,
+            x0_prev: a * d1,
+            ..Default::default()
+        };
         p.step(c, i, u, second_order);
     }
 }
@@ -317,7 +362,11 @@ pub fn ode_dpmpp(p: &mut Steps, c: &Coeffs, loop_i: &[usize], second_order: bool
 pub fn sde_dpmpp(p: &mut Steps, c: &Coeffs, loop_i: &[usize], second_order: bool) {
     for &i in loop_i {
         let (ap, sp, si, h) = (c.alpha[i - 1], c.sigma[i - 1], c.sigma[i], c.h[i]);
-        let (d0, d1) = if second_order { multistep(c, i) } else { (1.0, 0.0) };
+        let (d0, d1) = if second_order {
+            multistep(c, i)
+        } else {
+            (1.0, 0.0)
+        };
         let e2 = expm1_cr(-2.0 * h);
         let a = -(ap * e2);
         let u = Update {

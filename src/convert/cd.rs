@@ -1,0 +1,246 @@
+//! CleanDiffuser (CleanDiffuserTeam/CleanDiffuser) policies to `cd_idql_mlp`
+//! / `cd_dql_mlp` model files.
+//!
+//! Input: a folder with `model.json` (the backbone / condition / diffusion
+//! classes with their constructor arguments, upstream names; the fixtures'
+//! format) and the weights: `state_dict.safetensors` (= `model_ema`) or
+//! `diffusion_ckpt_latest.pt` (`DiffusionModel.save`, of which inference
+//! uses `model_ema`, as every upstream pipeline does). Only the backbone's
+//! `diffusion.*` tensors are kept; `IdentityCondition` has none.
+
+use super::pickle::{read_safetensors_state_dict, read_torch_zip_entry};
+use crate::cd::{CdConfig, SdeConfig, MAX_STEPS};
+use crate::error::{Error, Result};
+use crate::model::cd_mlp::{CdMlpConfig, MlpKind};
+use crate::weights::{DiffusionDefaults, ModelFile, ModelMeta, Tensor, FORMAT_VERSION};
+use serde_json::Value;
+use std::collections::{BTreeMap, HashMap};
+use std::path::Path;
+
+/// Diffusion settings to take instead of model.json's (a case may sample
+/// the weights through another `DiscreteDiffusionSDE`), and call defaults.
+#[derive(Clone, Debug, Default)]
+pub struct CdOverrides {
+    pub diffusion_steps: Option<usize>,
+    pub noise_schedule: Option<String>,
+    pub predict_noise: Option<bool>,
+    pub solver: Option<String>,
+    pub steps: Option<usize>,
+    pub temperature: Option<f32>,
+    pub w_cfg: Option<f32>,
+}
+
+fn fail(path: &Path, reason: impl Into<String>) -> Error {
+    Error::Checkpoint {
+        path: path.to_path_buf(),
+        reason: reason.into(),
+    }
+}
+
+/// Reads the weights: `model_ema` of a torch checkpoint, or a flat safetensors.
+fn read_weights(dir: &Path) -> Result<BTreeMap<String, Tensor>> {
+    for name in ["state_dict.safetensors", "diffusion_ckpt_latest.pt"] {
+        let path = dir.join(name);
+        if path.is_file() {
+            let bytes = std::fs::read(&path).map_err(|source| Error::Io {
+                path: path.clone(),
+                source,
+            })?;
+            return if bytes.starts_with(b"PK") {
+                read_torch_zip_entry(&path, &bytes, "model_ema")
+            } else {
+                read_safetensors_state_dict(&path, &bytes)
+            };
+        }
+    }
+    Err(fail(
+        dir,
+        "no state_dict.safetensors or diffusion_ckpt_latest.pt in this folder",
+    ))
+}
+
+/// Converts a CleanDiffuser MLP policy folder into model metadata and tensors.
+pub fn convert_cleandiffuser(
+    dir: &Path,
+    o: &CdOverrides,
+) -> Result<(ModelMeta, BTreeMap<String, Tensor>)> {
+    let json_path = dir.join("model.json");
+    let text = std::fs::read_to_string(&json_path).map_err(|source| Error::Io {
+        path: json_path.clone(),
+        source,
+    })?;
+    let mj: Value = serde_json::from_str(&text)
+        .map_err(|e| fail(&json_path, format!("not valid JSON: {e}")))?;
+    let bad = |reason: String| fail(&json_path, reason);
+    let class = |k: &str| mj[k]["class"].as_str().unwrap_or("").to_string();
+    let kw = |k: &str, name: &str| -> Option<&Value> {
+        mj[k]["kwargs"].get(name).filter(|v| !v.is_null())
+    };
+    let usize_kw = |k: &str, name: &str, default: Option<usize>| -> Result<usize> {
+        match kw(k, name) {
+            Some(v) => v
+                .as_u64()
+                .map(|v| v as usize)
+                .ok_or_else(|| bad(format!("{k}.kwargs.{name} = {v}: expected an integer"))),
+            None => default.ok_or_else(|| bad(format!("{k}.kwargs.{name} is missing"))),
+        }
+    };
+    let net_class = class("net");
+    let kind = match net_class.as_str() {
+        "IDQLMlp" => MlpKind::Idql,
+        "DQLMlp" => MlpKind::Dql,
+        other => {
+            return Err(bad(format!(
+                "backbone class {other:?} is not supported: expected IDQLMlp or DQLMlp"
+            )))
+        }
+    };
+    if let Some(t) = kw("net", "timestep_emb_type") {
+        if t.as_str() != Some("positional") {
+            return Err(bad(format!(
+                "net.kwargs.timestep_emb_type = {t}: only \"positional\" is supported"
+            )));
+        }
+    }
+    let cond = class("cond");
+    if !cond.is_empty() && cond != "IdentityCondition" {
+        return Err(bad(format!(
+            "condition class {cond:?} is not supported: expected IdentityCondition"
+        )));
+    }
+    // Upstream constructor defaults: IDQLMlp(emb 64, hidden 256, 3 blocks),
+    // DQLMlp(emb 16, hidden 256).
+    let (emb_default, blocks_default) = match kind {
+        MlpKind::Idql => (64, 3),
+        MlpKind::Dql => (16, 0),
+    };
+    let backbone = CdMlpConfig {
+        class: kind,
+        obs_dim: usize_kw("net", "obs_dim", None)?,
+        act_dim: usize_kw("net", "act_dim", None)?,
+        emb_dim: usize_kw("net", "emb_dim", Some(emb_default))?,
+        hidden_dim: match kind {
+            MlpKind::Idql => usize_kw("net", "hidden_dim", Some(256))?,
+            MlpKind::Dql => 256,
+        },
+        n_blocks: match kind {
+            MlpKind::Idql => usize_kw("net", "n_blocks", Some(blocks_default))?,
+            MlpKind::Dql => 0,
+        },
+    };
+    let dclass = class("diffusion");
+    if dclass != "DiscreteDiffusionSDE" {
+        return Err(bad(format!(
+            "diffusion class {dclass:?} is not supported: expected DiscreteDiffusionSDE"
+        )));
+    }
+    if let Some(e) = kw("diffusion", "epsilon") {
+        if e.as_f64().is_none_or(|e| (e - 1e-3).abs() > 1e-12) {
+            return Err(bad(format!(
+                "diffusion.kwargs.epsilon = {e}: only upstream's 1e-3 is supported"
+            )));
+        }
+    }
+    let act = backbone.act_dim;
+    let (x_min, x_max) = match mj.get("bounds").filter(|b| !b.is_null()) {
+        None => (None, None),
+        Some(b) => {
+            let v = b["value"]
+                .as_f64()
+                .ok_or_else(|| bad(format!("bounds = {b}: expected {{\"value\": number}}")))?
+                as f32;
+            (Some(vec![-v; act]), Some(vec![v; act]))
+        }
+    };
+    let diffusion = SdeConfig {
+        diffusion_steps: match o.diffusion_steps {
+            Some(t) => t,
+            None => usize_kw("diffusion", "diffusion_steps", Some(1000))?,
+        },
+        predict_noise: match o.predict_noise {
+            Some(p) => p,
+            None => kw("diffusion", "predict_noise")
+                .map(|v| {
+                    v.as_bool()
+                        .ok_or_else(|| bad(format!("predict_noise = {v}")))
+                })
+                .transpose()?
+                .unwrap_or(true),
+        },
+        noise_schedule: match &o.noise_schedule {
+            Some(s) => s.clone(),
+            None => kw("diffusion", "noise_schedule")
+                .and_then(Value::as_str)
+                .unwrap_or("cosine")
+                .to_string(),
+        },
+        x_min,
+        x_max,
+    };
+    // The pipelines' sampling calls (spec §4): IDQL / DQL ddpm 5 steps, EDP
+    // DPM-Solver++(2M) 15 steps; all at temperature 0.5 and w_cfg 1.
+    let edp = mj["pipeline"].as_str() == Some("edp");
+    let solver = o.solver.clone().unwrap_or_else(|| {
+        if edp {
+            "ode_dpmsolver++_2M".into()
+        } else {
+            "ddpm".into()
+        }
+    });
+    let steps = o
+        .steps
+        .unwrap_or(if edp { 15 } else { 5 })
+        .min(diffusion.diffusion_steps);
+    if steps == 0 || steps > MAX_STEPS {
+        return Err(bad(format!(
+            "sampling steps {steps}: expected 1 to {MAX_STEPS}"
+        )));
+    }
+    let cfg = CdConfig {
+        backbone,
+        diffusion,
+        temperature: o.temperature.unwrap_or(0.5),
+    };
+    cfg.validate().map_err(&bad)?;
+    let meta = ModelMeta {
+        format_version: FORMAT_VERSION,
+        architecture: cfg.architecture().to_string(),
+        config: serde_json::to_value(&cfg).expect("config serialises"),
+        // The sigma fields are the engine's; DiscreteDiffusionSDE has alpha/sigma tables.
+        diffusion: DiffusionDefaults {
+            sigma_data: 1.0,
+            sigma_min: 0.0,
+            sigma_max: 0.0,
+            rho: 7.0,
+            sampler: solver,
+            schedule: "uniform".into(),
+            steps,
+            guidance: o.w_cfg.unwrap_or(1.0),
+        },
+        normalizer: Default::default(),
+        source: Some(format!(
+            "CleanDiffuser {} ({}), model_ema of {}",
+            net_class,
+            mj["pipeline"].as_str().unwrap_or("?"),
+            dir.display()
+        )),
+    };
+    let all = read_weights(dir)?;
+    let expected = cfg.expected_tensors();
+    // The network's tensors (backbone and condition net): any the config
+    // does not expect is reported with the missing and misshapen ones.
+    let tensors: BTreeMap<String, Tensor> = all
+        .into_iter()
+        .filter(|(k, _)| k.starts_with("diffusion.") || k.starts_with("condition."))
+        .collect();
+    let file = ModelFile {
+        path: dir.to_path_buf(),
+        meta: meta.clone(),
+        tensors: tensors
+            .iter()
+            .map(|(k, v)| (k.clone(), v.clone()))
+            .collect::<HashMap<_, _>>(),
+    };
+    file.check(&expected)?;
+    Ok((meta, tensors))
+}

@@ -1,0 +1,182 @@
+//! CleanDiffuser MLP policies against the golden data of the upstream
+//! PyTorch code (../shared/fixtures/cleandiffuser): schedule tables, every
+//! recorded network evaluation, and the full `DiscreteDiffusionSDE.sample`
+//! with the recorded noise, per case.
+
+mod common;
+use common::*;
+use scoreflow::cd::{CdRequest, CleanDiffuser, WarmStart};
+use scoreflow::convert::cd::CdOverrides;
+use scoreflow::weights::Tensor;
+use std::collections::HashMap;
+use std::path::PathBuf;
+
+fn cd_dir() -> PathBuf {
+    fixtures().join("cleandiffuser")
+}
+
+struct CdCase {
+    name: String,
+    json: serde_json::Value,
+    input: HashMap<String, Tensor>,
+    expected: HashMap<String, Tensor>,
+}
+
+impl CdCase {
+    fn load(name: &str) -> Self {
+        let dir = cd_dir().join("cases").join(name);
+        CdCase {
+            name: name.into(),
+            json: serde_json::from_str(&std::fs::read_to_string(dir.join("case.json")).unwrap())
+                .unwrap(),
+            input: read_floats(&dir.join("input.safetensors")),
+            expected: read_floats(&dir.join("expected.safetensors")),
+        }
+    }
+
+    /// The model as this case's diffusion object builds it.
+    fn model(&self) -> CleanDiffuser {
+        let kw = &self.json["diffusion"]["kwargs"];
+        let o = CdOverrides {
+            diffusion_steps: kw["diffusion_steps"].as_u64().map(|v| v as usize),
+            noise_schedule: kw["noise_schedule"].as_str().map(String::from),
+            predict_noise: kw["predict_noise"].as_bool(),
+            ..Default::default()
+        };
+        let dir = cd_dir().join(self.json["model"].as_str().unwrap());
+        let (meta, tensors) = scoreflow::convert::convert_cleandiffuser(&dir, &o)
+            .unwrap_or_else(|e| panic!("convert {}: {e}", self.name));
+        let bytes = scoreflow::weights::model_bytes(&meta, &tensors).unwrap();
+        let file = scoreflow::weights::ModelFile::from_bytes(dir, &bytes).unwrap();
+        CleanDiffuser::from_file(gpu(), &file).unwrap_or_else(|e| panic!("load {}: {e}", self.name))
+    }
+
+    fn sample(&self, m: &CleanDiffuser) -> Vec<f32> {
+        let call = &self.json["call"];
+        let n = call["n_samples"].as_u64().unwrap() as usize;
+        let warm = self.input.get("warm_start_reference").map(|r| WarmStart {
+            reference: &r.data,
+            level: call["warm_start_forward_level"].as_f64().unwrap(),
+        });
+        let out = m
+            .sample(&CdRequest {
+                condition: &self.input["condition"].data,
+                n,
+                solver: Some(call["solver"].as_str().unwrap().parse().unwrap()),
+                steps: Some(call["sample_steps"].as_u64().unwrap() as usize),
+                temperature: Some(call["temperature"].as_f64().unwrap() as f32),
+                w_cfg: Some(call["w_cfg"].as_f64().unwrap() as f32),
+                diffusion_x: call["diffusion_x_sampling_steps"].as_u64().unwrap_or(0) as usize,
+                warm_start: warm,
+                init_noise: Some(&self.input["init_noise"].data),
+                step_noise: Some(self.input.get("step_noise").map_or(&[][..], |t| &t.data)),
+                ..Default::default()
+            })
+            .unwrap_or_else(|e| panic!("sample {}: {e}", self.name));
+        let want: Vec<usize> = read_ints(&self.name, "schedule_k");
+        assert_eq!(out.schedule, want, "{} step schedule", self.name);
+        assert_eq!(out.stats.submits, 1);
+        assert_eq!(out.stats.readbacks, 1);
+        assert_eq!(
+            out.stats.evals,
+            self.json["network_calls"].as_u64().unwrap() as usize
+        );
+        out.x0
+    }
+}
+
+/// An int64 tensor of a case's expected file.
+fn read_ints(case: &str, key: &str) -> Vec<usize> {
+    let path = cd_dir()
+        .join("cases")
+        .join(case)
+        .join("expected.safetensors");
+    let bytes = std::fs::read(path).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let v = st.tensor(key).unwrap();
+    v.data()
+        .chunks_exact(8)
+        .map(|c| i64::from_le_bytes(c.try_into().unwrap()) as usize)
+        .collect()
+}
+
+fn cases(prefix: &str) -> Vec<String> {
+    let mut v: Vec<String> = std::fs::read_dir(cd_dir().join("cases"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .filter(|n| n.starts_with(prefix))
+        .collect();
+    v.sort();
+    v
+}
+
+/// Tolerance on x0: 1e-5, or 5e-5 where the case itself amplifies 1e-6
+/// input changes beyond 1e-5 (README "Tolerance").
+fn x0_tol(case: &CdCase) -> f32 {
+    let amp = case.json["checks"]["x0_change_for_1e-6_input_noise"]
+        .as_f64()
+        .unwrap_or(0.0);
+    if amp > 1e-5 {
+        5e-5
+    } else {
+        1e-5
+    }
+}
+
+fn run_cases(prefix: &str) {
+    let names = cases(prefix);
+    assert!(!names.is_empty(), "no {prefix} cases");
+    let mut failures = Vec::new();
+    for name in &names {
+        let case = CdCase::load(name);
+        let m = case.model();
+        let e = &case.expected;
+        // Schedule tables: the f32 formulas reproduce upstream's to 1 ulp
+        // (T = 10 differs by one ulp at one point; the others are exact).
+        let ta = max_abs_diff(&m.alpha_table, &e["alpha_table"].data);
+        let ts = max_abs_diff(&m.sigma_table, &e["sigma_table"].data);
+        if ta > 2.5e-7 || ts > 2.5e-7 {
+            failures.push(format!("{name}: tables alpha {ta:.2e} sigma {ts:.2e}"));
+        }
+        // Every network evaluation alone.
+        let (calls, rows, act) = {
+            let s = &e["trace_x"].shape;
+            (s[0], s[1], s[2])
+        };
+        let cond = &case.input["condition"].data;
+        let mut net_err = 0.0f32;
+        for j in 0..calls {
+            let x = &e["trace_x"].data[j * rows * act..(j + 1) * rows * act];
+            let k = e["trace_t"].data[j * rows] as usize;
+            let got = m.predict(x, k, Some(cond)).unwrap();
+            let want = &e["trace_out"].data[j * rows * act..(j + 1) * rows * act];
+            net_err = net_err.max(max_abs_diff(&got, want));
+        }
+        if net_err > 1e-5 {
+            failures.push(format!("{name}: network {net_err:.2e}"));
+        }
+        let x0 = case.sample(&m);
+        let err = max_abs_diff(&x0, &e["x0"].data);
+        let tol = x0_tol(&case);
+        println!(
+            "{name}: x0 max abs {err:.2e} (tol {tol:.0e}), network {net_err:.2e}, tables {:.1e}",
+            ta.max(ts)
+        );
+        if err.is_nan() || err > tol {
+            failures.push(format!("{name}: x0 {err:.2e} > {tol:.0e}"));
+        }
+    }
+    assert!(failures.is_empty(), "{}", failures.join("\n"));
+}
+
+#[test]
+fn idql_cases_match_upstream() {
+    run_cases("idql_small_");
+}
+
+#[test]
+fn dql_and_edp_cases_match_upstream() {
+    // DQLMlp; EDP samples it predicting x0 (predict_noise = False).
+    run_cases("dql_small_");
+    run_cases("edp_small_");
+}
