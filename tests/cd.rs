@@ -1,0 +1,309 @@
+//! CleanDiffuser policies beyond the fixtures: the converter's typed errors
+//! (missing / misshapen tensors, bad model.json), request validation, the
+//! CLI conversion, the GPU noise path and classifier-free guidance.
+
+mod common;
+use common::*;
+use scoreflow::cd::{CdRequest, CleanDiffuser, WarmStart};
+use scoreflow::convert::cd::CdOverrides;
+use scoreflow::convert::convert_cleandiffuser;
+use scoreflow::weights::{ModelFile, Tensor};
+use scoreflow::Error;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+fn idql_dir() -> PathBuf {
+    fixtures().join("cleandiffuser").join("idql_small")
+}
+
+fn load(dir: &Path) -> CleanDiffuser {
+    let (meta, tensors) = convert_cleandiffuser(dir, &CdOverrides::default()).unwrap();
+    let bytes = scoreflow::weights::model_bytes(&meta, &tensors).unwrap();
+    CleanDiffuser::from_file(gpu(), &ModelFile::from_bytes(dir.into(), &bytes).unwrap()).unwrap()
+}
+
+/// A copy of the idql_small folder with `model.json` edited and the state
+/// dict rewritten by `tensors`.
+fn variant(
+    name: &str,
+    json: impl FnOnce(&mut serde_json::Value),
+    tensors: impl FnOnce(&mut BTreeMap<String, Tensor>),
+) -> PathBuf {
+    let dir = scratch(name);
+    let src = idql_dir();
+    let mut mj: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(src.join("model.json")).unwrap()).unwrap();
+    json(&mut mj);
+    std::fs::write(dir.join("model.json"), mj.to_string()).unwrap();
+    let mut t: BTreeMap<String, Tensor> = read(&src.join("state_dict.safetensors"))
+        .into_iter()
+        .collect();
+    tensors(&mut t);
+    let bytes = scoreflow::weights::safetensors_bytes(&t, None).unwrap();
+    std::fs::write(dir.join("state_dict.safetensors"), bytes).unwrap();
+    dir
+}
+
+fn tensor_problems(r: scoreflow::Result<impl Sized>) -> Vec<String> {
+    match r {
+        Err(Error::Tensors { problems, .. }) => problems,
+        Err(e) => panic!("expected Error::Tensors, got {e}"),
+        Ok(_) => panic!("expected Error::Tensors, got a model"),
+    }
+}
+
+#[test]
+fn converter_names_missing_and_misshapen_tensors() {
+    let dir = variant(
+        "cd-missing",
+        |_| {},
+        |t| {
+            t.remove("diffusion.ln_resnet.1.net.4.weight");
+            t.insert(
+                "diffusion.affine_out.bias".into(),
+                Tensor {
+                    shape: vec![3],
+                    data: vec![0.0; 3],
+                },
+            );
+        },
+    );
+    let p = tensor_problems(convert_cleandiffuser(&dir, &CdOverrides::default()));
+    assert_eq!(p.len(), 2, "{p:?}");
+    assert!(p
+        .iter()
+        .any(|s| s.contains("missing tensor `diffusion.ln_resnet.1.net.4.weight`")));
+    assert!(p
+        .iter()
+        .any(|s| s.contains("`diffusion.affine_out.bias` has shape [3], expected [2]")));
+
+    // A config with fewer blocks than the weights: the extra block is unexpected.
+    let dir = variant(
+        "cd-blocks",
+        |j| j["net"]["kwargs"]["n_blocks"] = 1.into(),
+        |_| {},
+    );
+    let p = tensor_problems(convert_cleandiffuser(&dir, &CdOverrides::default()));
+    assert!(
+        p.iter()
+            .all(|s| s.contains("unexpected tensor `diffusion.ln_resnet.1.")),
+        "{p:?}"
+    );
+    assert_eq!(p.len(), 6);
+}
+
+#[test]
+fn converter_rejects_bad_configs() {
+    let cases: Vec<(&str, Box<dyn FnOnce(&mut serde_json::Value)>, &str)> = vec![
+        (
+            "cd-class",
+            Box::new(|j| j["net"]["class"] = "ChiUNet1d".into()),
+            "ChiUNet1d",
+        ),
+        (
+            "cd-temb",
+            Box::new(|j| j["net"]["kwargs"]["timestep_emb_type"] = "fourier".into()),
+            "positional",
+        ),
+        (
+            "cd-cond",
+            Box::new(|j| j["cond"]["class"] = "MLPCondition".into()),
+            "IdentityCondition",
+        ),
+        (
+            "cd-diff",
+            Box::new(|j| j["diffusion"]["class"] = "EDM".into()),
+            "DiscreteDiffusionSDE",
+        ),
+        (
+            "cd-sched",
+            Box::new(|j| j["diffusion"]["kwargs"]["noise_schedule"] = "quad".into()),
+            "quad",
+        ),
+        (
+            "cd-emb",
+            Box::new(|j| j["net"]["kwargs"]["emb_dim"] = 15.into()),
+            "emb_dim 15",
+        ),
+        (
+            "cd-obs",
+            Box::new(|j| j["net"]["kwargs"]["obs_dim"] = "four".into()),
+            "obs_dim",
+        ),
+    ];
+    for (name, edit, needle) in cases {
+        let dir = variant(name, edit, |_| {});
+        match convert_cleandiffuser(&dir, &CdOverrides::default()) {
+            Err(e @ (Error::Checkpoint { .. } | Error::UnknownSchedule { .. })) => {
+                assert!(e.to_string().contains(needle), "{name}: {e}")
+            }
+            Err(e) => panic!("{name}: unexpected error kind {e}"),
+            Ok(_) => panic!("{name}: converted"),
+        }
+    }
+    let empty = scratch("cd-empty");
+    assert!(matches!(
+        convert_cleandiffuser(&empty, &CdOverrides::default()),
+        Err(Error::Io { .. })
+    ));
+}
+
+#[test]
+fn requests_are_validated() {
+    let m = load(&idql_dir());
+    let cond = vec![0.1f32; 4 * 4];
+    let ok = CdRequest {
+        condition: &cond,
+        n: 4,
+        ..Default::default()
+    };
+    assert!(m.sample(&ok).is_ok());
+    let bad = |r: CdRequest, name: &str| match m.sample(&r) {
+        Err(Error::BadInput { name: n, .. }) | Err(Error::BadOption { name: n, .. }) => {
+            assert_eq!(n, name)
+        }
+        Err(e) => panic!("{name}: {e}"),
+        Ok(_) => panic!("{name}: accepted"),
+    };
+    bad(CdRequest { n: 5, ..ok.clone() }, "condition");
+    bad(CdRequest { n: 0, ..ok.clone() }, "n");
+    bad(
+        CdRequest {
+            steps: Some(0),
+            ..ok.clone()
+        },
+        "steps",
+    );
+    bad(
+        CdRequest {
+            w_cfg: Some(f32::NAN),
+            ..ok.clone()
+        },
+        "w_cfg",
+    );
+    bad(
+        CdRequest {
+            temperature: Some(f32::INFINITY),
+            ..ok.clone()
+        },
+        "temperature",
+    );
+    let noise = vec![0.0f32; 8];
+    bad(
+        CdRequest {
+            init_noise: Some(&noise[..6]),
+            ..ok.clone()
+        },
+        "init_noise",
+    );
+    // ddpm 5 steps on T = 5 draws 4 more tensors after init_noise.
+    bad(
+        CdRequest {
+            init_noise: Some(&noise),
+            step_noise: Some(&noise),
+            ..ok.clone()
+        },
+        "step_noise",
+    );
+    let r = vec![0.0f32; 8];
+    bad(
+        CdRequest {
+            warm_start: Some(WarmStart {
+                reference: &r,
+                level: 0.1,
+            }),
+            ..ok.clone()
+        },
+        "warm_start_forward_level",
+    );
+    assert!(matches!(
+        "dpm_solver_3".parse::<scoreflow::cd::sde::Solver>(),
+        Err(Error::UnknownSampler { .. })
+    ));
+}
+
+#[test]
+fn generated_noise_is_seeded_per_row_and_bounded() {
+    let m = load(&idql_dir());
+    let cond: Vec<f32> = (0..32 * 4)
+        .map(|i| ((i * 7) % 11) as f32 / 11.0 - 0.5)
+        .collect();
+    let run = |n: usize, seed: u64, solver: &str| {
+        m.sample(&CdRequest {
+            condition: &cond[..n * 4],
+            n,
+            solver: Some(solver.parse().unwrap()),
+            seed,
+            ..Default::default()
+        })
+        .unwrap()
+        .x0
+    };
+    for solver in ["ddpm", "sde_dpmsolver++_2M"] {
+        let a = run(32, 7, solver);
+        assert_eq!(a, run(32, 7, solver), "{solver}: not deterministic");
+        assert_ne!(a, run(32, 8, solver), "{solver}: seed ignored");
+        // A row's draws depend on (seed, row, draw) only, not on the batch.
+        assert_eq!(&a[..16 * 2], &run(16, 7, solver)[..], "{solver}");
+        assert!(
+            a.iter().all(|v| v.abs() <= 1.0),
+            "{solver}: outside x_min/x_max"
+        );
+        // Not a constant: rows differ.
+        assert!(a.chunks(2).any(|r| r != &a[..2]));
+    }
+}
+
+#[test]
+fn guidance_zero_is_the_unconditional_pass() {
+    let m = load(&idql_dir());
+    let cond: Vec<f32> = (0..8 * 4).map(|i| (i % 5) as f32 * 0.3 - 0.6).collect();
+    let zeros = vec![0.0f32; cond.len()];
+    let run = |c: &[f32], w: f32| {
+        m.sample(&CdRequest {
+            condition: c,
+            n: 8,
+            solver: Some("ddim".parse().unwrap()),
+            w_cfg: Some(w),
+            seed: 3,
+            ..Default::default()
+        })
+        .unwrap()
+    };
+    let uncond = run(&cond, 0.0);
+    assert_eq!(uncond.x0, run(&zeros, 1.0).x0);
+    let cond1 = run(&cond, 1.0);
+    assert_ne!(uncond.x0, cond1.x0);
+    // w = 2 runs both halves as one doubled batch.
+    let w2 = run(&cond, 2.0);
+    assert_eq!(w2.stats.submits, 1);
+    assert!(w2.x0.iter().all(|v| v.is_finite()));
+    assert_ne!(w2.x0, cond1.x0);
+    // A w of 1 + tiny moves the result only a little from the conditional pass.
+    let near = run(&cond, 1.0 + 1e-4);
+    assert!(max_abs_diff(&near.x0, &cond1.x0) < 1e-2);
+}
+
+#[test]
+fn cli_converts_a_cleandiffuser_folder() {
+    let dir = scratch("cd-cli");
+    let out = dir.join("idql.safetensors");
+    let status = std::process::Command::new(env!("CARGO_BIN_EXE_scoreflow"))
+        .args(["convert", "cleandiffuser"])
+        .arg(idql_dir())
+        .arg("-o")
+        .arg(&out)
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let m = CleanDiffuser::open(gpu(), &out).unwrap();
+    assert_eq!(m.meta.architecture, "cd_idql_mlp");
+    assert_eq!(m.meta.diffusion.sampler, "ddpm");
+    assert_eq!(m.cfg.temperature, 0.5);
+    // The engine's loader points at the right type instead of guessing.
+    let file = ModelFile::open(&out).unwrap();
+    assert!(matches!(
+        scoreflow::model::load(&gpu(), &file),
+        Err(Error::BadMetadata { .. })
+    ));
+}
