@@ -94,7 +94,8 @@ fn converter_names_missing_and_misshapen_tensors() {
 
 #[test]
 fn converter_rejects_bad_configs() {
-    let cases: Vec<(&str, Box<dyn FnOnce(&mut serde_json::Value)>, &str)> = vec![
+    type Edit = Box<dyn FnOnce(&mut serde_json::Value)>;
+    let cases: Vec<(&str, Edit, &str)> = vec![
         (
             "cd-class",
             Box::new(|j| j["net"]["class"] = "ChiUNet1d".into()),

@@ -87,7 +87,7 @@ impl CdConfig {
                 } else if lo
                     .iter()
                     .zip(hi)
-                    .any(|(l, h)| !(l <= h) || !l.is_finite() || !h.is_finite())
+                    .any(|(l, h)| l > h || !l.is_finite() || !h.is_finite())
                 {
                     bad.push("x_min/x_max must be finite with x_min <= x_max".into());
                 }
@@ -726,7 +726,7 @@ impl CleanDiffuser {
                         Some(_) => noise(&mut ds),
                         None => NONE,
                     };
-                    let flags = (predict_noise as u32) * PREDICT_NOISE
+                    let flags = ((predict_noise as u32) * PREDICT_NOISE)
                         | if j == last { FINAL_CLAMP } else { 0 }
                         | if *keep_x0 { KEEP_X0 } else { 0 };
                     let mut p = words(
