@@ -308,3 +308,22 @@ fn cli_converts_a_cleandiffuser_folder() {
         Err(Error::BadMetadata { .. })
     ));
 }
+
+#[test]
+fn critic_loading_names_every_missing_tensor() {
+    use scoreflow::cd::critic::{Critic, CriticKind};
+    // IDQL's critic file read as a DQL critic: every DQLCritic tensor is missing.
+    let path = idql_dir().join("critic.safetensors");
+    let p = tensor_problems(Critic::open(&path, CriticKind::Dql, 4, 2));
+    assert_eq!(p.len(), 2 * 14, "{p:?}");
+    assert!(p[0].starts_with("missing tensor `critic_target.q1_model.0.bias`"));
+    // Wrong obs_dim: the first layers are misshapen.
+    let p = tensor_problems(Critic::open(&path, CriticKind::Iql, 5, 2));
+    assert_eq!(p.len(), 3, "{p:?}");
+    assert!(p.iter().all(|s| s.contains(".0.weight` has shape")));
+    let c = Critic::open(&path, CriticKind::Iql, 4, 2).unwrap();
+    assert!(matches!(
+        c.select(&[0.0; 8], &[0.0; 6], 2, 1.0, &[0.5, 0.5]),
+        Err(Error::BadInput { .. })
+    ));
+}

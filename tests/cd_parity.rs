@@ -5,6 +5,7 @@
 
 mod common;
 use common::*;
+use scoreflow::cd::critic::{Critic, CriticKind};
 use scoreflow::cd::{CdRequest, CleanDiffuser, WarmStart};
 use scoreflow::convert::cd::CdOverrides;
 use scoreflow::weights::Tensor;
@@ -164,6 +165,54 @@ fn run_cases(prefix: &str) {
         );
         if err.is_nan() || err > tol {
             failures.push(format!("{name}: x0 {err:.2e} > {tol:.0e}"));
+        }
+        // The pipeline's candidate scoring and selection on our samples.
+        let kind = match case.json["pipeline"].as_str().unwrap() {
+            "idql" => CriticKind::Iql,
+            _ => CriticKind::Dql,
+        };
+        let bc = &m.cfg.backbone;
+        let critic = Critic::open(
+            cd_dir()
+                .join(case.json["model"].as_str().unwrap())
+                .join("critic.safetensors"),
+            kind,
+            bc.obs_dim,
+            bc.act_dim,
+        )
+        .unwrap();
+        let sel = critic
+            .select(
+                &case.input["obs"].data,
+                &x0,
+                case.json["candidates"].as_u64().unwrap() as usize,
+                case.json["weight_temperature"].as_f64().unwrap() as f32,
+                &case.input["select_uniform"].data,
+            )
+            .unwrap();
+        let mut score_err = 0.0f32;
+        let mut scores = vec![("q1", &sel.q1), ("q2", &sel.q2), ("weights", &sel.weights)];
+        scores.push(if kind == CriticKind::Iql {
+            ("q", &sel.q)
+        } else {
+            ("q_min", &sel.q)
+        });
+        if kind == CriticKind::Iql {
+            scores.push(("v", &sel.v));
+            scores.push(("adv", &sel.adv));
+        }
+        for (key, got) in scores {
+            score_err = score_err.max(max_abs_diff(got, &e[key].data));
+        }
+        let picks_ok = sel.selected == read_ints(name, "selected_index")
+            && sel.argmax == read_ints(name, "argmax_index");
+        println!(
+            "{name}: critic scores/weights max abs {score_err:.2e}, selection equal {picks_ok}"
+        );
+        if score_err > 1e-5 || !picks_ok {
+            failures.push(format!(
+                "{name}: critic {score_err:.2e}, selection equal {picks_ok}"
+            ));
         }
     }
     assert!(failures.is_empty(), "{}", failures.join("\n"));

@@ -9,6 +9,7 @@
 //! clip + solver update + blend) as one encoder, one compute pass, one
 //! submit and one readback.
 
+pub mod critic;
 pub mod sde;
 
 use crate::error::{Error, Result};
