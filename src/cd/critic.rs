@@ -23,16 +23,13 @@ enum Act {
     Mish,
 }
 
+/// LayerNorm (weight, bias) and the activation after it.
+type Norm = Option<(Vec<f32>, Vec<f32>, Act)>;
+
 /// Linear(+ LayerNorm + activation) layers; the last is a plain Linear.
 struct Mlp {
-    /// (weight [n, k], bias, n, k, LayerNorm (weight, bias) and activation).
-    layers: Vec<(
-        Vec<f32>,
-        Vec<f32>,
-        usize,
-        usize,
-        Option<(Vec<f32>, Vec<f32>, Act)>,
-    )>,
+    /// (weight [n, k], bias, n, k, norm).
+    layers: Vec<(Vec<f32>, Vec<f32>, usize, usize, Norm)>,
 }
 
 impl Mlp {
