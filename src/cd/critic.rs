@@ -28,14 +28,22 @@ type Norm = Option<(Vec<f32>, Vec<f32>, Act)>;
 
 /// Linear(+ LayerNorm + activation) layers; the last is a plain Linear.
 struct Mlp {
-    /// (weight [n, k], bias, n, k, norm).
-    layers: Vec<(Vec<f32>, Vec<f32>, usize, usize, Norm)>,
+    layers: Vec<Layer>,
+}
+
+/// Linear weight [n, k] and bias, then the optional norm.
+struct Layer {
+    w: Vec<f32>,
+    b: Vec<f32>,
+    n: usize,
+    k: usize,
+    norm: Norm,
 }
 
 impl Mlp {
     fn forward(&self, x: &[f32]) -> f32 {
         let mut h = x.to_vec();
-        for (w, b, n, k, norm) in &self.layers {
+        for Layer { w, b, n, k, norm } in &self.layers {
             let mut y: Vec<f32> = (0..*n)
                 .map(|r| {
                     (b[r] as f64
@@ -158,7 +166,7 @@ impl Critic {
                         act,
                     )
                 });
-                layers.push((w, b, n, k, norm));
+                layers.push(Layer { w, b, n, k, norm });
                 k = n;
             }
             Mlp { layers }
