@@ -297,6 +297,35 @@ fn cli_converts_a_cleandiffuser_folder() {
         .status()
         .unwrap();
     assert!(status.success());
+    // `scoreflow sample` on a fixture case (its defaults: ddpm 5, temperature 0.5, w 1).
+    let case = fixtures().join("cleandiffuser/cases/idql_small_ddpm5");
+    let input = read(&case.join("input.safetensors"));
+    let keep: BTreeMap<String, Tensor> = ["condition", "init_noise", "step_noise"]
+        .iter()
+        .map(|k| (k.to_string(), input[*k].clone()))
+        .collect();
+    let inp = dir.join("in.safetensors");
+    std::fs::write(
+        &inp,
+        scoreflow::weights::safetensors_bytes(&keep, None).unwrap(),
+    )
+    .unwrap();
+    let res = dir.join("out.safetensors");
+    let status = std::process::Command::new(env!("CARGO_BIN_EXE_scoreflow"))
+        .arg("sample")
+        .arg(&out)
+        .arg("--input")
+        .arg(&inp)
+        .arg("--output")
+        .arg(&res)
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let got = read(&res);
+    let want = read_floats(&case.join("expected.safetensors"));
+    assert_eq!(got["x0"].shape, [32, 2]);
+    assert!(max_abs_diff(&got["x0"].data, &want["x0"].data) < 1e-5);
+
     let m = CleanDiffuser::open(gpu(), &out).unwrap();
     assert_eq!(m.meta.architecture, "cd_idql_mlp");
     assert_eq!(m.meta.diffusion.sampler, "ddpm");

@@ -345,6 +345,9 @@ fn sample(model_path: &Path, input: &Path, output: &Path, args: &SamplingArgs) -
     if file.meta.architecture == scoreflow::dd::ARCHITECTURE {
         return sample_dd(&file, input, output, args);
     }
+    if scoreflow::cd::ARCHITECTURES.contains(&file.meta.architecture.as_str()) {
+        return sample_cd(&file, input, output, args);
+    }
     let bytes = std::fs::read(input).map_err(|source| Error::Io {
         path: input.to_path_buf(),
         source,
@@ -503,6 +506,85 @@ fn sample_dd(
         Tensor {
             shape: vec![batch, c.action_dim],
             data: out.actions,
+        },
+    );
+    let bytes = safetensors_bytes(&result, None)?;
+    std::fs::write(output, bytes).map_err(|source| Error::Io {
+        path: output.to_path_buf(),
+        source,
+    })
+}
+
+/// A CleanDiffuser policy: `condition` [n, obs] (and optionally
+/// `init_noise` [n, act], `step_noise` [draws - 1, n, act]) in, `x0` [n, act] out.
+fn sample_cd(
+    file: &scoreflow::weights::ModelFile,
+    input: &Path,
+    output: &Path,
+    args: &SamplingArgs,
+) -> Result<()> {
+    for (name, given) in [
+        ("schedule", args.schedule.is_some()),
+        ("sigma_min", args.sigma_min.is_some()),
+        ("sigma_max", args.sigma_max.is_some()),
+        ("rho", args.rho.is_some()),
+    ] {
+        if given {
+            return Err(Error::option(
+                name,
+                "does not apply to a CleanDiffuser model (DiscreteDiffusionSDE over its own \
+                 alpha/sigma tables); --sampler, --steps, --guidance and --seed do",
+            ));
+        }
+    }
+    let bytes = std::fs::read(input).map_err(|source| Error::Io {
+        path: input.to_path_buf(),
+        source,
+    })?;
+    let (tensors, _) = read_safetensors(input, &bytes)?;
+    for k in tensors.keys() {
+        if !["condition", "init_noise", "step_noise"].contains(&k.as_str()) {
+            return Err(Error::input(
+                k,
+                "is not an input of a CleanDiffuser model: expected condition, init_noise, \
+                 step_noise",
+            ));
+        }
+    }
+    let cond = tensors
+        .get("condition")
+        .ok_or_else(|| Error::input("condition", format!("missing from {}", input.display())))?;
+    if cond.shape.len() != 2 {
+        return Err(Error::input(
+            "condition",
+            format!("has shape {:?}: expected [n, obs]", cond.shape),
+        ));
+    }
+    let solver = args
+        .sampler
+        .as_deref()
+        .map(str::parse::<scoreflow::cd::sde::Solver>)
+        .transpose()?;
+    let gpu = Gpu::new()?;
+    let cd = scoreflow::cd::CleanDiffuser::from_file(gpu, file)?;
+    let n = cond.shape[0];
+    let out = cd.sample(&scoreflow::cd::CdRequest {
+        condition: &cond.data,
+        n,
+        solver,
+        steps: args.steps,
+        w_cfg: args.guidance,
+        init_noise: tensors.get("init_noise").map(|t| t.data.as_slice()),
+        step_noise: tensors.get("step_noise").map(|t| t.data.as_slice()),
+        seed: args.seed,
+        ..Default::default()
+    })?;
+    let mut result = BTreeMap::new();
+    result.insert(
+        "x0".to_string(),
+        Tensor {
+            shape: vec![n, cd.cfg.backbone.act_dim],
+            data: out.x0,
         },
     );
     let bytes = safetensors_bytes(&result, None)?;
