@@ -204,3 +204,76 @@ pub fn bench_dd(
         "layers": dd.cfg.dim_mults.len(),
     }))
 }
+
+/// [`bench`] for a CleanDiffuser model: `batch` samples (states x
+/// candidates) through the file's default solver and steps at guidance
+/// `w_cfg` per call, with the same fields (`guidance` is w_cfg).
+#[allow(clippy::too_many_arguments)]
+pub fn bench_cd(
+    cd: &crate::cd::CleanDiffuser,
+    model_name: &str,
+    batch: usize,
+    guidance: f32,
+    warmup: usize,
+    min_iters: usize,
+    max_iters: usize,
+    min_seconds: f64,
+) -> Result<serde_json::Value> {
+    let o = cd.cfg.backbone.obs_dim;
+    let condition: Vec<f32> = (0..batch * o)
+        .map(|i| ((i % 97) as f32 / 48.5) - 1.0)
+        .collect();
+    let req = crate::cd::CdRequest {
+        condition: &condition,
+        n: batch,
+        solver: None,
+        steps: None,
+        temperature: None,
+        w_cfg: Some(guidance),
+        diffusion_x: 0,
+        warm_start: None,
+        prior: None,
+        fix_mask: None,
+        init_noise: None,
+        step_noise: None,
+        seed: 0,
+    };
+    let mut out = cd.sample(&req)?;
+    for _ in 1..warmup {
+        out = cd.sample(&req)?;
+    }
+    let mut times = Vec::new();
+    let start = Instant::now();
+    while times.len() < max_iters
+        && (times.len() < min_iters || start.elapsed().as_secs_f64() < min_seconds)
+    {
+        let t0 = Instant::now();
+        out = cd.sample(&req)?;
+        times.push(t0.elapsed().as_secs_f64());
+    }
+    times.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    let median = times[times.len() / 2];
+    let p99 = times[((times.len() as f64 * 0.99).ceil() as usize).clamp(1, times.len()) - 1];
+    let st = out.stats;
+    let evals = st.evals.max(1);
+    Ok(serde_json::json!({
+        "adapter": cd.gpu().adapter.to_string(),
+        "model": model_name,
+        "batch": batch,
+        "guidance": guidance,
+        "sampler": cd.meta.diffusion.sampler,
+        "steps": out.schedule.len().saturating_sub(1),
+        "median_s": median,
+        "p99_s": p99,
+        "actions_per_s": batch as f64 / median,
+        "iters": times.len(),
+        "submits_per_call": st.submits,
+        "readbacks_per_call": st.readbacks,
+        "passes_per_call": st.passes,
+        "dispatches_per_call": st.dispatches,
+        "dispatches_per_eval": st.network_dispatches as f64 / evals as f64,
+        "chunks": st.chunks,
+        // Residual blocks of IDQLMlp (0 for DQLMlp's plain MLP).
+        "layers": cd.cfg.backbone.n_blocks,
+    }))
+}

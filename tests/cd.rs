@@ -356,3 +356,56 @@ fn critic_loading_names_every_missing_tensor() {
         Err(Error::BadInput { .. })
     ));
 }
+
+#[test]
+fn cli_benches_a_cleandiffuser_model() {
+    let dir = std::env::temp_dir().join(format!("scoreflow-cd-bench-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let model = dir.join("idql.safetensors");
+    let bin = env!("CARGO_BIN_EXE_scoreflow");
+    let out = std::process::Command::new(bin)
+        .args(["convert", "cleandiffuser"])
+        .arg(fixtures().join("cleandiffuser").join("idql_small"))
+        .arg("-o")
+        .arg(&model)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let out = std::process::Command::new(bin)
+        .arg("bench")
+        .arg(&model)
+        .args([
+            "--batch",
+            "1,8",
+            "--guidance",
+            "1",
+            "--min-iters",
+            "1",
+            "--seconds",
+            "0",
+        ])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let rows: Vec<serde_json::Value> = String::from_utf8(out.stdout)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(rows.len(), 2);
+    for r in &rows {
+        assert_eq!(r["submits_per_call"], 1);
+        assert_eq!(r["readbacks_per_call"], 1);
+        assert_eq!(r["passes_per_call"], 1);
+        assert!(r["median_s"].as_f64().unwrap() > 0.0);
+        assert!(r["steps"].as_u64().unwrap() > 0);
+    }
+}

@@ -236,6 +236,18 @@ fn run(cli: Cli) -> Result<()> {
                     }
                     return Ok(());
                 }
+                if scoreflow::cd::ARCHITECTURES.contains(&file.meta.architecture.as_str()) {
+                    let cd = scoreflow::cd::CleanDiffuser::from_file(gpu, &file)?;
+                    for b in parse_list::<usize>("batch", &batch)? {
+                        for g in parse_list::<f32>("guidance", &guidance)? {
+                            let row = scoreflow::bench::bench_cd(
+                                &cd, &model, b, g, 1, min_iters, 1000, seconds,
+                            )?;
+                            println!("{row}");
+                        }
+                    }
+                    return Ok(());
+                }
             }
             let m = match scoreflow::model::beso_gpt::preset(&model) {
                 Some(cfg) => {
