@@ -10,7 +10,7 @@ struct Params {
     ldx4: u32,     // row stride of X in vec4s
     ldy: u32,      // row stride of Y in floats
     tiles_n: u32,  // ceil(n / 4)
-    epilogue: u32, // 0: +bias, 1: gelu(+bias), 2: Y += (+bias), 3: mish(+bias)
+    epilogue: u32, // 0: +bias, 1: gelu(+bias), 2: Y += (+bias), 3: mish(+bias), 4: silu(+bias)
     _pad: u32,
 }
 
@@ -56,6 +56,11 @@ fn mish(v: f32) -> f32 {
     return select(v * n / (n + 2.0), v, v > 20.0);
 }
 
+// nn.SiLU x sigmoid(x) = x / (1 + e^-x) (BESO's two-layer action head).
+fn silu(v: f32) -> f32 {
+    return v / (1.0 + exp(-v));
+}
+
 fn store(row: u32, n0: u32, acc: vec4<f32>) {
     if (row >= p.m) {
         return;
@@ -71,6 +76,8 @@ fn store(row: u32, n0: u32, acc: vec4<f32>) {
                 y[at] = y[at] + v;
             } else if (p.epilogue == 3u) {
                 y[at] = mish(v);
+            } else if (p.epilogue == 4u) {
+                y[at] = silu(v);
             } else {
                 y[at] = v;
             }

@@ -22,7 +22,7 @@ struct Params {
     ldx4: u32,     // row stride of X in vec4s
     ldy: u32,      // row stride of Y in floats
     tiles_n: u32,  // ceil(n / columns per tile)
-    epilogue: u32, // 0: +bias, 1: gelu(+bias), 2: Y += (+bias), 3: mish(+bias)
+    epilogue: u32, // 0: +bias, 1: gelu(+bias), 2: Y += (+bias), 3: mish(+bias), 4: silu(+bias)
     wg_tiles: u32, // unused here (linear_sg8.wgsl)
     rows: u32,     // tile height: 64 (8x8 per thread) or 16 (4x4 per thread)
 }
@@ -73,6 +73,11 @@ fn mish4(v: vec4<f32>) -> vec4<f32> {
     return select(v * n / (n + 2.0), v, v > vec4<f32>(20.0));
 }
 
+// nn.SiLU x sigmoid(x) = x / (1 + e^-x) (BESO's two-layer action head).
+fn silu4(v: vec4<f32>) -> vec4<f32> {
+    return v / (1.0 + exp(-v));
+}
+
 // Bias of columns col0..col0+3, clamped at the last column (those results
 // are dropped).
 fn bias4(col0: u32) -> vec4<f32> {
@@ -98,6 +103,9 @@ fn store_row(row: u32, col0: u32, v: vec4<f32>) {
     }
     if (p.epilogue == 3u) {
         r = mish4(r);
+    }
+    if (p.epilogue == 4u) {
+        r = silu4(r);
     }
     let at = row * p.ldy + col0;
     // Whole vec4: n and ldy multiples of 4 (the engine's padded layout).

@@ -127,7 +127,18 @@ impl Net<'_> {
             }
         }
         (0..t)
-            .map(|i| self.linear("action_pred", &self.layer_norm("ln_f", &tok[g + 2 + 2 * i])))
+            .map(|i| {
+                let h = self.layer_norm("ln_f", &tok[g + 2 + 2 * i]);
+                if c.linear_output {
+                    self.linear("action_pred", &h)
+                } else {
+                    // Sequential(Linear(D, 100), SiLU, Linear(100, A)).
+                    let hidden: Vec<f64> = (self.linear("action_pred.0", &h).into_iter())
+                        .map(|v| v / (1.0 + (-v).exp()))
+                        .collect();
+                    self.linear("action_pred.2", &hidden)
+                }
+            })
             .collect()
     }
 }
@@ -260,6 +271,20 @@ fn check_on(
 }
 
 fn cfg(s: usize, a: usize, d: usize, l: usize, h: usize, t: usize, g: usize) -> BesoGptConfig {
+    cfg_head(s, a, d, l, h, t, g, true)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn cfg_head(
+    s: usize,
+    a: usize,
+    d: usize,
+    l: usize,
+    h: usize,
+    t: usize,
+    g: usize,
+    linear_output: bool,
+) -> BesoGptConfig {
     BesoGptConfig {
         obs_dim: s,
         action_dim: a,
@@ -268,7 +293,7 @@ fn cfg(s: usize, a: usize, d: usize, l: usize, h: usize, t: usize, g: usize) -> 
         n_heads: h,
         obs_seq_len: t,
         goal_seq_len: g,
-        linear_output: true,
+        linear_output,
     }
 }
 
@@ -296,4 +321,12 @@ fn no_goal_tokens_and_a_short_window() {
 fn exactly_16_tokens_and_larger_batch() {
     // 1 + 1 + 2 * 7 = 16 tokens, head size 12, batch past one workgroup.
     check(cfg(7, 4, 36, 2, 3, 7, 1), 33, 7, 1.25);
+}
+
+#[test]
+fn two_layer_action_head() {
+    // linear_output = false (upstream's default): Linear(D, 100), SiLU, Linear(100, A);
+    // D = 12 makes the hidden layer wider than the MLP buffer's 4 D.
+    check(cfg_head(5, 3, 24, 2, 3, 3, 1, false), 3, 3, 1.5);
+    check(cfg_head(4, 2, 12, 1, 2, 2, 1, false), 2, 2, 1.0);
 }

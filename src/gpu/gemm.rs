@@ -752,7 +752,7 @@ mod tests {
         };
         let mut first: Option<Vec<f32>> = None;
         for plan in &plans {
-            for epilogue in 0..4 {
+            for epilogue in 0..5 {
                 let y = run(
                     &gpu,
                     pipeline(plan),
@@ -783,6 +783,7 @@ mod tests {
                             1 => 0.5 * s * (1.0 + erf(s / std::f64::consts::SQRT_2)),
                             2 => y0[r * ldy + c] as f64 + s,
                             3 => s * (s.exp().ln_1p()).tanh(),
+                            4 => s / (1.0 + (-s).exp()),
                             _ => s,
                         };
                         assert!(

@@ -61,12 +61,15 @@ impl BesoGptConfig {
         } else {
             e.push(Expected::required(
                 format!("{p}action_pred.0.weight"),
-                &[100, d],
+                &[HEAD_HIDDEN, d],
             ));
-            e.push(Expected::required(format!("{p}action_pred.0.bias"), &[100]));
+            e.push(Expected::required(
+                format!("{p}action_pred.0.bias"),
+                &[HEAD_HIDDEN],
+            ));
             e.push(Expected::required(
                 format!("{p}action_pred.2.weight"),
-                &[a, 100],
+                &[a, HEAD_HIDDEN],
             ));
             e.push(Expected::required(format!("{p}action_pred.2.bias"), &[a]));
         }
@@ -130,8 +133,11 @@ pub struct BesoGpt {
     embed_off: [u32; 6], // tok_b, act_w, act_b, sig_w, sig_b, pos
     blocks: Vec<Block>,
     ln_f: wgpu::Buffer,
+    /// The output layer [A, pad4(width)] then its bias, read by precond.wgsl.
     head: wgpu::Buffer,
     head_off_b: u32,
+    /// `linear_output = false`: Linear(D, 100) + SiLU before the output layer.
+    head_hidden: Option<Linear>,
     /// Bytes of weights resident on the device.
     pub weight_bytes: u64,
     gemm: crate::gpu::gemm::GemmCaps,
@@ -179,12 +185,6 @@ impl BesoGpt {
                 "sequences of {} tokens (1 + G + 2T) exceed the attention kernel's {MAX_TOKENS}",
                 cfg.block_size()
             )));
-        }
-        if !cfg.linear_output {
-            return Err(bad(
-                "linear_output = false (the Linear-SiLU-Linear action head) is not supported yet"
-                    .into(),
-            ));
         }
         let mut expected = cfg.expected_tensors();
         expected.extend(crate::convert::beso::normalizer_expected(
@@ -276,12 +276,30 @@ impl BesoGpt {
             });
         }
         let ln_f = affine(t("ln_f.weight")?, t("ln_f.bias")?, "ln_f");
-        let mut head = padded_rows(t("action_pred.weight")?, a, d);
+        // The output layer reads D features, or HEAD_HIDDEN after the
+        // two-layer head's Linear + SiLU (upstream `action_pred.0`, `.2`).
+        let (head_hidden, out_w, out_b, width) = if cfg.linear_output {
+            (None, t("action_pred.weight")?, t("action_pred.bias")?, d)
+        } else {
+            let hidden = linear(
+                t("action_pred.0.weight")?,
+                t("action_pred.0.bias")?,
+                HEAD_HIDDEN,
+                d,
+                "action_pred.0",
+            )?;
+            let (w, b) = (t("action_pred.2.weight")?, t("action_pred.2.bias")?);
+            (Some(hidden), w, b, HEAD_HIDDEN)
+        };
+        let mut head = padded_rows(out_w, a, width);
         let head_off_b = head.len() as u32;
-        head.extend_from_slice(t("action_pred.bias")?);
+        head.extend_from_slice(out_b);
         let head = gpu.upload_weights("action_pred", &head)?;
         // What is resident is what was allocated.
         let weight_bytes = [&embed, &head, &ln_f].iter().map(|b| b.size()).sum::<u64>()
+            + (head_hidden.iter())
+                .map(|l| l.weight.size() + l.bias.size())
+                .sum::<u64>()
             + blocks
                 .iter()
                 .flat_map(|b| {
@@ -301,6 +319,7 @@ impl BesoGpt {
             ln_f,
             head,
             head_off_b,
+            head_hidden,
             weight_bytes,
             gemm: gpu.gemm.clone(),
             // At least 64 / (largest subgroup) subgroups share a workgroup.
@@ -334,13 +353,14 @@ impl Network for BesoGpt {
 
     fn bytes_per_row(&self, t: usize) -> u64 {
         let d = self.cfg.embed_dim;
-        (self.tokens(t) * pad4(4 * d).max(pad4(3 * d)) * 4) as u64
+        (self.tokens(t) * pad4(4 * d).max(pad4(3 * d)).max(pad4(HEAD_HIDDEN)) * 4) as u64
     }
 
     fn activation_bytes(&self, rows: usize, t: usize) -> u64 {
         let d = self.cfg.embed_dim;
         let m = (rows * self.tokens(t)) as u64;
-        m * 4 * (3 * pad4(d) + pad4(3 * d) + pad4(4 * d)) as u64 + (rows * t * pad4(d) * 4) as u64
+        m * 4 * (3 * pad4(d) + pad4(3 * d) + pad4((4 * d).max(HEAD_HIDDEN))) as u64
+            + (rows * t * pad4(d) * 4) as u64
     }
 
     /// resid, h (LayerNorm output), qkv, att (attention output), mlp, and
@@ -356,7 +376,7 @@ impl Network for BesoGpt {
                 buf("h", d),
                 buf("qkv", 3 * d),
                 buf("att", d),
-                buf("mlp", 4 * d),
+                buf("mlp", (4 * d).max(HEAD_HIDDEN)),
                 gpu.storage("resid (action tokens)", (rows * t * pad4(d) * 4) as u64),
             ],
         }
@@ -407,6 +427,9 @@ impl Network for BesoGpt {
             ));
         }
         out.push(gpu.bind(Kernel::LayerNorm, params, &[resid_c, &self.ln_f, h]));
+        if let Some(l) = &self.head_hidden {
+            out.push(gpu.bind(Kernel::Linear, params, &[h, &l.weight, &l.bias, mlp]));
+        }
         first
     }
 
@@ -434,7 +457,12 @@ impl Network for BesoGpt {
         out.push(gpu.bind(
             Kernel::Precond,
             params,
-            &[&act.buffers[1], &self.head, inputs.state],
+            // The head's input: ln_f's output, or the hidden layer's in mlp.
+            &[
+                &act.buffers[if self.head_hidden.is_some() { 4 } else { 1 }],
+                &self.head,
+                inputs.state,
+            ],
         ));
         first
     }
@@ -444,8 +472,9 @@ impl Network for BesoGpt {
     }
 
     /// Embedding, the blocks (the last one narrowed to the action tokens
-    /// after its attention), the final LayerNorm, then head +
-    /// preconditioning + guidance: 4 + 7 per layer dispatches.
+    /// after its attention), the final LayerNorm, the hidden layer of a
+    /// two-layer head, then head + preconditioning + guidance: 4 + 7 per
+    /// layer dispatches (5 + 7 per layer with `linear_output = false`).
     fn encode(&self, e: &EvalArgs, out: &mut Vec<Dispatch>) {
         let c = &self.cfg;
         let d = c.embed_dim;
@@ -564,6 +593,19 @@ impl Network for BesoGpt {
         }
         // h now holds the action tokens only, t per row, in order.
         ln(e.layers_bg + 7 * self.blocks.len() + 1, m_actions, out);
+        let head_in = match &self.head_hidden {
+            Some(l) => {
+                lin(
+                    e.layers_bg + 7 * self.blocks.len() + 2,
+                    m_actions,
+                    l,
+                    4,
+                    out,
+                );
+                HEAD_HIDDEN
+            }
+            None => d,
+        };
         out.push(Dispatch::new(
             Kernel::Precond,
             e.chunk_bg + 1,
@@ -573,8 +615,8 @@ impl Network for BesoGpt {
                 c.action_dim as u32,
                 0,
                 e.t as u32,
-                d as u32,
-                pad4(d) as u32,
+                head_in as u32,
+                pad4(head_in) as u32,
                 e.passes as u32,
                 e.x_off,
                 e.out_off,
@@ -590,6 +632,9 @@ impl Network for BesoGpt {
         ));
     }
 }
+
+/// Width of the hidden layer of the `linear_output = false` action head.
+pub const HEAD_HIDDEN: usize = 100;
 
 /// Longest token sequence the attention kernel holds (its MAX_TOKENS).
 pub const MAX_TOKENS: usize = 128;
