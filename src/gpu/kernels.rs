@@ -74,7 +74,8 @@ pub const LAYERNORM_SUBGROUP: u32 = 1;
 /// Attention for at most [`ATTENTION_SG8_TOKENS`] tokens, subgroups of exactly 8.
 pub const ATTENTION_SG8: u32 = 1;
 pub const ATTENTION_SG8_TOKENS: usize = 16;
-/// Conv1d with stride 1 and at most [`CONV1D_SG8_TAPS`] taps, subgroups of exactly 8.
+/// Conv1d with stride 1 and at most [`CONV1D_SG8_TAPS`] taps, and the
+/// k=4 stride-2 pad-1 ConvTranspose1d, subgroups of exactly 8.
 pub const CONV1D_SG8: u32 = 1;
 pub const CONV1D_SG8_TAPS: usize = 5;
 /// GroupNorm with one subgroup per (row, group), subgroups of exactly 8.
