@@ -26,9 +26,44 @@ pub fn bench(
 ) -> Result<serde_json::Value> {
     let (obs, goal) = inputs(model, s.batch);
     let req = request(&obs, &goal, s);
-    let mut out = model.sample(&req)?;
+    let (out, times) = time_calls(warmup, min_iters, max_iters, min_seconds, || {
+        model.sample(&req)
+    })?;
+    let st = out.stats;
+    let evals = (st.evals * st.chunks).max(1);
+    let mut row = row(
+        &model.gpu().adapter.to_string(),
+        model_name,
+        (s.batch, s.guidance, &s.sampler, s.steps),
+        &times,
+        &st,
+        evals,
+        model.net.layers(),
+    );
+    row["evals_per_call"] = st.evals.into();
+    Ok(row)
+}
+
+/// Seconds per call of the timed calls: median, p99 and how many.
+struct Times {
+    median: f64,
+    p99: f64,
+    iters: usize,
+}
+
+/// Runs `call` once plus `warmup - 1` more, then times it: at least
+/// `min_iters` calls and until `min_seconds` have passed (at most
+/// `max_iters`). Returns the last call's output.
+fn time_calls<T>(
+    warmup: usize,
+    min_iters: usize,
+    max_iters: usize,
+    min_seconds: f64,
+    mut call: impl FnMut() -> Result<T>,
+) -> Result<(T, Times)> {
+    let mut out = call()?;
     for _ in 1..warmup {
-        out = model.sample(&req)?;
+        out = call()?;
     }
     let mut times = Vec::new();
     let start = Instant::now();
@@ -36,34 +71,51 @@ pub fn bench(
         && (times.len() < min_iters || start.elapsed().as_secs_f64() < min_seconds)
     {
         let t0 = Instant::now();
-        out = model.sample(&req)?;
+        out = call()?;
         times.push(t0.elapsed().as_secs_f64());
     }
     times.sort_by(|a, b| a.partial_cmp(b).unwrap());
-    let median = times[times.len() / 2];
     let p99 = times[((times.len() as f64 * 0.99).ceil() as usize).clamp(1, times.len()) - 1];
-    let st = out.stats;
-    let evals = (st.evals * st.chunks).max(1);
-    Ok(serde_json::json!({
-        "adapter": model.gpu().adapter.to_string(),
+    Ok((
+        out,
+        Times {
+            median: times[times.len() / 2],
+            p99,
+            iters: times.len(),
+        },
+    ))
+}
+
+/// The contract fields of one bench line; `evals` is the number of network
+/// evaluations `st.network_dispatches` spans.
+fn row(
+    adapter: &str,
+    model_name: &str,
+    (batch, guidance, sampler, steps): (usize, f32, &str, usize),
+    t: &Times,
+    st: &crate::gpu::CallStats,
+    evals: usize,
+    layers: usize,
+) -> serde_json::Value {
+    serde_json::json!({
+        "adapter": adapter,
         "model": model_name,
-        "batch": s.batch,
-        "guidance": s.guidance,
-        "sampler": s.sampler,
-        "steps": s.steps,
-        "median_s": median,
-        "p99_s": p99,
-        "actions_per_s": s.batch as f64 / median,
-        "iters": times.len(),
+        "batch": batch,
+        "guidance": guidance,
+        "sampler": sampler,
+        "steps": steps,
+        "median_s": t.median,
+        "p99_s": t.p99,
+        "actions_per_s": batch as f64 / t.median,
+        "iters": t.iters,
         "submits_per_call": st.submits,
         "readbacks_per_call": st.readbacks,
         "passes_per_call": st.passes,
         "dispatches_per_call": st.dispatches,
-        "dispatches_per_eval": st.network_dispatches as f64 / evals as f64,
-        "evals_per_call": st.evals,
+        "dispatches_per_eval": st.network_dispatches as f64 / evals.max(1) as f64,
         "chunks": st.chunks,
-        "layers": model.net.layers(),
-    }))
+        "layers": layers,
+    })
 }
 
 /// Device time per kernel for one setting: `calls` profiled calls (after
@@ -165,44 +217,21 @@ pub fn bench_dd(
         seed: 0,
         return_chain: false,
     };
-    let mut out = dd.sample(&req)?;
-    for _ in 1..warmup {
-        out = dd.sample(&req)?;
-    }
-    let mut times = Vec::new();
-    let start = Instant::now();
-    while times.len() < max_iters
-        && (times.len() < min_iters || start.elapsed().as_secs_f64() < min_seconds)
-    {
-        let t0 = Instant::now();
-        out = dd.sample(&req)?;
-        times.push(t0.elapsed().as_secs_f64());
-    }
-    times.sort_by(|a, b| a.partial_cmp(b).unwrap());
-    let median = times[times.len() / 2];
-    let p99 = times[((times.len() as f64 * 0.99).ceil() as usize).clamp(1, times.len()) - 1];
-    let st = out.stats;
+    let (out, times) = time_calls(warmup, min_iters, max_iters, min_seconds, || {
+        dd.sample(&req)
+    })?;
     let steps = dd.cfg.n_timesteps;
-    Ok(serde_json::json!({
-        "adapter": dd.gpu().adapter.to_string(),
-        "model": model_name,
-        "batch": batch,
-        "guidance": guidance,
-        "sampler": "ddpm",
-        "steps": steps,
-        "median_s": median,
-        "p99_s": p99,
-        "actions_per_s": batch as f64 / median,
-        "iters": times.len(),
-        "submits_per_call": st.submits,
-        "readbacks_per_call": st.readbacks,
-        "passes_per_call": st.passes,
-        "dispatches_per_call": st.dispatches,
-        "dispatches_per_eval": st.network_dispatches as f64 / (steps * st.chunks.max(1)) as f64,
-        "chunks": st.chunks,
+    let st = out.stats;
+    Ok(row(
+        &dd.gpu().adapter.to_string(),
+        model_name,
+        (batch, guidance, "ddpm", steps),
+        &times,
+        &st,
+        steps * st.chunks.max(1),
         // U-Net levels (dim_mults), the nearest thing to a layer count.
-        "layers": dd.cfg.dim_mults.len(),
-    }))
+        dd.cfg.dim_mults.len(),
+    ))
 }
 
 /// [`bench`] for a CleanDiffuser model: `batch` samples (states x
@@ -238,42 +267,23 @@ pub fn bench_cd(
         step_noise: None,
         seed: 0,
     };
-    let mut out = cd.sample(&req)?;
-    for _ in 1..warmup {
-        out = cd.sample(&req)?;
-    }
-    let mut times = Vec::new();
-    let start = Instant::now();
-    while times.len() < max_iters
-        && (times.len() < min_iters || start.elapsed().as_secs_f64() < min_seconds)
-    {
-        let t0 = Instant::now();
-        out = cd.sample(&req)?;
-        times.push(t0.elapsed().as_secs_f64());
-    }
-    times.sort_by(|a, b| a.partial_cmp(b).unwrap());
-    let median = times[times.len() / 2];
-    let p99 = times[((times.len() as f64 * 0.99).ceil() as usize).clamp(1, times.len()) - 1];
+    let (out, times) = time_calls(warmup, min_iters, max_iters, min_seconds, || {
+        cd.sample(&req)
+    })?;
     let st = out.stats;
-    let evals = st.evals.max(1);
-    Ok(serde_json::json!({
-        "adapter": cd.gpu().adapter.to_string(),
-        "model": model_name,
-        "batch": batch,
-        "guidance": guidance,
-        "sampler": cd.meta.diffusion.sampler,
-        "steps": out.schedule.len().saturating_sub(1),
-        "median_s": median,
-        "p99_s": p99,
-        "actions_per_s": batch as f64 / median,
-        "iters": times.len(),
-        "submits_per_call": st.submits,
-        "readbacks_per_call": st.readbacks,
-        "passes_per_call": st.passes,
-        "dispatches_per_call": st.dispatches,
-        "dispatches_per_eval": st.network_dispatches as f64 / evals as f64,
-        "chunks": st.chunks,
+    Ok(row(
+        &cd.gpu().adapter.to_string(),
+        model_name,
+        (
+            batch,
+            guidance,
+            &cd.meta.diffusion.sampler,
+            out.schedule.len().saturating_sub(1),
+        ),
+        &times,
+        &st,
+        st.evals,
         // Residual blocks of IDQLMlp (0 for DQLMlp's plain MLP).
-        "layers": cd.cfg.backbone.n_blocks,
-    }))
+        cd.cfg.backbone.n_blocks,
+    ))
 }

@@ -289,7 +289,7 @@ fn guidance_zero_is_the_unconditional_pass() {
 fn cli_converts_a_cleandiffuser_folder() {
     let dir = scratch("cd-cli");
     let out = dir.join("idql.safetensors");
-    let status = std::process::Command::new(env!("CARGO_BIN_EXE_scoreflow"))
+    let status = scoreflow()
         .args(["convert", "cleandiffuser"])
         .arg(idql_dir())
         .arg("-o")
@@ -311,7 +311,7 @@ fn cli_converts_a_cleandiffuser_folder() {
     )
     .unwrap();
     let res = dir.join("out.safetensors");
-    let status = std::process::Command::new(env!("CARGO_BIN_EXE_scoreflow"))
+    let status = scoreflow()
         .arg("sample")
         .arg(&out)
         .arg("--input")
@@ -359,26 +359,17 @@ fn critic_loading_names_every_missing_tensor() {
 
 #[test]
 fn cli_benches_a_cleandiffuser_model() {
-    let dir = std::env::temp_dir().join(format!("scoreflow-cd-bench-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    let model = dir.join("idql.safetensors");
-    let bin = env!("CARGO_BIN_EXE_scoreflow");
-    let out = std::process::Command::new(bin)
-        .args(["convert", "cleandiffuser"])
-        .arg(fixtures().join("cleandiffuser").join("idql_small"))
-        .arg("-o")
-        .arg(&model)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
+    let model = scratch("cd-bench").join("idql.safetensors");
+    run_ok(
+        scoreflow()
+            .args(["convert", "cleandiffuser"])
+            .arg(idql_dir())
+            .arg("-o")
+            .arg(&model),
     );
-    let out = std::process::Command::new(bin)
-        .arg("bench")
-        .arg(&model)
-        .args([
+    let rows = bench_rows(
+        &model,
+        &[
             "--batch",
             "1,8",
             "--guidance",
@@ -387,19 +378,8 @@ fn cli_benches_a_cleandiffuser_model() {
             "1",
             "--seconds",
             "0",
-        ])
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
+        ],
     );
-    let rows: Vec<serde_json::Value> = String::from_utf8(out.stdout)
-        .unwrap()
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect();
     assert_eq!(rows.len(), 2);
     for r in &rows {
         assert_eq!(r["submits_per_call"], 1);

@@ -6,21 +6,6 @@ use common::*;
 use std::path::Path;
 use std::process::Command;
 
-fn scoreflow() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_scoreflow"))
-}
-
-fn run_ok(cmd: &mut Command) -> String {
-    let out = cmd.output().unwrap();
-    assert!(
-        out.status.success(),
-        "{:?} failed: {}",
-        cmd,
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8(out.stdout).unwrap()
-}
-
 fn run_err(cmd: &mut Command) -> String {
     let out = cmd.output().unwrap();
     assert!(!out.status.success(), "{cmd:?} should have failed");
@@ -170,18 +155,21 @@ fn integer_inputs_are_refused_with_the_tensor_named() {
 fn bench_prints_the_contract_fields_and_a_kernel_profile() {
     let dir = scratch("cli_bench");
     let tiny = convert(&dir, "tiny");
-    let out = run_ok(
-        scoreflow()
-            .arg("bench")
-            .arg(&tiny)
-            .args(["--batch", "1,3", "--guidance", "1,1.25"])
-            .args(["--min-iters", "2", "--seconds", "0", "--profile"]),
+    let rows = bench_rows(
+        &tiny,
+        &[
+            "--batch",
+            "1,3",
+            "--guidance",
+            "1,1.25",
+            "--min-iters",
+            "2",
+            "--seconds",
+            "0",
+            "--profile",
+        ],
     );
-    let rows: Vec<serde_json::Value> = out
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect();
-    assert_eq!(rows.len(), 4, "{out}");
+    assert_eq!(rows.len(), 4, "{rows:?}");
     for (r, (batch, guidance)) in rows.iter().zip([(1, 1.0), (1, 1.25), (3, 1.0), (3, 1.25)]) {
         for key in [
             "adapter",

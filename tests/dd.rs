@@ -8,7 +8,6 @@ use scoreflow::weights::{model_bytes, ModelFile, ModelMeta, Tensor};
 use scoreflow::Error;
 use std::collections::BTreeMap;
 use std::path::PathBuf;
-use std::process::Command;
 
 fn dd_dir(name: &str) -> PathBuf {
     fixtures().join("decision_diffuser").join(name)
@@ -315,27 +314,18 @@ fn gpu_noise_is_reproducible_per_seed_and_per_row() {
     assert!(a.actions.iter().all(|v| v.is_finite()) && a.actions.len() == 3 * 2);
 }
 
-fn scoreflow_bin() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_scoreflow"))
-}
-
 #[test]
 fn cli_converts_and_samples_a_dd_model() {
     let dir = scratch("dd-cli");
     let model = dir.join("tiny_dd.safetensors");
-    let out = scoreflow_bin()
-        .args(["convert", "dd"])
-        .arg(dd_dir("tiny"))
-        .arg("-o")
-        .arg(&model)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
+    run_ok(
+        scoreflow()
+            .args(["convert", "dd"])
+            .arg(dd_dir("tiny"))
+            .arg("-o")
+            .arg(&model),
     );
-    let info = scoreflow_bin().arg("info").arg(&model).output().unwrap();
+    let info = scoreflow().arg("info").arg(&model).output().unwrap();
     let info = String::from_utf8(info.stdout).unwrap();
     let info: serde_json::Value = serde_json::from_str(&info).unwrap();
     assert_eq!(info["architecture"], ARCHITECTURE);
@@ -353,7 +343,7 @@ fn cli_converts_and_samples_a_dd_model() {
     )
     .unwrap();
     let out_path = dir.join("out.safetensors");
-    let out = scoreflow_bin()
+    let out = scoreflow()
         .arg("sample")
         .arg(&model)
         .arg("--input")
@@ -375,7 +365,7 @@ fn cli_converts_and_samples_a_dd_model() {
     let err = max_abs_diff(&got["actions"].data, &expected["action"].data);
     assert!(err < 1e-5, "actions {err:e}");
 
-    let bad = scoreflow_bin()
+    let bad = scoreflow()
         .arg("sample")
         .arg(&model)
         .args(["--steps", "3", "--input"])
@@ -507,24 +497,17 @@ fn subgroup_kernels_match_the_portable_ones() {
 
 #[test]
 fn cli_benches_a_dd_model() {
-    let dir = scratch("dd-bench");
-    let model = dir.join("tiny_dd.safetensors");
-    let out = scoreflow_bin()
-        .args(["convert", "dd"])
-        .arg(dd_dir("tiny"))
-        .arg("-o")
-        .arg(&model)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
+    let model = scratch("dd-bench").join("tiny_dd.safetensors");
+    run_ok(
+        scoreflow()
+            .args(["convert", "dd"])
+            .arg(dd_dir("tiny"))
+            .arg("-o")
+            .arg(&model),
     );
-    let out = scoreflow_bin()
-        .arg("bench")
-        .arg(&model)
-        .args([
+    let rows = bench_rows(
+        &model,
+        &[
             "--batch",
             "2",
             "--guidance",
@@ -533,19 +516,8 @@ fn cli_benches_a_dd_model() {
             "1",
             "--seconds",
             "0",
-        ])
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
+        ],
     );
-    let rows: Vec<serde_json::Value> = String::from_utf8(out.stdout)
-        .unwrap()
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect();
     assert_eq!(rows.len(), 2);
     for r in &rows {
         assert_eq!(r["sampler"], "ddpm");

@@ -5,7 +5,7 @@ use scoreflow::diffusion::samplers::{SamplerOptions, SAMPLERS};
 use scoreflow::diffusion::schedule::Schedule;
 use scoreflow::weights::{read_safetensors, safetensors_bytes, Tensor};
 use scoreflow::{Error, Gpu, Model, Result, SampleRequest, Settings};
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
@@ -222,64 +222,57 @@ fn run(cli: Cli) -> Result<()> {
             profile,
         } => {
             let gpu = Gpu::new()?;
-            if scoreflow::model::beso_gpt::preset(&model).is_none() {
-                let file = scoreflow::weights::ModelFile::open(&model)?;
-                if file.meta.architecture == scoreflow::dd::ARCHITECTURE {
-                    let dd = scoreflow::dd::DecisionDiffuser::from_file(gpu, &file)?;
-                    for b in parse_list::<usize>("batch", &batch)? {
-                        for g in parse_list::<f32>("guidance", &guidance)? {
-                            let row = scoreflow::bench::bench_dd(
-                                &dd, &model, b, g, 1, min_iters, 1000, seconds,
-                            )?;
-                            println!("{row}");
-                        }
-                    }
-                    return Ok(());
-                }
-                if scoreflow::cd::ARCHITECTURES.contains(&file.meta.architecture.as_str()) {
-                    let cd = scoreflow::cd::CleanDiffuser::from_file(gpu, &file)?;
-                    for b in parse_list::<usize>("batch", &batch)? {
-                        for g in parse_list::<f32>("guidance", &guidance)? {
-                            let row = scoreflow::bench::bench_cd(
-                                &cd, &model, b, g, 1, min_iters, 1000, seconds,
-                            )?;
-                            println!("{row}");
-                        }
-                    }
-                    return Ok(());
-                }
-            }
-            let m = match scoreflow::model::beso_gpt::preset(&model) {
+            let batches = parse_list::<usize>("batch", &batch)?;
+            let guidances = parse_list::<f32>("guidance", &guidance)?;
+            let settings =
+                || (batches.iter()).flat_map(|&b| guidances.iter().map(move |&g| (b, g)));
+            // Read once; the architecture picks the model type.
+            let file = match scoreflow::model::beso_gpt::preset(&model) {
                 Some(cfg) => {
                     let (meta, tensors) = scoreflow::model::beso_gpt::random_model(&cfg, 0);
                     let bytes = scoreflow::weights::model_bytes(&meta, &tensors)?;
-                    let file =
-                        scoreflow::weights::ModelFile::from_bytes(PathBuf::from(&model), &bytes)?;
-                    Model::from_file(gpu, &file)?
+                    scoreflow::weights::ModelFile::from_bytes(PathBuf::from(&model), &bytes)?
                 }
-                None => Model::open(gpu, &model)?,
+                None => scoreflow::weights::ModelFile::open(&model)?,
             };
-            for b in parse_list::<usize>("batch", &batch)? {
-                for g in parse_list::<f32>("guidance", &guidance)? {
-                    let s = scoreflow::bench::BenchSetting {
-                        batch: b,
-                        guidance: g,
-                        sampler: sampler.clone(),
-                        steps,
-                    };
-                    let mut row =
-                        scoreflow::bench::bench(&m, &model, &s, 2, min_iters, 1000, seconds)?;
-                    if profile {
-                        match scoreflow::bench::profile(&m, &s, 5)? {
-                            serde_json::Value::Object(p) => row
-                                .as_object_mut()
-                                .expect("bench rows are objects")
-                                .extend(p),
-                            _ => eprintln!("--profile: this adapter has no timestamp queries"),
-                        }
-                    }
+            let arch = file.meta.architecture.as_str();
+            if arch == scoreflow::dd::ARCHITECTURE {
+                let dd = scoreflow::dd::DecisionDiffuser::from_file(gpu, &file)?;
+                for (b, g) in settings() {
+                    let row =
+                        scoreflow::bench::bench_dd(&dd, &model, b, g, 1, min_iters, 1000, seconds)?;
                     println!("{row}");
                 }
+                return Ok(());
+            }
+            if scoreflow::cd::ARCHITECTURES.contains(&arch) {
+                let cd = scoreflow::cd::CleanDiffuser::from_file(gpu, &file)?;
+                for (b, g) in settings() {
+                    let row =
+                        scoreflow::bench::bench_cd(&cd, &model, b, g, 1, min_iters, 1000, seconds)?;
+                    println!("{row}");
+                }
+                return Ok(());
+            }
+            let m = Model::from_file(gpu, &file)?;
+            for (b, g) in settings() {
+                let s = scoreflow::bench::BenchSetting {
+                    batch: b,
+                    guidance: g,
+                    sampler: sampler.clone(),
+                    steps,
+                };
+                let mut row = scoreflow::bench::bench(&m, &model, &s, 2, min_iters, 1000, seconds)?;
+                if profile {
+                    match scoreflow::bench::profile(&m, &s, 5)? {
+                        serde_json::Value::Object(p) => row
+                            .as_object_mut()
+                            .expect("bench rows are objects")
+                            .extend(p),
+                        _ => eprintln!("--profile: this adapter has no timestamp queries"),
+                    }
+                }
+                println!("{row}");
             }
             Ok(())
         }
@@ -375,11 +368,7 @@ fn sample(model_path: &Path, input: &Path, output: &Path, args: &SamplingArgs) -
     if scoreflow::cd::ARCHITECTURES.contains(&file.meta.architecture.as_str()) {
         return sample_cd(&file, input, output, args);
     }
-    let bytes = std::fs::read(input).map_err(|source| Error::Io {
-        path: input.to_path_buf(),
-        source,
-    })?;
-    let (tensors, _) = read_safetensors(input, &bytes)?;
+    let tensors = read_inputs(input)?;
     let get = |name: &str| tensors.get(name);
     let obs = get("obs")
         .ok_or_else(|| Error::input("obs", format!("missing from {}", input.display())))?;
@@ -400,14 +389,7 @@ fn sample(model_path: &Path, input: &Path, output: &Path, args: &SamplingArgs) -
             ),
         ));
     }
-    for k in tensors.keys() {
-        if !["obs", "goal", "x_init", "step_noise"].contains(&k.as_str()) {
-            return Err(Error::input(
-                k,
-                "is not an input: expected obs, goal, x_init, step_noise",
-            ));
-        }
-    }
+    only_inputs(&tensors, &["obs", "goal", "x_init", "step_noise"], "")?;
     let batch = obs.shape[0];
     let gpu = Gpu::new()?;
     let model = Model::from_file(gpu, &file)?;
@@ -445,11 +427,7 @@ fn sample(model_path: &Path, input: &Path, output: &Path, args: &SamplingArgs) -
             data: out.actions,
         },
     );
-    let bytes = safetensors_bytes(&result, None)?;
-    std::fs::write(output, bytes).map_err(|source| Error::Io {
-        path: output.to_path_buf(),
-        source,
-    })
+    write_outputs(output, &result)
 }
 
 /// `sample` for Decision Diffuser models: IN holds `cond_obs` [B, O] and
@@ -463,36 +441,25 @@ fn sample_dd(
     output: &Path,
     args: &SamplingArgs,
 ) -> Result<()> {
-    for (name, given) in [
-        ("sampler", args.sampler.is_some()),
-        ("schedule", args.schedule.is_some()),
-        ("steps", args.steps.is_some()),
-        ("sigma_min", args.sigma_min.is_some()),
-        ("sigma_max", args.sigma_max.is_some()),
-        ("rho", args.rho.is_some()),
-    ] {
-        if given {
-            return Err(Error::option(
-                name,
-                "does not apply to a Decision Diffuser model (a fixed DDPM chain over its \
-                 own schedule); only --guidance and --seed do",
-            ));
-        }
-    }
-    let bytes = std::fs::read(input).map_err(|source| Error::Io {
-        path: input.to_path_buf(),
-        source,
-    })?;
-    let (tensors, _) = read_safetensors(input, &bytes)?;
-    for k in tensors.keys() {
-        if !["cond_obs", "returns", "x_noise", "step_noise"].contains(&k.as_str()) {
-            return Err(Error::input(
-                k,
-                "is not an input of a Decision Diffuser model: expected cond_obs, returns, \
-                 x_noise, step_noise",
-            ));
-        }
-    }
+    refuse_options(
+        args,
+        &[
+            "sampler",
+            "schedule",
+            "steps",
+            "sigma_min",
+            "sigma_max",
+            "rho",
+        ],
+        "does not apply to a Decision Diffuser model (a fixed DDPM chain over its \
+         own schedule); only --guidance and --seed do",
+    )?;
+    let tensors = read_inputs(input)?;
+    only_inputs(
+        &tensors,
+        &["cond_obs", "returns", "x_noise", "step_noise"],
+        " of a Decision Diffuser model",
+    )?;
     let cond = tensors
         .get("cond_obs")
         .ok_or_else(|| Error::input("cond_obs", format!("missing from {}", input.display())))?;
@@ -535,11 +502,7 @@ fn sample_dd(
             data: out.actions,
         },
     );
-    let bytes = safetensors_bytes(&result, None)?;
-    std::fs::write(output, bytes).map_err(|source| Error::Io {
-        path: output.to_path_buf(),
-        source,
-    })
+    write_outputs(output, &result)
 }
 
 /// A CleanDiffuser policy: `condition` [n, obs] (and optionally
@@ -550,34 +513,18 @@ fn sample_cd(
     output: &Path,
     args: &SamplingArgs,
 ) -> Result<()> {
-    for (name, given) in [
-        ("schedule", args.schedule.is_some()),
-        ("sigma_min", args.sigma_min.is_some()),
-        ("sigma_max", args.sigma_max.is_some()),
-        ("rho", args.rho.is_some()),
-    ] {
-        if given {
-            return Err(Error::option(
-                name,
-                "does not apply to a CleanDiffuser model (DiscreteDiffusionSDE over its own \
-                 alpha/sigma tables); --sampler, --steps, --guidance and --seed do",
-            ));
-        }
-    }
-    let bytes = std::fs::read(input).map_err(|source| Error::Io {
-        path: input.to_path_buf(),
-        source,
-    })?;
-    let (tensors, _) = read_safetensors(input, &bytes)?;
-    for k in tensors.keys() {
-        if !["condition", "init_noise", "step_noise"].contains(&k.as_str()) {
-            return Err(Error::input(
-                k,
-                "is not an input of a CleanDiffuser model: expected condition, init_noise, \
-                 step_noise",
-            ));
-        }
-    }
+    refuse_options(
+        args,
+        &["schedule", "sigma_min", "sigma_max", "rho"],
+        "does not apply to a CleanDiffuser model (DiscreteDiffusionSDE over its own \
+         alpha/sigma tables); --sampler, --steps, --guidance and --seed do",
+    )?;
+    let tensors = read_inputs(input)?;
+    only_inputs(
+        &tensors,
+        &["condition", "init_noise", "step_noise"],
+        " of a CleanDiffuser model",
+    )?;
     let cond = tensors
         .get("condition")
         .ok_or_else(|| Error::input("condition", format!("missing from {}", input.display())))?;
@@ -614,7 +561,47 @@ fn sample_cd(
             data: out.x0,
         },
     );
-    let bytes = safetensors_bytes(&result, None)?;
+    write_outputs(output, &result)
+}
+
+/// The tensors of a `sample` input file.
+fn read_inputs(input: &Path) -> Result<HashMap<String, Tensor>> {
+    let bytes = std::fs::read(input).map_err(|source| Error::Io {
+        path: input.to_path_buf(),
+        source,
+    })?;
+    Ok(read_safetensors(input, &bytes)?.0)
+}
+
+/// Refuses any input tensor not in `allowed` (`of` names the model kind).
+fn only_inputs(tensors: &HashMap<String, Tensor>, allowed: &[&str], of: &str) -> Result<()> {
+    match tensors.keys().find(|k| !allowed.contains(&k.as_str())) {
+        Some(k) => Err(Error::input(
+            k,
+            format!("is not an input{of}: expected {}", allowed.join(", ")),
+        )),
+        None => Ok(()),
+    }
+}
+
+/// Refuses the sampling options in `names` that were given, with `why`.
+fn refuse_options(args: &SamplingArgs, names: &[&str], why: &str) -> Result<()> {
+    let given = [
+        ("sampler", args.sampler.is_some()),
+        ("schedule", args.schedule.is_some()),
+        ("steps", args.steps.is_some()),
+        ("sigma_min", args.sigma_min.is_some()),
+        ("sigma_max", args.sigma_max.is_some()),
+        ("rho", args.rho.is_some()),
+    ];
+    match given.iter().find(|(n, g)| *g && names.contains(n)) {
+        Some((name, _)) => Err(Error::option(name, why)),
+        None => Ok(()),
+    }
+}
+
+fn write_outputs(output: &Path, result: &BTreeMap<String, Tensor>) -> Result<()> {
+    let bytes = safetensors_bytes(result, None)?;
     std::fs::write(output, bytes).map_err(|source| Error::Io {
         path: output.to_path_buf(),
         source,

@@ -133,3 +133,28 @@ pub fn cases() -> Vec<Case> {
 pub fn load_model(name: &str) -> scoreflow::Model {
     scoreflow::Model::from_file(gpu(), &fixture_model(name)).unwrap()
 }
+
+/// The `scoreflow` binary of this build.
+pub fn scoreflow() -> std::process::Command {
+    std::process::Command::new(env!("CARGO_BIN_EXE_scoreflow"))
+}
+
+/// Runs `cmd`, failing the test with its stderr unless it succeeds; returns stdout.
+pub fn run_ok(cmd: &mut std::process::Command) -> String {
+    let out = cmd.output().unwrap();
+    assert!(
+        out.status.success(),
+        "{:?} failed: {}",
+        cmd,
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8(out.stdout).unwrap()
+}
+
+/// The JSON objects `scoreflow bench MODEL ARGS` prints, one per line.
+pub fn bench_rows(model: &Path, args: &[&str]) -> Vec<serde_json::Value> {
+    run_ok(scoreflow().arg("bench").arg(model).args(args))
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
+}
