@@ -30,13 +30,7 @@ fn time(gpu: &Arc<Gpu>, specs: &Specs, d: &Dispatch, out: &wgpu::Buffer, seconds
     let mut best = f64::INFINITY;
     let mut runs = 0;
     while runs < 3 {
-        let list: Vec<Dispatch> = (0..reps)
-            .map(|_| {
-                let mut c = Dispatch::new(d.kernel, d.bind_group, &d.params, d.invocations);
-                c.variant = d.variant;
-                c
-            })
-            .collect();
+        let list = vec![d.clone(); reps];
         rec.ensure_capacity(reps as u64);
         // Bind groups name the recorder's parameter buffer, which grows.
         let bind_groups: Vec<wgpu::BindGroup> = (specs.iter())

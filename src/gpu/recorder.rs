@@ -10,6 +10,7 @@ use std::sync::Arc;
 /// Bytes per parameter record (the common min_uniform_buffer_offset_alignment).
 pub const PARAM_STRIDE: u64 = 256;
 
+#[derive(Clone)]
 pub struct Dispatch {
     pub kernel: Kernel,
     /// Which pipeline of the kernel's family (linear tile shapes); 0 otherwise.

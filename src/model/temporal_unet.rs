@@ -428,8 +428,8 @@ pub struct TemporalUnet {
     pub cfg: TemporalUnetConfig,
     /// Stride-1 convs run conv1d_sg8.wgsl (8-lane subgroups).
     conv_sg8: bool,
-    /// (row, group) units per workgroup of groupnorm_sg.wgsl (None: groupnorm.wgsl).
-    gn_units_per_wg: Option<u32>,
+    /// GroupNorm runs groupnorm_sg.wgsl (8-lane subgroups, 8 per workgroup).
+    groupnorm_sg8: bool,
     /// Per conv: [W (co, ci, k); bias]; per GroupNorm: [weight; bias].
     layers: Vec<wgpu::Buffer>,
     ops: Vec<Op>,
@@ -817,10 +817,7 @@ impl TemporalUnet {
             + temb.size();
         Ok(TemporalUnet {
             conv_sg8: gpu.has_variant(Kernel::Conv1d, CONV1D_SG8),
-            // 8 subgroups of 8 lanes per workgroup.
-            gn_units_per_wg: gpu
-                .has_variant(Kernel::GroupNorm, GROUPNORM_SUBGROUP)
-                .then_some(8),
+            groupnorm_sg8: gpu.has_variant(Kernel::GroupNorm, GROUPNORM_SUBGROUP),
             cfg,
             layers,
             ops,
@@ -1100,10 +1097,10 @@ impl TemporalUnet {
                         ],
                         (rows * GROUPS * 64) as u64,
                     );
-                    if let Some(units) = self.gn_units_per_wg {
-                        // One (row, group) per subgroup.
+                    if self.groupnorm_sg8 {
+                        // One (row, group) per 8-lane subgroup: 8 per workgroup of 64.
                         norm.variant = GROUPNORM_SUBGROUP;
-                        norm.invocations = ((rows * GROUPS) as u64).div_ceil(units as u64) * 64;
+                        norm.invocations = ((rows * GROUPS) as u64).div_ceil(8) * 64;
                     }
                     out.push(norm);
                 }
