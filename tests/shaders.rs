@@ -11,7 +11,17 @@ fn every_wgsl_file_validates() {
         if path.extension().and_then(|e| e.to_str()) != Some("wgsl") {
             continue;
         }
-        let src = std::fs::read_to_string(&path).unwrap();
+        let mut src = std::fs::read_to_string(&path).unwrap();
+        // `// @needs a.wgsl` on the first line: the engine builds this file
+        // after that one (gpu/gemm.rs), so validate the two together.
+        if let Some(needed) = src
+            .lines()
+            .next()
+            .and_then(|l| l.strip_prefix("// @needs "))
+        {
+            let needed = needed.split_whitespace().next().unwrap();
+            src = std::fs::read_to_string(dir.join(needed)).unwrap() + &src;
+        }
         let module = naga::front::wgsl::parse_str(&src)
             .unwrap_or_else(|e| panic!("{}: {}", path.display(), e.emit_to_string(&src)));
         naga::valid::Validator::new(

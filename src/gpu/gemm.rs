@@ -28,8 +28,16 @@
 use super::Gpu;
 
 pub const PORTABLE_SOURCE: &str = include_str!("../../shaders/linear.wgsl");
-pub const SG8_SOURCE: &str = include_str!("../../shaders/linear_sg8.wgsl");
-pub const TILED_SOURCE: &str = include_str!("../../shaders/linear_tiled.wgsl");
+// The two tiled families share Params, bindings and the epilogue store:
+// linear_epilogue.wgsl comes first (WGSL has no includes).
+pub const SG8_SOURCE: &str = concat!(
+    include_str!("../../shaders/linear_epilogue.wgsl"),
+    include_str!("../../shaders/linear_sg8.wgsl")
+);
+pub const TILED_SOURCE: &str = concat!(
+    include_str!("../../shaders/linear_epilogue.wgsl"),
+    include_str!("../../shaders/linear_tiled.wgsl")
+);
 
 /// Tile heights `linear_sg8.wgsl` implements (`tile_r12` ...): 12 for a
 /// batch-1 policy of 11 tokens, 24 for its CFG-doubled batch, 32 for
