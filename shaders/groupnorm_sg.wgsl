@@ -1,3 +1,4 @@
+// @needs groupnorm_common.wgsl (prepended by gpu/kernels.rs)
 // GroupNorm + Mish + optional addend as groupnorm.wgsl (same Params and
 // bindings), with one 8-lane subgroup per (batch row, group) instead of a
 // workgroup of 64, for adapters whose subgroups have exactly 8 lanes.
@@ -8,40 +9,6 @@
 // partial sums (virtual lane lane + 8a) and the tree adds them in the same
 // order, so the results are bitwise those of groupnorm.wgsl: DD's chain
 // amplifies eps differences by up to 4e3 at its first steps.
-
-struct Params {
-    rows: u32,
-    c: u32,
-    l: u32,
-    groups: u32,
-    in_off: u32,
-    in_bs: u32,
-    out_off: u32,
-    out_bs: u32,
-    add: u32,      // 0 none, 1 tb row, 2 residual view, 3 existing output
-    tb_ld: u32,    // row stride of tb (floats)
-    tb_off: u32,   // this block's columns in tb
-    res_off: u32,
-    res_bs: u32,
-    res_mod: u32,  // residual row = b % res_mod
-    eps: f32,
-}
-
-@group(0) @binding(0) var<uniform> p: Params;
-@group(0) @binding(1) var<storage, read> affine: array<f32>; // weight[c] then bias[c]
-@group(0) @binding(2) var<storage, read> tb: array<f32>;
-@group(0) @binding(3) var<storage, read_write> act: array<f32>;
-
-// x * tanh(softplus(x)) with tanh(log(1 + e)) = n / (n + 2), n = e (e + 2):
-// no cancellation, and exact for large x as torch's (exp overflows to x).
-fn mish(x: f32) -> f32 {
-    if (x > 20.0) {
-        return x;
-    }
-    let e = exp(x);
-    let n = e * (e + 2.0);
-    return x * n / (n + 2.0);
-}
 
 // The sum over the group of x (or of (x - mean)^2) exactly as groupnorm.wgsl
 // forms it: its lane l (here virtual lane l = lane + 8a) adds elements l,
@@ -96,20 +63,5 @@ fn main(
     let base = p.in_off + b * p.in_bs + g * n;
     let mean = tree_sum(base, n, lane, 0.0, false) / f32(n);
     let rstd = 1.0 / sqrt(tree_sum(base, n, lane, mean, true) / f32(n) + p.eps);
-    let out = p.out_off + b * p.out_bs + g * n;
-    for (var i = lane; i < n; i += 8u) {
-        let ch = g * cg + i / p.l;
-        // PyTorch's CPU kernel: y = x * scale + shift with scale = rstd * weight.
-        let scale = rstd * affine[ch];
-        let shift = affine[p.c + ch] - scale * mean;
-        var v = mish(act[base + i] * scale + shift);
-        if (p.add == 1u) {
-            v += tb[b * p.tb_ld + p.tb_off + ch];
-        } else if (p.add == 2u) {
-            v += act[p.res_off + (b % p.res_mod) * p.res_bs + g * n + i];
-        } else if (p.add == 3u) {
-            v += act[out + i];
-        }
-        act[out + i] = v;
-    }
+    normalize_group(b, g, mean, rstd, lane, 8u);
 }

@@ -28,7 +28,10 @@ pub const SHADERS: &[(&str, &str)] = &[
     ("conv1d.wgsl", include_str!("../../shaders/conv1d.wgsl")),
     (
         "groupnorm.wgsl",
-        include_str!("../../shaders/groupnorm.wgsl"),
+        concat!(
+            include_str!("../../shaders/groupnorm_common.wgsl"),
+            include_str!("../../shaders/groupnorm.wgsl")
+        ),
     ),
     (
         "temporal_embed.wgsl",
@@ -65,7 +68,10 @@ pub const VARIANTS: &[Variant] = &[
         kernel: Kernel::GroupNorm,
         variant: GROUPNORM_SUBGROUP,
         file: "groupnorm_sg.wgsl",
-        source: include_str!("../../shaders/groupnorm_sg.wgsl"),
+        source: concat!(
+            include_str!("../../shaders/groupnorm_common.wgsl"),
+            include_str!("../../shaders/groupnorm_sg.wgsl")
+        ),
     },
 ];
 
