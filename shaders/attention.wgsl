@@ -1,24 +1,10 @@
+// @needs attention_common.wgsl (prepended by gpu/kernels.rs)
 // Causal multi-head self-attention for short sequences, any head size.
 // One invocation per (row, head, query token): scores against keys j <= i,
 // softmax with the max subtracted, then probabilities times values.
 // q, k, v sit side by side in one buffer (the fused QKV linear's output).
 
 const MAX_TOKENS: u32 = 128u;
-
-struct Params {
-    rows: u32,
-    tokens: u32,
-    heads: u32,
-    head_size: u32,
-    ld_qkv: u32, // row stride of qkv (floats); q at 0, k at d, v at 2d
-    ld_y: u32,
-    d: u32,
-    scale: f32,  // f32(1/sqrt(head_size)), applied after the dot product as upstream
-}
-
-@group(0) @binding(0) var<uniform> p: Params;
-@group(0) @binding(1) var<storage, read> qkv: array<f32>;
-@group(0) @binding(2) var<storage, read_write> y: array<f32>;
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {

@@ -1,3 +1,4 @@
+// @needs attention_common.wgsl (prepended by gpu/kernels.rs)
 // Causal multi-head self-attention for at most 16 tokens, any head size,
 // on adapters whose subgroups have exactly 8 lanes (lavapipe). Same Params
 // and bindings as attention.wgsl.
@@ -8,21 +9,6 @@
 // l owns queries l and l + 8 and loads keys and values l and l + 8, one
 // channel at a time, and broadcasts them; the 16 x 16 scores and the
 // softmax stay in registers. Each q, k and v element is loaded once.
-
-struct Params {
-    rows: u32,
-    tokens: u32,
-    heads: u32,
-    head_size: u32,
-    ld_qkv: u32, // row stride of qkv (floats); q at 0, k at d, v at 2d
-    ld_y: u32,
-    d: u32,
-    scale: f32,  // f32(1/sqrt(head_size)), applied after the dot product as upstream
-}
-
-@group(0) @binding(0) var<uniform> p: Params;
-@group(0) @binding(1) var<storage, read> qkv: array<f32>;
-@group(0) @binding(2) var<storage, read_write> y: array<f32>;
 
 // Lanes 0..3 and 4..7 of v as two vec4s: the 8 tokens one load covers.
 fn spread(v: f32) -> mat2x4<f32> {

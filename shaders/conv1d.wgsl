@@ -1,3 +1,4 @@
+// @needs conv1d_common.wgsl (prepended by gpu/kernels.rs)
 // Conv1d and ConvTranspose1d over channels-first rows [C, L] with fused bias
 // (TemporalUnet: k=5 pad 2, k=1, k=3 stride 2 pad 1 downsample, transposed
 // k=4 stride 2 pad 1 upsample). Cross-correlation, zero padding, as PyTorch.
@@ -8,28 +9,6 @@
 // consecutive positions of one output channel: per input channel it loads
 // the k weights once and the input window (3 stride + k values) once,
 // instead of k loads of each per output. Sums run over ci, then the taps.
-
-struct Params {
-    rows: u32,      // batch rows
-    ci: u32,
-    co: u32,
-    lin: u32,
-    lout: u32,
-    k: u32,
-    stride: u32,
-    pad: u32,
-    transposed: u32, // 1: ConvTranspose1d (output j gathers input n with j = n*stride - pad + kk)
-    in_off: u32,
-    in_bs: u32,
-    in_mod: u32,     // input row = b % in_mod (both CFG halves read one x)
-    out_off: u32,
-    out_bs: u32,
-    bias_off: u32,   // where the bias starts in w
-}
-
-@group(0) @binding(0) var<uniform> p: Params;
-@group(0) @binding(1) var<storage, read> w: array<f32>;
-@group(0) @binding(2) var<storage, read_write> act: array<f32>;
 
 // Window of input positions a 4-output block reads (3 * stride + k <= 12).
 const WIN: u32 = 12u;

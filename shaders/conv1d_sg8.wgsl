@@ -1,3 +1,4 @@
+// @needs conv1d_common.wgsl (prepended by gpu/kernels.rs)
 // Conv1d with stride 1 and k <= 5 (TemporalUnet's k=5 pad 2 and k=1 convs)
 // and ConvTranspose1d with k=4 stride 2 pad 1 (its upsampling) on adapters
 // whose subgroups have exactly 8 lanes (lavapipe). Same Params and bindings
@@ -10,29 +11,6 @@
 // (two loads each) and broadcast it, and each lane loads its channel's k
 // taps, so 7 loads per lane feed 8 k FMAs. Sums run over ci, then the taps,
 // as conv1d.wgsl.
-
-struct Params {
-    rows: u32,      // batch rows
-    ci: u32,
-    co: u32,
-    lin: u32,
-    lout: u32,
-    k: u32,
-    stride: u32,    // 1 here
-    pad: u32,
-    transposed: u32, // 0 here
-    in_off: u32,
-    in_bs: u32,
-    in_mod: u32,     // input row = b % in_mod (both CFG halves read one x)
-    out_off: u32,
-    out_bs: u32,
-    bias_off: u32,   // where the bias starts in w
-    wide: u32,       // stride 1: 16 positions per unit instead of 8 (this kernel only)
-}
-
-@group(0) @binding(0) var<uniform> p: Params;
-@group(0) @binding(1) var<storage, read> w: array<f32>;
-@group(0) @binding(2) var<storage, read_write> act: array<f32>;
 
 // Input position l0 - pad + j of channel row `xrow`, zero outside [0, lin).
 fn input(xrow: u32, first: i32, j: u32) -> f32 {

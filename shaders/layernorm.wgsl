@@ -1,17 +1,6 @@
+// @needs layernorm_common.wgsl (prepended by gpu/kernels.rs)
 // nn.LayerNorm over the last axis: biased variance, eps inside the sqrt,
 // two passes (mean, then centred squares) as PyTorch does. One row per invocation.
-
-struct Params {
-    rows: u32,
-    d: u32,    // features
-    ld: u32,   // row stride (floats) of x and y
-    eps: f32,
-}
-
-@group(0) @binding(0) var<uniform> p: Params;
-@group(0) @binding(1) var<storage, read> x: array<f32>;
-@group(0) @binding(2) var<storage, read> affine: array<f32>; // weight[d] then bias[d]
-@group(0) @binding(3) var<storage, read_write> y: array<f32>;
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {

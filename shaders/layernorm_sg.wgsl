@@ -1,3 +1,4 @@
+// @needs layernorm_common.wgsl (prepended by gpu/kernels.rs)
 // nn.LayerNorm over the last axis with one subgroup per row, for adapters
 // with subgroups (any size). Same Params and bindings as layernorm.wgsl.
 //
@@ -6,18 +7,6 @@
 // and subgroupAdd joins their partial sums, so a row takes D / lanes steps.
 // Same two-pass arithmetic (mean, then centred squares, biased variance,
 // eps inside the sqrt); a row's result depends only on that row.
-
-struct Params {
-    rows: u32,
-    d: u32,    // features
-    ld: u32,   // row stride (floats) of x and y
-    eps: f32,
-}
-
-@group(0) @binding(0) var<uniform> p: Params;
-@group(0) @binding(1) var<storage, read> x: array<f32>;
-@group(0) @binding(2) var<storage, read> affine: array<f32>; // weight[d] then bias[d]
-@group(0) @binding(3) var<storage, read_write> y: array<f32>;
 
 @compute @workgroup_size(64)
 fn main(

@@ -6,11 +6,17 @@ pub const SHADERS: &[(&str, &str)] = &[
     ("linear.wgsl", include_str!("../../shaders/linear.wgsl")),
     (
         "layernorm.wgsl",
-        include_str!("../../shaders/layernorm.wgsl"),
+        concat!(
+            include_str!("../../shaders/layernorm_common.wgsl"),
+            include_str!("../../shaders/layernorm.wgsl")
+        ),
     ),
     (
         "attention.wgsl",
-        include_str!("../../shaders/attention.wgsl"),
+        concat!(
+            include_str!("../../shaders/attention_common.wgsl"),
+            include_str!("../../shaders/attention.wgsl")
+        ),
     ),
     (
         "beso_embed.wgsl",
@@ -25,7 +31,13 @@ pub const SHADERS: &[(&str, &str)] = &[
         include_str!("../../shaders/gather_rows.wgsl"),
     ),
     // Decision Diffuser (TemporalUnet and its DDPM step).
-    ("conv1d.wgsl", include_str!("../../shaders/conv1d.wgsl")),
+    (
+        "conv1d.wgsl",
+        concat!(
+            include_str!("../../shaders/conv1d_common.wgsl"),
+            include_str!("../../shaders/conv1d.wgsl")
+        ),
+    ),
     (
         "groupnorm.wgsl",
         concat!(
@@ -50,19 +62,28 @@ pub const VARIANTS: &[Variant] = &[
         kernel: Kernel::LayerNorm,
         variant: LAYERNORM_SUBGROUP,
         file: "layernorm_sg.wgsl",
-        source: include_str!("../../shaders/layernorm_sg.wgsl"),
+        source: concat!(
+            include_str!("../../shaders/layernorm_common.wgsl"),
+            include_str!("../../shaders/layernorm_sg.wgsl")
+        ),
     },
     Variant {
         kernel: Kernel::Attention,
         variant: ATTENTION_SG8,
         file: "attention_sg8.wgsl",
-        source: include_str!("../../shaders/attention_sg8.wgsl"),
+        source: concat!(
+            include_str!("../../shaders/attention_common.wgsl"),
+            include_str!("../../shaders/attention_sg8.wgsl")
+        ),
     },
     Variant {
         kernel: Kernel::Conv1d,
         variant: CONV1D_SG8,
         file: "conv1d_sg8.wgsl",
-        source: include_str!("../../shaders/conv1d_sg8.wgsl"),
+        source: concat!(
+            include_str!("../../shaders/conv1d_common.wgsl"),
+            include_str!("../../shaders/conv1d_sg8.wgsl")
+        ),
     },
     Variant {
         kernel: Kernel::GroupNorm,
