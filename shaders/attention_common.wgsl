@@ -11,6 +11,7 @@ struct Params {
     ld_y: u32,
     d: u32,
     scale: f32,  // f32(1/sqrt(head_size)), applied after the dot product as upstream
+    full: u32,   // 0: causal (query i sees keys j <= i, BESO); 1: every key (DiT)
 }
 
 @group(0) @binding(0) var<uniform> p: Params;

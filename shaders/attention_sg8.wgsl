@@ -1,5 +1,5 @@
 // @needs attention_common.wgsl (prepended by gpu/kernels.rs)
-// Causal multi-head self-attention for at most 16 tokens, any head size,
+// Multi-head self-attention (causal or not) for at most 16 tokens, any head size,
 // on adapters whose subgroups have exactly 8 lanes (lavapipe). Same Params
 // and bindings as attention.wgsl.
 //
@@ -20,20 +20,20 @@ fn spread(v: f32) -> mat2x4<f32> {
     );
 }
 
-// Masked softmax of query i's scores over keys 0..15 (key j counts when
-// j <= i): exp(s - max) / sum, masked keys exactly 0.
-fn softmax(s: array<vec4<f32>, 4>, i: u32) -> array<vec4<f32>, 4> {
+// Masked softmax of a query's scores over keys 0..15 (key j counts when
+// j < keys): exp(s - max) / sum, masked keys exactly 0.
+fn softmax(s: array<vec4<f32>, 4>, keys: u32) -> array<vec4<f32>, 4> {
     let base = vec4<u32>(0u, 1u, 2u, 3u);
     var m = -3.4028235e38;
     for (var g = 0u; g < 4u; g++) {
-        let keep = base + 4u * g <= vec4<u32>(i);
+        let keep = base + 4u * g < vec4<u32>(keys);
         let v = select(vec4<f32>(-3.4028235e38), s[g], keep);
         m = max(m, max(max(v.x, v.y), max(v.z, v.w)));
     }
     var e: array<vec4<f32>, 4>;
     var sum = 0.0;
     for (var g = 0u; g < 4u; g++) {
-        let keep = base + 4u * g <= vec4<u32>(i);
+        let keep = base + 4u * g < vec4<u32>(keys);
         e[g] = select(vec4<f32>(0.0), exp(s[g] - m), keep);
         sum += e[g].x;
         sum += e[g].y;
@@ -90,8 +90,10 @@ fn main(
         sa[g] = sa[g] * p.scale;
         sb[g] = sb[g] * p.scale;
     }
-    let pa = softmax(sa, lane);
-    let pb = softmax(sb, lane + 8u);
+    // Causal: query i sees keys j <= i; otherwise every real token.
+    let full = p.full != 0u;
+    let pa = softmax(sa, select(lane + 1u, p.tokens, full));
+    let pb = softmax(sb, select(lane + 9u, p.tokens, full));
 
     // Outputs: o = sum_j p_j v_j, j in order.
     let ya = (row0 + lane) * p.ld_y + h * p.head_size;

@@ -16,8 +16,8 @@ struct Params {
     mode: u32,
     passes: u32,    // network rows = passes * rows (conditional half first)
     rows: u32,
-    ldo: u32,       // row stride of the network output
-    ldx: u32,       // row stride of the network input
+    ldo: u32,       // row stride of the network output (per network row)
+    ldx: u32,       // row stride of the network input (per network row)
     emb: u32,       // time-embedding width (written at columns per..per+emb)
     t_row: u32,     // row of the time-embedding table for the next evaluation
     x_off: u32,
@@ -35,6 +35,8 @@ struct Params {
     c_x0: f32,
     c_prev: f32,
     c_z: f32,
+    seg: u32,       // a sample is per / seg network rows of seg values (a
+                    // sequence model's tokens); 0: one row (seg = per)
 }
 
 const NONE: u32 = 0xffffffffu;
@@ -53,6 +55,11 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     }
     let row = e / p.per;
     let j = e % p.per;
+    // Element j of a sample: network row j / seg of the sample's rows.
+    let seg = select(p.seg, p.per, p.seg == 0u);
+    let net_rows = p.per / seg;
+    let tok = j / seg;
+    let col = j % seg;
     var x = state[p.x_off + e];
     if (p.mode == 0u) {
         var v = p.c_z * state[p.z_off + e];
@@ -61,9 +68,9 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
         }
         x = v;
     } else {
-        var out = pred[row * p.ldo + j];
+        var out = pred[(row * net_rows + tok) * p.ldo + col];
         if (p.passes == 2u) {
-            let un = pred[(p.rows + row) * p.ldo + j];
+            let un = pred[((p.rows + row) * net_rows + tok) * p.ldo + col];
             out = p.w * out + (1.0 - p.w) * un;
         }
         var eps: f32;
@@ -107,7 +114,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     state[p.x_off + e] = x;
     for (var h = 0u; h < p.passes; h++) {
         let r = h * p.rows + row;
-        xin[r * p.ldx + j] = x;
+        xin[(r * net_rows + tok) * p.ldx + col] = x;
         for (var c = j; c < p.emb; c += p.per) {
             xin[r * p.ldx + p.per + c] = temb[p.t_row * p.emb + c];
         }

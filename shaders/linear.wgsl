@@ -1,7 +1,9 @@
+// @needs activations.wgsl (prepended by gpu/gemm.rs)
 // Linear layer Y = epilogue(X W^T + b), W in PyTorch layout [N, K] padded to
 // K4*4 columns with zeros. Each invocation computes a 4x4 output tile with
 // vec4 loads along K (register blocking: the portable baseline, see
-// docs/lavapipe-gemm.md). Epilogues fuse bias, exact-erf GELU or a residual add.
+// docs/lavapipe-gemm.md). Epilogues fuse bias, an activation (activations.wgsl)
+// or a residual add.
 
 struct Params {
     m: u32,        // rows of X and Y
@@ -10,7 +12,7 @@ struct Params {
     ldx4: u32,     // row stride of X in vec4s
     ldy: u32,      // row stride of Y in floats
     tiles_n: u32,  // ceil(n / 4)
-    epilogue: u32, // 0: +bias, 1: gelu(+bias), 2: Y += (+bias), 3: mish(+bias), 4: silu(+bias)
+    epilogue: u32, // see activations.wgsl; 2: Y += (+bias)
     _pad: u32,
 }
 
@@ -20,66 +22,22 @@ struct Params {
 @group(0) @binding(3) var<storage, read> bias: array<f32>;
 @group(0) @binding(4) var<storage, read_write> y: array<f32>;
 
-// erf with ~1 ulp error (minimax polynomials on two ranges); WGSL has none
-// and the tanh GELU approximation is not what nn.GELU() computes.
-fn erf(a: f32) -> f32 {
-    let t = abs(a);
-    let s = a * a;
-    if (t > 0.927734375) {
-        var r = fma(-1.72853470e-5, t, 3.83197126e-4);
-        let u = fma(-3.88396438e-3, t, 2.42546219e-2);
-        r = fma(r, s, u);
-        r = fma(r, t, -1.06777877e-1);
-        r = fma(r, t, -6.34846687e-1);
-        r = fma(r, t, -1.28717512e-1);
-        r = fma(r, t, -t);
-        r = 1.0 - exp(r);
-        return select(r, -r, a < 0.0);
-    }
-    var r = -5.96761703e-4;
-    r = fma(r, s, 4.99119423e-3);
-    r = fma(r, s, -2.67681349e-2);
-    r = fma(r, s, 1.12819925e-1);
-    r = fma(r, s, -3.76125336e-1);
-    r = fma(r, s, 1.28379166e-1);
-    return fma(r, a, a);
-}
-
-fn gelu(v: f32) -> f32 {
-    return 0.5 * v * (1.0 + erf(v * 0.70710678118654752));
-}
-
-// nn.Mish x tanh(softplus(x)) = x n / (n + 2) with n = e^x (e^x + 2).
-fn mish(v: f32) -> f32 {
-    let e = exp(min(v, 20.0));
-    let n = e * (e + 2.0);
-    return select(v * n / (n + 2.0), v, v > 20.0);
-}
-
-// nn.SiLU x sigmoid(x) = x / (1 + e^-x) (BESO's two-layer action head).
-fn silu(v: f32) -> f32 {
-    return v / (1.0 + exp(-v));
-}
-
 fn store(row: u32, n0: u32, acc: vec4<f32>) {
     if (row >= p.m) {
         return;
     }
+    let last = p.n - 1u;
+    let b = vec4<f32>(bias[min(n0, last)], bias[min(n0 + 1u, last)],
+                      bias[min(n0 + 2u, last)], bias[min(n0 + 3u, last)]);
+    let v = activate(acc + b, p.epilogue, true);
     for (var j = 0u; j < 4u; j++) {
         let col = n0 + j;
         if (col < p.n) {
-            let v = acc[j] + bias[col];
             let at = row * p.ldy + col;
-            if (p.epilogue == 1u) {
-                y[at] = gelu(v);
-            } else if (p.epilogue == 2u) {
-                y[at] = y[at] + v;
-            } else if (p.epilogue == 3u) {
-                y[at] = mish(v);
-            } else if (p.epilogue == 4u) {
-                y[at] = silu(v);
+            if (p.epilogue == 2u) {
+                y[at] = y[at] + v[j];
             } else {
-                y[at] = v;
+                y[at] = v[j];
             }
         }
     }

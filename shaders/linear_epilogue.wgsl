@@ -1,7 +1,8 @@
+// @needs activations.wgsl (prepended by gpu/gemm.rs)
 // What linear_sg8.wgsl and linear_tiled.wgsl share: Params, the bindings
 // (as linear.wgsl's, Y viewed as vec4s) and the epilogue store. gemm.rs
-// builds each of them as this file followed by its own (WGSL has no
-// includes); tests/shaders.rs validates them the same way.
+// builds each of them as activations.wgsl, this file and its own (WGSL has
+// no includes); tests/shaders.rs validates them the same way.
 
 struct Params {
     m: u32,        // rows of X and Y
@@ -10,7 +11,7 @@ struct Params {
     ldx4: u32,     // row stride of X in vec4s
     ldy: u32,      // row stride of Y in floats
     tiles_n: u32,  // ceil(n / columns per tile)
-    epilogue: u32, // 0: +bias, 1: gelu(+bias), 2: Y += (+bias), 3: mish(+bias), 4: silu(+bias)
+    epilogue: u32, // see activations.wgsl; 2: Y += (+bias)
     wg_tiles: u32, // linear_sg8.wgsl: tiles (busy subgroups) per workgroup, 1..8
     rows: u32,     // tile height: sg8 12, 24 or 32 (unless ROWS is set); tiled 64 or 16
 }
@@ -23,48 +24,6 @@ struct Params {
 // elements are written as components. The binding must be a multiple of 16
 // bytes long (Gpu::storage rounds every buffer up to 16).
 @group(0) @binding(4) var<storage, read_write> y: array<vec4<f32>>;
-
-// erf with ~1 ulp error (the polynomials of linear.wgsl), on 4 values with
-// both ranges evaluated and selected, as SIMD code runs both sides anyway.
-// WGSL has no erf, and nn.GELU() is the exact-erf form.
-fn erf4(a: vec4<f32>) -> vec4<f32> {
-    let t = abs(a);
-    let s = a * a;
-    var r = fma(vec4<f32>(-1.72853470e-5), t, vec4<f32>(3.83197126e-4));
-    let u = fma(vec4<f32>(-3.88396438e-3), t, vec4<f32>(2.42546219e-2));
-    r = fma(r, s, u);
-    r = fma(r, t, vec4<f32>(-1.06777877e-1));
-    r = fma(r, t, vec4<f32>(-6.34846687e-1));
-    r = fma(r, t, vec4<f32>(-1.28717512e-1));
-    r = fma(r, t, -t);
-    r = 1.0 - exp(r);
-    let big = select(r, -r, a < vec4<f32>(0.0));
-    var q = vec4<f32>(-5.96761703e-4);
-    q = fma(q, s, vec4<f32>(4.99119423e-3));
-    q = fma(q, s, vec4<f32>(-2.67681349e-2));
-    q = fma(q, s, vec4<f32>(1.12819925e-1));
-    q = fma(q, s, vec4<f32>(-3.76125336e-1));
-    q = fma(q, s, vec4<f32>(1.28379166e-1));
-    let small = fma(q, a, a);
-    return select(small, big, t > vec4<f32>(0.927734375));
-}
-
-fn gelu4(v: vec4<f32>) -> vec4<f32> {
-    return 0.5 * v * (1.0 + erf4(v * 0.70710678118654752));
-}
-
-// nn.Mish x tanh(softplus(x)) = x n / (n + 2) with n = e^x (e^x + 2): no
-// log or tanh to overflow; above 20 it is x in f32 (and e^x could overflow).
-fn mish4(v: vec4<f32>) -> vec4<f32> {
-    let e = exp(min(v, vec4<f32>(20.0)));
-    let n = e * (e + 2.0);
-    return select(v * n / (n + 2.0), v, v > vec4<f32>(20.0));
-}
-
-// nn.SiLU x sigmoid(x) = x / (1 + e^-x) (BESO's two-layer action head).
-fn silu4(v: vec4<f32>) -> vec4<f32> {
-    return v / (1.0 + exp(-v));
-}
 
 // Bias of columns col0..col0+3, clamped at the last column (those results
 // are dropped).
@@ -83,6 +42,7 @@ fn bias4(col0: u32) -> vec4<f32> {
 // counts, not ifs: llvmpipe executes both sides of an if under a lane mask
 // (a masked load or store still walks all 8 lanes), but leaves a loop at
 // once when no lane is in it, so an unused path costs one check.
+// Epilogues 5..9 are applied afterwards by finish_tile().
 fn store_row(row: u32, col0: u32, v: vec4<f32>) {
     let live = row < p.m && col0 < p.n;
     var r = v;
@@ -114,5 +74,25 @@ fn store_row(row: u32, col0: u32, v: vec4<f32>) {
             s = y[a >> 2u][a & 3u] + s;
         }
         y[a >> 2u][a & 3u] = s;
+    }
+}
+
+// Epilogues 5..9 (activations.wgsl's activate_rare) over the rows m0..m0+rows-1
+// a tile stored, columns col0..col0+3: one loop, so the activation is
+// compiled once rather than once per row store. Each value is activated
+// exactly once, in place.
+fn finish_tile(m0: u32, rows: u32, col0: u32) {
+    let n = select(0u, min(4u, p.n - min(col0, p.n)), p.epilogue >= 5u);
+    let end = min(m0 + rows, p.m);
+    for (var row = m0; row < end && n > 0u; row++) {
+        let at = row * p.ldy + col0;
+        var v = vec4<f32>(0.0);
+        for (var j = 0u; j < n; j++) {
+            v[j] = y[(at + j) >> 2u][(at + j) & 3u];
+        }
+        v = activate_rare(v, p.epilogue, true);
+        for (var j = 0u; j < n; j++) {
+            y[(at + j) >> 2u][(at + j) & 3u] = v[j];
+        }
     }
 }

@@ -333,6 +333,7 @@ fn main(
     if (ROWS == 0u || ROWS == 12u) {
         if (rows == 12u) {
             tile_r12(select(p.m, m0, rows == 12u), n0, lane);
+            finish_tile(m0, 12u, n0);
         }
     }
     // @end
@@ -340,6 +341,7 @@ fn main(
     if (ROWS == 0u || ROWS == 24u) {
         if (rows == 24u) {
             tile_r24(select(p.m, m0, rows == 24u), n0, lane);
+            finish_tile(m0, 24u, n0);
         }
     }
     // @end
@@ -347,6 +349,7 @@ fn main(
     if (ROWS == 0u || ROWS == 32u) {
         if (rows == 32u) {
             tile_r32(select(p.m, m0, rows == 32u), n0, lane);
+            finish_tile(m0, 32u, n0);
         }
     }
     // @end

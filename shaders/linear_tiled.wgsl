@@ -105,6 +105,10 @@ fn main(
             store_row(m0 + 32u + 4u * ty + i, n0 + 4u * tx, acc[8u + 2u * i] + ba);
             store_row(m0 + 32u + 4u * ty + i, n0 + 32u + 4u * tx, acc[9u + 2u * i] + bb);
         }
+        finish_tile(m0 + 4u * ty, 4u, n0 + 4u * tx);
+        finish_tile(m0 + 4u * ty, 4u, n0 + 32u + 4u * tx);
+        finish_tile(m0 + 32u + 4u * ty, 4u, n0 + 4u * tx);
+        finish_tile(m0 + 32u + 4u * ty, 4u, n0 + 32u + 4u * tx);
     } else {
         // 4 x 4 outputs per thread: rows 4ty.. (ty in 0..4), columns 4tx..
         // (tx in 0..16). Only the first 4 of each k's 16 xs vec4s are used.
@@ -133,5 +137,6 @@ fn main(
         for (var i = 0u; i < 4u; i++) {
             store_row(m0 + 4u * ty + i, n0 + 4u * tx, acc[i] + b);
         }
+        finish_tile(m0 + 4u * ty, 4u, n0 + 4u * tx);
     }
 }

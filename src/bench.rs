@@ -248,7 +248,7 @@ pub fn bench_cd(
     max_iters: usize,
     min_seconds: f64,
 ) -> Result<serde_json::Value> {
-    let o = cd.cfg.backbone.obs_dim;
+    let o = cd.cfg.backbone.cond_dim();
     let condition: Vec<f32> = (0..batch * o)
         .map(|i| ((i % 97) as f32 / 48.5) - 1.0)
         .collect();
@@ -257,6 +257,7 @@ pub fn bench_cd(
         n: batch,
         solver: None,
         steps: None,
+        step_schedule: None,
         temperature: None,
         w_cfg: Some(guidance),
         diffusion_x: 0,
@@ -283,7 +284,10 @@ pub fn bench_cd(
         &times,
         &st,
         st.evals,
-        // Residual blocks of IDQLMlp (0 for DQLMlp's plain MLP).
-        cd.cfg.backbone.n_blocks,
+        // Residual blocks of IDQLMlp (0 for DQLMlp's plain MLP), DiT's depth.
+        match &cd.cfg.backbone {
+            crate::cd::BackboneConfig::Mlp(c) => c.n_blocks,
+            crate::cd::BackboneConfig::Dit(c) => c.depth,
+        },
     ))
 }

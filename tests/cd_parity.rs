@@ -177,8 +177,8 @@ fn run_cases(prefix: &str) {
                 .join(case.json["model"].as_str().unwrap())
                 .join("critic.safetensors"),
             kind,
-            bc.obs_dim,
-            bc.act_dim,
+            bc.cond_dim(),
+            bc.per(),
         )
         .unwrap();
         let sel = critic

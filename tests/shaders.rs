@@ -14,13 +14,17 @@ fn every_wgsl_file_validates() {
         let mut src = std::fs::read_to_string(&path).unwrap();
         // `// @needs a.wgsl` on the first line: the engine builds this file
         // after that one (gpu/gemm.rs), so validate the two together.
-        if let Some(needed) = src
+        // A needed file may need another in turn (linear_sg8 <- linear_epilogue
+        // <- activations).
+        let mut head = src.clone();
+        while let Some(needed) = head
             .lines()
             .next()
             .and_then(|l| l.strip_prefix("// @needs "))
         {
             let needed = needed.split_whitespace().next().unwrap();
-            src = std::fs::read_to_string(dir.join(needed)).unwrap() + &src;
+            head = std::fs::read_to_string(dir.join(needed)).unwrap();
+            src = head.clone() + &src;
         }
         let module = naga::front::wgsl::parse_str(&src)
             .unwrap_or_else(|e| panic!("{}: {}", path.display(), e.emit_to_string(&src)));

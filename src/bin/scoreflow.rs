@@ -505,8 +505,10 @@ fn sample_dd(
     write_outputs(output, &result)
 }
 
-/// A CleanDiffuser policy: `condition` [n, obs] (and optionally
-/// `init_noise` [n, act], `step_noise` [draws - 1, n, act]) in, `x0` [n, act] out.
+/// A CleanDiffuser policy or planner: `condition` [n, cond] (and optionally
+/// `prior` [n, ...sample] with `fix_mask` [...sample], `init_noise`
+/// [n, ...sample], `step_noise` [draws - 1, n, ...sample]) in, `x0`
+/// [n, ...sample] out. `--schedule` is its `sample_step_schedule`.
 fn sample_cd(
     file: &scoreflow::weights::ModelFile,
     input: &Path,
@@ -515,14 +517,15 @@ fn sample_cd(
 ) -> Result<()> {
     refuse_options(
         args,
-        &["schedule", "sigma_min", "sigma_max", "rho"],
-        "does not apply to a CleanDiffuser model (DiscreteDiffusionSDE over its own \
-         alpha/sigma tables); --sampler, --steps, --guidance and --seed do",
+        &["sigma_min", "sigma_max", "rho"],
+        "does not apply to a CleanDiffuser model (a DiffusionSDE over its own \
+         alpha/sigma schedule); --sampler, --steps, --schedule (sample_step_schedule), \
+         --guidance and --seed do",
     )?;
     let tensors = read_inputs(input)?;
     only_inputs(
         &tensors,
-        &["condition", "init_noise", "step_noise"],
+        &["condition", "prior", "fix_mask", "init_noise", "step_noise"],
         " of a CleanDiffuser model",
     )?;
     let cond = tensors
@@ -531,13 +534,18 @@ fn sample_cd(
     if cond.shape.len() != 2 {
         return Err(Error::input(
             "condition",
-            format!("has shape {:?}: expected [n, obs]", cond.shape),
+            format!("has shape {:?}: expected [n, cond]", cond.shape),
         ));
     }
     let solver = args
         .sampler
         .as_deref()
         .map(str::parse::<scoreflow::cd::sde::Solver>)
+        .transpose()?;
+    let step_schedule = args
+        .schedule
+        .as_deref()
+        .map(scoreflow::cd::sde::StepSchedule::parse)
         .transpose()?;
     let gpu = Gpu::new()?;
     let cd = scoreflow::cd::CleanDiffuser::from_file(gpu, file)?;
@@ -547,6 +555,9 @@ fn sample_cd(
         n,
         solver,
         steps: args.steps,
+        step_schedule,
+        prior: tensors.get("prior").map(|t| t.data.as_slice()),
+        fix_mask: tensors.get("fix_mask").map(|t| t.data.as_slice()),
         w_cfg: args.guidance,
         init_noise: tensors.get("init_noise").map(|t| t.data.as_slice()),
         step_noise: tensors.get("step_noise").map(|t| t.data.as_slice()),
@@ -557,7 +568,9 @@ fn sample_cd(
     result.insert(
         "x0".to_string(),
         Tensor {
-            shape: vec![n, cd.cfg.backbone.act_dim],
+            shape: std::iter::once(n)
+                .chain(cd.cfg.backbone.sample_shape())
+                .collect(),
             data: out.x0,
         },
     );

@@ -1,8 +1,10 @@
 //! CleanDiffuser policies (CleanDiffuserTeam/CleanDiffuser; docs/
-//! cleandiffuser.md): an MLP backbone ([`crate::model::cd_mlp`], IDQL's or
-//! DQL's) with `IdentityCondition`, sampled by `DiscreteDiffusionSDE`
-//! ([`sde`]). A model type of its own, like [`crate::dd`]: discrete-time
-//! alpha/sigma tables rather than the engine's sigma parametrisation.
+//! cleandiffuser.md): a backbone (IDQL's or DQL's MLP with
+//! `IdentityCondition`, [`crate::model::cd_mlp`]; or `DiT1d` with its
+//! condition network, [`crate::model::dit1d`]) sampled by
+//! `DiscreteDiffusionSDE` or `ContinuousDiffusionSDE` ([`sde`]). A model
+//! type of its own, like [`crate::dd`]: alpha/sigma schedules rather than
+//! the engine's sigma parametrisation.
 //!
 //! One `sample` call records the whole chain (the start, every network
 //! evaluation with both CFG halves as one doubled batch, each fused
@@ -15,8 +17,9 @@ pub mod sde;
 use crate::error::{Error, Result};
 use crate::gpu::{gemm::GemmCaps, CallStats, Dispatch, Gpu, Kernel, Recorder};
 use crate::model::cd_mlp::{CdMlp, CdMlpConfig, MlpBuffers, MlpKind};
+use crate::model::dit1d::{self, Dit1d, Dit1dConfig, DitBuffers};
 use crate::weights::{Expected, ModelFile, ModelMeta};
-use sde::{Coeffs, NoiseSchedule, Op, Solver, Steps};
+use sde::{Coeffs, NetTime, NoiseSchedule, Op, Solver, StepSchedule, Steps};
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
 use std::path::Path;
@@ -26,15 +29,32 @@ use std::sync::{Arc, Mutex};
 pub const ARCH_IDQL: &str = "cd_idql_mlp";
 /// `__metadata__.architecture` of a DQL / EDP (`DQLMlp`) policy.
 pub const ARCH_DQL: &str = "cd_dql_mlp";
-pub const ARCHITECTURES: &[&str] = &[ARCH_IDQL, ARCH_DQL];
+/// `__metadata__.architecture` of a `DiT1d` policy or planner (CleanDiffuser's
+/// Decision Diffuser, DiffusionPolicy, DiffuserLite).
+pub const ARCH_DIT: &str = "cd_dit1d";
+pub const ARCHITECTURES: &[&str] = &[ARCH_IDQL, ARCH_DQL, ARCH_DIT];
 
 /// The most sampling steps or Diffusion-X repeats a call may ask for.
 pub const MAX_STEPS: usize = 10_000;
 
-/// `DiscreteDiffusionSDE`'s constructor arguments that inference uses.
+/// The diffusion process class.
+#[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq, Eq, Default)]
+pub enum SdeClass {
+    /// `T` discrete levels at `linspace(eps, 1, T)`; the network sees int steps.
+    #[default]
+    DiscreteDiffusionSDE,
+    /// Times on [eps, 1] ([eps, 0.9946] for cosine); the network sees float t.
+    ContinuousDiffusionSDE,
+}
+
+/// `Discrete/ContinuousDiffusionSDE`'s constructor arguments that inference uses.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct SdeConfig {
+    #[serde(default)]
+    pub class: SdeClass,
+    /// Discrete levels T (0 for a continuous process).
+    #[serde(default)]
     pub diffusion_steps: usize,
     pub predict_noise: bool,
     /// `linear` or `cosine`.
@@ -47,11 +67,63 @@ pub struct SdeConfig {
     pub x_max: Option<Vec<f32>>,
 }
 
+/// The backbone, told apart by its `class`.
+#[derive(Clone, Debug, Serialize, PartialEq)]
+#[serde(untagged)]
+pub enum BackboneConfig {
+    Mlp(CdMlpConfig),
+    Dit(Dit1dConfig),
+}
+
+impl<'de> Deserialize<'de> for BackboneConfig {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Self, D::Error> {
+        use serde::de::Error as _;
+        let v = serde_json::Value::deserialize(d)?;
+        match v.get("class").and_then(|c| c.as_str()) {
+            Some("IDQLMlp" | "DQLMlp") => serde_json::from_value(v)
+                .map(BackboneConfig::Mlp)
+                .map_err(D::Error::custom),
+            Some("DiT1d") => serde_json::from_value(v)
+                .map(BackboneConfig::Dit)
+                .map_err(D::Error::custom),
+            other => Err(D::Error::custom(format!(
+                "backbone class {other:?}: expected IDQLMlp, DQLMlp or DiT1d"
+            ))),
+        }
+    }
+}
+
+impl BackboneConfig {
+    /// Values per sample (the action, or horizon x in_dim).
+    pub fn per(&self) -> usize {
+        match self {
+            BackboneConfig::Mlp(c) => c.act_dim,
+            BackboneConfig::Dit(c) => c.per(),
+        }
+    }
+
+    /// Values of one sample's condition input (0: unconditional).
+    pub fn cond_dim(&self) -> usize {
+        match self {
+            BackboneConfig::Mlp(c) => c.obs_dim,
+            BackboneConfig::Dit(c) => c.cond_dim(),
+        }
+    }
+
+    /// The shape of one sample, as a string for errors: `[act]` or `[horizon, in]`.
+    pub fn sample_shape(&self) -> Vec<usize> {
+        match self {
+            BackboneConfig::Mlp(c) => vec![c.act_dim],
+            BackboneConfig::Dit(c) => vec![c.horizon, c.in_dim],
+        }
+    }
+}
+
 /// `__metadata__.config` of a CleanDiffuser model file.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct CdConfig {
-    pub backbone: CdMlpConfig,
+    pub backbone: BackboneConfig,
     pub diffusion: SdeConfig,
     /// The pipeline's sampling temperature (scales the initial noise only).
     #[serde(default = "one")]
@@ -64,24 +136,34 @@ fn one() -> f32 {
 
 impl CdConfig {
     pub fn validate(&self) -> std::result::Result<(), String> {
-        let mut bad: Vec<String> = self.backbone.validate().err().into_iter().collect();
+        let mut bad: Vec<String> = match &self.backbone {
+            BackboneConfig::Mlp(c) => c.validate(),
+            BackboneConfig::Dit(c) => c.validate(),
+        }
+        .err()
+        .into_iter()
+        .collect();
         let d = &self.diffusion;
-        if d.diffusion_steps < 2 {
-            bad.push(format!(
+        match d.class {
+            SdeClass::DiscreteDiffusionSDE if d.diffusion_steps < 2 => bad.push(format!(
                 "diffusion_steps {} must be at least 2",
                 d.diffusion_steps
-            ));
+            )),
+            SdeClass::ContinuousDiffusionSDE if matches!(self.backbone, BackboneConfig::Mlp(_)) => {
+                bad.push("IDQLMlp / DQLMlp embed integer steps: use DiscreteDiffusionSDE".into())
+            }
+            _ => {}
         }
         if let Err(e) = d.noise_schedule.parse::<NoiseSchedule>() {
             bad.push(e.to_string());
         }
-        let per = self.backbone.act_dim;
+        let per = self.backbone.per();
         match (&d.x_min, &d.x_max) {
             (None, None) => {}
             (Some(lo), Some(hi)) => {
                 if lo.len() != per || hi.len() != per {
                     bad.push(format!(
-                        "x_min/x_max have {}/{} values: expected {per} (one per action element)",
+                        "x_min/x_max have {}/{} values: expected {per} (one per sample element)",
                         lo.len(),
                         hi.len()
                     ));
@@ -106,14 +188,20 @@ impl CdConfig {
     }
 
     pub fn architecture(&self) -> &'static str {
-        match self.backbone.class {
-            MlpKind::Idql => ARCH_IDQL,
-            MlpKind::Dql => ARCH_DQL,
+        match &self.backbone {
+            BackboneConfig::Mlp(c) => match c.class {
+                MlpKind::Idql => ARCH_IDQL,
+                MlpKind::Dql => ARCH_DQL,
+            },
+            BackboneConfig::Dit(_) => ARCH_DIT,
         }
     }
 
     pub fn expected_tensors(&self) -> Vec<Expected> {
-        self.backbone.expected_tensors()
+        match &self.backbone {
+            BackboneConfig::Mlp(c) => c.expected_tensors(),
+            BackboneConfig::Dit(c) => c.expected_tensors(),
+        }
     }
 }
 
@@ -128,13 +216,16 @@ pub struct WarmStart<'a> {
 /// One sampling call. Tensors are row-major f32 in model space.
 #[derive(Clone, Debug, Default)]
 pub struct CdRequest<'a> {
-    /// [n, obs]: `condition_cfg` (IdentityCondition passes it through).
+    /// [n, cond]: `condition_cfg` before the condition network (empty for
+    /// an unconditional model).
     pub condition: &'a [f32],
     /// Samples (`n_samples`: states x candidates).
     pub n: usize,
     /// Defaults: the file's sampler, steps and guidance, the config's temperature.
     pub solver: Option<Solver>,
     pub steps: Option<usize>,
+    /// `sample_step_schedule` (default uniform).
+    pub step_schedule: Option<StepSchedule>,
     pub temperature: Option<f32>,
     pub w_cfg: Option<f32>,
     pub diffusion_x: usize,
@@ -153,10 +244,12 @@ pub struct CdRequest<'a> {
 
 #[derive(Clone, Debug)]
 pub struct CdOutput {
-    /// [n, act]: the sampled actions (after the final clamp).
+    /// [n, per]: the samples (after the final clamp).
     pub x0: Vec<f32>,
-    /// The step schedule used (`sample_step_schedule`).
+    /// The step schedule used (`sample_step_schedule`): discrete levels
+    /// (zeros for a continuous process) and the times the network saw.
     pub schedule: Vec<usize>,
+    pub schedule_t: Vec<f32>,
     pub stats: CallStats,
 }
 
@@ -165,6 +258,8 @@ struct PlanKey {
     n: usize,
     passes: usize,
     noise_slots: usize,
+    /// Evaluations per call (DiT's time rows; 0 for the MLPs).
+    evals: usize,
 }
 
 /// Offsets (floats) into the state buffer.
@@ -200,10 +295,58 @@ impl Layout {
     }
 }
 
+/// The backbone on the device.
+pub enum Net {
+    Mlp(CdMlp),
+    Dit(Dit1d),
+}
+
+enum NetBufs {
+    Mlp(MlpBuffers),
+    Dit(DitBuffers),
+}
+
+impl NetBufs {
+    fn input(&self) -> &wgpu::Buffer {
+        match self {
+            NetBufs::Mlp(b) => &b.input,
+            NetBufs::Dit(b) => b.get(dit1d::Buf::In),
+        }
+    }
+    fn out(&self) -> &wgpu::Buffer {
+        match self {
+            NetBufs::Mlp(b) => &b.out,
+            NetBufs::Dit(b) => b.get(dit1d::Buf::Out),
+        }
+    }
+}
+
+impl Net {
+    pub fn dispatches_per_eval(&self) -> usize {
+        match self {
+            Net::Mlp(m) => m.dispatches_per_eval(),
+            Net::Dit(d) => d.dispatches_per_eval(),
+        }
+    }
+
+    /// Row strides of the network's input and output rows, the values per
+    /// row (a sample is per / seg rows) and the time-embedding width the
+    /// step kernel copies into the input (MLP) or 0.
+    fn io(&self) -> (usize, usize, usize, usize) {
+        match self {
+            Net::Mlp(m) => (m.ld_in(), m.ld_out(), m.cfg.act_dim, m.cfg.emb_dim),
+            Net::Dit(d) => {
+                let w = d.cfg.in_dim;
+                (dit1d::pad4(w), dit1d::pad4(w), w, 0)
+            }
+        }
+    }
+}
+
 struct Plan {
     layout: Layout,
     rows: usize,
-    bufs: MlpBuffers,
+    bufs: NetBufs,
     state: wgpu::Buffer,
     recorder: Recorder,
     bind_groups: Vec<wgpu::BindGroup>,
@@ -222,7 +365,7 @@ pub struct CleanDiffuser {
     gpu: Arc<Gpu>,
     pub meta: ModelMeta,
     pub cfg: CdConfig,
-    pub net: CdMlp,
+    pub net: Net,
     schedule: NoiseSchedule,
     pub alpha_table: Vec<f32>,
     pub sigma_table: Vec<f32>,
@@ -277,8 +420,9 @@ impl CleanDiffuser {
         cfg.validate().map_err(bad)?;
         if cfg.architecture() != file.meta.architecture {
             return Err(bad(format!(
-                "backbone {:?} does not match architecture {:?}",
-                cfg.backbone.class, file.meta.architecture
+                "backbone {} does not match architecture {:?}",
+                cfg.architecture(),
+                file.meta.architecture
             )));
         }
         let d = &file.meta.diffusion;
@@ -292,13 +436,19 @@ impl CleanDiffuser {
         file.check(&cfg.expected_tensors())?;
         let schedule: NoiseSchedule = cfg.diffusion.noise_schedule.parse()?;
         let (_, alpha_table, sigma_table) = sde::tables(schedule, cfg.diffusion.diffusion_steps);
-        let net = CdMlp::load(
-            &gpu,
-            file,
-            cfg.backbone.clone(),
-            cfg.diffusion.diffusion_steps,
-        )?;
-        let temb = gpu.upload("cd time embeddings", &net.temb);
+        let (net, temb) = match &cfg.backbone {
+            BackboneConfig::Mlp(c) => {
+                let net = CdMlp::load(&gpu, file, c.clone(), cfg.diffusion.diffusion_steps)?;
+                let temb = gpu.upload("cd time embeddings", &net.temb);
+                (Net::Mlp(net), temb)
+            }
+            // DiT's time rows are computed per call; the step kernel's
+            // embedding binding is then unused.
+            BackboneConfig::Dit(c) => (
+                Net::Dit(Dit1d::load(&gpu, file, c.clone())?),
+                gpu.storage("cd unused time table", 16),
+            ),
+        };
         Ok(CleanDiffuser {
             gemm: GemmCaps::of(&gpu),
             gpu,
@@ -328,10 +478,14 @@ impl CleanDiffuser {
             return Ok(p.clone());
         }
         let gpu = &self.gpu;
-        let per = self.cfg.backbone.act_dim;
+        let per = self.cfg.backbone.per();
         let layout = Layout::new(key.n * per, per, key.noise_slots);
         let rows = key.n * key.passes;
-        let biggest = (layout.total as u64 * 4).max(rows as u64 * self.net.bytes_per_row());
+        let net_bytes = match &self.net {
+            Net::Mlp(m) => rows as u64 * m.bytes_per_row(),
+            Net::Dit(d) => d.largest_buffer(rows, key.evals),
+        };
+        let biggest = (layout.total as u64 * 4).max(net_bytes);
         if biggest > gpu.max_binding() {
             return Err(Error::TooLarge(format!(
                 "{} samples need a {biggest}-byte buffer; this device binds at most {} bytes ({})",
@@ -340,7 +494,10 @@ impl CleanDiffuser {
                 gpu.adapter.name
             )));
         }
-        let bufs = self.net.buffers(gpu, rows);
+        let bufs = match &self.net {
+            Net::Mlp(m) => NetBufs::Mlp(m.buffers(gpu, rows)),
+            Net::Dit(d) => NetBufs::Dit(d.buffers(gpu, rows, key.evals)),
+        };
         let state = gpu.storage("cd sampler state", layout.total as u64 * 4);
         let mut plan = Plan {
             layout,
@@ -363,26 +520,35 @@ impl CleanDiffuser {
         let gpu = &self.gpu;
         let params = &plan.recorder.params;
         plan.bind_groups.clear();
-        plan.net_bg = self
-            .net
-            .bind(gpu, params, &plan.bufs, &mut plan.bind_groups);
+        plan.net_bg = match (&self.net, &plan.bufs) {
+            (Net::Mlp(m), NetBufs::Mlp(b)) => m.bind(gpu, params, b, &mut plan.bind_groups),
+            (Net::Dit(d), NetBufs::Dit(b)) => d.bind(gpu, params, b, &mut plan.bind_groups),
+            _ => unreachable!("a plan's buffers are its net's"),
+        };
         plan.step_bg = plan.bind_groups.len();
         plan.bind_groups.push(gpu.bind(
             Kernel::CdSde,
             params,
-            &[&plan.bufs.out, &self.temb, &plan.state, &plan.bufs.input],
+            &[plan.bufs.out(), &self.temb, &plan.state, plan.bufs.input()],
         ));
         plan.rng_bg = plan.bind_groups.len();
         plan.bind_groups
             .push(gpu.bind(Kernel::Rng, params, &[&plan.state]));
     }
 
-    /// The network input rows: condition on the conditional half, zeros on
+    /// The MLP's input rows: condition on the conditional half, zeros on
     /// the unconditional one (CFG's null condition is zeros after the
     /// condition net); x and the time embedding are filled by the GPU.
-    fn input_rows(&self, cond: &[f32], n: usize, passes: usize, conditional: bool) -> Vec<f32> {
-        let c = &self.cfg.backbone;
-        let ld = self.net.ld_in();
+    fn input_rows(
+        &self,
+        m: &CdMlp,
+        cond: &[f32],
+        n: usize,
+        passes: usize,
+        conditional: bool,
+    ) -> Vec<f32> {
+        let c = &m.cfg;
+        let ld = m.ld_in();
         let at = c.act_dim + c.emb_dim;
         let mut v = vec![0.0f32; n * passes * ld];
         if conditional {
@@ -394,59 +560,166 @@ impl CleanDiffuser {
         v
     }
 
+    /// Writes a call's network-side inputs: the MLP's condition columns, or
+    /// DiT's time features (one row per evaluation) and condition rows.
+    /// DiT's dispatches for the time MLP and condition net go into `ds`.
+    #[allow(clippy::too_many_arguments)]
+    fn stage_inputs(
+        &self,
+        plan: &Plan,
+        cond: &[f32],
+        n: usize,
+        passes: usize,
+        conditional: bool,
+        times: &[NetTime],
+        ds: &mut Vec<Dispatch>,
+    ) {
+        let q = &self.gpu.queue;
+        match (&self.net, &plan.bufs) {
+            (Net::Mlp(m), NetBufs::Mlp(b)) => q.write_buffer(
+                &b.input,
+                0,
+                bytemuck::cast_slice(&self.input_rows(m, cond, n, passes, conditional)),
+            ),
+            (Net::Dit(d), NetBufs::Dit(b)) => {
+                use dit1d::{Buf, ConditionConfig};
+                let features: Vec<f32> = times.iter().flat_map(|&t| d.time_features(t)).collect();
+                let target = match d.cfg.timestep_emb_type {
+                    // Positional: the features are the embedding.
+                    dit1d::TimeEmbedding::Positional => Buf::Time,
+                    dit1d::TimeEmbedding::Fourier => Buf::TimeFeatures,
+                };
+                q.write_buffer(b.get(target), 0, bytemuck::cast_slice(&features));
+                let ld = dit1d::pad4(d.cfg.emb_dim);
+                let padded = |w: usize| -> Vec<f32> {
+                    let lw = dit1d::pad4(w);
+                    let mut v = vec![0.0f32; n * lw];
+                    for r in 0..n {
+                        v[r * lw..r * lw + w].copy_from_slice(&cond[r * w..(r + 1) * w]);
+                    }
+                    v
+                };
+                match (&d.cfg.condition, conditional) {
+                    (Some(ConditionConfig::Mlp { in_dim, .. }), true) => q.write_buffer(
+                        b.get(Buf::CondIn),
+                        0,
+                        bytemuck::cast_slice(&padded(*in_dim)),
+                    ),
+                    (Some(ConditionConfig::Identity), true) => q.write_buffer(
+                        b.get(Buf::Cond),
+                        0,
+                        bytemuck::cast_slice(&padded(d.cfg.emb_dim)),
+                    ),
+                    // Unconditional rows are zeros (the null condition); a plan
+                    // may have held conditional rows on an earlier call.
+                    _ => q.write_buffer(
+                        b.get(Buf::Cond),
+                        0,
+                        bytemuck::cast_slice(&vec![0.0f32; n * ld]),
+                    ),
+                }
+                d.encode_start(
+                    &self.gemm,
+                    plan.net_bg,
+                    times.len(),
+                    n,
+                    conditional && matches!(d.cfg.condition, Some(ConditionConfig::Mlp { .. })),
+                    ds,
+                );
+            }
+            _ => unreachable!("a plan's buffers are its net's"),
+        }
+    }
+
+    /// One network evaluation's dispatches (`eval`: its index in the call).
+    fn encode_eval(&self, plan: &Plan, eval: usize, ds: &mut Vec<Dispatch>) {
+        match &self.net {
+            Net::Mlp(m) => m.encode(&self.gemm, plan.net_bg, plan.rows, ds),
+            Net::Dit(d) => d.encode(&self.gemm, plan.net_bg, plan.rows, eval, ds),
+        }
+    }
+
     /// One backbone evaluation on `x` [n, act] at integer step `k` with
     /// condition [n, obs] (None: zeros): `trace_out` of a fixture. One submit.
     pub fn predict(&self, x: &[f32], k: usize, condition: Option<&[f32]>) -> Result<Vec<f32>> {
-        let c = &self.cfg.backbone;
-        let n = x.len() / c.act_dim.max(1);
-        if n == 0 {
-            return Err(Error::input("x", "is empty: expected [n, act]"));
-        }
-        check_len("x", x, n * c.act_dim, "[n, act]")?;
-        if let Some(cv) = condition {
-            check_len("condition", cv, n * c.obs_dim, "[n, obs]")?;
-        }
-        if k >= self.cfg.diffusion.diffusion_steps {
+        if k >= self.cfg.diffusion.diffusion_steps.max(1) {
             return Err(Error::input(
                 "k",
                 format!(
                     "step {k}: expected 0 to {}",
-                    self.cfg.diffusion.diffusion_steps - 1
+                    self.cfg.diffusion.diffusion_steps.saturating_sub(1)
                 ),
             ));
+        }
+        self.predict_at(x, NetTime::Int(k as i64), condition)
+    }
+
+    /// One backbone evaluation on `x` [n, per] at network time `t`, with
+    /// the condition [n, cond] before the condition net (None: the null
+    /// condition). One submit.
+    pub fn predict_at(&self, x: &[f32], t: NetTime, condition: Option<&[f32]>) -> Result<Vec<f32>> {
+        let bc = &self.cfg.backbone;
+        let per = bc.per();
+        let n = x.len() / per.max(1);
+        if n == 0 {
+            return Err(Error::input("x", "is empty: expected [n, per]"));
+        }
+        check_len("x", x, n * per, &format!("[n, {:?}]", bc.sample_shape()))?;
+        if let Some(cv) = condition {
+            check_len("condition", cv, n * bc.cond_dim(), "[n, cond]")?;
+        }
+        if let (Net::Mlp(_), NetTime::Float(_)) = (&self.net, t) {
+            return Err(Error::input("t", "the MLP backbones take integer steps"));
         }
         let plan = self.plan(PlanKey {
             n,
             passes: 1,
             noise_slots: 1,
+            evals: 1,
         })?;
         let mut plan = plan.lock().unwrap();
         let plan = &mut *plan;
-        let zeros = vec![0.0; n * c.obs_dim];
-        let mut input = self.input_rows(condition.unwrap_or(&zeros), n, 1, true);
-        let ld = self.net.ld_in();
-        let te = &self.net.temb[k * c.emb_dim..(k + 1) * c.emb_dim];
-        for r in 0..n {
-            input[r * ld..r * ld + c.act_dim]
-                .copy_from_slice(&x[r * c.act_dim..(r + 1) * c.act_dim]);
-            input[r * ld + c.act_dim..r * ld + c.act_dim + c.emb_dim].copy_from_slice(te);
+        let (ld_in, ldo, seg, emb) = self.net.io();
+        let mut ds = Vec::new();
+        let zeros = vec![0.0; n * bc.cond_dim()];
+        self.stage_inputs(
+            plan,
+            condition.unwrap_or(&zeros),
+            n,
+            1,
+            condition.is_some() || matches!(self.net, Net::Mlp(_)),
+            &[t],
+            &mut ds,
+        );
+        // x (and, for the MLP, the time embedding) into the input rows.
+        let tokens = per / seg;
+        let mut input = vec![0.0f32; n * tokens * ld_in];
+        if let (Net::Mlp(m), NetTime::Int(k)) = (&self.net, t) {
+            // The condition columns as stage_inputs wrote them, plus x and t.
+            input = self.input_rows(m, condition.unwrap_or(&zeros), n, 1, true);
+            let te = &m.temb[k as usize * emb..(k as usize + 1) * emb];
+            for r in 0..n {
+                input[r * ld_in + per..r * ld_in + per + emb].copy_from_slice(te);
+            }
+        }
+        for r in 0..n * tokens {
+            input[r * ld_in..r * ld_in + seg].copy_from_slice(&x[r * seg..(r + 1) * seg]);
         }
         self.gpu
             .queue
-            .write_buffer(&plan.bufs.input, 0, bytemuck::cast_slice(&input));
-        let mut ds = Vec::new();
-        self.net.encode(&self.gemm, plan.net_bg, n, &mut ds);
+            .write_buffer(plan.bufs.input(), 0, bytemuck::cast_slice(&input));
+        self.encode_eval(plan, 0, &mut ds);
         if !plan.recorder.ensure_capacity(ds.len() as u64) {
             self.rebind(plan);
         }
-        let ldo = self.net.ld_out();
+        let rows = n * tokens;
         let out = plan.recorder.run(
             &plan.bind_groups,
             &ds,
-            &[(&plan.bufs.out, 0, (n * ldo * 4) as u64)],
+            &[(plan.bufs.out(), 0, (rows * ldo * 4) as u64)],
         )?;
-        Ok((0..n)
-            .flat_map(|r| out[r * ldo..r * ldo + c.act_dim].to_vec())
+        Ok((0..rows)
+            .flat_map(|r| out[r * ldo..r * ldo + seg].to_vec())
             .collect())
     }
 
@@ -455,11 +728,11 @@ impl CleanDiffuser {
         &self,
         solver: Solver,
         steps: usize,
+        schedule: StepSchedule,
         temperature: f32,
         diffusion_x: usize,
         warm_level: Option<f64>,
     ) -> Result<(Coeffs, Steps)> {
-        let t = self.cfg.diffusion.diffusion_steps;
         if steps == 0 || steps > MAX_STEPS {
             return Err(Error::option(
                 "steps",
@@ -479,51 +752,93 @@ impl CleanDiffuser {
             ));
         }
         let mut p = Steps::default();
-        // Warm start: k = int(level T) levels, x = ref alpha[k] + sigma[k] z.
-        let levels = match warm_level {
-            None => {
-                p.ops.push(Op::Start {
-                    ref_coef: None,
-                    noise: temperature,
-                });
-                t
+        let c = match self.cfg.diffusion.class {
+            SdeClass::DiscreteDiffusionSDE => {
+                let t = self.cfg.diffusion.diffusion_steps;
+                // Warm start: k = int(level T) levels, x = ref alpha[k] + sigma[k] z.
+                let levels = match warm_level {
+                    None => {
+                        p.ops.push(Op::Start {
+                            ref_coef: None,
+                            noise: temperature,
+                        });
+                        t
+                    }
+                    Some(level) => {
+                        let k = (level * t as f64) as i64;
+                        if !level.is_finite() || k < 1 || k >= t as i64 {
+                            return Err(Error::option(
+                                "warm_start_forward_level",
+                                format!(
+                                    "{level}: int(level * {t}) must be 1 to {} (a diffusion level below T)",
+                                    t - 1
+                                ),
+                            ));
+                        }
+                        let k = k as usize;
+                        p.ops.push(Op::Start {
+                            ref_coef: Some(self.alpha_table[k]),
+                            noise: self.sigma_table[k],
+                        });
+                        k
+                    }
+                };
+                Coeffs::new(
+                    schedule.discrete(levels - 1, steps + 1),
+                    &self.alpha_table,
+                    &self.sigma_table,
+                )
             }
-            Some(level) => {
-                let k = (level * t as f64) as i64;
-                if !level.is_finite() || k < 1 || k >= t as i64 {
-                    return Err(Error::option(
-                        "warm_start_forward_level",
-                        format!(
-                            "{level}: int(level * {t}) must be 1 to {} (a diffusion level below T)",
-                            t - 1
-                        ),
-                    ));
+            SdeClass::ContinuousDiffusionSDE => {
+                let eps = sde::EPSILON;
+                let mut hi = match self.schedule {
+                    NoiseSchedule::Cosine => 0.9946f32,
+                    NoiseSchedule::Linear => 1.0,
+                };
+                match warm_level {
+                    None => p.ops.push(Op::Start {
+                        ref_coef: None,
+                        noise: temperature,
+                    }),
+                    // t* = eps + level (1 - eps); x = ref alpha(t*) + sigma(t*) z.
+                    Some(level) => {
+                        if !level.is_finite() || level <= 0.0 || level > 1.0 {
+                            return Err(Error::option(
+                                "warm_start_forward_level",
+                                format!("{level}: expected a level in (0, 1]"),
+                            ));
+                        }
+                        hi = (eps as f64 + level * (1.0 - eps as f64)) as f32;
+                        let (a, s) = sde::alpha_sigma(self.schedule, hi);
+                        p.ops.push(Op::Start {
+                            ref_coef: Some(a),
+                            noise: s,
+                        });
+                    }
                 }
-                let k = k as usize;
-                p.ops.push(Op::Start {
-                    ref_coef: Some(self.alpha_table[k]),
-                    noise: self.sigma_table[k],
-                });
-                k
+                Coeffs::continuous(&schedule.continuous(eps, hi, steps + 1), self.schedule)
             }
         };
-        let c = Coeffs::new(
-            sde::uniform_steps(levels - 1, steps + 1),
-            &self.alpha_table,
-            &self.sigma_table,
-        );
         sde::record(solver, &mut p, &c, diffusion_x);
         Ok((c, p))
     }
 
-    /// `DiscreteDiffusionSDE.sample`: one submit, one readback.
+    /// `Discrete/ContinuousDiffusionSDE.sample`: one submit, one readback.
     pub fn sample(&self, r: &CdRequest) -> Result<CdOutput> {
         let bc = &self.cfg.backbone;
-        let (n, per) = (r.n, bc.act_dim);
+        let (n, per) = (r.n, bc.per());
+        let shape = format!(
+            "[n, {}]",
+            bc.sample_shape()
+                .iter()
+                .map(|d| d.to_string())
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
         if n == 0 {
             return Err(Error::input("n", "is 0: expected at least one sample"));
         }
-        check_len("condition", r.condition, n * bc.obs_dim, "[n, obs]")?;
+        check_len("condition", r.condition, n * bc.cond_dim(), "[n, cond]")?;
         let d = &self.meta.diffusion;
         let solver = r.solver.unwrap_or(self.default_solver);
         let w = r.w_cfg.unwrap_or(d.guidance);
@@ -533,21 +848,26 @@ impl CleanDiffuser {
                 format!("{w}: expected a finite number within +-1000"),
             ));
         }
+        let step_schedule = match r.step_schedule {
+            Some(s) => s,
+            None => StepSchedule::parse(&d.schedule)?,
+        };
         let (coeffs, prog) = self.program(
             solver,
             r.steps.unwrap_or(d.steps),
+            step_schedule,
             r.temperature.unwrap_or(self.cfg.temperature),
             r.diffusion_x,
             r.warm_start.map(|ws| ws.level),
         )?;
         if let Some(ws) = r.warm_start {
-            check_len("warm_start.reference", ws.reference, n * per, "[n, act]")?;
+            check_len("warm_start.reference", ws.reference, n * per, &shape)?;
         }
         match (r.prior, r.fix_mask) {
             (None, None) => {}
             (Some(p), Some(m)) => {
-                check_len("prior", p, n * per, "[n, act]")?;
-                check_len("fix_mask", m, per, "[act]")?;
+                check_len("prior", p, n * per, &shape)?;
+                check_len("fix_mask", m, per, &shape.replacen("n, ", "", 1))?;
             }
             _ => {
                 return Err(Error::input(
@@ -564,14 +884,14 @@ impl CleanDiffuser {
         match (r.init_noise, r.step_noise) {
             (None, None) => {}
             (Some(x), z) => {
-                check_len("init_noise", x, n * per, "[n, act]")?;
+                check_len("init_noise", x, n * per, &shape)?;
                 let rows = draws - 1;
                 let z = z.unwrap_or(&[]);
                 check_len(
                     "step_noise",
                     z,
                     rows * n * per,
-                    &format!("[{rows}, n, act]"),
+                    &format!("[{rows}, {}", &shape[1..]),
                 )?;
             }
             (None, Some(_)) => return Err(Error::input(
@@ -592,6 +912,10 @@ impl CleanDiffuser {
             n,
             passes,
             noise_slots: if injected { draws } else { 1 },
+            evals: match self.net {
+                Net::Mlp(_) => 0,
+                Net::Dit(_) => prog.evaluations(),
+            },
         };
         let plan = self.plan(key)?;
         let mut plan = plan.lock().unwrap();
@@ -601,11 +925,16 @@ impl CleanDiffuser {
         let write = |off: u32, v: &[f32]| {
             q.write_buffer(&plan.state, off as u64 * 4, bytemuck::cast_slice(v))
         };
-        q.write_buffer(
-            &plan.bufs.input,
-            0,
-            bytemuck::cast_slice(&self.input_rows(r.condition, n, passes, conditional)),
-        );
+        let times: Vec<NetTime> = prog
+            .ops
+            .iter()
+            .filter_map(|o| match o {
+                Op::Step { time, .. } => Some(*time),
+                _ => None,
+            })
+            .collect();
+        let mut ds = Vec::new();
+        self.stage_inputs(plan, r.condition, n, passes, conditional, &times, &mut ds);
         let bounds = match (&self.cfg.diffusion.x_min, &self.cfg.diffusion.x_max) {
             (Some(lo), Some(hi)) => {
                 write(l.bounds, lo);
@@ -633,7 +962,7 @@ impl CleanDiffuser {
         }
 
         let nn = (n * per) as u32;
-        let mut ds = Vec::new();
+        let (ld_in, ld_out, seg, emb) = self.net.io();
         let mut draw = 0u32;
         // The slot of the next draw (drawn here when not injected).
         let mut noise = |ds: &mut Vec<Dispatch>| -> u32 {
@@ -680,9 +1009,9 @@ impl CleanDiffuser {
                     mode,
                     passes as u32,
                     n as u32,
-                    self.net.ld_out() as u32,
-                    self.net.ld_in() as u32,
-                    bc.emb_dim as u32,
+                    ld_out as u32,
+                    ld_in as u32,
+                    emb as u32,
                     0,
                     l.x,
                     NONE,
@@ -693,6 +1022,7 @@ impl CleanDiffuser {
                     flags,
                 ];
                 v.extend(f.iter().map(|x| x.to_bits()));
+                v.push(seg as u32);
                 v
             };
             match op {
@@ -720,7 +1050,7 @@ impl CleanDiffuser {
                     keep_x0,
                     ..
                 } => {
-                    self.net.encode(&self.gemm, plan.net_bg, plan.rows, &mut ds);
+                    self.encode_eval(plan, evals, &mut ds);
                     evals += 1;
                     let next_k = step_ks.get(evals).copied().unwrap_or(0) as u32;
                     let z = match u.z {
@@ -765,6 +1095,14 @@ impl CleanDiffuser {
         stats.network_dispatches = stats.evals * self.net.dispatches_per_eval();
         Ok(CdOutput {
             x0,
+            schedule_t: coeffs
+                .time
+                .iter()
+                .map(|t| match t {
+                    NetTime::Int(k) => *k as f32,
+                    NetTime::Float(t) => *t,
+                })
+                .collect(),
             schedule: coeffs.k,
             stats,
         })

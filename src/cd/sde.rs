@@ -86,6 +86,96 @@ pub fn uniform_steps(end: usize, n: usize) -> Vec<usize> {
         .collect()
 }
 
+/// `sample_step_schedule`: where the N + 1 schedule points sit on [0, 1]
+/// (spec §5.2): discrete processes scale it to levels 0..T-1 and truncate,
+/// continuous ones to [t_min, t_max].
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum StepSchedule {
+    Uniform,
+    /// `linspace(0, 1) ** 1.5`.
+    Quad,
+    /// `0.5 sign(u - 0.5) sin(pi |u - 0.5|) ** (1/2) + 0.5`.
+    CatCos,
+    /// `((sin(pi (u - 0.5)) + 1) / 2) ** 2`.
+    QuadCos,
+}
+
+impl StepSchedule {
+    /// Upstream's name, with or without the `_continuous` suffix (the
+    /// process decides which family applies).
+    pub fn parse(s: &str) -> Result<Self> {
+        match s.strip_suffix("_continuous").unwrap_or(s) {
+            "uniform" => Ok(StepSchedule::Uniform),
+            "quad" => Ok(StepSchedule::Quad),
+            "cat_cos" => Ok(StepSchedule::CatCos),
+            "quad_cos" => Ok(StepSchedule::QuadCos),
+            _ => Err(Error::UnknownSchedule {
+                found: s.into(),
+                expected: "uniform, quad, cat_cos, quad_cos (each also with _continuous)".into(),
+            }),
+        }
+    }
+
+    /// The fractions u_i in [0, 1] (f32, torch's operation order).
+    fn fractions(self, n: usize) -> Vec<f32> {
+        let u = linspace(0.0, 1.0, n);
+        let pi = std::f64::consts::PI;
+        match self {
+            StepSchedule::Uniform => u,
+            StepSchedule::Quad => u.iter().map(|&x| (x as f64).powf(1.5) as f32).collect(),
+            StepSchedule::CatCos => u
+                .iter()
+                .map(|&x| {
+                    let sign = if x > 0.5 { 1.0f32 } else { -1.0 };
+                    let sn = ((pi as f32 * (x - 0.5).abs()) as f64).sin() as f32;
+                    0.5 * sign * (sn as f64).powf(0.5) as f32 + 0.5
+                })
+                .collect(),
+            StepSchedule::QuadCos => u
+                .iter()
+                .map(|&x| {
+                    let sn = ((pi as f32 * (x - 0.5)) as f64).sin() as f32;
+                    (((sn + 1.0) / 2.0) as f64).powi(2) as f32
+                })
+                .collect(),
+        }
+    }
+
+    /// Discrete levels of a T-level table: `(T - 1) u` truncated (uniform:
+    /// torch's integer linspace, [`uniform_steps`]).
+    pub fn discrete(self, end: usize, n: usize) -> Vec<usize> {
+        match self {
+            StepSchedule::Uniform => uniform_steps(end, n),
+            _ => self
+                .fractions(n)
+                .iter()
+                .map(|&u| (end as f32 * u) as usize)
+                .collect(),
+        }
+    }
+
+    /// Continuous times on [lo, hi]: `linspace(lo, hi)` (uniform) or
+    /// `(hi - lo) u + lo`.
+    pub fn continuous(self, lo: f32, hi: f32, n: usize) -> Vec<f32> {
+        match self {
+            StepSchedule::Uniform => linspace(lo, hi, n),
+            _ => {
+                let span = (hi as f64 - lo as f64) as f32;
+                self.fractions(n).iter().map(|&u| span * u + lo).collect()
+            }
+        }
+    }
+}
+
+/// The time a network evaluation sees. Discrete processes feed int64 steps,
+/// which truncate the embedding frequencies toward zero (spec §1,
+/// "INTEGER-t QUIRK"); continuous ones feed float times.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum NetTime {
+    Int(i64),
+    Float(f32),
+}
+
 /// `DiscreteDiffusionSDE.sample`'s `solver` strings.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum Solver {
@@ -141,8 +231,11 @@ impl FromStr for Solver {
 /// The per-call coefficients over the step schedule `s[0..=N]`.
 #[derive(Clone, Debug)]
 pub struct Coeffs {
-    /// The integer steps the network sees (`sample_step_schedule`).
+    /// The integer steps of a discrete table (`sample_step_schedule`);
+    /// zeros for a continuous process.
     pub k: Vec<usize>,
+    /// What the network sees at each point.
+    pub time: Vec<NetTime>,
     pub alpha: Vec<f32>,
     pub sigma: Vec<f32>,
     /// `h[i] = logSNR[i - 1] - logSNR[i]` (h[0] = 0).
@@ -152,9 +245,22 @@ pub struct Coeffs {
 }
 
 impl Coeffs {
+    /// A discrete process: table rows `k`.
     pub fn new(k: Vec<usize>, alpha_table: &[f32], sigma_table: &[f32]) -> Self {
         let alpha: Vec<f32> = k.iter().map(|&k| alpha_table[k]).collect();
         let sigma: Vec<f32> = k.iter().map(|&k| sigma_table[k]).collect();
+        let time = k.iter().map(|&k| NetTime::Int(k as i64)).collect();
+        Self::from_parts(k, time, alpha, sigma)
+    }
+
+    /// A continuous process at times `t`.
+    pub fn continuous(t: &[f32], schedule: NoiseSchedule) -> Self {
+        let (alpha, sigma) = t.iter().map(|&t| alpha_sigma(schedule, t)).unzip();
+        let time = t.iter().map(|&t| NetTime::Float(t)).collect();
+        Self::from_parts(vec![0; t.len()], time, alpha, sigma)
+    }
+
+    fn from_parts(k: Vec<usize>, time: Vec<NetTime>, alpha: Vec<f32>, sigma: Vec<f32>) -> Self {
         let logsnr: Vec<f32> = alpha
             .iter()
             .zip(&sigma)
@@ -169,6 +275,7 @@ impl Coeffs {
         }
         Coeffs {
             k,
+            time,
             alpha,
             sigma,
             h,
@@ -178,7 +285,7 @@ impl Coeffs {
 
     /// Sampling steps N.
     pub fn steps(&self) -> usize {
-        self.k.len() - 1
+        self.alpha.len() - 1
     }
 }
 
@@ -203,6 +310,7 @@ pub enum Op {
     /// `update`; `keep_x0` stores x0 as the next step's `x0_prev`.
     Step {
         k: usize,
+        time: NetTime,
         alpha: f32,
         sigma: f32,
         update: Update,
@@ -221,6 +329,7 @@ impl Steps {
     pub fn step(&mut self, c: &Coeffs, i: usize, update: Update, keep_x0: bool) {
         self.ops.push(Op::Step {
             k: c.k[i],
+            time: c.time[i],
             alpha: c.alpha[i],
             sigma: c.sigma[i],
             update,

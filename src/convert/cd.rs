@@ -9,9 +9,10 @@
 //! `diffusion.*` tensors are kept; `IdentityCondition` has none.
 
 use super::pickle::{read_safetensors_state_dict, read_torch_zip_entry};
-use crate::cd::{CdConfig, SdeConfig, MAX_STEPS};
+use crate::cd::{BackboneConfig, CdConfig, SdeClass, SdeConfig, MAX_STEPS};
 use crate::error::{Error, Result};
 use crate::model::cd_mlp::{CdMlpConfig, MlpKind};
+use crate::model::dit1d::{ConditionConfig, Dit1dConfig, DitClass, TimeEmbedding};
 use crate::weights::{DiffusionDefaults, ModelFile, ModelMeta, Tensor, FORMAT_VERSION};
 use serde_json::Value;
 use std::collections::{BTreeMap, HashMap};
@@ -21,6 +22,8 @@ use std::path::Path;
 /// the weights through another `DiscreteDiffusionSDE`), and call defaults.
 #[derive(Clone, Debug, Default)]
 pub struct CdOverrides {
+    /// The diffusion class (`DiscreteDiffusionSDE`, `ContinuousDiffusionSDE`).
+    pub class: Option<String>,
     pub diffusion_steps: Option<usize>,
     pub noise_schedule: Option<String>,
     pub predict_noise: Option<bool>,
@@ -39,7 +42,12 @@ fn fail(path: &Path, reason: impl Into<String>) -> Error {
 
 /// Reads the weights: `model_ema` of a torch checkpoint, or a flat safetensors.
 fn read_weights(dir: &Path) -> Result<BTreeMap<String, Tensor>> {
-    for name in ["state_dict.safetensors", "diffusion_ckpt_latest.pt"] {
+    for name in [
+        "state_dict.safetensors",
+        "diffusion_ckpt_latest.pt",
+        "model_final.pt",
+        "diffusion0_ckpt_latest.pt",
+    ] {
         let path = dir.join(name);
         if path.is_file() {
             let bytes = std::fs::read(&path).map_err(|source| Error::Io {
@@ -55,7 +63,8 @@ fn read_weights(dir: &Path) -> Result<BTreeMap<String, Tensor>> {
     }
     Err(fail(
         dir,
-        "no state_dict.safetensors or diffusion_ckpt_latest.pt in this folder",
+        "no state_dict.safetensors, diffusion_ckpt_latest.pt, model_final.pt or \
+         diffusion0_ckpt_latest.pt in this folder",
     ))
 }
 
@@ -86,54 +95,134 @@ pub fn convert_cleandiffuser(
         }
     };
     let net_class = class("net");
-    let kind = match net_class.as_str() {
-        "IDQLMlp" => MlpKind::Idql,
-        "DQLMlp" => MlpKind::Dql,
+    let cond = class("cond");
+    let backbone = match net_class.as_str() {
+        "IDQLMlp" | "DQLMlp" => {
+            let kind = if net_class == "IDQLMlp" {
+                MlpKind::Idql
+            } else {
+                MlpKind::Dql
+            };
+            if let Some(t) = kw("net", "timestep_emb_type") {
+                if t.as_str() != Some("positional") {
+                    return Err(bad(format!(
+                        "net.kwargs.timestep_emb_type = {t}: only \"positional\" is supported for {net_class}"
+                    )));
+                }
+            }
+            if !cond.is_empty() && cond != "IdentityCondition" {
+                return Err(bad(format!(
+                    "condition class {cond:?} is not supported with {net_class}: expected IdentityCondition"
+                )));
+            }
+            // Upstream constructor defaults: IDQLMlp(emb 64, hidden 256, 3
+            // blocks), DQLMlp(emb 16, hidden 256).
+            let (emb_default, blocks_default) = match kind {
+                MlpKind::Idql => (64, 3),
+                MlpKind::Dql => (16, 0),
+            };
+            BackboneConfig::Mlp(CdMlpConfig {
+                class: kind,
+                obs_dim: usize_kw("net", "obs_dim", None)?,
+                act_dim: usize_kw("net", "act_dim", None)?,
+                emb_dim: usize_kw("net", "emb_dim", Some(emb_default))?,
+                hidden_dim: match kind {
+                    MlpKind::Idql => usize_kw("net", "hidden_dim", Some(256))?,
+                    MlpKind::Dql => 256,
+                },
+                n_blocks: match kind {
+                    MlpKind::Idql => usize_kw("net", "n_blocks", Some(blocks_default))?,
+                    MlpKind::Dql => 0,
+                },
+            })
+        }
+        "DiT1d" => {
+            let emb_dim = usize_kw("net", "emb_dim", None)?;
+            let timestep_emb_type = match kw("net", "timestep_emb_type")
+                .and_then(Value::as_str)
+                .unwrap_or("positional")
+            {
+                "fourier" => TimeEmbedding::Fourier,
+                "positional" => TimeEmbedding::Positional,
+                other => {
+                    return Err(bad(format!(
+                        "net.kwargs.timestep_emb_type = {other:?}: expected fourier or positional"
+                    )))
+                }
+            };
+            let condition = match cond.as_str() {
+                "" => None,
+                "IdentityCondition" => Some(ConditionConfig::Identity),
+                "MLPCondition" => {
+                    let out = usize_kw("cond", "out_dim", None)?;
+                    if out != emb_dim {
+                        return Err(bad(format!(
+                            "cond.kwargs.out_dim = {out}: DiT1d adds it to its {emb_dim}-wide time embedding"
+                        )));
+                    }
+                    let hidden_dims = match kw("cond", "hidden_dims") {
+                        None => Vec::new(),
+                        Some(v) => v
+                            .as_array()
+                            .and_then(|a| {
+                                a.iter()
+                                    .map(|x| x.as_u64().map(|x| x as usize))
+                                    .collect::<Option<Vec<_>>>()
+                            })
+                            .ok_or_else(|| {
+                                bad(format!("cond.kwargs.hidden_dims = {v}: expected integers"))
+                            })?,
+                    };
+                    let act = match kw("cond", "act") {
+                        None => "ReLU".to_string(),
+                        Some(v) => v
+                            .as_str()
+                            .map(|s| s.trim_start_matches("nn.").trim_end_matches("()").to_string())
+                            .ok_or_else(|| bad(format!("cond.kwargs.act = {v}: expected a class name")))?,
+                    };
+                    Some(ConditionConfig::Mlp {
+                        in_dim: usize_kw("cond", "in_dim", None)?,
+                        hidden_dims,
+                        act,
+                    })
+                }
+                other => {
+                    return Err(bad(format!(
+                        "condition class {other:?} is not supported with DiT1d: expected MLPCondition or IdentityCondition"
+                    )))
+                }
+            };
+            let horizon = mj["horizon"].as_u64().ok_or_else(|| {
+                bad("horizon (tokens per sample) is missing from model.json".to_string())
+            })? as usize;
+            BackboneConfig::Dit(Dit1dConfig {
+                class: DitClass::DiT1d,
+                in_dim: usize_kw("net", "in_dim", None)?,
+                emb_dim,
+                d_model: usize_kw("net", "d_model", Some(384))?,
+                n_heads: usize_kw("net", "n_heads", Some(6))?,
+                depth: usize_kw("net", "depth", Some(12))?,
+                horizon,
+                timestep_emb_type,
+                condition,
+            })
+        }
         other => {
             return Err(bad(format!(
-                "backbone class {other:?} is not supported: expected IDQLMlp or DQLMlp"
+                "backbone class {other:?} is not supported: expected IDQLMlp, DQLMlp or DiT1d"
             )))
         }
     };
-    if let Some(t) = kw("net", "timestep_emb_type") {
-        if t.as_str() != Some("positional") {
+    let dclass = o.class.clone().unwrap_or_else(|| class("diffusion"));
+    let sde_class = match dclass.as_str() {
+        "DiscreteDiffusionSDE" => SdeClass::DiscreteDiffusionSDE,
+        "ContinuousDiffusionSDE" => SdeClass::ContinuousDiffusionSDE,
+        _ => {
             return Err(bad(format!(
-                "net.kwargs.timestep_emb_type = {t}: only \"positional\" is supported"
-            )));
+                "diffusion class {dclass:?} is not supported: expected DiscreteDiffusionSDE or ContinuousDiffusionSDE"
+            )))
         }
-    }
-    let cond = class("cond");
-    if !cond.is_empty() && cond != "IdentityCondition" {
-        return Err(bad(format!(
-            "condition class {cond:?} is not supported: expected IdentityCondition"
-        )));
-    }
-    // Upstream constructor defaults: IDQLMlp(emb 64, hidden 256, 3 blocks),
-    // DQLMlp(emb 16, hidden 256).
-    let (emb_default, blocks_default) = match kind {
-        MlpKind::Idql => (64, 3),
-        MlpKind::Dql => (16, 0),
     };
-    let backbone = CdMlpConfig {
-        class: kind,
-        obs_dim: usize_kw("net", "obs_dim", None)?,
-        act_dim: usize_kw("net", "act_dim", None)?,
-        emb_dim: usize_kw("net", "emb_dim", Some(emb_default))?,
-        hidden_dim: match kind {
-            MlpKind::Idql => usize_kw("net", "hidden_dim", Some(256))?,
-            MlpKind::Dql => 256,
-        },
-        n_blocks: match kind {
-            MlpKind::Idql => usize_kw("net", "n_blocks", Some(blocks_default))?,
-            MlpKind::Dql => 0,
-        },
-    };
-    let dclass = class("diffusion");
-    if dclass != "DiscreteDiffusionSDE" {
-        return Err(bad(format!(
-            "diffusion class {dclass:?} is not supported: expected DiscreteDiffusionSDE"
-        )));
-    }
     if let Some(e) = kw("diffusion", "epsilon") {
         if e.as_f64().is_none_or(|e| (e - 1e-3).abs() > 1e-12) {
             return Err(bad(format!(
@@ -141,7 +230,7 @@ pub fn convert_cleandiffuser(
             )));
         }
     }
-    let act = backbone.act_dim;
+    let act = backbone.per();
     let (x_min, x_max) = match mj.get("bounds").filter(|b| !b.is_null()) {
         None => (None, None),
         Some(b) => {
@@ -153,9 +242,11 @@ pub fn convert_cleandiffuser(
         }
     };
     let diffusion = SdeConfig {
-        diffusion_steps: match o.diffusion_steps {
-            Some(t) => t,
-            None => usize_kw("diffusion", "diffusion_steps", Some(1000))?,
+        class: sde_class,
+        diffusion_steps: match (sde_class, o.diffusion_steps) {
+            (SdeClass::ContinuousDiffusionSDE, _) => 0,
+            (_, Some(t)) => t,
+            _ => usize_kw("diffusion", "diffusion_steps", Some(1000))?,
         },
         predict_noise: match o.predict_noise {
             Some(p) => p,
@@ -178,19 +269,29 @@ pub fn convert_cleandiffuser(
         x_max,
     };
     // The pipelines' sampling calls (spec §4): IDQL / DQL ddpm 5 steps, EDP
-    // DPM-Solver++(2M) 15 steps; all at temperature 0.5 and w_cfg 1.
+    // DPM-Solver++(2M) 15 steps, DiT planners DDIM 20 steps; all at
+    // temperature 0.5 and w_cfg 1.
     let edp = mj["pipeline"].as_str() == Some("edp");
+    let dit = matches!(backbone, BackboneConfig::Dit(_));
     let solver = o.solver.clone().unwrap_or_else(|| {
         if edp {
             "ode_dpmsolver++_2M".into()
+        } else if dit {
+            "ddim".into()
         } else {
             "ddpm".into()
         }
     });
-    let steps = o
-        .steps
-        .unwrap_or(if edp { 15 } else { 5 })
-        .min(diffusion.diffusion_steps);
+    let mut steps = o.steps.unwrap_or(if edp {
+        15
+    } else if dit {
+        20
+    } else {
+        5
+    });
+    if sde_class == SdeClass::DiscreteDiffusionSDE {
+        steps = steps.min(diffusion.diffusion_steps);
+    }
     if steps == 0 || steps > MAX_STEPS {
         return Err(bad(format!(
             "sampling steps {steps}: expected 1 to {MAX_STEPS}"

@@ -27,14 +27,19 @@
 
 use super::Gpu;
 
-pub const PORTABLE_SOURCE: &str = include_str!("../../shaders/linear.wgsl");
+pub const PORTABLE_SOURCE: &str = concat!(
+    include_str!("../../shaders/activations.wgsl"),
+    include_str!("../../shaders/linear.wgsl")
+);
 // The two tiled families share Params, bindings and the epilogue store:
 // linear_epilogue.wgsl comes first (WGSL has no includes).
 pub const SG8_SOURCE: &str = concat!(
+    include_str!("../../shaders/activations.wgsl"),
     include_str!("../../shaders/linear_epilogue.wgsl"),
     include_str!("../../shaders/linear_sg8.wgsl")
 );
 pub const TILED_SOURCE: &str = concat!(
+    include_str!("../../shaders/activations.wgsl"),
     include_str!("../../shaders/linear_epilogue.wgsl"),
     include_str!("../../shaders/linear_tiled.wgsl")
 );

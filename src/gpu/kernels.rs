@@ -3,7 +3,7 @@
 
 /// Every WGSL file, for validation and for building pipelines.
 pub const SHADERS: &[(&str, &str)] = &[
-    ("linear.wgsl", include_str!("../../shaders/linear.wgsl")),
+    ("linear.wgsl", crate::gpu::gemm::PORTABLE_SOURCE),
     (
         "layernorm.wgsl",
         concat!(
@@ -52,6 +52,8 @@ pub const SHADERS: &[(&str, &str)] = &[
     ("ddpm.wgsl", include_str!("../../shaders/ddpm.wgsl")),
     // CleanDiffuser (DiffusionSDE sampler step).
     ("cd_sde.wgsl", include_str!("../../shaders/cd_sde.wgsl")),
+    // CleanDiffuser DiT1d (adaLN modulation, gated residual, broadcast add).
+    ("dit.wgsl", include_str!("../../shaders/dit.wgsl")),
 ];
 
 /// Faster kernels for some adapters, each a variant of a family above with
@@ -145,10 +147,11 @@ pub enum Kernel {
     TemporalEmbed,
     Ddpm,
     CdSde,
+    Dit,
 }
 
 impl Kernel {
-    pub const ALL: [Kernel; 14] = [
+    pub const ALL: [Kernel; 15] = [
         Kernel::Linear,
         Kernel::LayerNorm,
         Kernel::Attention,
@@ -163,6 +166,7 @@ impl Kernel {
         Kernel::TemporalEmbed,
         Kernel::Ddpm,
         Kernel::CdSde,
+        Kernel::Dit,
     ];
 
     pub fn name(self) -> &'static str {
@@ -189,6 +193,7 @@ impl Kernel {
             Kernel::TemporalEmbed => &[true, true, true, false],
             Kernel::Ddpm => &[false],
             Kernel::CdSde => &[true, true, false, false],
+            Kernel::Dit => &[true, true, false],
         }
     }
 

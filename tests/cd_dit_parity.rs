@@ -1,0 +1,181 @@
+//! CleanDiffuser DiT1d models (Decision Diffuser planners, DiffusionPolicy)
+//! against the golden data of the upstream PyTorch code
+//! (../shared/fixtures/cleandiffuser): the continuous schedule, every
+//! recorded network evaluation (both CFG halves), and the full
+//! `Discrete/ContinuousDiffusionSDE.sample` with the recorded noise.
+
+mod common;
+use common::*;
+use scoreflow::cd::sde::{NetTime, StepSchedule};
+use scoreflow::cd::{CdRequest, CleanDiffuser, SdeClass, WarmStart};
+use scoreflow::convert::cd::CdOverrides;
+use scoreflow::weights::Tensor;
+use std::collections::HashMap;
+use std::path::PathBuf;
+
+fn cd_dir() -> PathBuf {
+    fixtures().join("cleandiffuser")
+}
+
+struct Case {
+    name: String,
+    json: serde_json::Value,
+    input: HashMap<String, Tensor>,
+    expected: HashMap<String, Tensor>,
+}
+
+impl Case {
+    fn load(name: &str) -> Self {
+        let dir = cd_dir().join("cases").join(name);
+        Case {
+            name: name.into(),
+            json: serde_json::from_str(&std::fs::read_to_string(dir.join("case.json")).unwrap())
+                .unwrap(),
+            input: read_floats(&dir.join("input.safetensors")),
+            expected: read_floats(&dir.join("expected.safetensors")),
+        }
+    }
+
+    fn model(&self) -> CleanDiffuser {
+        let d = &self.json["diffusion"];
+        let kw = &d["kwargs"];
+        let o = CdOverrides {
+            class: d["class"].as_str().map(String::from),
+            diffusion_steps: kw["diffusion_steps"].as_u64().map(|v| v as usize),
+            noise_schedule: kw["noise_schedule"].as_str().map(String::from),
+            predict_noise: kw["predict_noise"].as_bool(),
+            ..Default::default()
+        };
+        let dir = cd_dir().join(self.json["model"].as_str().unwrap());
+        let (meta, tensors) = scoreflow::convert::convert_cleandiffuser(&dir, &o)
+            .unwrap_or_else(|e| panic!("convert {}: {e}", self.name));
+        let bytes = scoreflow::weights::model_bytes(&meta, &tensors).unwrap();
+        let file = scoreflow::weights::ModelFile::from_bytes(dir, &bytes).unwrap();
+        CleanDiffuser::from_file(gpu(), &file).unwrap_or_else(|e| panic!("load {}: {e}", self.name))
+    }
+}
+
+fn cases(prefix: &str) -> Vec<String> {
+    let mut v: Vec<String> = std::fs::read_dir(cd_dir().join("cases"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .filter(|n| n.starts_with(prefix))
+        .collect();
+    v.sort();
+    v
+}
+
+fn run(names: &[String]) {
+    assert!(!names.is_empty());
+    let mut failures = Vec::new();
+    for name in names {
+        let case = Case::load(name);
+        let m = case.model();
+        let e = &case.expected;
+        let call = &case.json["call"];
+        let n = call["n_samples"].as_u64().unwrap() as usize;
+        let w = call["w_cfg"].as_f64().unwrap() as f32;
+        let cond = &case.input["condition"].data;
+        let continuous = m.cfg.diffusion.class == SdeClass::ContinuousDiffusionSDE;
+
+        // Every recorded evaluation: rows are [conditional; unconditional]
+        // halves (or one of them when w is 1 or 0).
+        let s = &e["trace_x"].shape;
+        let (calls, rows) = (s[0], s[1]);
+        let per: usize = s[2..].iter().product();
+        let mut net_err = 0.0f32;
+        for j in 0..calls {
+            let x = &e["trace_x"].data[j * rows * per..(j + 1) * rows * per];
+            let tv = e["trace_t"].data[j * rows];
+            let t = if continuous {
+                NetTime::Float(tv)
+            } else {
+                NetTime::Int(tv as i64)
+            };
+            let mut got = Vec::new();
+            let halves: Vec<bool> = if rows == 2 * n {
+                vec![true, false]
+            } else {
+                vec![w != 0.0]
+            };
+            for (h, &conditional) in halves.iter().enumerate() {
+                let xs = &x[h * n * per..(h + 1) * n * per];
+                got.extend(
+                    m.predict_at(xs, t, conditional.then_some(&cond[..]))
+                        .unwrap(),
+                );
+            }
+            let want = &e["trace_out"].data[j * rows * per..(j + 1) * rows * per];
+            net_err = net_err.max(max_abs_diff(&got, want));
+        }
+        if net_err > 1e-5 {
+            failures.push(format!("{name}: network {net_err:.2e}"));
+        }
+
+        let schedule = StepSchedule::parse(call["sample_step_schedule"].as_str().unwrap()).unwrap();
+        let warm = case.input.get("warm_start_reference").map(|r| WarmStart {
+            reference: &r.data,
+            level: call["warm_start_forward_level"].as_f64().unwrap(),
+        });
+        let out = m
+            .sample(&CdRequest {
+                condition: cond,
+                n,
+                solver: Some(call["solver"].as_str().unwrap().parse().unwrap()),
+                steps: Some(call["sample_steps"].as_u64().unwrap() as usize),
+                step_schedule: Some(schedule),
+                temperature: Some(call["temperature"].as_f64().unwrap() as f32),
+                w_cfg: Some(w),
+                diffusion_x: call["diffusion_x_sampling_steps"].as_u64().unwrap_or(0) as usize,
+                warm_start: warm,
+                prior: case
+                    .input
+                    .get("fix_mask")
+                    .map(|_| &case.input["prior"].data[..]),
+                fix_mask: case.input.get("fix_mask").map(|t| &t.data[..]),
+                init_noise: Some(&case.input["init_noise"].data),
+                step_noise: Some(case.input.get("step_noise").map_or(&[][..], |t| &t.data)),
+                ..Default::default()
+            })
+            .unwrap_or_else(|err| panic!("sample {name}: {err}"));
+        assert_eq!(out.stats.submits, 1);
+        assert_eq!(out.stats.readbacks, 1);
+        assert_eq!(
+            out.stats.evals,
+            case.json["network_calls"].as_u64().unwrap() as usize,
+            "{name} evaluations"
+        );
+        if let Some(st) = e.get("schedule_t") {
+            let d = max_abs_diff(&out.schedule_t, &st.data);
+            if d > 0.0 {
+                failures.push(format!("{name}: schedule_t differs by {d:.2e}"));
+            }
+        }
+        let err = max_abs_diff(&out.x0, &e["x0"].data);
+        let amp = case.json["checks"]["x0_change_for_1e-6_input_noise"]
+            .as_f64()
+            .unwrap_or(0.0);
+        // 1e-5, or three times the case's own response to 1e-6 input noise
+        // where that is larger: a float32 engine's per-evaluation rounding
+        // (about 1.5e-6 here) goes through every step and the CFG weights
+        // (dd_cosine_small_ddim10_w1.5: 10 steps at w = 1.5, response 5.1e-6).
+        let tol = (3.0 * amp as f32).max(1e-5);
+        println!("{name}: x0 max abs {err:.2e} (tol {tol:.1e}), network {net_err:.2e}");
+        if err.is_nan() || err > tol {
+            failures.push(format!("{name}: x0 {err:.2e} > {tol:.1e}"));
+        }
+    }
+    assert!(failures.is_empty(), "{}", failures.join("\n"));
+}
+
+#[test]
+fn decision_diffuser_dit_cases_match_upstream() {
+    let mut names = cases("dd_small_");
+    names.extend(cases("dd_cosine_small_"));
+    run(&names);
+}
+
+#[test]
+fn diffusion_policy_dit_through_discrete_sde_matches_upstream() {
+    run(&["dp_dit_small_sde_ddim4".to_string()]);
+}
