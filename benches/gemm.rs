@@ -90,9 +90,27 @@ impl Problem {
         for i in 0..self.k {
             s += self.x[row * self.ldx4 * 4 + i] as f64 * self.w[col * k4 * 4 + i] as f64;
         }
+        let mish = |s: f64| s * s.exp().ln_1p().tanh();
+        let silu = |s: f64| s / (1.0 + (-s).exp());
         match epilogue {
             1 => 0.5 * s * (1.0 + libm::erf(s / std::f64::consts::SQRT_2)),
             2 => self.y0[row * self.ldy + col] as f64 + s,
+            3 => mish(s),
+            4 => silu(s),
+            5 => {
+                let c = (2.0 / std::f64::consts::PI).sqrt();
+                0.5 * s * (1.0 + (c * (s + 0.044715 * s * s * s)).tanh())
+            }
+            6 => s.max(0.0),
+            7 => {
+                if s > 0.0 {
+                    s
+                } else {
+                    0.01 * s
+                }
+            }
+            8 => silu(mish(s)),
+            9 => s.tanh(),
             _ => s,
         }
     }
@@ -421,7 +439,7 @@ fn main() {
                 (k.div_ceil(4), n.next_multiple_of(4)),
             ] {
                 let p = Problem::new(m, k, n, ldx4, ldy, 7);
-                for epilogue in 0..3 {
+                for epilogue in 0..10 {
                     let (y, _) = once(gpu, &pipe(plan), plan, &p, epilogue);
                     let (err, rel) = p.error(&y, epilogue);
                     // Padding columns of Y must keep their contents.

@@ -26,7 +26,8 @@ struct Params {
     prev_off: u32,  // x0 of the previous step (2M solvers)
     prior_off: u32, // prior (n) then fix_mask (per); NONE: no fix_mask
     lo_off: u32,    // x_min then x_max (per each); NONE: no bounds
-    flags: u32,     // 1 predict_noise, 2 final clamp, 4 store x0 in prev
+    flags: u32,     // 1 predict_noise, 2 final clamp, 4 store x0 in prev,
+                    // 8 velocity (rectified flow: eps is the output, unclipped)
     w: f32,         // CFG weight (passes == 2)
     a: f32,         // alpha_i
     s: f32,         // sigma_i
@@ -76,7 +77,11 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
         var eps: f32;
         var x0: f32;
         let bounded = p.lo_off != NONE;
-        if ((p.flags & 1u) != 0u) {
+        if ((p.flags & 8u) != 0u) {
+            // Rectified flow: only the final clamp uses the bounds.
+            eps = out;
+            x0 = x;
+        } else if ((p.flags & 1u) != 0u) {
             eps = out;
             if (bounded) {
                 let lo = state[p.lo_off + j];

@@ -2,7 +2,8 @@
 //! against the golden data of the upstream PyTorch code
 //! (../shared/fixtures/cleandiffuser): the continuous schedule, every
 //! recorded network evaluation (both CFG halves), and the full
-//! `Discrete/ContinuousDiffusionSDE.sample` with the recorded noise.
+//! `Discrete/ContinuousDiffusionSDE.sample` and `ContinuousRectifiedFlow.sample`
+//! with the recorded noise.
 
 mod common;
 use common::*;
@@ -76,7 +77,7 @@ fn run(names: &[String]) {
         let n = call["n_samples"].as_u64().unwrap() as usize;
         let w = call["w_cfg"].as_f64().unwrap() as f32;
         let cond = &case.input["condition"].data;
-        let continuous = m.cfg.diffusion.class == SdeClass::ContinuousDiffusionSDE;
+        let continuous = m.cfg.diffusion.class != SdeClass::DiscreteDiffusionSDE;
 
         // Every recorded evaluation: rows are [conditional; unconditional]
         // halves (or one of them when w is 1 or 0).
@@ -121,7 +122,8 @@ fn run(names: &[String]) {
             .sample(&CdRequest {
                 condition: cond,
                 n,
-                solver: Some(call["solver"].as_str().unwrap().parse().unwrap()),
+                // Rectified flow's call has no solver (Euler is its only one).
+                solver: Some(call["solver"].as_str().unwrap_or("euler").parse().unwrap()),
                 steps: Some(call["sample_steps"].as_u64().unwrap() as usize),
                 step_schedule: Some(schedule),
                 temperature: Some(call["temperature"].as_f64().unwrap() as f32),
@@ -178,4 +180,9 @@ fn decision_diffuser_dit_cases_match_upstream() {
 #[test]
 fn diffusion_policy_dit_through_discrete_sde_matches_upstream() {
     run(&["dp_dit_small_sde_ddim4".to_string()]);
+}
+
+#[test]
+fn diffuserlite_rectified_flow_cases_match_upstream() {
+    run(&cases("rf_dit_small_"));
 }

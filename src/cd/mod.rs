@@ -45,6 +45,9 @@ pub enum SdeClass {
     DiscreteDiffusionSDE,
     /// Times on [eps, 1] ([eps, 0.9946] for cosine); the network sees float t.
     ContinuousDiffusionSDE,
+    /// `x_t = x0 + t (x1 - x0)` on [0, 1]; the network predicts the velocity
+    /// x0 - x1 at float t (DiffuserLite).
+    ContinuousRectifiedFlow,
 }
 
 /// `Discrete/ContinuousDiffusionSDE`'s constructor arguments that inference uses.
@@ -359,6 +362,7 @@ const NONE: u32 = u32::MAX;
 const PREDICT_NOISE: u32 = 1;
 const FINAL_CLAMP: u32 = 2;
 const KEEP_X0: u32 = 4;
+const VELOCITY: u32 = 8;
 
 /// A CleanDiffuser policy loaded onto a device.
 pub struct CleanDiffuser {
@@ -751,8 +755,23 @@ impl CleanDiffuser {
                 format!("{temperature}: expected a finite number"),
             ));
         }
+        let class = self.cfg.diffusion.class;
+        if (solver == Solver::Euler) != (class == SdeClass::ContinuousRectifiedFlow) {
+            return Err(Error::option(
+                "solver",
+                format!(
+                    "{}: a {class:?} takes {}",
+                    solver.name(),
+                    if class == SdeClass::ContinuousRectifiedFlow {
+                        "euler".to_string()
+                    } else {
+                        Solver::ALL[..8].iter().map(|s| s.name()).collect::<Vec<_>>().join(", ")
+                    }
+                ),
+            ));
+        }
         let mut p = Steps::default();
-        let c = match self.cfg.diffusion.class {
+        let c = match class {
             SdeClass::DiscreteDiffusionSDE => {
                 let t = self.cfg.diffusion.diffusion_steps;
                 // Warm start: k = int(level T) levels, x = ref alpha[k] + sigma[k] z.
@@ -817,6 +836,33 @@ impl CleanDiffuser {
                     }
                 }
                 Coeffs::continuous(&schedule.continuous(eps, hi, steps + 1), self.schedule)
+            }
+            SdeClass::ContinuousRectifiedFlow => {
+                let final_t = match warm_level {
+                    None => {
+                        p.ops.push(Op::Start {
+                            ref_coef: None,
+                            noise: temperature,
+                        });
+                        1.0
+                    }
+                    // x1 = z level + ref (1 - level), and the flow from t = level.
+                    Some(level) => {
+                        if !level.is_finite() || level <= 0.0 || level > 1.0 {
+                            return Err(Error::option(
+                                "warm_start_forward_level",
+                                format!("{level}: expected a level in (0, 1]"),
+                            ));
+                        }
+                        let l = level as f32;
+                        p.ops.push(Op::Start {
+                            ref_coef: Some(1.0 - l),
+                            noise: l,
+                        });
+                        l
+                    }
+                };
+                Coeffs::flow(&schedule.continuous(0.0, final_t, steps + 1))
             }
         };
         sde::record(solver, &mut p, &c, diffusion_x);
@@ -997,6 +1043,7 @@ impl CleanDiffuser {
             })
             .collect();
         let predict_noise = self.cfg.diffusion.predict_noise;
+        let flow = self.cfg.diffusion.class == SdeClass::ContinuousRectifiedFlow;
         let mut evals = 0;
         let last = prog.ops.len() - 1;
         for (j, op) in prog.ops.iter().enumerate() {
@@ -1058,6 +1105,7 @@ impl CleanDiffuser {
                         None => NONE,
                     };
                     let flags = ((predict_noise as u32) * PREDICT_NOISE)
+                        | if flow { VELOCITY } else { 0 }
                         | if j == last { FINAL_CLAMP } else { 0 }
                         | if *keep_x0 { KEEP_X0 } else { 0 };
                     let mut p = words(

@@ -187,10 +187,12 @@ pub enum Solver {
     SdeDpm1,
     SdeDpmpp1,
     SdeDpmpp2M,
+    /// Rectified flow's only solver: `x += (t_i - t_{i-1}) v`.
+    Euler,
 }
 
 impl Solver {
-    pub const ALL: [Solver; 8] = [
+    pub const ALL: [Solver; 9] = [
         Solver::Ddpm,
         Solver::Ddim,
         Solver::OdeDpm1,
@@ -199,6 +201,7 @@ impl Solver {
         Solver::SdeDpm1,
         Solver::SdeDpmpp1,
         Solver::SdeDpmpp2M,
+        Solver::Euler,
     ];
 
     pub fn name(self) -> &'static str {
@@ -211,6 +214,7 @@ impl Solver {
             Solver::SdeDpm1 => "sde_dpmsolver_1",
             Solver::SdeDpmpp1 => "sde_dpmsolver++_1",
             Solver::SdeDpmpp2M => "sde_dpmsolver++_2M",
+            Solver::Euler => "euler",
         }
     }
 }
@@ -280,6 +284,19 @@ impl Coeffs {
             sigma,
             h,
             std,
+        }
+    }
+
+    /// A flow over times `t` (rectified flow): no alpha/sigma schedule.
+    pub fn flow(t: &[f32]) -> Self {
+        let n = t.len();
+        Coeffs {
+            k: vec![0; n],
+            time: t.iter().map(|&t| NetTime::Float(t)).collect(),
+            alpha: vec![1.0; n],
+            sigma: vec![0.0; n],
+            h: vec![0.0; n],
+            std: vec![0.0; n],
         }
     }
 
@@ -490,9 +507,28 @@ pub fn sde_dpmpp(p: &mut Steps, c: &Coeffs, loop_i: &[usize], second_order: bool
 }
 
 /// Records the whole `sample` loop of `solver` after the start op.
+/// `ContinuousRectifiedFlow.sample`'s Euler step: `x = x + (t_i - t_{i-1}) v`,
+/// the network's velocity v used as it is (the step kernel's velocity flag).
+pub fn rectified_flow(p: &mut Steps, c: &Coeffs, loop_i: &[usize]) {
+    for &i in loop_i {
+        let (NetTime::Float(ti), NetTime::Float(tp)) = (c.time[i], c.time[i - 1]) else {
+            unreachable!("a flow's times are continuous")
+        };
+        let u = Update {
+            x: 1.0,
+            eps: ti - tp,
+            ..Default::default()
+        };
+        p.step(c, i, u, false);
+    }
+}
+
+/// Records `solver`'s loop; `Euler` is rectified flow's (the caller checks
+/// that the process and solver go together).
 pub fn record(solver: Solver, p: &mut Steps, c: &Coeffs, diffusion_x: usize) {
     let l = loop_indices(c.steps(), diffusion_x);
     match solver {
+        Solver::Euler => rectified_flow(p, c, &l),
         Solver::Ddpm => ddpm(p, c, &l),
         Solver::Ddim => ddim(p, c, &l),
         Solver::OdeDpm1 => ode_dpm1(p, c, &l),

@@ -217,9 +217,11 @@ pub fn convert_cleandiffuser(
     let sde_class = match dclass.as_str() {
         "DiscreteDiffusionSDE" => SdeClass::DiscreteDiffusionSDE,
         "ContinuousDiffusionSDE" => SdeClass::ContinuousDiffusionSDE,
+        "ContinuousRectifiedFlow" => SdeClass::ContinuousRectifiedFlow,
         _ => {
             return Err(bad(format!(
-                "diffusion class {dclass:?} is not supported: expected DiscreteDiffusionSDE or ContinuousDiffusionSDE"
+                "diffusion class {dclass:?} is not supported: expected DiscreteDiffusionSDE, \
+                 ContinuousDiffusionSDE or ContinuousRectifiedFlow"
             )))
         }
     };
@@ -244,9 +246,11 @@ pub fn convert_cleandiffuser(
     let diffusion = SdeConfig {
         class: sde_class,
         diffusion_steps: match (sde_class, o.diffusion_steps) {
-            (SdeClass::ContinuousDiffusionSDE, _) => 0,
-            (_, Some(t)) => t,
-            _ => usize_kw("diffusion", "diffusion_steps", Some(1000))?,
+            (SdeClass::DiscreteDiffusionSDE, Some(t)) => t,
+            (SdeClass::DiscreteDiffusionSDE, None) => {
+                usize_kw("diffusion", "diffusion_steps", Some(1000))?
+            }
+            _ => 0,
         },
         predict_noise: match o.predict_noise {
             Some(p) => p,
@@ -274,7 +278,9 @@ pub fn convert_cleandiffuser(
     let edp = mj["pipeline"].as_str() == Some("edp");
     let dit = matches!(backbone, BackboneConfig::Dit(_));
     let solver = o.solver.clone().unwrap_or_else(|| {
-        if edp {
+        if sde_class == SdeClass::ContinuousRectifiedFlow {
+            "euler".into()
+        } else if edp {
             "ode_dpmsolver++_2M".into()
         } else if dit {
             "ddim".into()

@@ -841,7 +841,9 @@ impl Dit1d {
                         (rows * c.n_heads * t) as u64,
                     );
                     if t <= crate::gpu::kernels::ATTENTION_SG8_TOKENS && self.attention_sg8 {
+                        // One (row, head) per 8-lane subgroup.
                         a.variant = crate::gpu::kernels::ATTENTION_SG8;
+                        a.invocations = (rows * c.n_heads * 8) as u64;
                     }
                     out.push(a);
                 }
