@@ -765,7 +765,11 @@ impl CleanDiffuser {
                     if class == SdeClass::ContinuousRectifiedFlow {
                         "euler".to_string()
                     } else {
-                        Solver::ALL[..8].iter().map(|s| s.name()).collect::<Vec<_>>().join(", ")
+                        Solver::ALL[..8]
+                            .iter()
+                            .map(|s| s.name())
+                            .collect::<Vec<_>>()
+                            .join(", ")
                     }
                 ),
             ));
