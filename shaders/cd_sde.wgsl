@@ -7,8 +7,14 @@
 //   halves), clipped as upstream's clip_prediction, gives eps and x0; then
 //   x = c_x x + c_eps eps + c_x0 x0 + c_prev x0_prev + c_z z (the host puts
 //   each solver's coefficients in), the blend, and the final clamp.
-// Both modes then copy x and the next step's time embedding into the
-// network's input rows (every CFG half), so no other kernel touches them.
+// mode 2 (legacy EDM): from each CFG half's F, D = c_skip x + c_out F
+//   (a, s), combined as w Dc + (1 - w) Du; dot = (x_w x - d_w D)(1 - m)
+//   (c_x, c_eps); then x = x - dot delta (c_x0), or with flag 32 the Heun
+//   corrector x = x_start - (dot_start + dot) / 2 delta; flag 16 keeps x
+//   and dot for it (at ref_off and prev_off).
+// Every mode then copies in_scale x (EDM's c_in of the next evaluation,
+// else 1) and the next step's time embedding into the network's input
+// rows (every CFG half), so no other kernel touches them.
 
 struct Params {
     n: u32,         // elements of x: rows * per
@@ -26,7 +32,8 @@ struct Params {
     prev_off: u32,  // x0 of the previous step (2M solvers)
     prior_off: u32, // prior (n) then fix_mask (per); NONE: no fix_mask
     lo_off: u32,    // x_min then x_max (per each); NONE: no bounds
-    flags: u32,     // 1 predict_noise, 2 final clamp, 4 store x0 in prev,
+    flags: u32,     // 1 predict_noise, 2 final clamp, 4 store x0 in prev, 16/32 Heun
+                    // predictor/corrector (mode 2),
                     // 8 velocity (rectified flow: eps is the output, unclipped)
     w: f32,         // CFG weight (passes == 2)
     a: f32,         // alpha_i
@@ -38,6 +45,7 @@ struct Params {
     c_z: f32,
     seg: u32,       // a sample is per / seg network rows of seg values (a
                     // sequence model's tokens); 0: one row (seg = per)
+    in_scale: f32,  // the network input is in_scale x
 }
 
 const NONE: u32 = 0xffffffffu;
@@ -62,7 +70,29 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     let tok = j / seg;
     let col = j % seg;
     var x = state[p.x_off + e];
-    if (p.mode == 0u) {
+    // fix_mask of element j (0 without one).
+    var m = 0.0;
+    if (p.prior_off != NONE) {
+        m = state[p.prior_off + p.n + j];
+    }
+    if (p.mode == 2u) {
+        let fc = pred[(row * net_rows + tok) * p.ldo + col];
+        var d = p.a * x + p.s * fc;
+        if (p.passes == 2u) {
+            let du = p.a * x + p.s * pred[((p.rows + row) * net_rows + tok) * p.ldo + col];
+            d = p.w * d + (1.0 - p.w) * du;
+        }
+        let dot = (p.c_x * x - p.c_eps * d) * (1.0 - m);
+        if ((p.flags & 32u) != 0u) {
+            x = state[p.ref_off + e] - (state[p.prev_off + e] + dot) / 2.0 * p.c_x0;
+        } else {
+            if ((p.flags & 16u) != 0u) {
+                state[p.ref_off + e] = x;
+                state[p.prev_off + e] = dot;
+            }
+            x = x - dot * p.c_x0;
+        }
+    } else if (p.mode == 0u) {
         var v = p.c_z * state[p.z_off + e];
         if (p.ref_off != NONE) {
             v = p.c_x * state[p.ref_off + e] + v;
@@ -110,7 +140,6 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
         x = v;
     }
     if (p.prior_off != NONE) {
-        let m = state[p.prior_off + p.n + j];
         x = x * (1.0 - m) + state[p.prior_off + e] * m;
     }
     if ((p.flags & 2u) != 0u && p.lo_off != NONE) {
@@ -119,7 +148,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     state[p.x_off + e] = x;
     for (var h = 0u; h < p.passes; h++) {
         let r = h * p.rows + row;
-        xin[(r * net_rows + tok) * p.ldx + col] = x;
+        xin[(r * net_rows + tok) * p.ldx + col] = p.in_scale * x;
         for (var c = j; c < p.emb; c += p.per) {
             xin[r * p.ldx + p.per + c] = temb[p.t_row * p.emb + c];
         }

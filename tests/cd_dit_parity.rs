@@ -113,7 +113,10 @@ fn run(names: &[String]) {
             failures.push(format!("{name}: network {net_err:.2e}"));
         }
 
-        let schedule = StepSchedule::parse(call["sample_step_schedule"].as_str().unwrap()).unwrap();
+        // EDM's call has no schedule, temperature or solver default.
+        let schedule = call["sample_step_schedule"]
+            .as_str()
+            .map(|s| StepSchedule::parse(s).unwrap());
         let warm = case.input.get("warm_start_reference").map(|r| WarmStart {
             reference: &r.data,
             level: call["warm_start_forward_level"].as_f64().unwrap(),
@@ -125,8 +128,8 @@ fn run(names: &[String]) {
                 // Rectified flow's call has no solver (Euler is its only one).
                 solver: Some(call["solver"].as_str().unwrap_or("euler").parse().unwrap()),
                 steps: Some(call["sample_steps"].as_u64().unwrap() as usize),
-                step_schedule: Some(schedule),
-                temperature: Some(call["temperature"].as_f64().unwrap() as f32),
+                step_schedule: schedule,
+                temperature: call["temperature"].as_f64().map(|t| t as f32),
                 w_cfg: Some(w),
                 diffusion_x: call["diffusion_x_sampling_steps"].as_u64().unwrap_or(0) as usize,
                 warm_start: warm,
@@ -147,7 +150,7 @@ fn run(names: &[String]) {
             case.json["network_calls"].as_u64().unwrap() as usize,
             "{name} evaluations"
         );
-        if let Some(st) = e.get("schedule_t") {
+        if let Some(st) = e.get("schedule_t").or(e.get("sigmas")) {
             let d = max_abs_diff(&out.schedule_t, &st.data);
             if d > 0.0 {
                 failures.push(format!("{name}: schedule_t differs by {d:.2e}"));
@@ -180,6 +183,11 @@ fn decision_diffuser_dit_cases_match_upstream() {
 #[test]
 fn diffusion_policy_dit_through_discrete_sde_matches_upstream() {
     run(&["dp_dit_small_sde_ddim4".to_string()]);
+}
+
+#[test]
+fn diffusion_policy_dit_through_legacy_edm_matches_upstream() {
+    run(&cases("edm_dit_small_"));
 }
 
 #[test]

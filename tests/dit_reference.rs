@@ -35,6 +35,7 @@ fn model(cfg: &Dit1dConfig, seed: u64) -> (ModelMeta, BTreeMap<String, Tensor>) 
             noise_schedule: "linear".into(),
             x_min: None,
             x_max: None,
+            edm: None,
         },
         temperature: 1.0,
     };

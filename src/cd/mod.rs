@@ -19,7 +19,7 @@ use crate::gpu::{gemm::GemmCaps, CallStats, Dispatch, Gpu, Kernel, Recorder};
 use crate::model::cd_mlp::{CdMlp, CdMlpConfig, MlpBuffers, MlpKind};
 use crate::model::dit1d::{self, Dit1d, Dit1dConfig, DitBuffers};
 use crate::weights::{Expected, ModelFile, ModelMeta};
-use sde::{Coeffs, NetTime, NoiseSchedule, Op, Solver, StepSchedule, Steps};
+use sde::{Coeffs, EdmStage, NetTime, NoiseSchedule, Op, Solver, StepSchedule, Steps};
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
 use std::path::Path;
@@ -48,6 +48,31 @@ pub enum SdeClass {
     /// `x_t = x0 + t (x1 - x0)` on [0, 1]; the network predicts the velocity
     /// x0 - x1 at float t (DiffuserLite).
     ContinuousRectifiedFlow,
+    /// Legacy `EDM` (Karras preconditioning, sigma in [sigma_min, sigma_max],
+    /// Euler or Heun; DiffusionPolicy's DiT on robomimic / kitchen).
+    #[serde(rename = "EDM")]
+    Edm,
+}
+
+/// Legacy `EDM`'s constructor arguments that inference uses.
+#[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct EdmConfig {
+    pub sigma_data: f64,
+    pub sigma_min: f64,
+    pub sigma_max: f64,
+    pub rho: f64,
+}
+
+impl Default for EdmConfig {
+    fn default() -> Self {
+        EdmConfig {
+            sigma_data: 0.5,
+            sigma_min: 0.002,
+            sigma_max: 80.0,
+            rho: 7.0,
+        }
+    }
 }
 
 /// `Discrete/ContinuousDiffusionSDE`'s constructor arguments that inference uses.
@@ -68,6 +93,9 @@ pub struct SdeConfig {
     pub x_min: Option<Vec<f32>>,
     #[serde(default)]
     pub x_max: Option<Vec<f32>>,
+    /// The EDM class's parameters (None: the others').
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub edm: Option<EdmConfig>,
 }
 
 /// The backbone, told apart by its `class`.
@@ -363,6 +391,20 @@ const PREDICT_NOISE: u32 = 1;
 const FINAL_CLAMP: u32 = 2;
 const KEEP_X0: u32 = 4;
 const VELOCITY: u32 = 8;
+const EDM_PREDICT: u32 = 16;
+const EDM_CORRECT: u32 = 32;
+
+/// EDM's `c_skip, c_out, c_in` at `sigma` in torch's f32 order
+/// (`sigma_data ** 2` a Python float).
+fn edm_pre(sigma: f32, sigma_data: f64) -> (f32, f32, f32) {
+    let sd2 = (sigma_data * sigma_data) as f32;
+    let den = sd2 + sigma * sigma;
+    (
+        sd2 / den,
+        sigma * sigma_data as f32 / den.sqrt(),
+        1.0 / den.sqrt(),
+    )
+}
 
 /// A CleanDiffuser policy loaded onto a device.
 pub struct CleanDiffuser {
@@ -756,23 +798,42 @@ impl CleanDiffuser {
             ));
         }
         let class = self.cfg.diffusion.class;
-        if (solver == Solver::Euler) != (class == SdeClass::ContinuousRectifiedFlow) {
+        let allowed: &[Solver] = match class {
+            SdeClass::ContinuousRectifiedFlow => &[Solver::Euler],
+            SdeClass::Edm => &[Solver::Euler, Solver::Heun],
+            _ => &Solver::ALL[..8],
+        };
+        if !allowed.contains(&solver) {
             return Err(Error::option(
                 "solver",
                 format!(
                     "{}: a {class:?} takes {}",
                     solver.name(),
-                    if class == SdeClass::ContinuousRectifiedFlow {
-                        "euler".to_string()
-                    } else {
-                        Solver::ALL[..8]
-                            .iter()
-                            .map(|s| s.name())
-                            .collect::<Vec<_>>()
-                            .join(", ")
-                    }
+                    allowed
+                        .iter()
+                        .map(|s| s.name())
+                        .collect::<Vec<_>>()
+                        .join(", ")
                 ),
             ));
+        }
+        if class == SdeClass::Edm {
+            // Legacy EDM: no temperature, warm start, Diffusion-X or step schedule.
+            if warm_level.is_some() || diffusion_x > 0 {
+                return Err(Error::option(
+                    "warm_start / diffusion_x",
+                    "legacy EDM sampling has neither",
+                ));
+            }
+            let e = self.cfg.diffusion.edm.expect("validated");
+            let sigmas = sde::edm_sigmas(steps, e.sigma_min, e.sigma_max, e.rho);
+            let mut p = Steps::default();
+            p.ops.push(Op::Start {
+                ref_coef: None,
+                noise: sigmas[0],
+            });
+            sde::edm(&mut p, &sigmas, solver == Solver::Heun);
+            return Ok((Coeffs::flow(&sigmas), p));
         }
         let mut p = Steps::default();
         let c = match class {
@@ -841,6 +902,7 @@ impl CleanDiffuser {
                 }
                 Coeffs::continuous(&schedule.continuous(eps, hi, steps + 1), self.schedule)
             }
+            SdeClass::Edm => unreachable!("returned above"),
             SdeClass::ContinuousRectifiedFlow => {
                 let final_t = match warm_level {
                     None => {
@@ -979,7 +1041,7 @@ impl CleanDiffuser {
             .ops
             .iter()
             .filter_map(|o| match o {
-                Op::Step { time, .. } => Some(*time),
+                Op::Step { time, .. } | Op::Edm { time, .. } => Some(*time),
                 _ => None,
             })
             .collect();
@@ -1048,12 +1110,13 @@ impl CleanDiffuser {
             .collect();
         let predict_noise = self.cfg.diffusion.predict_noise;
         let flow = self.cfg.diffusion.class == SdeClass::ContinuousRectifiedFlow;
+        let sigma_data = self.cfg.diffusion.edm.map_or(0.5, |e| e.sigma_data);
         let mut evals = 0;
         let last = prog.ops.len() - 1;
         for (j, op) in prog.ops.iter().enumerate() {
             // The time-embedding row the next evaluation needs.
             let next_k = step_ks.get(evals).copied().unwrap_or(0) as u32;
-            let words = |mode: u32, z: u32, flags: u32, f: [f32; 8]| -> Vec<u32> {
+            let words = |mode: u32, z: u32, flags: u32, f: [f32; 8], in_scale: f32| -> Vec<u32> {
                 let mut v = vec![
                     nn,
                     per as u32,
@@ -1074,8 +1137,17 @@ impl CleanDiffuser {
                 ];
                 v.extend(f.iter().map(|x| x.to_bits()));
                 v.push(seg as u32);
+                v.push(in_scale.to_bits());
                 v
             };
+            // EDM's network input is c_in x at the next evaluation's sigma.
+            let next_in_scale = prog.ops[j + 1..]
+                .iter()
+                .find_map(|o| match o {
+                    Op::Edm { sigma, .. } => Some(edm_pre(*sigma, sigma_data).2),
+                    _ => None,
+                })
+                .unwrap_or(1.0);
             match op {
                 Op::Start {
                     ref_coef,
@@ -1087,6 +1159,7 @@ impl CleanDiffuser {
                         z,
                         0,
                         [w, 1.0, 1.0, ref_coef.unwrap_or(0.0), 0.0, 0.0, 0.0, *c_z],
+                        next_in_scale,
                     );
                     p[8] = next_k;
                     if ref_coef.is_some() {
@@ -1126,8 +1199,35 @@ impl CleanDiffuser {
                             u.x0_prev,
                             u.z.unwrap_or(0.0),
                         ],
+                        1.0,
                     );
                     p[8] = next_k;
+                    ds.push(Dispatch::new(Kernel::CdSde, plan.step_bg, &p, nn as u64));
+                }
+                Op::Edm {
+                    sigma,
+                    delta,
+                    stage,
+                    ..
+                } => {
+                    self.encode_eval(plan, evals, &mut ds);
+                    evals += 1;
+                    let (c_skip, c_out, _) = edm_pre(*sigma, sigma_data);
+                    // x_weight = dot_sigma / sigma + dot_scale / scale = 1 / sigma (+ 0).
+                    let inv = 1.0 / sigma;
+                    let flags = match stage {
+                        EdmStage::Euler => 0,
+                        EdmStage::Predict => EDM_PREDICT,
+                        EdmStage::Correct => EDM_CORRECT,
+                    };
+                    let mut p = words(
+                        2,
+                        NONE,
+                        flags,
+                        [w, c_skip, c_out, inv, inv, *delta, 0.0, 0.0],
+                        next_in_scale,
+                    );
+                    p[10] = l.reference;
                     ds.push(Dispatch::new(Kernel::CdSde, plan.step_bg, &p, nn as u64));
                 }
             }

@@ -187,12 +187,14 @@ pub enum Solver {
     SdeDpm1,
     SdeDpmpp1,
     SdeDpmpp2M,
-    /// Rectified flow's only solver: `x += (t_i - t_{i-1}) v`.
+    /// Rectified flow's only solver, and EDM's first-order one.
     Euler,
+    /// EDM's second-order (Heun) solver.
+    Heun,
 }
 
 impl Solver {
-    pub const ALL: [Solver; 9] = [
+    pub const ALL: [Solver; 10] = [
         Solver::Ddpm,
         Solver::Ddim,
         Solver::OdeDpm1,
@@ -202,6 +204,7 @@ impl Solver {
         Solver::SdeDpmpp1,
         Solver::SdeDpmpp2M,
         Solver::Euler,
+        Solver::Heun,
     ];
 
     pub fn name(self) -> &'static str {
@@ -215,6 +218,7 @@ impl Solver {
             Solver::SdeDpmpp1 => "sde_dpmsolver++_1",
             Solver::SdeDpmpp2M => "sde_dpmsolver++_2M",
             Solver::Euler => "euler",
+            Solver::Heun => "heun",
         }
     }
 }
@@ -321,6 +325,15 @@ pub struct Update {
 /// What the GPU does, in order.
 #[derive(Clone, Debug, PartialEq)]
 pub enum Op {
+    /// Legacy `EDM`: the network at `sigma` (input `c_in x`, time `c_noise`),
+    /// `D = c_skip x + c_out F`, `dot = x / sigma - D / sigma`, then `stage`
+    /// with step `delta = t_i - t_{i+1}`.
+    Edm {
+        time: NetTime,
+        sigma: f32,
+        delta: f32,
+        stage: EdmStage,
+    },
     /// `x = ref_coef·ref + noise·z0` (ref_coef: warm start only), then the blend.
     Start { ref_coef: Option<f32>, noise: f32 },
     /// Network at step `k`, CFG, clip, eps/x0 with (alpha, sigma), then
@@ -333,6 +346,17 @@ pub enum Op {
         update: Update,
         keep_x0: bool,
     },
+}
+
+/// Which part of an EDM step an evaluation serves.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum EdmStage {
+    /// `x = x - dot(x, sigma_i) (t_i - t_{i+1})`.
+    Euler,
+    /// The same, keeping the step's start x and its dot for the corrector.
+    Predict,
+    /// `x = x_start - (dot + dot(x, sigma_{i+1})) / 2 (t_i - t_{i+1})`.
+    Correct,
 }
 
 /// The step API solvers are written against.
@@ -366,8 +390,55 @@ impl Steps {
     pub fn evaluations(&self) -> usize {
         self.ops
             .iter()
-            .filter(|o| matches!(o, Op::Step { .. }))
+            .filter(|o| matches!(o, Op::Step { .. } | Op::Edm { .. }))
             .count()
+    }
+}
+
+/// Legacy `EDM.set_sample_steps`: `sigma_i = (smax^(1/rho) + i/N (smin^(1/rho)
+/// - smax^(1/rho)))^rho`, i = 0..N (sigma_N = sigma_min, not 0), in f32 as
+/// torch evaluates it (Python-float constants rounded where they meet the
+/// tensor).
+pub fn edm_sigmas(n: usize, sigma_min: f64, sigma_max: f64, rho: f64) -> Vec<f32> {
+    let a = sigma_max.powf(1.0 / rho);
+    let b = (sigma_min.powf(1.0 / rho) - a) as f32;
+    (0..=n)
+        .map(|i| {
+            let u = i as f32 / n as f32;
+            let base = u * b + a as f32;
+            crate::diffusion::coeffs::pow_scalar(base, rho)
+        })
+        .collect()
+}
+
+/// Legacy `EDM.sample` with `euler` or `heun`: for i = 0..N-1, an Euler step
+/// from sigma_i to sigma_{i+1}; Heun corrects it with a second evaluation at
+/// sigma_{i+1} except on the last step (and where sigma_{i+1} <= 0.005).
+/// The network's time is `c_noise = ln(sigma) / 4`.
+pub fn edm(p: &mut Steps, sigmas: &[f32], heun: bool) {
+    let n = sigmas.len() - 1;
+    let c_noise = |s: f32| NetTime::Float(0.25 * crate::diffusion::coeffs::ln_cr(s));
+    for i in 0..n {
+        let delta = sigmas[i] - sigmas[i + 1];
+        let correct = heun && i != n - 1 && sigmas[i + 1] > 0.005;
+        p.ops.push(Op::Edm {
+            time: c_noise(sigmas[i]),
+            sigma: sigmas[i],
+            delta,
+            stage: if correct {
+                EdmStage::Predict
+            } else {
+                EdmStage::Euler
+            },
+        });
+        if correct {
+            p.ops.push(Op::Edm {
+                time: c_noise(sigmas[i + 1]),
+                sigma: sigmas[i + 1],
+                delta,
+                stage: EdmStage::Correct,
+            });
+        }
     }
 }
 
@@ -529,6 +600,7 @@ pub fn record(solver: Solver, p: &mut Steps, c: &Coeffs, diffusion_x: usize) {
     let l = loop_indices(c.steps(), diffusion_x);
     match solver {
         Solver::Euler => rectified_flow(p, c, &l),
+        Solver::Heun => unreachable!("Heun is EDM's (cd::program records it)"),
         Solver::Ddpm => ddpm(p, c, &l),
         Solver::Ddim => ddim(p, c, &l),
         Solver::OdeDpm1 => ode_dpm1(p, c, &l),

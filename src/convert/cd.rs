@@ -9,7 +9,7 @@
 //! `diffusion.*` tensors are kept; `IdentityCondition` has none.
 
 use super::pickle::{read_safetensors_state_dict, read_torch_zip_entry};
-use crate::cd::{BackboneConfig, CdConfig, SdeClass, SdeConfig, MAX_STEPS};
+use crate::cd::{BackboneConfig, CdConfig, EdmConfig, SdeClass, SdeConfig, MAX_STEPS};
 use crate::error::{Error, Result};
 use crate::model::cd_mlp::{CdMlpConfig, MlpKind};
 use crate::model::dit1d::{ConditionConfig, Dit1dConfig, DitClass, TimeEmbedding};
@@ -218,10 +218,11 @@ pub fn convert_cleandiffuser(
         "DiscreteDiffusionSDE" => SdeClass::DiscreteDiffusionSDE,
         "ContinuousDiffusionSDE" => SdeClass::ContinuousDiffusionSDE,
         "ContinuousRectifiedFlow" => SdeClass::ContinuousRectifiedFlow,
+        "EDM" => SdeClass::Edm,
         _ => {
             return Err(bad(format!(
                 "diffusion class {dclass:?} is not supported: expected DiscreteDiffusionSDE, \
-                 ContinuousDiffusionSDE or ContinuousRectifiedFlow"
+                 ContinuousDiffusionSDE, ContinuousRectifiedFlow or EDM"
             )))
         }
     };
@@ -243,7 +244,28 @@ pub fn convert_cleandiffuser(
             (Some(vec![-v; act]), Some(vec![v; act]))
         }
     };
+    let f64_kw = |name: &str, default: f64| -> Result<f64> {
+        match kw("diffusion", name) {
+            None => Ok(default),
+            Some(v) => v
+                .as_f64()
+                .ok_or_else(|| bad(format!("diffusion.kwargs.{name} = {v}: expected a number"))),
+        }
+    };
+    let edm = match sde_class {
+        SdeClass::Edm => {
+            let d = EdmConfig::default();
+            Some(EdmConfig {
+                sigma_data: f64_kw("sigma_data", d.sigma_data)?,
+                sigma_min: f64_kw("sigma_min", d.sigma_min)?,
+                sigma_max: f64_kw("sigma_max", d.sigma_max)?,
+                rho: f64_kw("rho", d.rho)?,
+            })
+        }
+        _ => None,
+    };
     let diffusion = SdeConfig {
+        edm,
         class: sde_class,
         diffusion_steps: match (sde_class, o.diffusion_steps) {
             (SdeClass::DiscreteDiffusionSDE, Some(t)) => t,
@@ -278,7 +300,7 @@ pub fn convert_cleandiffuser(
     let edp = mj["pipeline"].as_str() == Some("edp");
     let dit = matches!(backbone, BackboneConfig::Dit(_));
     let solver = o.solver.clone().unwrap_or_else(|| {
-        if sde_class == SdeClass::ContinuousRectifiedFlow {
+        if matches!(sde_class, SdeClass::ContinuousRectifiedFlow | SdeClass::Edm) {
             "euler".into()
         } else if edp {
             "ode_dpmsolver++_2M".into()
