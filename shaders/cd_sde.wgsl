@@ -33,7 +33,7 @@ struct Params {
     prior_off: u32, // prior (n) then fix_mask (per); NONE: no fix_mask
     lo_off: u32,    // x_min then x_max (per each); NONE: no bounds
     flags: u32,     // 1 predict_noise, 2 final clamp, 4 store x0 in prev, 16/32 Heun
-                    // predictor/corrector (mode 2),
+                    // predictor/corrector (mode 2), 64 legacy DDPM update,
                     // 8 velocity (rectified flow: eps is the output, unclipped)
     w: f32,         // CFG weight (passes == 2)
     a: f32,         // alpha_i
@@ -126,10 +126,21 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
             }
             eps = (x - p.a * x0) / p.s;
         }
-        var v = p.c_x * x + p.c_eps * eps;
-        v = v + p.c_x0 * x0;
-        if (p.c_prev != 0.0) {
-            v = v + p.c_prev * state[p.prev_off + e];
+        var v: f32;
+        if ((p.flags & 64u) != 0u) {
+            // Legacy DDPM, in upstream's order: c_x (x - c_eps eps), or
+            // c_x (c_x0 x + c_prev x0).
+            if ((p.flags & 1u) != 0u) {
+                v = p.c_x * (x - p.c_eps * eps);
+            } else {
+                v = p.c_x * (p.c_x0 * x + p.c_prev * x0);
+            }
+        } else {
+            v = p.c_x * x + p.c_eps * eps;
+            v = v + p.c_x0 * x0;
+            if (p.c_prev != 0.0) {
+                v = v + p.c_prev * state[p.prev_off + e];
+            }
         }
         if (p.z_off != NONE) {
             v = v + p.c_z * state[p.z_off + e];

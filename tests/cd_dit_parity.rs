@@ -77,7 +77,10 @@ fn run(names: &[String]) {
         let n = call["n_samples"].as_u64().unwrap() as usize;
         let w = call["w_cfg"].as_f64().unwrap() as f32;
         let cond = &case.input["condition"].data;
-        let continuous = m.cfg.diffusion.class != SdeClass::DiscreteDiffusionSDE;
+        let continuous = !matches!(
+            m.cfg.diffusion.class,
+            SdeClass::DiscreteDiffusionSDE | SdeClass::Ddpm
+        );
 
         // Every recorded evaluation: rows are [conditional; unconditional]
         // halves (or one of them when w is 1 or 0).
@@ -125,8 +128,9 @@ fn run(names: &[String]) {
             .sample(&CdRequest {
                 condition: cond,
                 n,
-                // Rectified flow's call has no solver (Euler is its only one).
-                solver: Some(call["solver"].as_str().unwrap_or("euler").parse().unwrap()),
+                // Rectified flow's and legacy DDPM's calls name no solver
+                // (each has one: the file's default).
+                solver: call["solver"].as_str().map(|s| s.parse().unwrap()),
                 steps: Some(call["sample_steps"].as_u64().unwrap() as usize),
                 step_schedule: schedule,
                 temperature: call["temperature"].as_f64().map(|t| t as f32),
@@ -150,7 +154,28 @@ fn run(names: &[String]) {
             case.json["network_calls"].as_u64().unwrap() as usize,
             "{name} evaluations"
         );
-        if let Some(st) = e.get("schedule_t").or(e.get("sigmas")) {
+        if let Some(beta) = e.get("beta") {
+            // Legacy DDPM's f64 beta tables rounded to f32, then f32 alpha and cumprod.
+            let (b, a, ab) = scoreflow::cd::sde::legacy_ddpm_tables(
+                scoreflow::cd::sde::NoiseSchedule::Cosine,
+                beta.data.len(),
+            );
+            let d = max_abs_diff(&b, &beta.data)
+                .max(max_abs_diff(&a, &e["alpha"].data))
+                .max(max_abs_diff(&ab, &e["bar_alpha"].data));
+            // f64 cos in numpy and Rust may differ in the last bit, which
+            // can move a rounded f32 beta by one ulp.
+            if d > 6e-8 {
+                failures.push(format!("{name}: DDPM tables differ by {d:.2e}"));
+            }
+        }
+        // The times the network saw (a discrete case's schedule_t is its
+        // table's continuous t, not what the network gets).
+        if let Some(st) = e
+            .get("schedule_t")
+            .or(e.get("sigmas"))
+            .filter(|_| continuous)
+        {
             let d = max_abs_diff(&out.schedule_t, &st.data);
             if d > 0.0 {
                 failures.push(format!("{name}: schedule_t differs by {d:.2e}"));
@@ -183,6 +208,11 @@ fn decision_diffuser_dit_cases_match_upstream() {
 #[test]
 fn diffusion_policy_dit_through_discrete_sde_matches_upstream() {
     run(&["dp_dit_small_sde_ddim4".to_string()]);
+}
+
+#[test]
+fn diffusion_policy_dit_through_legacy_ddpm_matches_upstream() {
+    run(&["dp_dit_small_ddpm8".to_string()]);
 }
 
 #[test]

@@ -52,6 +52,11 @@ pub enum SdeClass {
     /// Euler or Heun; DiffusionPolicy's DiT on robomimic / kitchen).
     #[serde(rename = "EDM")]
     Edm,
+    /// Legacy `DDPM` (ddpm.py; DiffusionPolicy, DiffusionBC): every one of
+    /// its T levels, beta tables, no final clamp. `noise_schedule` is its
+    /// `beta_schedule`.
+    #[serde(rename = "DDPM")]
+    Ddpm,
 }
 
 /// Legacy `EDM`'s constructor arguments that inference uses.
@@ -176,10 +181,9 @@ impl CdConfig {
         .collect();
         let d = &self.diffusion;
         match d.class {
-            SdeClass::DiscreteDiffusionSDE if d.diffusion_steps < 2 => bad.push(format!(
-                "diffusion_steps {} must be at least 2",
-                d.diffusion_steps
-            )),
+            SdeClass::DiscreteDiffusionSDE | SdeClass::Ddpm if d.diffusion_steps < 2 => bad.push(
+                format!("diffusion_steps {} must be at least 2", d.diffusion_steps),
+            ),
             SdeClass::ContinuousDiffusionSDE if matches!(self.backbone, BackboneConfig::Mlp(_)) => {
                 bad.push("IDQLMlp / DQLMlp embed integer steps: use DiscreteDiffusionSDE".into())
             }
@@ -393,6 +397,7 @@ const KEEP_X0: u32 = 4;
 const VELOCITY: u32 = 8;
 const EDM_PREDICT: u32 = 16;
 const EDM_CORRECT: u32 = 32;
+const LEGACY_DDPM: u32 = 64;
 
 /// EDM's `c_skip, c_out, c_in` at `sigma` in torch's f32 order
 /// (`sigma_data ** 2` a Python float).
@@ -800,6 +805,7 @@ impl CleanDiffuser {
         let class = self.cfg.diffusion.class;
         let allowed: &[Solver] = match class {
             SdeClass::ContinuousRectifiedFlow => &[Solver::Euler],
+            SdeClass::Ddpm => &[Solver::Ddpm],
             SdeClass::Edm => &[Solver::Euler, Solver::Heun],
             _ => &Solver::ALL[..8],
         };
@@ -816,6 +822,33 @@ impl CleanDiffuser {
                         .join(", ")
                 ),
             ));
+        }
+        if class == SdeClass::Ddpm {
+            // Legacy DDPM: all T levels whatever `steps` says (as upstream,
+            // which warns and uses T); no warm start or Diffusion-X.
+            if warm_level.is_some() || diffusion_x > 0 {
+                return Err(Error::option(
+                    "warm_start / diffusion_x",
+                    "legacy DDPM sampling has neither",
+                ));
+            }
+            let (beta, alpha, bar) =
+                sde::legacy_ddpm_tables(self.schedule, self.cfg.diffusion.diffusion_steps);
+            let c = Coeffs::legacy(&bar);
+            let mut p = Steps::default();
+            p.ops.push(Op::Start {
+                ref_coef: None,
+                noise: temperature,
+            });
+            sde::legacy_ddpm(
+                &mut p,
+                &c,
+                &beta,
+                &alpha,
+                &bar,
+                self.cfg.diffusion.predict_noise,
+            );
+            return Ok((c, p));
         }
         if class == SdeClass::Edm {
             // Legacy EDM: no temperature, warm start, Diffusion-X or step schedule.
@@ -902,7 +935,7 @@ impl CleanDiffuser {
                 }
                 Coeffs::continuous(&schedule.continuous(eps, hi, steps + 1), self.schedule)
             }
-            SdeClass::Edm => unreachable!("returned above"),
+            SdeClass::Edm | SdeClass::Ddpm => unreachable!("returned above"),
             SdeClass::ContinuousRectifiedFlow => {
                 let final_t = match warm_level {
                     None => {
@@ -1111,6 +1144,8 @@ impl CleanDiffuser {
         let predict_noise = self.cfg.diffusion.predict_noise;
         let flow = self.cfg.diffusion.class == SdeClass::ContinuousRectifiedFlow;
         let sigma_data = self.cfg.diffusion.edm.map_or(0.5, |e| e.sigma_data);
+        // Legacy DDPM has no final clamp (spec §5.4).
+        let legacy = self.cfg.diffusion.class == SdeClass::Ddpm;
         let mut evals = 0;
         let last = prog.ops.len() - 1;
         for (j, op) in prog.ops.iter().enumerate() {
@@ -1183,7 +1218,8 @@ impl CleanDiffuser {
                     };
                     let flags = ((predict_noise as u32) * PREDICT_NOISE)
                         | if flow { VELOCITY } else { 0 }
-                        | if j == last { FINAL_CLAMP } else { 0 }
+                        | if legacy { LEGACY_DDPM } else { 0 }
+                        | if j == last && !legacy { FINAL_CLAMP } else { 0 }
                         | if *keep_x0 { KEEP_X0 } else { 0 };
                     let mut p = words(
                         1,

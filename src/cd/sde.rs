@@ -268,7 +268,12 @@ impl Coeffs {
         Self::from_parts(vec![0; t.len()], time, alpha, sigma)
     }
 
-    fn from_parts(k: Vec<usize>, time: Vec<NetTime>, alpha: Vec<f32>, sigma: Vec<f32>) -> Self {
+    pub(crate) fn from_parts(
+        k: Vec<usize>,
+        time: Vec<NetTime>,
+        alpha: Vec<f32>,
+        sigma: Vec<f32>,
+    ) -> Self {
         let logsnr: Vec<f32> = alpha
             .iter()
             .zip(&sigma)
@@ -395,10 +400,101 @@ impl Steps {
     }
 }
 
-/// Legacy `EDM.set_sample_steps`: `sigma_i = (smax^(1/rho) + i/N (smin^(1/rho)
-/// - smax^(1/rho)))^rho`, i = 0..N (sigma_N = sigma_min, not 0), in f32 as
-/// torch evaluates it (Python-float constants rounded where they meet the
-/// tensor).
+/// Legacy `DDPM`'s tables (ddpm.py, utils.py): betas in f64 (`cosine_beta_schedule`:
+/// `f = cos((k/T + s)/(1 + s) pi/2)^2`, `beta = 1 - abar_k / abar_{k-1}`
+/// clipped at 0.999; `linear_beta_schedule`: linspace(1e-4, 0.02, T)),
+/// then in f32 `alpha = 1 - beta` and `bar_alpha = cumprod(alpha)`.
+pub fn legacy_ddpm_tables(
+    beta_schedule: NoiseSchedule,
+    t: usize,
+) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    let beta: Vec<f32> = match beta_schedule {
+        NoiseSchedule::Cosine => {
+            let s = 0.008f64;
+            let f: Vec<f64> = (0..=t)
+                .map(|k| {
+                    let c =
+                        ((k as f64 / t as f64 + s) / (1.0 + s) * std::f64::consts::PI / 2.0).cos();
+                    c * c
+                })
+                .collect();
+            let abar: Vec<f64> = f.iter().map(|v| v / f[0]).collect();
+            (0..t)
+                .map(|k| (1.0 - abar[k + 1] / abar[k]).min(0.999) as f32)
+                .collect()
+        }
+        NoiseSchedule::Linear => (0..t)
+            .map(|k| {
+                if t == 1 {
+                    1e-4f32
+                } else {
+                    (1e-4 + (0.02 - 1e-4) * k as f64 / (t - 1) as f64) as f32
+                }
+            })
+            .collect(),
+    };
+    let alpha: Vec<f32> = beta.iter().map(|b| 1.0 - b).collect();
+    let mut bar = Vec::with_capacity(t);
+    let mut acc = 1.0f32;
+    for (k, a) in alpha.iter().enumerate() {
+        acc = if k == 0 { *a } else { acc * a };
+        bar.push(acc);
+    }
+    (beta, alpha, bar)
+}
+
+impl Coeffs {
+    /// Legacy DDPM's levels 0..T-1: alpha = sqrt(bar_alpha), sigma =
+    /// sqrt(1 - bar_alpha) (what its eps clip and x0 use).
+    pub fn legacy(bar_alpha: &[f32]) -> Self {
+        let k: Vec<usize> = (0..bar_alpha.len()).collect();
+        let time = k.iter().map(|&k| NetTime::Int(k as i64)).collect();
+        let a = bar_alpha.iter().map(|b| b.sqrt()).collect();
+        let s = bar_alpha.iter().map(|b| (1.0 - b).sqrt()).collect();
+        Self::from_parts(k, time, a, s)
+    }
+}
+
+/// Legacy `DDPM.sample` (it ignores `sample_steps`): t = T-1 .. 0, with
+/// predict-noise `x = 1/sqrt(alpha) (x - beta/sqrt(1 - abar) eps)` or
+/// predict-x0 `x = 1/(1 - abar) (sqrt(alpha)(1 - abar_p) x + beta sqrt(abar_p) x0)`,
+/// plus `sqrt(beta (1 - abar_p)/(1 - abar)) z` for t > 0. The step kernel's
+/// legacy flag evaluates these in upstream's order: `x: outer, eps: inner`
+/// or `x: outer, x0: x weight, x0_prev: x0 weight`.
+pub fn legacy_ddpm(
+    p: &mut Steps,
+    c: &Coeffs,
+    beta: &[f32],
+    alpha: &[f32],
+    bar: &[f32],
+    predict_noise: bool,
+) {
+    for t in (0..beta.len()).rev() {
+        let (b, a, ab) = (beta[t], alpha[t], bar[t]);
+        let abp = if t > 0 { bar[t - 1] } else { 1.0 };
+        let u = if predict_noise {
+            Update {
+                x: 1.0 / a.sqrt(),
+                eps: b / (1.0 - ab).sqrt(),
+                ..Default::default()
+            }
+        } else {
+            Update {
+                x: 1.0 / (1.0 - ab),
+                x0: a.sqrt() * (1.0 - abp),
+                x0_prev: b * abp.sqrt(),
+                ..Default::default()
+            }
+        };
+        let z = (t != 0).then(|| (b * (1.0 - abp) / (1.0 - ab)).sqrt());
+        p.step(c, t, Update { z, ..u }, false);
+    }
+}
+
+/// Legacy `EDM.set_sample_steps`: sigma_i = (smax^(1/rho) + (i/N) (smin^(1/rho)
+/// minus smax^(1/rho)))^rho for i = 0..N (sigma_N = sigma_min, not 0), in
+/// f32 as torch evaluates it: Python-float constants are rounded where they
+/// meet the tensor.
 pub fn edm_sigmas(n: usize, sigma_min: f64, sigma_max: f64, rho: f64) -> Vec<f32> {
     let a = sigma_max.powf(1.0 / rho);
     let b = (sigma_min.powf(1.0 / rho) - a) as f32;

@@ -219,10 +219,11 @@ pub fn convert_cleandiffuser(
         "ContinuousDiffusionSDE" => SdeClass::ContinuousDiffusionSDE,
         "ContinuousRectifiedFlow" => SdeClass::ContinuousRectifiedFlow,
         "EDM" => SdeClass::Edm,
+        "DDPM" => SdeClass::Ddpm,
         _ => {
             return Err(bad(format!(
                 "diffusion class {dclass:?} is not supported: expected DiscreteDiffusionSDE, \
-                 ContinuousDiffusionSDE, ContinuousRectifiedFlow or EDM"
+                 ContinuousDiffusionSDE, ContinuousRectifiedFlow, EDM or DDPM"
             )))
         }
     };
@@ -268,8 +269,8 @@ pub fn convert_cleandiffuser(
         edm,
         class: sde_class,
         diffusion_steps: match (sde_class, o.diffusion_steps) {
-            (SdeClass::DiscreteDiffusionSDE, Some(t)) => t,
-            (SdeClass::DiscreteDiffusionSDE, None) => {
+            (SdeClass::DiscreteDiffusionSDE | SdeClass::Ddpm, Some(t)) => t,
+            (SdeClass::DiscreteDiffusionSDE | SdeClass::Ddpm, None) => {
                 usize_kw("diffusion", "diffusion_steps", Some(1000))?
             }
             _ => 0,
@@ -286,7 +287,9 @@ pub fn convert_cleandiffuser(
         },
         noise_schedule: match &o.noise_schedule {
             Some(s) => s.clone(),
+            // Legacy DDPM calls it beta_schedule.
             None => kw("diffusion", "noise_schedule")
+                .or(kw("diffusion", "beta_schedule"))
                 .and_then(Value::as_str)
                 .unwrap_or("cosine")
                 .to_string(),
@@ -302,6 +305,8 @@ pub fn convert_cleandiffuser(
     let solver = o.solver.clone().unwrap_or_else(|| {
         if matches!(sde_class, SdeClass::ContinuousRectifiedFlow | SdeClass::Edm) {
             "euler".into()
+        } else if sde_class == SdeClass::Ddpm {
+            "ddpm".into()
         } else if edp {
             "ode_dpmsolver++_2M".into()
         } else if dit {
@@ -317,8 +322,11 @@ pub fn convert_cleandiffuser(
     } else {
         5
     });
-    if sde_class == SdeClass::DiscreteDiffusionSDE {
-        steps = steps.min(diffusion.diffusion_steps);
+    match sde_class {
+        SdeClass::DiscreteDiffusionSDE => steps = steps.min(diffusion.diffusion_steps),
+        // Legacy DDPM always runs its T levels.
+        SdeClass::Ddpm => steps = diffusion.diffusion_steps,
+        _ => {}
     }
     if steps == 0 || steps > MAX_STEPS {
         return Err(bad(format!(
