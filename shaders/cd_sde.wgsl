@@ -46,6 +46,9 @@ struct Params {
     seg: u32,       // a sample is per / seg network rows of seg values (a
                     // sequence model's tokens); 0: one row (seg = per)
     in_scale: f32,  // the network input is in_scale x
+    inv_off: u32,   // NONE, or (last step) where token 1 of each sample goes:
+    inv_ld: u32,    // columns seg.. of row `row` (stride inv_ld) of the inverse
+                    // dynamics' input [obs, next obs]
 }
 
 const NONE: u32 = 0xffffffffu;
@@ -157,6 +160,9 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
         x = min(max(x, state[p.lo_off + j]), state[p.lo_off + p.per + j]);
     }
     state[p.x_off + e] = x;
+    if (p.inv_off != NONE && tok == 1u) {
+        state[p.inv_off + row * p.inv_ld + seg + col] = x;
+    }
     for (var h = 0u; h < p.passes; h++) {
         let r = h * p.rows + row;
         xin[(r * net_rows + tok) * p.ldx + col] = p.in_scale * x;

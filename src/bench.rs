@@ -267,6 +267,7 @@ pub fn bench_cd(
         init_noise: None,
         step_noise: None,
         seed: 0,
+        obs: None,
     };
     let (out, times) = time_calls(warmup, min_iters, max_iters, min_seconds, || {
         cd.sample(&req)

@@ -30,7 +30,7 @@ fn cli_samples_a_decision_diffuser_dit_with_inpainting() {
     let dir = model.parent().unwrap().to_path_buf();
     let case = fixtures().join("cleandiffuser/cases/dd_small_ddim20_w1.2");
     let input = read(&case.join("input.safetensors"));
-    let keep: BTreeMap<String, Tensor> = ["condition", "prior", "fix_mask", "init_noise"]
+    let keep: BTreeMap<String, Tensor> = ["condition", "prior", "fix_mask", "init_noise", "obs"]
         .iter()
         .map(|k| (k.to_string(), input[*k].clone()))
         .collect();
@@ -56,6 +56,10 @@ fn cli_samples_a_decision_diffuser_dit_with_inpainting() {
     assert_eq!(got["x0"].shape, [3, 8, 5]);
     let err = max_abs_diff(&got["x0"].data, &want["x0"].data);
     assert!(err < 1e-5, "{err:.2e}");
+    // The inverse dynamics' action from obs and the plan's row 1.
+    assert_eq!(got["action"].shape, [3, 3]);
+    let err = max_abs_diff(&got["action"].data, &want["action"].data);
+    assert!(err < 1e-5, "action {err:.2e}");
     // Row 0 of every sample is the prior (fix_mask).
     for s in 0..3 {
         assert_eq!(
@@ -110,6 +114,21 @@ fn mismatched_solvers_and_inputs_are_typed_errors() {
             assert_eq!(name, "fix_mask");
             assert!(reason.contains("[8, 5]"), "{reason}");
         }
+        other => panic!("{:?}", other.map(|o| o.x0.len())),
+    }
+    // obs is for a model with inverse dynamics, and must be [n, o_dim].
+    match rf.sample(&CdRequest {
+        obs: Some(&[0.0; 10]),
+        ..ok.clone()
+    }) {
+        Err(Error::BadInput { name, .. }) => assert_eq!(name, "obs"),
+        other => panic!("{:?}", other.map(|o| o.x0.len())),
+    }
+    match dd.sample(&CdRequest {
+        obs: Some(&[0.0; 9]),
+        ..ok.clone()
+    }) {
+        Err(Error::BadInput { name, .. }) => assert_eq!(name, "obs"),
         other => panic!("{:?}", other.map(|o| o.x0.len())),
     }
     // Both processes sample, with a seed, and repeat without allocating.

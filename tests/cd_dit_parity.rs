@@ -144,6 +144,8 @@ fn run(names: &[String]) {
                 fix_mask: case.input.get("fix_mask").map(|t| &t.data[..]),
                 init_noise: Some(&case.input["init_noise"].data),
                 step_noise: Some(case.input.get("step_noise").map_or(&[][..], |t| &t.data)),
+                // The planner's inverse dynamics (DD): invdyn(obs, x0[:, 1]).
+                obs: m.invdyn.as_ref().map(|_| &case.input["obs"].data[..]),
                 ..Default::default()
             })
             .unwrap_or_else(|err| panic!("sample {name}: {err}"));
@@ -181,6 +183,14 @@ fn run(names: &[String]) {
                 failures.push(format!("{name}: schedule_t differs by {d:.2e}"));
             }
         }
+        let mut action_err = None;
+        if let Some(a) = &out.action {
+            let d = max_abs_diff(a, &e["action"].data);
+            action_err = Some(d);
+            if d.is_nan() || d > 1e-5 {
+                failures.push(format!("{name}: action {d:.2e}"));
+            }
+        }
         let err = max_abs_diff(&out.x0, &e["x0"].data);
         let amp = case.json["checks"]["x0_change_for_1e-6_input_noise"]
             .as_f64()
@@ -190,7 +200,10 @@ fn run(names: &[String]) {
         // (about 1.5e-6 here) goes through every step and the CFG weights
         // (dd_cosine_small_ddim10_w1.5: 10 steps at w = 1.5, response 5.1e-6).
         let tol = (3.0 * amp as f32).max(1e-5);
-        println!("{name}: x0 max abs {err:.2e} (tol {tol:.1e}), network {net_err:.2e}");
+        println!(
+            "{name}: x0 max abs {err:.2e} (tol {tol:.1e}), network {net_err:.2e}{}",
+            action_err.map_or(String::new(), |d| format!(", action {d:.2e}"))
+        );
         if err.is_nan() || err > tol {
             failures.push(format!("{name}: x0 {err:.2e} > {tol:.1e}"));
         }

@@ -27,6 +27,7 @@ fn model(cfg: &Dit1dConfig, seed: u64) -> (ModelMeta, BTreeMap<String, Tensor>) 
     let mut rng = Rng(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1);
     let backbone = BackboneConfig::Dit(cfg.clone());
     let cd = CdConfig {
+        invdyn: None,
         backbone,
         diffusion: SdeConfig {
             class: SdeClass::ContinuousDiffusionSDE,

@@ -507,8 +507,9 @@ fn sample_dd(
 
 /// A CleanDiffuser policy or planner: `condition` [n, cond] (and optionally
 /// `prior` [n, ...sample] with `fix_mask` [...sample], `init_noise`
-/// [n, ...sample], `step_noise` [draws - 1, n, ...sample]) in, `x0`
-/// [n, ...sample] out. `--schedule` is its `sample_step_schedule`.
+/// [n, ...sample], `step_noise` [draws - 1, n, ...sample], `obs` [n, o] for
+/// a planner's inverse dynamics) in, `x0` [n, ...sample] (and `action`
+/// [n, a]) out. `--schedule` is its `sample_step_schedule`.
 fn sample_cd(
     file: &scoreflow::weights::ModelFile,
     input: &Path,
@@ -525,7 +526,14 @@ fn sample_cd(
     let tensors = read_inputs(input)?;
     only_inputs(
         &tensors,
-        &["condition", "prior", "fix_mask", "init_noise", "step_noise"],
+        &[
+            "condition",
+            "prior",
+            "fix_mask",
+            "init_noise",
+            "step_noise",
+            "obs",
+        ],
         " of a CleanDiffuser model",
     )?;
     let cond = tensors
@@ -558,6 +566,7 @@ fn sample_cd(
         step_schedule,
         prior: tensors.get("prior").map(|t| t.data.as_slice()),
         fix_mask: tensors.get("fix_mask").map(|t| t.data.as_slice()),
+        obs: tensors.get("obs").map(|t| t.data.as_slice()),
         w_cfg: args.guidance,
         init_noise: tensors.get("init_noise").map(|t| t.data.as_slice()),
         step_noise: tensors.get("step_noise").map(|t| t.data.as_slice()),
@@ -574,6 +583,15 @@ fn sample_cd(
             data: out.x0,
         },
     );
+    if let (Some(action), Some(inv)) = (out.action, &cd.cfg.invdyn) {
+        result.insert(
+            "action".to_string(),
+            Tensor {
+                shape: vec![n, inv.a_dim],
+                data: action,
+            },
+        );
+    }
     write_outputs(output, &result)
 }
 

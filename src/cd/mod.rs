@@ -155,11 +155,38 @@ impl BackboneConfig {
     }
 }
 
+/// `MlpInvDynamic(o_dim, a_dim, hidden_dim, out_activation)`: the Decision
+/// Diffuser pipeline's inverse dynamics, `Mlp(2 o, [h, h], ReLU, out)` on
+/// `[obs, next obs]` (tensors `invdyn.mlp.0.0`, `invdyn.mlp.1.0`, `invdyn.mlp.2`).
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct InvDynConfig {
+    pub o_dim: usize,
+    pub a_dim: usize,
+    pub hidden_dim: usize,
+    /// `Tanh` (upstream's default) or `Identity`.
+    pub out_activation: String,
+}
+
+impl InvDynConfig {
+    fn linears(&self) -> [(String, usize, usize); 3] {
+        let (o, a, h) = (self.o_dim, self.a_dim, self.hidden_dim);
+        [
+            ("invdyn.mlp.0.0".into(), h, 2 * o),
+            ("invdyn.mlp.1.0".into(), h, h),
+            ("invdyn.mlp.2".into(), a, h),
+        ]
+    }
+}
+
 /// `__metadata__.config` of a CleanDiffuser model file.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct CdConfig {
     pub backbone: BackboneConfig,
+    /// The inverse dynamics (Decision Diffuser planners); None: none.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub invdyn: Option<InvDynConfig>,
     pub diffusion: SdeConfig,
     /// The pipeline's sampling temperature (scales the initial noise only).
     #[serde(default = "one")]
@@ -212,6 +239,25 @@ impl CdConfig {
             }
             _ => bad.push("give both x_min and x_max, or neither".into()),
         }
+        if let Some(inv) = &self.invdyn {
+            match &self.backbone {
+                BackboneConfig::Dit(c) if c.in_dim == inv.o_dim && c.horizon >= 2 => {}
+                _ => bad.push(format!(
+                    "invdyn o_dim {} needs a DiT1d planner over states of that width and a \
+                     horizon of at least 2 (its action comes from rows 0 and 1)",
+                    inv.o_dim
+                )),
+            }
+            if inv.a_dim == 0 || inv.hidden_dim == 0 {
+                bad.push("invdyn a_dim and hidden_dim must be positive".into());
+            }
+            if !matches!(inv.out_activation.as_str(), "Tanh" | "Identity") {
+                bad.push(format!(
+                    "invdyn out_activation {:?}: expected Tanh or Identity",
+                    inv.out_activation
+                ));
+            }
+        }
         if !self.temperature.is_finite() {
             bad.push(format!("temperature {} must be finite", self.temperature));
         }
@@ -233,10 +279,15 @@ impl CdConfig {
     }
 
     pub fn expected_tensors(&self) -> Vec<Expected> {
-        match &self.backbone {
+        let mut e = match &self.backbone {
             BackboneConfig::Mlp(c) => c.expected_tensors(),
             BackboneConfig::Dit(c) => c.expected_tensors(),
+        };
+        for (name, n, k) in self.invdyn.iter().flat_map(|i| i.linears()) {
+            e.push(Expected::required(format!("{name}.weight"), &[n, k]));
+            e.push(Expected::required(format!("{name}.bias"), &[n]));
         }
+        e
     }
 }
 
@@ -275,6 +326,9 @@ pub struct CdRequest<'a> {
     /// Keys the GPU's Philox draws when no noise is given: counter (element
     /// of the sample, sample row, draw number).
     pub seed: u64,
+    /// [n, o_dim]: the current observations, for the inverse-dynamics action
+    /// `invdyn(obs, x0[:, 1])` (models with one).
+    pub obs: Option<&'a [f32]>,
 }
 
 #[derive(Clone, Debug)]
@@ -285,6 +339,8 @@ pub struct CdOutput {
     /// (zeros for a continuous process) and the times the network saw.
     pub schedule: Vec<usize>,
     pub schedule_t: Vec<f32>,
+    /// [n, a_dim]: the inverse-dynamics action, when `obs` was given.
+    pub action: Option<Vec<f32>>,
     pub stats: CallStats,
 }
 
@@ -310,12 +366,14 @@ struct Layout {
 }
 
 impl Layout {
-    /// `n` elements of x (samples x per), `per` per sample.
-    fn new(n: usize, per: usize, noise_slots: usize) -> Self {
-        let x = 0;
-        let prev = n;
-        let prior = 2 * n;
-        let bounds = 3 * n + per;
+    /// `n` elements of x (samples x per), `per` per sample, after `inv`
+    /// floats of inverse-dynamics input rows (at offset 0, so a GEMM reads
+    /// them through the whole-buffer binding).
+    fn new(n: usize, per: usize, noise_slots: usize, inv: usize) -> Self {
+        let x = inv;
+        let prev = x + n;
+        let prior = x + 2 * n;
+        let bounds = x + 3 * n + per;
         let reference = bounds + 2 * per;
         let noise = reference + n;
         Layout {
@@ -378,10 +436,52 @@ impl Net {
     }
 }
 
+/// The inverse dynamics on the device.
+pub struct InvDyn {
+    pub cfg: InvDynConfig,
+    /// (weight, bias, out, in) per linear.
+    layers: Vec<(wgpu::Buffer, wgpu::Buffer, usize, usize)>,
+}
+
+impl InvDyn {
+    fn load(gpu: &Gpu, file: &ModelFile, cfg: InvDynConfig) -> Result<Self> {
+        let mut layers = Vec::new();
+        for (name, n, k) in cfg.linears() {
+            let w = &file.get(&format!("{name}.weight"))?.data;
+            let b = &file.get(&format!("{name}.bias"))?.data;
+            let kp = dit1d::pad4(k);
+            let mut padded = vec![0.0; n * kp];
+            for r in 0..n {
+                padded[r * kp..r * kp + k].copy_from_slice(&w[r * k..(r + 1) * k]);
+            }
+            let packed = crate::gpu::gemm::pack_weights(gpu.gemm.family(), &padded, n, kp / 4);
+            layers.push((
+                gpu.upload_weights(&name, &packed)?,
+                gpu.upload_weights(&name, b)?,
+                n,
+                k,
+            ));
+        }
+        Ok(InvDyn { cfg, layers })
+    }
+
+    /// ReLU, ReLU, then the output activation (Tanh: 9, Identity: none).
+    fn epilogue(&self, layer: usize) -> u32 {
+        match (layer, self.cfg.out_activation.as_str()) {
+            (0 | 1, _) => 6,
+            (_, "Tanh") => 9,
+            _ => 0,
+        }
+    }
+}
+
 struct Plan {
     layout: Layout,
     rows: usize,
     bufs: NetBufs,
+    /// The inverse dynamics' hidden and output rows ([n, h], [n, h], [n, a]).
+    inv_bufs: Vec<wgpu::Buffer>,
+    inv_bg: usize,
     state: wgpu::Buffer,
     recorder: Recorder,
     bind_groups: Vec<wgpu::BindGroup>,
@@ -422,6 +522,7 @@ pub struct CleanDiffuser {
     pub sigma_table: Vec<f32>,
     default_solver: Solver,
     temb: wgpu::Buffer,
+    pub invdyn: Option<InvDyn>,
     gemm: GemmCaps,
     plans: Mutex<HashMap<PlanKey, Arc<Mutex<Plan>>>>,
 }
@@ -500,7 +601,12 @@ impl CleanDiffuser {
                 gpu.storage("cd unused time table", 16),
             ),
         };
+        let invdyn = match &cfg.invdyn {
+            Some(c) => Some(InvDyn::load(&gpu, file, c.clone())?),
+            None => None,
+        };
         Ok(CleanDiffuser {
+            invdyn,
             gemm: GemmCaps::of(&gpu),
             gpu,
             meta: file.meta.clone(),
@@ -530,7 +636,11 @@ impl CleanDiffuser {
         }
         let gpu = &self.gpu;
         let per = self.cfg.backbone.per();
-        let layout = Layout::new(key.n * per, per, key.noise_slots);
+        let inv_len = self
+            .invdyn
+            .as_ref()
+            .map_or(0, |i| key.n * dit1d::pad4(2 * i.cfg.o_dim));
+        let layout = Layout::new(key.n * per, per, key.noise_slots, inv_len);
         let rows = key.n * key.passes;
         let net_bytes = match &self.net {
             Net::Mlp(m) => rows as u64 * m.bytes_per_row(),
@@ -550,10 +660,23 @@ impl CleanDiffuser {
             Net::Dit(d) => NetBufs::Dit(d.buffers(gpu, rows, key.evals)),
         };
         let state = gpu.storage("cd sampler state", layout.total as u64 * 4);
+        let inv_bufs = self
+            .invdyn
+            .iter()
+            .flat_map(|i| i.layers.iter().map(|l| l.2))
+            .map(|width| {
+                gpu.storage(
+                    "cd inverse dynamics",
+                    (key.n * dit1d::pad4(width) * 4) as u64,
+                )
+            })
+            .collect();
         let mut plan = Plan {
             layout,
             rows,
             bufs,
+            inv_bufs,
+            inv_bg: 0,
             state,
             recorder: Recorder::new(gpu.clone(), 64),
             bind_groups: Vec::new(),
@@ -585,6 +708,22 @@ impl CleanDiffuser {
         plan.rng_bg = plan.bind_groups.len();
         plan.bind_groups
             .push(gpu.bind(Kernel::Rng, params, &[&plan.state]));
+        // Inverse dynamics: [obs, x0 row 1] rows at the state's offset 0.
+        plan.inv_bg = plan.bind_groups.len();
+        if let Some(inv) = &self.invdyn {
+            for (i, (w, b, _, _)) in inv.layers.iter().enumerate() {
+                let src = if i == 0 {
+                    &plan.state
+                } else {
+                    &plan.inv_bufs[i - 1]
+                };
+                plan.bind_groups.push(gpu.bind(
+                    Kernel::Linear,
+                    params,
+                    &[src, w, b, &plan.inv_bufs[i]],
+                ));
+            }
+        }
     }
 
     /// The MLP's input rows: condition on the conditional half, zeros on
@@ -1044,6 +1183,19 @@ impl CleanDiffuser {
                 "give init_noise with step_noise, or neither (then both are drawn from the seed)",
             )),
         }
+        let inv = match (&self.invdyn, r.obs) {
+            (_, None) => None,
+            (Some(i), Some(o)) => {
+                check_len("obs", o, n * i.cfg.o_dim, "[n, o_dim]")?;
+                Some(i)
+            }
+            (None, Some(_)) => {
+                return Err(Error::input(
+                    "obs",
+                    "this model has no inverse dynamics (its action comes from the plan)",
+                ))
+            }
+        };
         let injected = r.init_noise.is_some();
         // w = 1: the conditional pass alone; w = 0: the unconditional one.
         let (passes, conditional) = if w == 1.0 {
@@ -1096,6 +1248,15 @@ impl CleanDiffuser {
             }
             _ => NONE,
         };
+        if let (Some(i), Some(o)) = (inv, r.obs) {
+            // [obs, next obs] rows; the last step fills the next-obs half.
+            let (od, ld) = (i.cfg.o_dim, dit1d::pad4(2 * i.cfg.o_dim));
+            let mut rows = vec![0.0f32; n * ld];
+            for k in 0..n {
+                rows[k * ld..k * ld + od].copy_from_slice(&o[k * od..(k + 1) * od]);
+            }
+            q.write_buffer(&plan.state, 0, bytemuck::cast_slice(&rows));
+        }
         if let Some(ws) = r.warm_start {
             write(l.reference, ws.reference);
         }
@@ -1173,6 +1334,9 @@ impl CleanDiffuser {
                 v.extend(f.iter().map(|x| x.to_bits()));
                 v.push(seg as u32);
                 v.push(in_scale.to_bits());
+                // The inverse dynamics' input (at state offset 0) on the last op.
+                v.push(if inv.is_some() && j == last { 0 } else { NONE });
+                v.push(inv.map_or(0, |i| dit1d::pad4(2 * i.cfg.o_dim)) as u32);
                 v
             };
             // EDM's network input is c_in x at the next evaluation's sigma.
@@ -1268,15 +1432,47 @@ impl CleanDiffuser {
                 }
             }
         }
+        // action = invdyn(obs, x0[:, 1]): Linear-ReLU, Linear-ReLU, Linear-Tanh.
+        let mut act_bytes = None;
+        if let Some(i) = inv {
+            for (k, (_, _, out, width)) in i.layers.iter().enumerate() {
+                let gp = crate::gpu::gemm::plan(&self.gemm, n, *out, *width);
+                let words = gp.params(
+                    n,
+                    *out,
+                    *width,
+                    dit1d::pad4(*width) / 4,
+                    dit1d::pad4(*out),
+                    i.epilogue(k),
+                );
+                let mut d = Dispatch::new(
+                    Kernel::Linear,
+                    plan.inv_bg + k,
+                    &words,
+                    gp.invocations(n, *out),
+                );
+                d.variant = crate::gpu::gemm::pipeline_key(&words);
+                ds.push(d);
+            }
+            act_bytes = Some((n * dit1d::pad4(i.cfg.a_dim) * 4) as u64);
+        }
         if !plan.recorder.ensure_capacity(ds.len() as u64) {
             self.rebind(plan);
             // Bind group indices are stable across a rebind.
         }
-        let x0 = plan.recorder.run(
-            &plan.bind_groups,
-            &ds,
-            &[(&plan.state, l.x as u64 * 4, nn as u64 * 4)],
-        )?;
+        let mut outputs = vec![(&plan.state, l.x as u64 * 4, nn as u64 * 4)];
+        if let Some(bytes) = act_bytes {
+            outputs.push((&plan.inv_bufs[2], 0, bytes));
+        }
+        let mut read = plan.recorder.run(&plan.bind_groups, &ds, &outputs)?;
+        let action = inv.map(|i| {
+            let (a, la) = (i.cfg.a_dim, dit1d::pad4(i.cfg.a_dim));
+            let rows = read.split_off(n * per);
+            (0..n)
+                .flat_map(|k| rows[k * la..k * la + a].to_vec())
+                .collect()
+        });
+        let x0 = read;
         let mut stats = plan.recorder.stats;
         stats.evals = prog.evaluations();
         stats.chunks = 1;
@@ -1292,6 +1488,7 @@ impl CleanDiffuser {
                 })
                 .collect(),
             schedule: coeffs.k,
+            action,
             stats,
         })
     }

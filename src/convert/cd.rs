@@ -9,7 +9,9 @@
 //! `diffusion.*` tensors are kept; `IdentityCondition` has none.
 
 use super::pickle::{read_safetensors_state_dict, read_torch_zip_entry};
-use crate::cd::{BackboneConfig, CdConfig, EdmConfig, SdeClass, SdeConfig, MAX_STEPS};
+use crate::cd::{
+    BackboneConfig, CdConfig, EdmConfig, InvDynConfig, SdeClass, SdeConfig, MAX_STEPS,
+};
 use crate::error::{Error, Result};
 use crate::model::cd_mlp::{CdMlpConfig, MlpKind};
 use crate::model::dit1d::{ConditionConfig, Dit1dConfig, DitClass, TimeEmbedding};
@@ -333,7 +335,25 @@ pub fn convert_cleandiffuser(
             "sampling steps {steps}: expected 1 to {MAX_STEPS}"
         )));
     }
+    // The Decision Diffuser pipeline's inverse dynamics, when the folder has it.
+    let invdyn = match mj.get("invdyn").filter(|v| !v.is_null()) {
+        Some(v) if dir.join("invdyn.safetensors").is_file() => {
+            let get = |k: &str| {
+                v[k].as_u64()
+                    .map(|x| x as usize)
+                    .ok_or_else(|| bad(format!("invdyn.{k} = {}: expected an integer", v[k])))
+            };
+            Some(InvDynConfig {
+                o_dim: get("o_dim")?,
+                a_dim: get("a_dim")?,
+                hidden_dim: get("hidden_dim")?,
+                out_activation: v["out_activation"].as_str().unwrap_or("Tanh").to_string(),
+            })
+        }
+        _ => None,
+    };
     let cfg = CdConfig {
+        invdyn,
         backbone,
         diffusion,
         temperature: o.temperature.unwrap_or(0.5),
@@ -366,10 +386,21 @@ pub fn convert_cleandiffuser(
     let expected = cfg.expected_tensors();
     // The network's tensors (backbone and condition net): any the config
     // does not expect is reported with the missing and misshapen ones.
-    let tensors: BTreeMap<String, Tensor> = all
+    let mut tensors: BTreeMap<String, Tensor> = all
         .into_iter()
         .filter(|(k, _)| k.starts_with("diffusion.") || k.starts_with("condition."))
         .collect();
+    if cfg.invdyn.is_some() {
+        // `invdyn.save` = `Mlp.state_dict()`: keys mlp.*, kept under invdyn.
+        let path = dir.join("invdyn.safetensors");
+        let bytes = std::fs::read(&path).map_err(|source| Error::Io {
+            path: path.clone(),
+            source,
+        })?;
+        for (k, v) in read_safetensors_state_dict(&path, &bytes)? {
+            tensors.insert(format!("invdyn.{k}"), v);
+        }
+    }
     let file = ModelFile {
         path: dir.to_path_buf(),
         meta: meta.clone(),
