@@ -211,10 +211,31 @@ impl CdConfig {
             SdeClass::DiscreteDiffusionSDE | SdeClass::Ddpm if d.diffusion_steps < 2 => bad.push(
                 format!("diffusion_steps {} must be at least 2", d.diffusion_steps),
             ),
-            SdeClass::ContinuousDiffusionSDE if matches!(self.backbone, BackboneConfig::Mlp(_)) => {
-                bad.push("IDQLMlp / DQLMlp embed integer steps: use DiscreteDiffusionSDE".into())
-            }
             _ => {}
+        }
+        if d.class == SdeClass::Edm
+            && d.edm.is_none_or(|e| {
+                !(e.sigma_data > 0.0
+                    && e.sigma_min > 0.0
+                    && e.sigma_max > e.sigma_min
+                    && e.sigma_max.is_finite()
+                    && e.rho > 0.0
+                    && e.rho.is_finite())
+            })
+        {
+            bad.push(
+                "EDM needs edm {sigma_data, sigma_min, sigma_max, rho}: all positive and \
+                 finite, sigma_max > sigma_min"
+                    .into(),
+            );
+        }
+        // The MLPs tabulate integer-step embeddings at load.
+        let discrete = matches!(d.class, SdeClass::DiscreteDiffusionSDE | SdeClass::Ddpm);
+        if !discrete && matches!(self.backbone, BackboneConfig::Mlp(_)) {
+            bad.push(format!(
+                "IDQLMlp / DQLMlp embed integer steps: use DiscreteDiffusionSDE or DDPM, not {:?}",
+                d.class
+            ));
         }
         if let Err(e) = d.noise_schedule.parse::<NoiseSchedule>() {
             bad.push(e.to_string());
