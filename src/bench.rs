@@ -122,30 +122,63 @@ fn row(
 /// one warm-up), the per-call sum of each kernel's dispatches, median over
 /// calls, in milliseconds; null where the adapter has no timestamps.
 pub fn profile(model: &Model, s: &BenchSetting, calls: usize) -> Result<serde_json::Value> {
-    if !model.gpu().timestamps {
-        return Ok(serde_json::Value::Null);
-    }
     let (obs, goal) = inputs(model, s.batch);
     let req = request(&obs, &goal, s);
-    model.sample(&req)?;
-    model.set_profiling(true);
+    profile_calls(
+        model.gpu().timestamps,
+        calls,
+        |on| model.set_profiling(on),
+        || Ok(model.sample(&req)?.profile),
+    )
+}
+
+/// [`profile`] for a CleanDiffuser model at `batch` and `guidance`.
+pub fn profile_cd(
+    cd: &crate::cd::CleanDiffuser,
+    batch: usize,
+    guidance: f32,
+    calls: usize,
+) -> Result<serde_json::Value> {
+    let condition = cd_condition(cd, batch);
+    let req = cd_request(&condition, batch, guidance);
+    profile_calls(
+        cd.gpu().timestamps,
+        calls,
+        |on| cd.set_profiling(on),
+        || Ok(cd.sample(&req)?.profile),
+    )
+}
+
+/// Runs one warm-up call, then `calls` with profiling on; per-kernel and
+/// total device milliseconds, medians over the calls.
+fn profile_calls(
+    timestamps: bool,
+    calls: usize,
+    set: impl Fn(bool),
+    mut run: impl FnMut() -> Result<Vec<(crate::gpu::Kernel, u32, f64)>>,
+) -> Result<serde_json::Value> {
+    if !timestamps {
+        return Ok(serde_json::Value::Null);
+    }
+    run()?;
+    set(true);
     let mut per_kernel: std::collections::BTreeMap<String, Vec<f64>> = Default::default();
     let mut totals = Vec::new();
     let result = (|| {
         for _ in 0..calls.max(1) {
-            let out = model.sample(&req)?;
+            let profile = run()?;
             let mut sums: std::collections::BTreeMap<String, f64> = Default::default();
-            for (kernel, _, secs) in &out.profile {
+            for (kernel, _, secs) in &profile {
                 *sums.entry(format!("{kernel:?}")).or_default() += secs;
             }
-            totals.push(out.profile.iter().map(|p| p.2).sum::<f64>());
+            totals.push(profile.iter().map(|p| p.2).sum::<f64>());
             for (k, v) in sums {
                 per_kernel.entry(k).or_default().push(v);
             }
         }
         Ok(())
     })();
-    model.set_profiling(false);
+    set(false);
     result?;
     let median_ms = |mut v: Vec<f64>| {
         v.sort_by(|a, b| a.partial_cmp(b).unwrap());
@@ -237,6 +270,24 @@ pub fn bench_dd(
 /// [`bench`] for a CleanDiffuser model: `batch` samples (states x
 /// candidates) through the file's default solver and steps at guidance
 /// `w_cfg` per call, with the same fields (`guidance` is w_cfg).
+/// A deterministic condition input for `batch` samples.
+fn cd_condition(cd: &crate::cd::CleanDiffuser, batch: usize) -> Vec<f32> {
+    let o = cd.cfg.backbone.cond_dim();
+    (0..batch * o)
+        .map(|i| ((i % 97) as f32 / 48.5) - 1.0)
+        .collect()
+}
+
+/// The file's sampler, steps and temperature at `guidance`, GPU noise.
+fn cd_request(condition: &[f32], batch: usize, guidance: f32) -> crate::cd::CdRequest<'_> {
+    crate::cd::CdRequest {
+        condition,
+        n: batch,
+        w_cfg: Some(guidance),
+        ..Default::default()
+    }
+}
+
 #[allow(clippy::too_many_arguments)]
 pub fn bench_cd(
     cd: &crate::cd::CleanDiffuser,
@@ -248,27 +299,8 @@ pub fn bench_cd(
     max_iters: usize,
     min_seconds: f64,
 ) -> Result<serde_json::Value> {
-    let o = cd.cfg.backbone.cond_dim();
-    let condition: Vec<f32> = (0..batch * o)
-        .map(|i| ((i % 97) as f32 / 48.5) - 1.0)
-        .collect();
-    let req = crate::cd::CdRequest {
-        condition: &condition,
-        n: batch,
-        solver: None,
-        steps: None,
-        step_schedule: None,
-        temperature: None,
-        w_cfg: Some(guidance),
-        diffusion_x: 0,
-        warm_start: None,
-        prior: None,
-        fix_mask: None,
-        init_noise: None,
-        step_noise: None,
-        seed: 0,
-        obs: None,
-    };
+    let condition = cd_condition(cd, batch);
+    let req = cd_request(&condition, batch, guidance);
     let (out, times) = time_calls(warmup, min_iters, max_iters, min_seconds, || {
         cd.sample(&req)
     })?;

@@ -162,7 +162,7 @@ enum Command {
     },
     /// Write a model file with random weights at a published size.
     Synth {
-        /// kitchen or block_push.
+        /// BESO: kitchen or block_push; CleanDiffuser DiT1d: dd_hopper or dp_pusht_dit.
         preset: String,
         #[arg(short, long)]
         output: PathBuf,
@@ -248,8 +248,17 @@ fn run(cli: Cli) -> Result<()> {
             if scoreflow::cd::ARCHITECTURES.contains(&arch) {
                 let cd = scoreflow::cd::CleanDiffuser::from_file(gpu, &file)?;
                 for (b, g) in settings() {
-                    let row =
+                    let mut row =
                         scoreflow::bench::bench_cd(&cd, &model, b, g, 1, min_iters, 1000, seconds)?;
+                    if profile {
+                        match scoreflow::bench::profile_cd(&cd, b, g, 5)? {
+                            serde_json::Value::Object(p) => row
+                                .as_object_mut()
+                                .expect("bench rows are objects")
+                                .extend(p),
+                            _ => eprintln!("--profile: this adapter has no timestamp queries"),
+                        }
+                    }
                     println!("{row}");
                 }
                 return Ok(());
@@ -288,13 +297,18 @@ fn run(cli: Cli) -> Result<()> {
             output,
             seed,
         } => {
-            let cfg = scoreflow::model::beso_gpt::preset(&preset).ok_or_else(|| {
-                Error::option(
-                    "preset",
-                    format!("{preset:?}: expected kitchen or block_push"),
-                )
-            })?;
-            let (meta, tensors) = scoreflow::model::beso_gpt::random_model(&cfg, seed);
+            let (meta, tensors) = match scoreflow::model::beso_gpt::preset(&preset) {
+                Some(cfg) => scoreflow::model::beso_gpt::random_model(&cfg, seed),
+                None => scoreflow::cd::presets::random_model(&preset, seed).ok_or_else(|| {
+                    Error::option(
+                        "preset",
+                        format!(
+                            "{preset:?}: expected kitchen, block_push, {}",
+                            scoreflow::cd::presets::PRESETS.join(", ")
+                        ),
+                    )
+                })?,
+            };
             scoreflow::weights::write_model(&output, &meta, &tensors)?;
             println!("wrote {}", output.display());
             Ok(())

@@ -12,6 +12,7 @@
 //! submit and one readback.
 
 pub mod critic;
+pub mod presets;
 pub mod sde;
 
 use crate::error::{Error, Result};
@@ -363,6 +364,8 @@ pub struct CdOutput {
     /// [n, a_dim]: the inverse-dynamics action, when `obs` was given.
     pub action: Option<Vec<f32>>,
     pub stats: CallStats,
+    /// With profiling on: (kernel, variant, seconds) per dispatch, in order.
+    pub profile: Vec<(Kernel, u32, f64)>,
 }
 
 #[derive(Clone, Copy, PartialEq, Eq, Hash)]
@@ -545,6 +548,8 @@ pub struct CleanDiffuser {
     temb: wgpu::Buffer,
     pub invdyn: Option<InvDyn>,
     gemm: GemmCaps,
+    /// Time every dispatch of later calls (`CdOutput::profile`).
+    profiling: std::sync::atomic::AtomicBool,
     plans: Mutex<HashMap<PlanKey, Arc<Mutex<Plan>>>>,
 }
 
@@ -627,6 +632,7 @@ impl CleanDiffuser {
             None => None,
         };
         Ok(CleanDiffuser {
+            profiling: Default::default(),
             invdyn,
             gemm: GemmCaps::of(&gpu),
             gpu,
@@ -644,6 +650,13 @@ impl CleanDiffuser {
 
     pub fn gpu(&self) -> &Arc<Gpu> {
         &self.gpu
+    }
+
+    /// Time every dispatch of later `sample` calls with timestamp queries
+    /// (where the adapter has them): `CdOutput::profile`.
+    pub fn set_profiling(&self, on: bool) {
+        self.profiling
+            .store(on, std::sync::atomic::Ordering::Relaxed);
     }
 
     pub fn noise_schedule(&self) -> NoiseSchedule {
@@ -1485,7 +1498,12 @@ impl CleanDiffuser {
         if let Some(bytes) = act_bytes {
             outputs.push((&plan.inv_bufs[2], 0, bytes));
         }
+        plan.recorder.profiling = self.profiling.load(std::sync::atomic::Ordering::Relaxed);
         let mut read = plan.recorder.run(&plan.bind_groups, &ds, &outputs)?;
+        let profile = (ds.iter())
+            .zip(&plan.recorder.profile)
+            .map(|(d, secs)| (d.kernel, d.variant, *secs))
+            .collect();
         let action = inv.map(|i| {
             let (a, la) = (i.cfg.a_dim, dit1d::pad4(i.cfg.a_dim));
             let rows = read.split_off(n * per);
@@ -1511,6 +1529,7 @@ impl CleanDiffuser {
             schedule: coeffs.k,
             action,
             stats,
+            profile,
         })
     }
 }

@@ -1,0 +1,149 @@
+//! CleanDiffuser DiT1d models at the pipelines' published sizes with random
+//! weights (`scoreflow synth dd_hopper`): benchmarks and checks of sizes no
+//! fixture ships (docs/cleandiffuser.md §4).
+
+use super::{BackboneConfig, CdConfig, InvDynConfig, SdeClass, SdeConfig};
+use crate::model::dit1d::{ConditionConfig, Dit1dConfig, DitClass, TimeEmbedding};
+use crate::weights::{DiffusionDefaults, ModelMeta, Tensor, FORMAT_VERSION};
+use std::collections::BTreeMap;
+
+/// The preset names.
+pub const PRESETS: &[&str] = &["dd_hopper", "dp_pusht_dit"];
+
+/// (config, sampler, steps, guidance) of a preset.
+fn preset(name: &str) -> Option<(CdConfig, &'static str, usize, f32)> {
+    let dit = |in_dim, emb_dim, d_model, n_heads, depth, horizon, condition| Dit1dConfig {
+        class: DitClass::DiT1d,
+        in_dim,
+        emb_dim,
+        d_model,
+        n_heads,
+        depth,
+        horizon,
+        timestep_emb_type: TimeEmbedding::Fourier,
+        condition: Some(condition),
+    };
+    let sde = |class, noise_schedule: &str, bounds: Option<usize>| SdeConfig {
+        class,
+        diffusion_steps: 0,
+        predict_noise: true,
+        noise_schedule: noise_schedule.into(),
+        x_min: bounds.map(|n| vec![-1.0; n]),
+        x_max: bounds.map(|n| vec![1.0; n]),
+        edm: None,
+    };
+    match name {
+        // dd_d4rl_mujoco.py, hopper: DiT1d(11, 128, 320, 10 heads, depth 2),
+        // horizon 32, return condition MLP(1 -> 128, [128], SiLU), linear
+        // ContinuousDiffusionSDE, DDIM 20 at w 1.2; MlpInvDynamic(11, 3, 512).
+        "dd_hopper" => Some((
+            CdConfig {
+                backbone: BackboneConfig::Dit(dit(
+                    11,
+                    128,
+                    320,
+                    10,
+                    2,
+                    32,
+                    ConditionConfig::Mlp {
+                        in_dim: 1,
+                        hidden_dims: vec![128],
+                        act: "SiLU".into(),
+                    },
+                )),
+                invdyn: Some(InvDynConfig {
+                    o_dim: 11,
+                    a_dim: 3,
+                    hidden_dim: 512,
+                    out_activation: "Tanh".into(),
+                }),
+                diffusion: sde(SdeClass::ContinuousDiffusionSDE, "linear", None),
+                temperature: 0.5,
+            },
+            "ddim",
+            20,
+            1.2,
+        )),
+        // dp_pusht.py with nn=dit: DiT1d(2, 128, 320, 10 heads, depth 2),
+        // horizon 10, obs condition MLP(2 x 5 -> 256 -> 128, ReLU); the
+        // DDPM-trained net sampled by DiscreteDiffusionSDE-style DDIM is
+        // not a pipeline default, so this uses the continuous SDE with DDIM.
+        "dp_pusht_dit" => Some((
+            CdConfig {
+                backbone: BackboneConfig::Dit(dit(
+                    2,
+                    128,
+                    320,
+                    10,
+                    2,
+                    10,
+                    ConditionConfig::Mlp {
+                        in_dim: 10,
+                        hidden_dims: vec![256],
+                        act: "ReLU".into(),
+                    },
+                )),
+                invdyn: None,
+                diffusion: sde(SdeClass::ContinuousDiffusionSDE, "linear", Some(20)),
+                temperature: 1.0,
+            },
+            "ddim",
+            20,
+            1.0,
+        )),
+        _ => None,
+    }
+}
+
+/// A model file's metadata and random tensors (deterministic in `seed`).
+pub fn random_model(name: &str, seed: u64) -> Option<(ModelMeta, BTreeMap<String, Tensor>)> {
+    let (cfg, sampler, steps, guidance) = preset(name)?;
+    let mut state = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+    let mut uniform = move || {
+        state ^= state >> 12;
+        state ^= state << 25;
+        state ^= state >> 27;
+        ((state.wrapping_mul(0x2545_F491_4F6C_DD1D) >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+    };
+    let mut tensors = BTreeMap::new();
+    for e in cfg.expected_tensors() {
+        let n: usize = e.shape.iter().product();
+        let fan_in = *e.shape.last().unwrap() as f32;
+        // FourierEmbedding's freqs are randn * 16 upstream; weights ~ 1/sqrt(fan_in).
+        let scale = if e.name.ends_with("freqs") {
+            16.0
+        } else if e.shape.len() == 1 {
+            0.05
+        } else {
+            1.0 / fan_in.sqrt()
+        };
+        let data = (0..n).map(|_| uniform() * scale).collect();
+        tensors.insert(
+            e.name.clone(),
+            Tensor {
+                shape: e.shape.clone(),
+                data,
+            },
+        );
+    }
+    let meta = ModelMeta {
+        format_version: FORMAT_VERSION,
+        architecture: cfg.architecture().into(),
+        config: serde_json::to_value(&cfg).expect("config serialises"),
+        diffusion: DiffusionDefaults {
+            sigma_data: 1.0,
+            sigma_min: 0.0,
+            sigma_max: 0.0,
+            rho: 7.0,
+            sampler: sampler.into(),
+            schedule: "uniform".into(),
+            steps,
+            guidance,
+        },
+        normalizer: Default::default(),
+        source: Some(format!(
+            "random weights at the {name} preset's size (seed {seed})"
+        )),
+    };
+    Some((meta, tensors))
+}
