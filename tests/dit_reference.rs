@@ -320,22 +320,31 @@ fn cfg(d_model: usize, n_heads: usize, horizon: usize, in_dim: usize) -> Dit1dCo
 
 #[test]
 fn dit1d_matches_an_f64_reference_at_unusual_sizes() {
-    // 20 tokens: past the 16-token subgroup attention (portable kernel).
+    // 20 and 32 tokens: the 32-token subgroup attention on lavapipe; 40
+    // tokens: the per-query kernel.
     check(cfg(36, 3, 20, 3), 5, 1);
+    check(cfg(24, 2, 32, 2), 2, 4);
+    check(cfg(16, 2, 40, 2), 2, 5);
     // 7 tokens, head size 5, widths not multiples of 4.
     check(cfg(30, 6, 7, 7), 3, 2);
 }
 
 #[test]
 fn dit1d_portable_kernels_match_too() {
+    // 7 tokens (16-token subgroup attention) and 27 (32-token one).
+    portable_matches(cfg(30, 6, 7, 7), 3);
+    portable_matches(cfg(24, 4, 27, 7), 6);
+}
+
+fn portable_matches(c: Dit1dConfig, seed: u64) {
     let gpu = scoreflow::Gpu::portable(None).unwrap();
-    let c = cfg(30, 6, 7, 7);
-    let (meta, tensors) = model(&c, 3);
+    let (meta, tensors) = model(&c, seed);
     let bytes = model_bytes(&meta, &tensors).unwrap();
     let file = ModelFile::from_bytes("dit reference".into(), &bytes).unwrap();
     let m = CleanDiffuser::from_file(gpu, &file).unwrap();
     let fast = CleanDiffuser::from_file(common::gpu(), &file).unwrap();
-    let x: Vec<f32> = (0..2 * 49)
+    let per = c.horizon * c.in_dim;
+    let x: Vec<f32> = (0..2 * per)
         .map(|i| ((i * 37 % 101) as f32 / 50.0) - 1.0)
         .collect();
     let cond = [0.3f32, -0.2, 0.9, 0.1, 0.5, -0.7];
@@ -344,6 +353,6 @@ fn dit1d_portable_kernels_match_too() {
         .predict_at(&x, NetTime::Float(0.6), Some(&cond))
         .unwrap();
     let d = max_abs_diff(&a, &b);
-    println!("portable vs fast kernels: {d:.2e}");
+    println!("horizon {}: portable vs fast kernels: {d:.2e}", c.horizon);
     assert!(d < 1e-5, "{d:.2e}");
 }

@@ -79,6 +79,15 @@ pub const VARIANTS: &[Variant] = &[
         ),
     },
     Variant {
+        kernel: Kernel::Attention,
+        variant: ATTENTION_SG8X32,
+        file: "attention_sg8x32.wgsl",
+        source: concat!(
+            include_str!("../../shaders/attention_common.wgsl"),
+            include_str!("../../shaders/attention_sg8x32.wgsl")
+        ),
+    },
+    Variant {
         kernel: Kernel::Conv1d,
         variant: CONV1D_SG8,
         file: "conv1d_sg8.wgsl",
@@ -103,6 +112,9 @@ pub const LAYERNORM_SUBGROUP: u32 = 1;
 /// Attention for at most [`ATTENTION_SG8_TOKENS`] tokens, subgroups of exactly 8.
 pub const ATTENTION_SG8: u32 = 1;
 pub const ATTENTION_SG8_TOKENS: usize = 16;
+/// Attention for at most [`ATTENTION_SG8X32_TOKENS`] tokens, subgroups of exactly 8.
+pub const ATTENTION_SG8X32: u32 = 2;
+pub const ATTENTION_SG8X32_TOKENS: usize = 32;
 /// Conv1d with stride 1 and at most [`CONV1D_SG8_TAPS`] taps, and the
 /// k=4 stride-2 pad-1 ConvTranspose1d, subgroups of exactly 8.
 pub const CONV1D_SG8: u32 = 1;

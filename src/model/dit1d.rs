@@ -328,8 +328,9 @@ pub struct Dit1d {
     /// f32(2 pi freqs) (fourier) or the positional frequencies.
     freqs: Vec<f32>,
     pe: wgpu::Buffer,
-    /// The 8-lane subgroup attention kernel runs here (up to 16 tokens).
+    /// The 8-lane subgroup attention kernels run here (up to 16 / 32 tokens).
     attention_sg8: bool,
+    attention_sg8x32: bool,
 }
 
 impl Dit1d {
@@ -579,6 +580,8 @@ impl Dit1d {
             freqs,
             pe,
             attention_sg8: gpu.has_variant(Kernel::Attention, crate::gpu::kernels::ATTENTION_SG8),
+            attention_sg8x32: gpu
+                .has_variant(Kernel::Attention, crate::gpu::kernels::ATTENTION_SG8X32),
         })
     }
 
@@ -840,9 +843,17 @@ impl Dit1d {
                         ],
                         (rows * c.n_heads * t) as u64,
                     );
-                    if t <= crate::gpu::kernels::ATTENTION_SG8_TOKENS && self.attention_sg8 {
-                        // One (row, head) per 8-lane subgroup.
-                        a.variant = crate::gpu::kernels::ATTENTION_SG8;
+                    // One (row, head) per 8-lane subgroup, up to 16 or 32 tokens.
+                    use crate::gpu::kernels as k;
+                    let variant = if t <= k::ATTENTION_SG8_TOKENS && self.attention_sg8 {
+                        Some(k::ATTENTION_SG8)
+                    } else if t <= k::ATTENTION_SG8X32_TOKENS && self.attention_sg8x32 {
+                        Some(k::ATTENTION_SG8X32)
+                    } else {
+                        None
+                    };
+                    if let Some(v) = variant {
+                        a.variant = v;
                         a.invocations = (rows * c.n_heads * 8) as u64;
                     }
                     out.push(a);
