@@ -1,5 +1,5 @@
 //! Long fuzz runs: `cargo run --release --example fuzz -- TARGET [EXECS] [SECONDS] [SEED]`
-//! (TARGET: model_file, request, torch_zip, hydra_config, or `init` to write
+//! (TARGET: model_file, request, cd_request, torch_zip, hydra_config, or `init` to write
 //! the generated seeds into fuzz/corpus). Mutates the corpus, catches
 //! panics, flags executions over 10 s as hangs, saves findings to
 //! fuzz/crashes/, and prints one JSON line of counts.
@@ -51,6 +51,7 @@ fn main() {
         corpus.join("model_file/small_beso.safetensors"),
     )
     .unwrap();
+    let cd_models = fuzz::cd_models(&gpu);
     std::panic::set_hook(Box::new(|_| {}));
     let seed: u64 = args.get(3).and_then(|v| v.parse().ok()).unwrap_or(0x5EED);
     let mut m = Mutator::new(seed);
@@ -65,6 +66,11 @@ fn main() {
             "model_file" => fuzz::model_file(&gpu, &input),
             "request" => {
                 if fuzz::request(&model, &input) {
+                    accepted += 1;
+                }
+            }
+            "cd_request" => {
+                if fuzz::cd_request(&cd_models, &input) {
                     accepted += 1;
                 }
             }

@@ -9,13 +9,221 @@ use crate::weights::ModelFile;
 use std::path::PathBuf;
 use std::sync::Arc;
 
-pub const TARGETS: &[&str] = &["model_file", "request", "torch_zip", "hydra_config"];
+pub const TARGETS: &[&str] = &[
+    "model_file",
+    "request",
+    "cd_request",
+    "torch_zip",
+    "hydra_config",
+];
 
 /// Model files: safetensors header, metadata JSON, tensor table, dtypes,
 /// shapes, offsets; files that parse are also loaded onto the GPU.
 pub fn model_file(gpu: &Arc<Gpu>, data: &[u8]) {
     if let Ok(file) = ModelFile::from_bytes(PathBuf::from("fuzz.safetensors"), data) {
-        let _ = Model::from_file(gpu.clone(), &file);
+        if crate::cd::ARCHITECTURES.contains(&file.meta.architecture.as_str()) {
+            let _ = crate::cd::CleanDiffuser::from_file(gpu.clone(), &file);
+        } else {
+            let _ = Model::from_file(gpu.clone(), &file);
+        }
+    }
+}
+
+/// Small CleanDiffuser DiT1d models, one per process (continuous SDE with
+/// inverse dynamics, rectified flow, EDM, legacy DDPM, discrete SDE), for
+/// [`cd_request`].
+pub fn cd_models(gpu: &Arc<Gpu>) -> Vec<crate::cd::CleanDiffuser> {
+    use crate::cd::{
+        BackboneConfig, CdConfig, CleanDiffuser, EdmConfig, InvDynConfig, SdeClass, SdeConfig,
+    };
+    use crate::model::dit1d::{ConditionConfig, Dit1dConfig, DitClass, TimeEmbedding};
+    let classes = [
+        SdeClass::ContinuousDiffusionSDE,
+        SdeClass::ContinuousRectifiedFlow,
+        SdeClass::Edm,
+        SdeClass::Ddpm,
+        SdeClass::DiscreteDiffusionSDE,
+    ];
+    classes
+        .iter()
+        .enumerate()
+        .map(|(i, &class)| {
+            let cfg = CdConfig {
+                backbone: BackboneConfig::Dit(Dit1dConfig {
+                    class: DitClass::DiT1d,
+                    in_dim: 3,
+                    emb_dim: 8,
+                    d_model: 8,
+                    n_heads: 2,
+                    depth: 1,
+                    horizon: 3 + i,
+                    timestep_emb_type: TimeEmbedding::Fourier,
+                    condition: Some(ConditionConfig::Mlp {
+                        in_dim: 2,
+                        hidden_dims: vec![5],
+                        act: "ReLU".into(),
+                    }),
+                }),
+                invdyn: (i == 0).then(|| InvDynConfig {
+                    o_dim: 3,
+                    a_dim: 2,
+                    hidden_dim: 4,
+                    out_activation: "Tanh".into(),
+                }),
+                diffusion: SdeConfig {
+                    class,
+                    diffusion_steps: if matches!(
+                        class,
+                        SdeClass::Ddpm | SdeClass::DiscreteDiffusionSDE
+                    ) {
+                        6
+                    } else {
+                        0
+                    },
+                    predict_noise: i != 4,
+                    noise_schedule: ["linear", "cosine"][i % 2].into(),
+                    x_min: (i == 4).then(|| vec![-1.0; 3 * (3 + i)]),
+                    x_max: (i == 4).then(|| vec![1.0; 3 * (3 + i)]),
+                    edm: (class == SdeClass::Edm).then(EdmConfig::default),
+                },
+                temperature: 0.5,
+            };
+            let mut tensors = std::collections::BTreeMap::new();
+            let mut r = Mutator::new(i as u64 + 1);
+            for e in cfg.expected_tensors() {
+                let n: usize = e.shape.iter().product();
+                let data = (0..n)
+                    .map(|_| (r.next_u64() >> 40) as f32 / (1u64 << 24) as f32 - 0.5)
+                    .collect();
+                tensors.insert(
+                    e.name.clone(),
+                    crate::weights::Tensor {
+                        shape: e.shape.clone(),
+                        data,
+                    },
+                );
+            }
+            let solver = match class {
+                SdeClass::ContinuousRectifiedFlow | SdeClass::Edm => "euler",
+                SdeClass::Ddpm => "ddpm",
+                _ => "ddim",
+            };
+            let meta = crate::weights::ModelMeta {
+                format_version: crate::weights::FORMAT_VERSION,
+                architecture: cfg.architecture().into(),
+                config: serde_json::to_value(&cfg).expect("config serialises"),
+                diffusion: crate::weights::DiffusionDefaults {
+                    sigma_data: 1.0,
+                    sigma_min: 0.0,
+                    sigma_max: 0.0,
+                    rho: 7.0,
+                    sampler: solver.into(),
+                    schedule: "uniform".into(),
+                    steps: 3,
+                    guidance: 1.0,
+                },
+                normalizer: Default::default(),
+                source: None,
+            };
+            let bytes = crate::weights::model_bytes(&meta, &tensors).expect("model bytes");
+            let file = ModelFile::from_bytes(PathBuf::from("fuzz.safetensors"), &bytes)
+                .expect("valid model");
+            CleanDiffuser::from_file(gpu.clone(), &file).expect("loads")
+        })
+        .collect()
+}
+
+/// A CleanDiffuser sample request decoded from bytes on one of
+/// [`cd_models`]: sample count, solver, steps, step schedule, guidance,
+/// temperature, Diffusion-X, warm start, prior/fix_mask, injected noise and
+/// obs, with flag bits that break lengths or values. Returns whether the
+/// request was accepted.
+pub fn cd_request(models: &[crate::cd::CleanDiffuser], data: &[u8]) -> bool {
+    use crate::cd::sde::{Solver, StepSchedule};
+    use crate::cd::{CdRequest, WarmStart};
+    let mut r = Reader { data, at: 0 };
+    let m = &models[r.byte() as usize % models.len()];
+    let flags = r.byte();
+    let broken = flags & 0x80 != 0;
+    let n = r.byte() as usize % 6 + usize::from(!broken);
+    let bc = &m.cfg.backbone;
+    let (per, cd) = (bc.per(), bc.cond_dim());
+    let len = |r: &mut Reader, base: usize| {
+        let j = r.byte();
+        if broken && j.is_multiple_of(3) {
+            base.saturating_add(j as usize % 5).saturating_sub(2)
+        } else {
+            base
+        }
+    };
+    let value = |r: &mut Reader| {
+        if flags & 0x40 != 0 {
+            r.value()
+        } else {
+            r.finite()
+        }
+    };
+    let vec = |r: &mut Reader, base: usize| -> Vec<f32> {
+        let k = len(r, base);
+        (0..k).map(|_| value(r)).collect()
+    };
+    let condition = vec(&mut r, n * cd);
+    let solver = Solver::ALL[r.byte() as usize % Solver::ALL.len()];
+    let steps = r.byte() as usize % 5 + usize::from(!broken);
+    let schedule = [
+        StepSchedule::Uniform,
+        StepSchedule::Quad,
+        StepSchedule::CatCos,
+        StepSchedule::QuadCos,
+    ][r.byte() as usize % 4];
+    let w = [1.0, 0.0, 1.5, -0.5][r.byte() as usize % 4];
+    let diffusion_x = if flags & 1 != 0 {
+        r.byte() as usize % 3
+    } else {
+        0
+    };
+    let level = if flags & 2 != 0 {
+        r.value() as f64
+    } else {
+        0.4
+    };
+    let reference = vec(&mut r, n * per);
+    let prior = vec(&mut r, n * per);
+    let mask = vec(&mut r, per);
+    let obs = vec(&mut r, n * 3);
+    let init = vec(&mut r, n * per);
+    let rows = r.byte() as usize % 8;
+    let step_noise = vec(&mut r, rows * n * per);
+    let req = CdRequest {
+        condition: &condition,
+        n,
+        solver: (flags & 4 != 0).then_some(solver),
+        steps: Some(steps),
+        step_schedule: Some(schedule),
+        temperature: (flags & 8 != 0).then(|| value(&mut r)),
+        w_cfg: Some(if flags & 16 != 0 { value(&mut r) } else { w }),
+        diffusion_x,
+        warm_start: (flags & 2 != 0).then_some(WarmStart {
+            reference: &reference,
+            level,
+        }),
+        prior: (flags & 32 != 0).then_some(prior.as_slice()),
+        fix_mask: (flags & 32 != 0).then_some(mask.as_slice()),
+        init_noise: r.byte().is_multiple_of(2).then_some(init.as_slice()),
+        step_noise: r.byte().is_multiple_of(2).then_some(step_noise.as_slice()),
+        seed: r.byte() as u64,
+        obs: r.byte().is_multiple_of(2).then_some(obs.as_slice()),
+    };
+    match m.sample(&req) {
+        Ok(out) => {
+            // Accepted inputs give outputs of the promised shapes.
+            assert_eq!(out.x0.len(), n * per);
+            if let Some(a) = &out.action {
+                assert_eq!(a.len(), n * m.cfg.invdyn.as_ref().expect("invdyn").a_dim);
+            }
+            true
+        }
+        Err(_) => false,
     }
 }
 

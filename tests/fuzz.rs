@@ -49,6 +49,17 @@ fn request_target() {
 }
 
 #[test]
+fn cd_request_target() {
+    let models = fuzz::cd_models(&common::gpu());
+    let mut accepted = 0;
+    replay("cd_request", 600, |d| {
+        accepted += fuzz::cd_request(&models, d) as usize
+    });
+    // Enough decoded requests are valid that every process's GPU path runs.
+    assert!(accepted > 100, "only {accepted} requests were accepted");
+}
+
+#[test]
 fn torch_zip_target() {
     replay("torch_zip", 5000, fuzz::torch_zip);
 }
