@@ -1,4 +1,4 @@
-// @needs attention_common.wgsl (prepended by gpu/kernels.rs)
+// @needs attention_sg8_common.wgsl (prepended by gpu/kernels.rs)
 // Multi-head self-attention (causal or not) for at most 16 tokens, any head size,
 // on adapters whose subgroups have exactly 8 lanes (lavapipe). Same Params
 // and bindings as attention.wgsl.
@@ -9,16 +9,6 @@
 // l owns queries l and l + 8 and loads keys and values l and l + 8, one
 // channel at a time, and broadcasts them; the 16 x 16 scores and the
 // softmax stay in registers. Each q, k and v element is loaded once.
-
-// Lanes 0..3 and 4..7 of v as two vec4s: the 8 tokens one load covers.
-fn spread(v: f32) -> mat2x4<f32> {
-    return mat2x4<f32>(
-        vec4<f32>(subgroupBroadcast(v, 0u), subgroupBroadcast(v, 1u),
-                  subgroupBroadcast(v, 2u), subgroupBroadcast(v, 3u)),
-        vec4<f32>(subgroupBroadcast(v, 4u), subgroupBroadcast(v, 5u),
-                  subgroupBroadcast(v, 6u), subgroupBroadcast(v, 7u)),
-    );
-}
 
 // Masked softmax of a query's scores over keys 0..15 (key j counts when
 // j < keys): exp(s - max) / sum, masked keys exactly 0.

@@ -1,20 +1,10 @@
-// @needs attention_common.wgsl (prepended by gpu/kernels.rs)
+// @needs attention_sg8_common.wgsl (prepended by gpu/kernels.rs)
 // Multi-head self-attention (causal or not) for 17 to 32 tokens on
 // adapters whose subgroups have exactly 8 lanes (lavapipe): the 32-token
 // form of attention_sg8.wgsl (same Params and bindings), for DiT planners'
 // horizons. One subgroup takes one (row, head); lane l owns queries and
 // keys l, l + 8, l + 16, l + 24, loads each q, k and v element once and
 // broadcasts keys and values across the lanes. Keys are summed in order.
-
-// Lanes 0..3 and 4..7 of v as two vec4s: the 8 tokens one load covers.
-fn spread(v: f32) -> mat2x4<f32> {
-    return mat2x4<f32>(
-        vec4<f32>(subgroupBroadcast(v, 0u), subgroupBroadcast(v, 1u),
-                  subgroupBroadcast(v, 2u), subgroupBroadcast(v, 3u)),
-        vec4<f32>(subgroupBroadcast(v, 4u), subgroupBroadcast(v, 5u),
-                  subgroupBroadcast(v, 6u), subgroupBroadcast(v, 7u)),
-    );
-}
 
 // Softmax of one query's 32 scores (key 4g + c in s[g][c]) over keys
 // 0..keys-1: exp(s - max) / sum, masked keys exactly 0.

@@ -473,18 +473,8 @@ impl InvDyn {
         for (name, n, k) in cfg.linears() {
             let w = &file.get(&format!("{name}.weight"))?.data;
             let b = &file.get(&format!("{name}.bias"))?.data;
-            let kp = dit1d::pad4(k);
-            let mut padded = vec![0.0; n * kp];
-            for r in 0..n {
-                padded[r * kp..r * kp + k].copy_from_slice(&w[r * k..(r + 1) * k]);
-            }
-            let packed = crate::gpu::gemm::pack_weights(gpu.gemm.family(), &padded, n, kp / 4);
-            layers.push((
-                gpu.upload_weights(&name, &packed)?,
-                gpu.upload_weights(&name, b)?,
-                n,
-                k,
-            ));
+            let (weight, bias) = crate::gpu::gemm::upload_linear(gpu, &name, w, b, n, k)?;
+            layers.push((weight, bias, n, k));
         }
         Ok(InvDyn { cfg, layers })
     }

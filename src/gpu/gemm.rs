@@ -400,6 +400,29 @@ pub fn pack_weights(family: LinearFamily, w: &[f32], n: usize, k4: usize) -> Vec
     out
 }
 
+/// A PyTorch `Linear`'s weight [n, k] (row-major) and bias [n] on `gpu` as
+/// its GEMM family reads them: rows zero-padded to a multiple of 4, then
+/// [`pack_weights`]. A tensor past one binding is `Error::TooLarge`.
+pub fn upload_linear(
+    gpu: &Gpu,
+    name: &str,
+    w: &[f32],
+    b: &[f32],
+    n: usize,
+    k: usize,
+) -> crate::Result<(wgpu::Buffer, wgpu::Buffer)> {
+    let kp = k.div_ceil(4) * 4;
+    let mut padded = vec![0.0; n * kp];
+    for r in 0..n {
+        padded[r * kp..r * kp + k].copy_from_slice(&w[r * k..(r + 1) * k]);
+    }
+    let packed = pack_weights(gpu.gemm.family(), &padded, n, kp / 4);
+    Ok((
+        gpu.upload_weights(name, &packed)?,
+        gpu.upload_weights(name, b)?,
+    ))
+}
+
 pub fn plan(caps: &GemmCaps, m: usize, n: usize, k: usize) -> LinearPlan {
     let (m, n, k4) = (
         m.max(1) as u64,

@@ -75,6 +75,7 @@ pub const VARIANTS: &[Variant] = &[
         file: "attention_sg8.wgsl",
         source: concat!(
             include_str!("../../shaders/attention_common.wgsl"),
+            include_str!("../../shaders/attention_sg8_common.wgsl"),
             include_str!("../../shaders/attention_sg8.wgsl")
         ),
     },
@@ -84,6 +85,7 @@ pub const VARIANTS: &[Variant] = &[
         file: "attention_sg8x32.wgsl",
         source: concat!(
             include_str!("../../shaders/attention_common.wgsl"),
+            include_str!("../../shaders/attention_sg8_common.wgsl"),
             include_str!("../../shaders/attention_sg8x32.wgsl")
         ),
     },

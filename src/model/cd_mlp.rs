@@ -242,20 +242,9 @@ impl CdMlp {
             let (name, n, k) = &linears[idx];
             let (n, k) = (*n, *k);
             let w = get(&format!("{name}.weight"))?;
-            let kp = pad4(k);
-            let mut padded = vec![0.0; n * kp];
-            for r in 0..n {
-                padded[r * kp..r * kp + k].copy_from_slice(&w[r * k..(r + 1) * k]);
-            }
-            Ok(Linear {
-                weight: gpu.upload_weights(
-                    name,
-                    &gemm::pack_weights(gpu.gemm.family(), &padded, n, kp / 4),
-                )?,
-                bias: gpu.upload_weights(name, get(&format!("{name}.bias"))?)?,
-                n,
-                k,
-            })
+            let b = get(&format!("{name}.bias"))?;
+            let (weight, bias) = gemm::upload_linear(gpu, name, w, b, n, k)?;
+            Ok(Linear { weight, bias, n, k })
         };
         let mut ops = Vec::new();
         let lin = |idx: usize, src: Buf, dst: Buf, epilogue: u32| -> Result<Op> {

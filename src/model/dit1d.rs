@@ -341,20 +341,9 @@ impl Dit1d {
         })?;
         let get = |n: &str| -> Result<&[f32]> { Ok(&file.get(n)?.data) };
         let (d, e) = (cfg.d_model, cfg.emb_dim);
-        let family = gpu.gemm.family();
         let upload = |name: &str, w: &[f32], b: &[f32], n: usize, k: usize| -> Result<Linear> {
-            let kp = pad4(k);
-            let mut padded = vec![0.0; n * kp];
-            for r in 0..n {
-                padded[r * kp..r * kp + k].copy_from_slice(&w[r * k..(r + 1) * k]);
-            }
-            Ok(Linear {
-                weight: gpu
-                    .upload_weights(name, &gemm::pack_weights(family, &padded, n, kp / 4))?,
-                bias: gpu.upload_weights(name, b)?,
-                n,
-                k,
-            })
+            let (weight, bias) = gemm::upload_linear(gpu, name, w, b, n, k)?;
+            Ok(Linear { weight, bias, n, k })
         };
         let lin = |name: &str, n: usize, k: usize| -> Result<Linear> {
             upload(
