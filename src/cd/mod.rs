@@ -147,7 +147,7 @@ impl BackboneConfig {
         }
     }
 
-    /// The shape of one sample, as a string for errors: `[act]` or `[horizon, in]`.
+    /// The shape of one sample: `[act]` (MLP) or `[horizon, in]` (DiT).
     pub fn sample_shape(&self) -> Vec<usize> {
         match self {
             BackboneConfig::Mlp(c) => vec![c.act_dim],
@@ -316,7 +316,7 @@ impl CdConfig {
 /// Warm start (`warm_start_reference`, `warm_start_forward_level`).
 #[derive(Clone, Copy, Debug)]
 pub struct WarmStart<'a> {
-    /// [n, act]: the previous plan.
+    /// [n, ...sample]: the previous plan.
     pub reference: &'a [f32],
     pub level: f64,
 }
@@ -338,10 +338,10 @@ pub struct CdRequest<'a> {
     pub w_cfg: Option<f32>,
     pub diffusion_x: usize,
     pub warm_start: Option<WarmStart<'a>>,
-    /// [n, act] and [act]: the `prior` kept where `fix_mask` is 1.
+    /// [n, ...sample] and [...sample]: the `prior` kept where `fix_mask` is 1.
     pub prior: Option<&'a [f32]>,
     pub fix_mask: Option<&'a [f32]>,
-    /// [n, act]: draw 0 (unscaled), and [draws - 1, n, act] the later draws
+    /// [n, ...sample]: draw 0 (unscaled), and [draws - 1, n, ...sample] the later draws
     /// in the order the solver consumes them; both or neither.
     pub init_noise: Option<&'a [f32]>,
     pub step_noise: Option<&'a [f32]>,
