@@ -299,8 +299,14 @@ fn cfg_head(
 
 #[test]
 fn more_than_16_tokens_with_guidance() {
-    // 1 + 2 + 2 * 8 = 19 tokens: past the 16-token subgroup attention.
+    // 1 + 2 + 2 * 8 = 19 tokens: past the 16-token subgroup attention (the
+    // 32-token one on lavapipe, causal).
     check(cfg(5, 3, 48, 2, 4, 8, 2), 3, 8, 1.5);
+    // Exactly 32 tokens, then a 10-step history of that window (22 tokens),
+    // then 40 tokens (the per-query kernel).
+    check(cfg(4, 2, 24, 1, 3, 15, 1), 2, 15, 1.5);
+    check(cfg(4, 2, 24, 1, 3, 15, 1), 3, 10, 1.0);
+    check(cfg(3, 2, 16, 1, 2, 19, 1), 2, 19, 1.0);
 }
 
 #[test]

@@ -143,13 +143,17 @@ pub struct BesoGpt {
     gemm: crate::gpu::gemm::GemmCaps,
     /// Rows per workgroup of the subgroup LayerNorm (None: portable kernel).
     ln_rows_per_wg: Option<u32>,
-    /// The 8-lane subgroup attention kernel runs here (up to 16 tokens).
+    /// The 8-lane subgroup attention kernels run here (up to 16 / 32 tokens).
     attention_sg8: bool,
+    attention_sg8x32: bool,
 }
 
 use super::{Activations, ChunkInputs, Dims, EvalArgs, Network};
 use crate::diffusion::coeffs::{karras_precond, ln_cr};
-use crate::gpu::kernels::{ATTENTION_SG8, ATTENTION_SG8_TOKENS, LAYERNORM_SUBGROUP};
+use crate::gpu::kernels::{
+    ATTENTION_SG8, ATTENTION_SG8X32, ATTENTION_SG8X32_TOKENS, ATTENTION_SG8_TOKENS,
+    LAYERNORM_SUBGROUP,
+};
 use crate::gpu::{Dispatch, Gpu, Kernel};
 use crate::weights::ModelFile;
 use crate::{Error, Result};
@@ -328,6 +332,7 @@ impl BesoGpt {
                 .filter(|_| gpu.has_variant(Kernel::LayerNorm, LAYERNORM_SUBGROUP))
                 .map(|(_, max)| (64 / max.clamp(1, 64)).max(1)),
             attention_sg8: gpu.has_variant(Kernel::Attention, ATTENTION_SG8),
+            attention_sg8x32: gpu.has_variant(Kernel::Attention, ATTENTION_SG8X32),
         })
     }
 
@@ -560,9 +565,16 @@ impl Network for BesoGpt {
                 ],
                 (e.rows * c.n_heads * tokens) as u64,
             );
-            if self.attention_sg8 && tokens <= ATTENTION_SG8_TOKENS {
-                // One (row, head) per 8-lane subgroup.
-                attention.variant = ATTENTION_SG8;
+            // One (row, head) per 8-lane subgroup, up to 16 or 32 tokens.
+            let variant = if self.attention_sg8 && tokens <= ATTENTION_SG8_TOKENS {
+                Some(ATTENTION_SG8)
+            } else if self.attention_sg8x32 && tokens <= ATTENTION_SG8X32_TOKENS {
+                Some(ATTENTION_SG8X32)
+            } else {
+                None
+            };
+            if let Some(v) = variant {
+                attention.variant = v;
                 attention.invocations = (e.rows * c.n_heads * 8) as u64;
             }
             out.push(attention);
