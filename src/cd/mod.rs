@@ -463,8 +463,7 @@ impl Net {
 /// The inverse dynamics on the device.
 pub struct InvDyn {
     pub cfg: InvDynConfig,
-    /// (weight, bias, out, in) per linear.
-    layers: Vec<(wgpu::Buffer, wgpu::Buffer, usize, usize)>,
+    layers: Vec<crate::gpu::gemm::Linear>,
 }
 
 impl InvDyn {
@@ -473,8 +472,7 @@ impl InvDyn {
         for (name, n, k) in cfg.linears() {
             let w = &file.get(&format!("{name}.weight"))?.data;
             let b = &file.get(&format!("{name}.bias"))?.data;
-            let (weight, bias) = crate::gpu::gemm::upload_linear(gpu, &name, w, b, n, k)?;
-            layers.push((weight, bias, n, k));
+            layers.push(crate::gpu::gemm::Linear::upload(gpu, &name, w, b, n, k)?);
         }
         Ok(InvDyn { cfg, layers })
     }
@@ -687,7 +685,7 @@ impl CleanDiffuser {
         let inv_bufs = self
             .invdyn
             .iter()
-            .flat_map(|i| i.layers.iter().map(|l| l.2))
+            .flat_map(|i| i.layers.iter().map(|l| l.n))
             .map(|width| {
                 gpu.storage(
                     "cd inverse dynamics",
@@ -735,7 +733,7 @@ impl CleanDiffuser {
         // Inverse dynamics: [obs, x0 row 1] rows at the state's offset 0.
         plan.inv_bg = plan.bind_groups.len();
         if let Some(inv) = &self.invdyn {
-            for (i, (w, b, _, _)) in inv.layers.iter().enumerate() {
+            for (i, l) in inv.layers.iter().enumerate() {
                 let src = if i == 0 {
                     &plan.state
                 } else {
@@ -744,7 +742,7 @@ impl CleanDiffuser {
                 plan.bind_groups.push(gpu.bind(
                     Kernel::Linear,
                     params,
-                    &[src, w, b, &plan.inv_bufs[i]],
+                    &[src, &l.weight, &l.bias, &plan.inv_bufs[i]],
                 ));
             }
         }
@@ -1459,24 +1457,8 @@ impl CleanDiffuser {
         // action = invdyn(obs, x0[:, 1]): Linear-ReLU, Linear-ReLU, Linear-Tanh.
         let mut act_bytes = None;
         if let Some(i) = inv {
-            for (k, (_, _, out, width)) in i.layers.iter().enumerate() {
-                let gp = crate::gpu::gemm::plan(&self.gemm, n, *out, *width);
-                let words = gp.params(
-                    n,
-                    *out,
-                    *width,
-                    dit1d::pad4(*width) / 4,
-                    dit1d::pad4(*out),
-                    i.epilogue(k),
-                );
-                let mut d = Dispatch::new(
-                    Kernel::Linear,
-                    plan.inv_bg + k,
-                    &words,
-                    gp.invocations(n, *out),
-                );
-                d.variant = crate::gpu::gemm::pipeline_key(&words);
-                ds.push(d);
+            for (k, l) in i.layers.iter().enumerate() {
+                ds.push(l.dispatch(&self.gemm, plan.inv_bg + k, n, i.epilogue(k)));
             }
             act_bytes = Some((n * dit1d::pad4(i.cfg.a_dim) * 4) as u64);
         }

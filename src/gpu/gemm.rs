@@ -25,7 +25,7 @@
 //! unit test below and by `benches/gemm.rs`, which also finds Sg8 and Tiled
 //! bitwise equal on lavapipe).
 
-use super::Gpu;
+use super::{Dispatch, Gpu, Kernel};
 
 pub const PORTABLE_SOURCE: &str = concat!(
     include_str!("../../shaders/activations.wgsl"),
@@ -400,27 +400,63 @@ pub fn pack_weights(family: LinearFamily, w: &[f32], n: usize, k4: usize) -> Vec
     out
 }
 
-/// A PyTorch `Linear`'s weight [n, k] (row-major) and bias [n] on `gpu` as
-/// its GEMM family reads them: rows zero-padded to a multiple of 4, then
-/// [`pack_weights`]. A tensor past one binding is `Error::TooLarge`.
-pub fn upload_linear(
-    gpu: &Gpu,
-    name: &str,
-    w: &[f32],
-    b: &[f32],
-    n: usize,
-    k: usize,
-) -> crate::Result<(wgpu::Buffer, wgpu::Buffer)> {
+/// Rows of `w` [n, k] zero-padded to a multiple of 4 columns ([n, 4 k4]):
+/// the layout every GEMM family's W starts from.
+pub fn padded_rows(w: &[f32], n: usize, k: usize) -> Vec<f32> {
     let kp = k.div_ceil(4) * 4;
-    let mut padded = vec![0.0; n * kp];
+    let mut out = vec![0.0; n * kp];
     for r in 0..n {
-        padded[r * kp..r * kp + k].copy_from_slice(&w[r * k..(r + 1) * k]);
+        out[r * kp..r * kp + k].copy_from_slice(&w[r * k..(r + 1) * k]);
     }
-    let packed = pack_weights(gpu.gemm.family(), &padded, n, kp / 4);
-    Ok((
-        gpu.upload_weights(name, &packed)?,
-        gpu.upload_weights(name, b)?,
-    ))
+    out
+}
+
+/// A PyTorch `Linear` (weight [n, k], bias [n]) on the device, W laid out
+/// for the adapter's GEMM family.
+pub struct Linear {
+    pub weight: wgpu::Buffer,
+    pub bias: wgpu::Buffer,
+    pub n: usize,
+    pub k: usize,
+}
+
+impl Linear {
+    /// Uploads row-major `w` and `b` (padded, then [`pack_weights`]); a
+    /// tensor past one binding is `Error::TooLarge`.
+    pub fn upload(
+        gpu: &Gpu,
+        name: &str,
+        w: &[f32],
+        b: &[f32],
+        n: usize,
+        k: usize,
+    ) -> crate::Result<Self> {
+        let packed = pack_weights(gpu.gemm.family(), &padded_rows(w, n, k), n, k.div_ceil(4));
+        Ok(Linear {
+            weight: gpu.upload_weights(name, &packed)?,
+            bias: gpu.upload_weights(name, b)?,
+            n,
+            k,
+        })
+    }
+
+    /// `Y = epilogue(X W^T + b)` over `m` rows, X and Y at their padded row
+    /// strides (pad4(k), pad4(n)), through `bind_group`: the planned tile
+    /// shape and its pipeline.
+    pub fn dispatch(
+        &self,
+        caps: &GemmCaps,
+        bind_group: usize,
+        m: usize,
+        epilogue: u32,
+    ) -> Dispatch {
+        let (n, k) = (self.n, self.k);
+        let plan = plan(caps, m, n, k);
+        let params = plan.params(m, n, k, k.div_ceil(4), n.div_ceil(4) * 4, epilogue);
+        let mut d = Dispatch::new(Kernel::Linear, bind_group, &params, plan.invocations(m, n));
+        d.variant = pipeline_key(&params);
+        d
+    }
 }
 
 pub fn plan(caps: &GemmCaps, m: usize, n: usize, k: usize) -> LinearPlan {

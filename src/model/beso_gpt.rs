@@ -101,21 +101,7 @@ fn pad4(n: usize) -> usize {
 }
 
 /// A linear layer's weight [N, K] copied into [N, pad4(K)] with zero padding.
-fn padded_rows(w: &[f32], n: usize, k: usize) -> Vec<f32> {
-    let kp = pad4(k);
-    let mut out = vec![0.0; n * kp];
-    for r in 0..n {
-        out[r * kp..r * kp + k].copy_from_slice(&w[r * k..(r + 1) * k]);
-    }
-    out
-}
-
-struct Linear {
-    weight: wgpu::Buffer,
-    bias: wgpu::Buffer,
-    n: usize,
-    k: usize,
-}
+use crate::gpu::gemm::{padded_rows, Linear};
 
 struct Block {
     ln1: wgpu::Buffer,
@@ -219,21 +205,8 @@ impl BesoGpt {
         }
         let embed = gpu.upload_weights("embedding tensors", &emb)?;
 
-        let linear = |w: &[f32], b: &[f32], n: usize, k: usize, label: &str| -> Result<Linear> {
-            Ok(Linear {
-                weight: gpu.upload_weights(
-                    label,
-                    &crate::gpu::gemm::pack_weights(
-                        gpu.gemm.family(),
-                        &padded_rows(w, n, k),
-                        n,
-                        pad4(k) / 4,
-                    ),
-                )?,
-                bias: gpu.upload_weights(label, b)?,
-                n,
-                k,
-            })
+        let linear = |w: &[f32], b: &[f32], n: usize, k: usize, label: &str| {
+            Linear::upload(gpu, label, w, b, n, k)
         };
         let affine = |w: &[f32], b: &[f32], label: &str| gpu.upload(label, &[w, b].concat());
         let mut blocks = Vec::new();
@@ -530,16 +503,7 @@ impl Network for BesoGpt {
         };
         // The adapter's GEMM family; only the tile shape follows the sizes.
         let lin = |bg: usize, m: u32, l: &Linear, epilogue: u32, out: &mut Vec<Dispatch>| {
-            let plan = crate::gpu::gemm::plan(&self.gemm, m as usize, l.n, l.k);
-            let params = plan.params(m as usize, l.n, l.k, pad4(l.k) / 4, pad4(l.n), epilogue);
-            let mut d = Dispatch::new(
-                Kernel::Linear,
-                bg,
-                &params,
-                plan.invocations(m as usize, l.n),
-            );
-            d.variant = crate::gpu::gemm::pipeline_key(&params);
-            out.push(d);
+            out.push(l.dispatch(&self.gemm, bg, m as usize, epilogue));
         };
         let hs = d / c.n_heads;
         let scale = (1.0f64 / (hs as f64).sqrt()) as f32;

@@ -139,12 +139,7 @@ pub enum Buf {
     Out,
 }
 
-struct Linear {
-    weight: wgpu::Buffer,
-    bias: wgpu::Buffer,
-    n: usize,
-    k: usize,
-}
+use crate::gpu::gemm::Linear;
 
 enum Op {
     Linear {
@@ -243,8 +238,7 @@ impl CdMlp {
             let (n, k) = (*n, *k);
             let w = get(&format!("{name}.weight"))?;
             let b = get(&format!("{name}.bias"))?;
-            let (weight, bias) = gemm::upload_linear(gpu, name, w, b, n, k)?;
-            Ok(Linear { weight, bias, n, k })
+            Linear::upload(gpu, name, w, b, n, k)
         };
         let mut ops = Vec::new();
         let lin = |idx: usize, src: Buf, dst: Buf, epilogue: u32| -> Result<Op> {
@@ -354,17 +348,7 @@ impl CdMlp {
         for (i, op) in self.ops.iter().enumerate() {
             match op {
                 Op::Linear { lin, epilogue, .. } => {
-                    let plan = gemm::plan(caps, rows, lin.n, lin.k);
-                    let params =
-                        plan.params(rows, lin.n, lin.k, pad4(lin.k) / 4, pad4(lin.n), *epilogue);
-                    let mut d = Dispatch::new(
-                        Kernel::Linear,
-                        first_bg + i,
-                        &params,
-                        plan.invocations(rows, lin.n),
-                    );
-                    d.variant = gemm::pipeline_key(&params);
-                    out.push(d);
+                    out.push(lin.dispatch(caps, first_bg + i, rows, *epilogue))
                 }
                 Op::LayerNorm { .. } => out.push(Dispatch::new(
                     Kernel::LayerNorm,

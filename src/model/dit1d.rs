@@ -280,12 +280,7 @@ pub enum Buf {
     Pe,
 }
 
-struct Linear {
-    weight: wgpu::Buffer,
-    bias: wgpu::Buffer,
-    n: usize,
-    k: usize,
-}
+use crate::gpu::gemm::Linear;
 
 /// What a dispatch is, besides its bind group.
 enum Op {
@@ -341,12 +336,9 @@ impl Dit1d {
         })?;
         let get = |n: &str| -> Result<&[f32]> { Ok(&file.get(n)?.data) };
         let (d, e) = (cfg.d_model, cfg.emb_dim);
-        let upload = |name: &str, w: &[f32], b: &[f32], n: usize, k: usize| -> Result<Linear> {
-            let (weight, bias) = gemm::upload_linear(gpu, name, w, b, n, k)?;
-            Ok(Linear { weight, bias, n, k })
-        };
         let lin = |name: &str, n: usize, k: usize| -> Result<Linear> {
-            upload(
+            Linear::upload(
+                gpu,
                 name,
                 get(&format!("{name}.weight"))?,
                 get(&format!("{name}.bias"))?,
@@ -451,7 +443,7 @@ impl Dit1d {
             mb.extend_from_slice(get(&format!("{name}.bias"))?);
         }
         ops.push(Op::Linear {
-            lin: upload("adaLN_modulation (all)", &mw, &mb, cfg.mod_cols(), d)?,
+            lin: Linear::upload(gpu, "adaLN_modulation (all)", &mw, &mb, cfg.mod_cols(), d)?,
             src: Buf::SiluEmb,
             dst: Buf::Mods,
             epilogue: BIAS,
@@ -478,7 +470,8 @@ impl Dit1d {
                 dst: other,
             });
             ops.push(Op::Linear {
-                lin: upload(
+                lin: Linear::upload(
+                    gpu,
                     &format!("{b}.attn.in_proj"),
                     get(&format!("{b}.attn.in_proj_weight"))?,
                     get(&format!("{b}.attn.in_proj_bias"))?,
@@ -734,21 +727,6 @@ impl Dit1d {
         self.eval_ops.len()
     }
 
-    fn linear(
-        &self,
-        caps: &gemm::GemmCaps,
-        bg: usize,
-        lin: &Linear,
-        m: usize,
-        ep: u32,
-    ) -> Dispatch {
-        let plan = gemm::plan(caps, m, lin.n, lin.k);
-        let params = plan.params(m, lin.n, lin.k, pad4(lin.k) / 4, pad4(lin.n), ep);
-        let mut d = Dispatch::new(Kernel::Linear, bg, &params, plan.invocations(m, lin.n));
-        d.variant = gemm::pipeline_key(&params);
-        d
-    }
-
     /// The per-call start: the time MLP over `evals` feature rows (written
     /// to `TimeFeatures` by the host) and the condition MLP over the
     /// `samples` conditional rows of `CondIn`.
@@ -764,14 +742,14 @@ impl Dit1d {
         let mut bg = first_bg;
         for op in &self.time_ops {
             if let Op::Linear { lin, epilogue, .. } = op {
-                out.push(self.linear(caps, bg, lin, evals, *epilogue));
+                out.push(lin.dispatch(caps, bg, evals, *epilogue));
             }
             bg += 1;
         }
         for op in &self.cond_ops {
             if let Op::Linear { lin, epilogue, .. } = op {
                 if conditional {
-                    out.push(self.linear(caps, bg, lin, samples, *epilogue));
+                    out.push(lin.dispatch(caps, bg, samples, *epilogue));
                 }
             }
             bg += 1;
@@ -812,7 +790,7 @@ impl Dit1d {
                         Buf::Emb | Buf::E1 | Buf::SiluEmb => rows,
                         _ => rows * t,
                     };
-                    out.push(self.linear(caps, bg, lin, m, *epilogue));
+                    out.push(lin.dispatch(caps, bg, m, *epilogue));
                 }
                 Op::Attention { .. } => {
                     let hs = d / c.n_heads;
