@@ -88,43 +88,13 @@ pub fn cd_models(gpu: &Arc<Gpu>) -> Vec<crate::cd::CleanDiffuser> {
                 },
                 temperature: 0.5,
             };
-            let mut tensors = std::collections::BTreeMap::new();
-            let mut r = Mutator::new(i as u64 + 1);
-            for e in cfg.expected_tensors() {
-                let n: usize = e.shape.iter().product();
-                let data = (0..n)
-                    .map(|_| (r.next_u64() >> 40) as f32 / (1u64 << 24) as f32 - 0.5)
-                    .collect();
-                tensors.insert(
-                    e.name.clone(),
-                    crate::weights::Tensor {
-                        shape: e.shape.clone(),
-                        data,
-                    },
-                );
-            }
             let solver = match class {
                 SdeClass::ContinuousRectifiedFlow | SdeClass::Edm => "euler",
                 SdeClass::Ddpm => "ddpm",
                 _ => "ddim",
             };
-            let meta = crate::weights::ModelMeta {
-                format_version: crate::weights::FORMAT_VERSION,
-                architecture: cfg.architecture().into(),
-                config: serde_json::to_value(&cfg).expect("config serialises"),
-                diffusion: crate::weights::DiffusionDefaults {
-                    sigma_data: 1.0,
-                    sigma_min: 0.0,
-                    sigma_max: 0.0,
-                    rho: 7.0,
-                    sampler: solver.into(),
-                    schedule: "uniform".into(),
-                    steps: 3,
-                    guidance: 1.0,
-                },
-                normalizer: Default::default(),
-                source: None,
-            };
+            let meta = cfg.meta(solver, 3, 1.0, None);
+            let tensors = crate::cd::presets::random_tensors(&cfg, i as u64 + 1);
             let bytes = crate::weights::model_bytes(&meta, &tensors).expect("model bytes");
             let file = ModelFile::from_bytes(PathBuf::from("fuzz.safetensors"), &bytes)
                 .expect("valid model");

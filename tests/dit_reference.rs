@@ -10,7 +10,7 @@ use common::*;
 use scoreflow::cd::sde::NetTime;
 use scoreflow::cd::{BackboneConfig, CdConfig, CleanDiffuser, SdeClass, SdeConfig};
 use scoreflow::model::dit1d::{ConditionConfig, Dit1dConfig, DitClass, TimeEmbedding};
-use scoreflow::weights::{model_bytes, DiffusionDefaults, ModelFile, ModelMeta, Tensor};
+use scoreflow::weights::{model_bytes, ModelFile, ModelMeta, Tensor};
 use std::collections::BTreeMap;
 
 struct Rng(u64);
@@ -60,23 +60,7 @@ fn model(cfg: &Dit1dConfig, seed: u64) -> (ModelMeta, BTreeMap<String, Tensor>) 
             },
         );
     }
-    let meta = ModelMeta {
-        format_version: scoreflow::weights::FORMAT_VERSION,
-        architecture: cd.architecture().into(),
-        config: serde_json::to_value(&cd).unwrap(),
-        diffusion: DiffusionDefaults {
-            sigma_data: 1.0,
-            sigma_min: 0.0,
-            sigma_max: 0.0,
-            rho: 7.0,
-            sampler: "ddim".into(),
-            schedule: "uniform".into(),
-            steps: 4,
-            guidance: 1.0,
-        },
-        normalizer: Default::default(),
-        source: None,
-    };
+    let meta = cd.meta("ddim", 4, 1.0, None);
     (meta, tensors)
 }
 

@@ -300,6 +300,35 @@ impl CdConfig {
         }
     }
 
+    /// A model file's metadata for this config with the call defaults
+    /// (`sampler`, its `steps`, `guidance`). The engine's sigma fields are
+    /// unused: CleanDiffuser processes carry their own schedules.
+    pub fn meta(
+        &self,
+        sampler: &str,
+        steps: usize,
+        guidance: f32,
+        source: Option<String>,
+    ) -> ModelMeta {
+        ModelMeta {
+            format_version: crate::weights::FORMAT_VERSION,
+            architecture: self.architecture().into(),
+            config: serde_json::to_value(self).expect("config serialises"),
+            diffusion: crate::weights::DiffusionDefaults {
+                sigma_data: 1.0,
+                sigma_min: 0.0,
+                sigma_max: 0.0,
+                rho: 7.0,
+                sampler: sampler.into(),
+                schedule: "uniform".into(),
+                steps,
+                guidance,
+            },
+            normalizer: Default::default(),
+            source,
+        }
+    }
+
     pub fn expected_tensors(&self) -> Vec<Expected> {
         let mut e = match &self.backbone {
             BackboneConfig::Mlp(c) => c.expected_tensors(),

@@ -4,7 +4,7 @@
 
 use super::{BackboneConfig, CdConfig, InvDynConfig, SdeClass, SdeConfig};
 use crate::model::dit1d::{ConditionConfig, Dit1dConfig, DitClass, TimeEmbedding};
-use crate::weights::{DiffusionDefaults, ModelMeta, Tensor, FORMAT_VERSION};
+use crate::weights::{ModelMeta, Tensor};
 use std::collections::BTreeMap;
 
 /// The preset names.
@@ -95,9 +95,10 @@ fn preset(name: &str) -> Option<(CdConfig, &'static str, usize, f32)> {
     }
 }
 
-/// A model file's metadata and random tensors (deterministic in `seed`).
-pub fn random_model(name: &str, seed: u64) -> Option<(ModelMeta, BTreeMap<String, Tensor>)> {
-    let (cfg, sampler, steps, guidance) = preset(name)?;
+/// Random tensors for every tensor `cfg` expects (deterministic in `seed`):
+/// weights uniform in +-1/sqrt(fan_in), biases in +-0.05, FourierEmbedding's
+/// freqs in +-16 (upstream draws randn * 16).
+pub fn random_tensors(cfg: &CdConfig, seed: u64) -> BTreeMap<String, Tensor> {
     let mut state = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
     let mut uniform = move || {
         state ^= state >> 12;
@@ -109,7 +110,6 @@ pub fn random_model(name: &str, seed: u64) -> Option<(ModelMeta, BTreeMap<String
     for e in cfg.expected_tensors() {
         let n: usize = e.shape.iter().product();
         let fan_in = *e.shape.last().unwrap() as f32;
-        // FourierEmbedding's freqs are randn * 16 upstream; weights ~ 1/sqrt(fan_in).
         let scale = if e.name.ends_with("freqs") {
             16.0
         } else if e.shape.len() == 1 {
@@ -126,24 +126,19 @@ pub fn random_model(name: &str, seed: u64) -> Option<(ModelMeta, BTreeMap<String
             },
         );
     }
-    let meta = ModelMeta {
-        format_version: FORMAT_VERSION,
-        architecture: cfg.architecture().into(),
-        config: serde_json::to_value(&cfg).expect("config serialises"),
-        diffusion: DiffusionDefaults {
-            sigma_data: 1.0,
-            sigma_min: 0.0,
-            sigma_max: 0.0,
-            rho: 7.0,
-            sampler: sampler.into(),
-            schedule: "uniform".into(),
-            steps,
-            guidance,
-        },
-        normalizer: Default::default(),
-        source: Some(format!(
+    tensors
+}
+
+/// A model file's metadata and random tensors (deterministic in `seed`).
+pub fn random_model(name: &str, seed: u64) -> Option<(ModelMeta, BTreeMap<String, Tensor>)> {
+    let (cfg, sampler, steps, guidance) = preset(name)?;
+    let meta = cfg.meta(
+        sampler,
+        steps,
+        guidance,
+        Some(format!(
             "random weights at the {name} preset's size (seed {seed})"
         )),
-    };
-    Some((meta, tensors))
+    );
+    Some((meta, random_tensors(&cfg, seed)))
 }

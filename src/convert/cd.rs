@@ -15,7 +15,7 @@ use crate::cd::{
 use crate::error::{Error, Result};
 use crate::model::cd_mlp::{CdMlpConfig, MlpKind};
 use crate::model::dit1d::{ConditionConfig, Dit1dConfig, DitClass, TimeEmbedding};
-use crate::weights::{DiffusionDefaults, ModelFile, ModelMeta, Tensor, FORMAT_VERSION};
+use crate::weights::{ModelFile, ModelMeta, Tensor};
 use serde_json::Value;
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
@@ -359,29 +359,17 @@ pub fn convert_cleandiffuser(
         temperature: o.temperature.unwrap_or(0.5),
     };
     cfg.validate().map_err(&bad)?;
-    let meta = ModelMeta {
-        format_version: FORMAT_VERSION,
-        architecture: cfg.architecture().to_string(),
-        config: serde_json::to_value(&cfg).expect("config serialises"),
-        // The sigma fields are the engine's; DiscreteDiffusionSDE has alpha/sigma tables.
-        diffusion: DiffusionDefaults {
-            sigma_data: 1.0,
-            sigma_min: 0.0,
-            sigma_max: 0.0,
-            rho: 7.0,
-            sampler: solver,
-            schedule: "uniform".into(),
-            steps,
-            guidance: o.w_cfg.unwrap_or(1.0),
-        },
-        normalizer: Default::default(),
-        source: Some(format!(
+    let meta = cfg.meta(
+        &solver,
+        steps,
+        o.w_cfg.unwrap_or(1.0),
+        Some(format!(
             "CleanDiffuser {} ({}), model_ema of {}",
             net_class,
             mj["pipeline"].as_str().unwrap_or("?"),
             dir.display()
         )),
-    };
+    );
     let all = read_weights(dir)?;
     let expected = cfg.expected_tensors();
     // The network's tensors (backbone and condition net): any the config
