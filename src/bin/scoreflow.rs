@@ -383,17 +383,8 @@ fn sample(model_path: &Path, input: &Path, output: &Path, args: &SamplingArgs) -
         return sample_cd(&file, input, output, args);
     }
     let tensors = read_inputs(input)?;
-    let get = |name: &str| tensors.get(name);
-    let obs = get("obs")
-        .ok_or_else(|| Error::input("obs", format!("missing from {}", input.display())))?;
-    let goal = get("goal")
-        .ok_or_else(|| Error::input("goal", format!("missing from {}", input.display())))?;
-    if obs.shape.len() != 3 {
-        return Err(Error::input(
-            "obs",
-            format!("has shape {:?}: expected [B, t, S]", obs.shape),
-        ));
-    }
+    let obs = required(&tensors, input, "obs", "[B, t, S]")?;
+    let goal = input_tensor(&tensors, input, "goal")?;
     if goal.shape.len() != 3 || goal.shape[0] != obs.shape[0] {
         return Err(Error::input(
             "goal",
@@ -421,8 +412,8 @@ fn sample(model_path: &Path, input: &Path, output: &Path, args: &SamplingArgs) -
         obs: &obs.data,
         goal: &goal.data,
         batch,
-        x_init: get("x_init").map(|t| t.data.as_slice()),
-        step_noise: get("step_noise").map(|t| t.data.as_slice()),
+        x_init: tensors.get("x_init").map(|t| t.data.as_slice()),
+        step_noise: tensors.get("step_noise").map(|t| t.data.as_slice()),
         settings: args.settings(),
     };
     let out = model.sample(&req)?;
@@ -474,15 +465,7 @@ fn sample_dd(
         &["cond_obs", "returns", "x_noise", "step_noise"],
         " of a Decision Diffuser model",
     )?;
-    let cond = tensors
-        .get("cond_obs")
-        .ok_or_else(|| Error::input("cond_obs", format!("missing from {}", input.display())))?;
-    if cond.shape.len() != 2 {
-        return Err(Error::input(
-            "cond_obs",
-            format!("has shape {:?}: expected [B, O]", cond.shape),
-        ));
-    }
+    let cond = required(&tensors, input, "cond_obs", "[B, O]")?;
     let gpu = Gpu::new()?;
     let dd = scoreflow::dd::DecisionDiffuser::from_file(gpu, file)?;
     let batch = cond.shape[0];
@@ -550,15 +533,7 @@ fn sample_cd(
         ],
         " of a CleanDiffuser model",
     )?;
-    let cond = tensors
-        .get("condition")
-        .ok_or_else(|| Error::input("condition", format!("missing from {}", input.display())))?;
-    if cond.shape.len() != 2 {
-        return Err(Error::input(
-            "condition",
-            format!("has shape {:?}: expected [n, cond]", cond.shape),
-        ));
-    }
+    let cond = required(&tensors, input, "condition", "[n, cond]")?;
     let solver = args
         .sampler
         .as_deref()
@@ -616,6 +591,34 @@ fn read_inputs(input: &Path) -> Result<HashMap<String, Tensor>> {
         source,
     })?;
     Ok(read_safetensors(input, &bytes)?.0)
+}
+
+/// Input tensor `name` of the `input` file, or a clear error when it is missing.
+fn input_tensor<'a>(
+    tensors: &'a HashMap<String, Tensor>,
+    input: &Path,
+    name: &str,
+) -> Result<&'a Tensor> {
+    tensors
+        .get(name)
+        .ok_or_else(|| Error::input(name, format!("missing from {}", input.display())))
+}
+
+/// [`input_tensor`] with as many dimensions as `shape` names ("[B, t, S]").
+fn required<'a>(
+    tensors: &'a HashMap<String, Tensor>,
+    input: &Path,
+    name: &str,
+    shape: &str,
+) -> Result<&'a Tensor> {
+    let t = input_tensor(tensors, input, name)?;
+    if t.shape.len() != shape.split(',').count() {
+        return Err(Error::input(
+            name,
+            format!("has shape {:?}: expected {shape}", t.shape),
+        ));
+    }
+    Ok(t)
 }
 
 /// Refuses any input tensor not in `allowed` (`of` names the model kind).
