@@ -6,71 +6,16 @@
 //! with the recorded noise.
 
 mod common;
+use common::cd::*;
 use common::*;
 use scoreflow::cd::sde::{NetTime, StepSchedule};
-use scoreflow::cd::{CdRequest, CleanDiffuser, SdeClass, WarmStart};
-use scoreflow::convert::cd::CdOverrides;
-use scoreflow::weights::Tensor;
-use std::collections::HashMap;
-use std::path::PathBuf;
-
-fn cd_dir() -> PathBuf {
-    fixtures().join("cleandiffuser")
-}
-
-struct Case {
-    name: String,
-    json: serde_json::Value,
-    input: HashMap<String, Tensor>,
-    expected: HashMap<String, Tensor>,
-}
-
-impl Case {
-    fn load(name: &str) -> Self {
-        let dir = cd_dir().join("cases").join(name);
-        Case {
-            name: name.into(),
-            json: serde_json::from_str(&std::fs::read_to_string(dir.join("case.json")).unwrap())
-                .unwrap(),
-            input: read_floats(&dir.join("input.safetensors")),
-            expected: read_floats(&dir.join("expected.safetensors")),
-        }
-    }
-
-    fn model(&self) -> CleanDiffuser {
-        let d = &self.json["diffusion"];
-        let kw = &d["kwargs"];
-        let o = CdOverrides {
-            class: d["class"].as_str().map(String::from),
-            diffusion_steps: kw["diffusion_steps"].as_u64().map(|v| v as usize),
-            noise_schedule: kw["noise_schedule"].as_str().map(String::from),
-            predict_noise: kw["predict_noise"].as_bool(),
-            ..Default::default()
-        };
-        let dir = cd_dir().join(self.json["model"].as_str().unwrap());
-        let (meta, tensors) = scoreflow::convert::convert_cleandiffuser(&dir, &o)
-            .unwrap_or_else(|e| panic!("convert {}: {e}", self.name));
-        let bytes = scoreflow::weights::model_bytes(&meta, &tensors).unwrap();
-        let file = scoreflow::weights::ModelFile::from_bytes(dir, &bytes).unwrap();
-        CleanDiffuser::from_file(gpu(), &file).unwrap_or_else(|e| panic!("load {}: {e}", self.name))
-    }
-}
-
-fn cases(prefix: &str) -> Vec<String> {
-    let mut v: Vec<String> = std::fs::read_dir(cd_dir().join("cases"))
-        .unwrap()
-        .map(|e| e.unwrap().file_name().into_string().unwrap())
-        .filter(|n| n.starts_with(prefix))
-        .collect();
-    v.sort();
-    v
-}
+use scoreflow::cd::{CdRequest, SdeClass, WarmStart};
 
 fn run(names: &[String]) {
     assert!(!names.is_empty());
     let mut failures = Vec::new();
     for name in names {
-        let case = Case::load(name);
+        let case = CdCase::load(name);
         let m = case.model();
         let e = &case.expected;
         let call = &case.json["call"];
@@ -214,8 +159,8 @@ fn run(names: &[String]) {
 
 #[test]
 fn decision_diffuser_dit_cases_match_upstream() {
-    let mut names = cases("dd_small_");
-    names.extend(cases("dd_cosine_small_"));
+    let mut names = cd_cases("dd_small_");
+    names.extend(cd_cases("dd_cosine_small_"));
     run(&names);
 }
 
@@ -231,10 +176,10 @@ fn diffusion_policy_dit_through_legacy_ddpm_matches_upstream() {
 
 #[test]
 fn diffusion_policy_dit_through_legacy_edm_matches_upstream() {
-    run(&cases("edm_dit_small_"));
+    run(&cd_cases("edm_dit_small_"));
 }
 
 #[test]
 fn diffuserlite_rectified_flow_cases_match_upstream() {
-    run(&cases("rf_dit_small_"));
+    run(&cd_cases("rf_dit_small_"));
 }

@@ -4,54 +4,12 @@
 //! with the recorded noise, per case.
 
 mod common;
+use common::cd::*;
 use common::*;
 use scoreflow::cd::critic::{Critic, CriticKind};
 use scoreflow::cd::{CdRequest, CleanDiffuser, WarmStart};
-use scoreflow::convert::cd::CdOverrides;
-use scoreflow::weights::Tensor;
-use std::collections::HashMap;
-use std::path::PathBuf;
-
-fn cd_dir() -> PathBuf {
-    fixtures().join("cleandiffuser")
-}
-
-struct CdCase {
-    name: String,
-    json: serde_json::Value,
-    input: HashMap<String, Tensor>,
-    expected: HashMap<String, Tensor>,
-}
 
 impl CdCase {
-    fn load(name: &str) -> Self {
-        let dir = cd_dir().join("cases").join(name);
-        CdCase {
-            name: name.into(),
-            json: serde_json::from_str(&std::fs::read_to_string(dir.join("case.json")).unwrap())
-                .unwrap(),
-            input: read_floats(&dir.join("input.safetensors")),
-            expected: read_floats(&dir.join("expected.safetensors")),
-        }
-    }
-
-    /// The model as this case's diffusion object builds it.
-    fn model(&self) -> CleanDiffuser {
-        let kw = &self.json["diffusion"]["kwargs"];
-        let o = CdOverrides {
-            diffusion_steps: kw["diffusion_steps"].as_u64().map(|v| v as usize),
-            noise_schedule: kw["noise_schedule"].as_str().map(String::from),
-            predict_noise: kw["predict_noise"].as_bool(),
-            ..Default::default()
-        };
-        let dir = cd_dir().join(self.json["model"].as_str().unwrap());
-        let (meta, tensors) = scoreflow::convert::convert_cleandiffuser(&dir, &o)
-            .unwrap_or_else(|e| panic!("convert {}: {e}", self.name));
-        let bytes = scoreflow::weights::model_bytes(&meta, &tensors).unwrap();
-        let file = scoreflow::weights::ModelFile::from_bytes(dir, &bytes).unwrap();
-        CleanDiffuser::from_file(gpu(), &file).unwrap_or_else(|e| panic!("load {}: {e}", self.name))
-    }
-
     fn sample(&self, m: &CleanDiffuser) -> Vec<f32> {
         let call = &self.json["call"];
         let n = call["n_samples"].as_u64().unwrap() as usize;
@@ -101,16 +59,6 @@ fn read_ints(case: &str, key: &str) -> Vec<usize> {
         .collect()
 }
 
-fn cases(prefix: &str) -> Vec<String> {
-    let mut v: Vec<String> = std::fs::read_dir(cd_dir().join("cases"))
-        .unwrap()
-        .map(|e| e.unwrap().file_name().into_string().unwrap())
-        .filter(|n| n.starts_with(prefix))
-        .collect();
-    v.sort();
-    v
-}
-
 /// Tolerance on x0: 1e-5, or 5e-5 where the case itself amplifies 1e-6
 /// input changes beyond 1e-5 (README "Tolerance").
 fn x0_tol(case: &CdCase) -> f32 {
@@ -125,7 +73,7 @@ fn x0_tol(case: &CdCase) -> f32 {
 }
 
 fn run_cases(prefix: &str) {
-    let names = cases(prefix);
+    let names = cd_cases(prefix);
     assert!(!names.is_empty(), "no {prefix} cases");
     let mut failures = Vec::new();
     for name in &names {

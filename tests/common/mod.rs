@@ -1,6 +1,8 @@
 #![allow(dead_code)]
 //! Shared test helpers: fixture paths, safetensors I/O, one GPU per process.
 
+pub mod cd;
+
 use scoreflow::weights::{read_safetensors, Tensor};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
