@@ -923,26 +923,25 @@ impl CleanDiffuser {
         let (ld_in, ldo, seg, emb) = self.net.io();
         let mut ds = Vec::new();
         let zeros = vec![0.0; n * bc.cond_dim()];
-        self.stage_inputs(
-            plan,
-            condition.unwrap_or(&zeros),
-            n,
-            1,
-            condition.is_some() || matches!(self.net, Net::Mlp(_)),
-            &[t],
-            &mut ds,
-        );
-        // x (and, for the MLP, the time embedding) into the input rows.
         let tokens = per / seg;
-        let mut input = vec![0.0f32; n * tokens * ld_in];
-        if let (Net::Mlp(m), NetTime::Int(k)) = (&self.net, t) {
-            // The condition columns as stage_inputs wrote them, plus x and t.
-            input = self.input_rows(m, condition.unwrap_or(&zeros), n, 1, true);
-            let te = &m.temb[k as usize * emb..(k as usize + 1) * emb];
-            for r in 0..n {
-                input[r * ld_in + per..r * ld_in + per + emb].copy_from_slice(te);
+        // The input rows: the MLP's hold the condition and time embedding
+        // beside x (written whole below); DiT's time and condition rows are
+        // staged, with their dispatches, like a sample call's.
+        let mut input = match (&self.net, t) {
+            (Net::Mlp(m), NetTime::Int(k)) => {
+                let mut v = self.input_rows(m, condition.unwrap_or(&zeros), n, 1, true);
+                let te = &m.temb[k as usize * emb..(k as usize + 1) * emb];
+                for r in 0..n {
+                    v[r * ld_in + per..r * ld_in + per + emb].copy_from_slice(te);
+                }
+                v
             }
-        }
+            _ => {
+                let cond = condition.unwrap_or(&zeros);
+                self.stage_inputs(plan, cond, n, 1, condition.is_some(), &[t], &mut ds);
+                vec![0.0f32; n * tokens * ld_in]
+            }
+        };
         for r in 0..n * tokens {
             input[r * ld_in..r * ld_in + seg].copy_from_slice(&x[r * seg..(r + 1) * seg]);
         }
