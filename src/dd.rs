@@ -11,7 +11,7 @@
 //! one readback; the inverse-dynamics MLP (three small layers on two rows of
 //! the plan) then runs on the host.
 
-use crate::error::{Error, Result};
+use crate::error::{finite, Error, Result};
 use crate::gpu::{gemm::GemmCaps, CallStats, Dispatch, Gpu, Kernel, Recorder};
 use crate::model::temporal_unet::{Input, NetBuffers, TemporalUnet, TemporalUnetConfig};
 use crate::weights::{Expected, ModelFile, ModelMeta};
@@ -227,19 +227,6 @@ pub struct DecisionDiffuser {
     inv: Vec<(Vec<f32>, Vec<f32>, usize, usize)>,
     gemm: GemmCaps,
     plans: Mutex<HashMap<PlanKey, Arc<Mutex<Plan>>>>,
-}
-
-fn finite(name: &str, v: &[f32]) -> Result<()> {
-    match v.iter().position(|x| !x.is_finite()) {
-        None => Ok(()),
-        Some(i) => Err(Error::input(
-            name,
-            format!(
-                "value at flat index {i} is {}: expected finite numbers",
-                v[i]
-            ),
-        )),
-    }
 }
 
 /// [B, H, O] -> [B, O, H] (the network's channels-first rows).

@@ -5,7 +5,7 @@
 use crate::diffusion::program::{NoiseSource, Op, Program, Slot, X};
 use crate::diffusion::samplers::{self, Sampler, SamplerOptions};
 use crate::diffusion::schedule::{self, Schedule};
-use crate::error::{Error, Result};
+use crate::error::{finite, Error, Result};
 use crate::gpu::{CallStats, Dispatch, Gpu, Kernel, Recorder};
 use crate::model::{self, Activations, ChunkInputs, Dims, EvalArgs, Network};
 use crate::policy::Normalizer;
@@ -672,17 +672,4 @@ fn rng(
         ],
         n as u64,
     )
-}
-
-fn finite(name: &str, v: &[f32]) -> Result<()> {
-    match v.iter().position(|x| !x.is_finite()) {
-        None => Ok(()),
-        Some(i) => Err(Error::input(
-            name,
-            format!(
-                "value at flat index {i} is {}: expected finite numbers",
-                v[i]
-            ),
-        )),
-    }
 }

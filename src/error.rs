@@ -60,3 +60,18 @@ impl Error {
         }
     }
 }
+
+/// `Ok` when every value of input `name` is finite, else an error naming
+/// the first that is not.
+pub fn finite(name: &str, v: &[f32]) -> Result<()> {
+    match v.iter().position(|x| !x.is_finite()) {
+        None => Ok(()),
+        Some(i) => Err(Error::input(
+            name,
+            format!(
+                "value at flat index {i} is {}: expected finite numbers",
+                v[i]
+            ),
+        )),
+    }
+}

@@ -251,13 +251,7 @@ fn run(cli: Cli) -> Result<()> {
                     let mut row =
                         scoreflow::bench::bench_cd(&cd, &model, b, g, 1, min_iters, 1000, seconds)?;
                     if profile {
-                        match scoreflow::bench::profile_cd(&cd, b, g, 5)? {
-                            serde_json::Value::Object(p) => row
-                                .as_object_mut()
-                                .expect("bench rows are objects")
-                                .extend(p),
-                            _ => eprintln!("--profile: this adapter has no timestamp queries"),
-                        }
+                        add_profile(&mut row, scoreflow::bench::profile_cd(&cd, b, g, 5)?);
                     }
                     println!("{row}");
                 }
@@ -273,13 +267,7 @@ fn run(cli: Cli) -> Result<()> {
                 };
                 let mut row = scoreflow::bench::bench(&m, &model, &s, 2, min_iters, 1000, seconds)?;
                 if profile {
-                    match scoreflow::bench::profile(&m, &s, 5)? {
-                        serde_json::Value::Object(p) => row
-                            .as_object_mut()
-                            .expect("bench rows are objects")
-                            .extend(p),
-                        _ => eprintln!("--profile: this adapter has no timestamp queries"),
-                    }
+                    add_profile(&mut row, scoreflow::bench::profile(&m, &s, 5)?);
                 }
                 println!("{row}");
             }
@@ -591,6 +579,18 @@ fn read_inputs(input: &Path) -> Result<HashMap<String, Tensor>> {
         source,
     })?;
     Ok(read_safetensors(input, &bytes)?.0)
+}
+
+/// Adds a `--profile` result's fields (`device_ms`, `kernel_ms`) to a bench row;
+/// null (no timestamp queries on this adapter) says so on stderr.
+fn add_profile(row: &mut serde_json::Value, profile: serde_json::Value) {
+    match profile {
+        serde_json::Value::Object(p) => row
+            .as_object_mut()
+            .expect("bench rows are objects")
+            .extend(p),
+        _ => eprintln!("--profile: this adapter has no timestamp queries"),
+    }
 }
 
 /// Input tensor `name` of the `input` file, or a clear error when it is missing.

@@ -15,7 +15,7 @@ pub mod critic;
 pub mod presets;
 pub mod sde;
 
-use crate::error::{Error, Result};
+use crate::error::{finite, Error, Result};
 use crate::gpu::{gemm::GemmCaps, CallStats, Dispatch, Gpu, Kernel, Recorder};
 use crate::model::cd_mlp::{CdMlp, CdMlpConfig, MlpBuffers, MlpKind};
 use crate::model::dit1d::{self, Dit1d, Dit1dConfig, DitBuffers};
@@ -568,19 +568,6 @@ pub struct CleanDiffuser {
     /// Time every dispatch of later calls (`CdOutput::profile`).
     profiling: std::sync::atomic::AtomicBool,
     plans: Mutex<HashMap<PlanKey, Arc<Mutex<Plan>>>>,
-}
-
-fn finite(name: &str, v: &[f32]) -> Result<()> {
-    match v.iter().position(|x| !x.is_finite()) {
-        None => Ok(()),
-        Some(i) => Err(Error::input(
-            name,
-            format!(
-                "value at flat index {i} is {}: expected finite numbers",
-                v[i]
-            ),
-        )),
-    }
 }
 
 fn check_len(name: &str, v: &[f32], want: usize, shape: &str) -> Result<()> {
