@@ -7,6 +7,7 @@ pub mod cd_mlp;
 pub mod dit1d;
 pub mod gmm;
 pub mod temporal_unet;
+pub mod unet1d;
 
 use crate::gpu::{Dispatch, Gpu};
 
