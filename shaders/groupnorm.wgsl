@@ -2,7 +2,8 @@
 // GroupNorm (biased variance, eps inside the sqrt) followed by Mish, then an
 // optional addend: the residual block's time embedding (one row of `tb` per
 // batch row, broadcast over L), the block's residual read from another view,
-// or what the output already holds (the 1x1 residual conv written first).
+// or what the output already holds (the 1x1 residual conv written first);
+// or FiLM, scale * y + bias from two column ranges of the `tb` row.
 // Views into the activation arena as in conv1d.wgsl. One workgroup of 64 per
 // (batch row, group); a group's C/G channels x L positions are contiguous.
 

@@ -11,7 +11,8 @@ struct Params {
     in_bs: u32,
     out_off: u32,
     out_bs: u32,
-    add: u32,      // 0 none, 1 tb row, 2 residual view, 3 existing output
+    add: u32,      // 0 none, 1 tb row, 2 residual view, 3 existing output,
+                   // 4 FiLM: tb scale then bias columns (ChiUNet, no +1)
     tb_ld: u32,    // row stride of tb (floats)
     tb_off: u32,   // this block's columns in tb
     res_off: u32,
@@ -56,6 +57,9 @@ fn normalize_group(b: u32, g: u32, mean: f32, rstd: f32, lane: u32, lanes: u32) 
             v += act[p.res_off + (b % p.res_mod) * p.res_bs + g * n + i];
         } else if (p.add == 3u) {
             v += act[out + i];
+        } else if (p.add == 4u) {
+            let row = b * p.tb_ld + p.tb_off;
+            v = tb[row + ch] * v + tb[row + p.c + ch];
         }
         act[out + i] = v;
     }

@@ -1,8 +1,9 @@
-// Rows of Mish(e), e = cat[time_emb(t), returns_emb] (TemporalUnet's
-// conditioning, 2*dim wide), the input of one Linear that gives every
-// residual block's time bias. time_emb and returns_emb come from the host
-// (their MLPs run there) with Mish already applied; rows at or past
-// cond_rows are the unconditional CFG half, whose returns part is exactly 0.
+// Rows of Mish(e), e = cat[time_emb(t), cond_emb] (a U-Net trunk's
+// conditioning, 2*dim wide: TemporalUnet's returns, ChiUNet's observations),
+// the input of one Linear that gives every residual block's conditioning.
+// Both tables hold Mish already applied (TemporalUnet's come from the host,
+// ChiUNet's from GEMM epilogues); rows at or past cond_rows are the
+// unconditional CFG half, whose condition part is exactly 0.
 
 struct Params {
     rows: u32,
@@ -11,6 +12,8 @@ struct Params {
     ld: u32,      // row stride of the output (floats, >= 2 dim)
     t: u32,       // timestep of every row, unless per_row
     per_row: u32, // 1: row r's timestep is rowt[r]
+    time_ld: u32, // row strides of temb and remb (floats, >= dim)
+    cond_ld: u32,
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
@@ -33,9 +36,9 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     }
     var v = 0.0;
     if (j < p.dim) {
-        v = temb[t * p.dim + j];
+        v = temb[t * p.time_ld + j];
     } else if (j < 2u * p.dim && row < p.cond_rows) {
-        v = remb[row * p.dim + j - p.dim];
+        v = remb[row * p.cond_ld + j - p.dim];
     }
     e[i] = v;
 }

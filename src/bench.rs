@@ -317,10 +317,12 @@ pub fn bench_cd(
         &times,
         &st,
         st.evals,
-        // Residual blocks of IDQLMlp (0 for DQLMlp's plain MLP), DiT's depth.
+        // Residual blocks of IDQLMlp (0 for DQLMlp's plain MLP), DiT's
+        // depth, ChiUNet's residual blocks (4 per level).
         match &cd.cfg.backbone {
             crate::cd::BackboneConfig::Mlp(c) => c.n_blocks,
             crate::cd::BackboneConfig::Dit(c) => c.depth,
+            crate::cd::BackboneConfig::Chi(c) => 4 * c.dim_mult.len(),
         },
     ))
 }

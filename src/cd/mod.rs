@@ -18,6 +18,7 @@ pub mod sde;
 use crate::error::{finite, Error, Result};
 use crate::gpu::{gemm::GemmCaps, CallStats, Dispatch, Gpu, Kernel, Recorder};
 use crate::model::cd_mlp::{CdMlp, CdMlpConfig, MlpBuffers, MlpKind};
+use crate::model::chi_unet::{self, ChiBuffers, ChiUnet1d, ChiUnet1dConfig};
 use crate::model::dit1d::{self, Dit1d, Dit1dConfig, DitBuffers};
 use crate::weights::{Expected, ModelFile, ModelMeta};
 use sde::{Coeffs, EdmStage, NetTime, NoiseSchedule, Op, Solver, StepSchedule, Steps};
@@ -33,7 +34,9 @@ pub const ARCH_DQL: &str = "cd_dql_mlp";
 /// `__metadata__.architecture` of a `DiT1d` policy or planner (CleanDiffuser's
 /// Decision Diffuser, DiffusionPolicy, DiffuserLite).
 pub const ARCH_DIT: &str = "cd_dit1d";
-pub const ARCHITECTURES: &[&str] = &[ARCH_IDQL, ARCH_DQL, ARCH_DIT];
+/// `__metadata__.architecture` of a `ChiUNet1d` policy (DiffusionPolicy's U-Net).
+pub const ARCH_CHI: &str = "cd_chiunet1d";
+pub const ARCHITECTURES: &[&str] = &[ARCH_IDQL, ARCH_DQL, ARCH_DIT, ARCH_CHI];
 
 /// The most sampling steps or Diffusion-X repeats a call may ask for.
 pub const MAX_STEPS: usize = 10_000;
@@ -110,6 +113,7 @@ pub struct SdeConfig {
 pub enum BackboneConfig {
     Mlp(CdMlpConfig),
     Dit(Dit1dConfig),
+    Chi(ChiUnet1dConfig),
 }
 
 impl<'de> Deserialize<'de> for BackboneConfig {
@@ -123,8 +127,11 @@ impl<'de> Deserialize<'de> for BackboneConfig {
             Some("DiT1d") => serde_json::from_value(v)
                 .map(BackboneConfig::Dit)
                 .map_err(D::Error::custom),
+            Some("ChiUNet1d") => serde_json::from_value(v)
+                .map(BackboneConfig::Chi)
+                .map_err(D::Error::custom),
             other => Err(D::Error::custom(format!(
-                "backbone class {other:?}: expected IDQLMlp, DQLMlp or DiT1d"
+                "backbone class {other:?}: expected IDQLMlp, DQLMlp, DiT1d or ChiUNet1d"
             ))),
         }
     }
@@ -136,6 +143,7 @@ impl BackboneConfig {
         match self {
             BackboneConfig::Mlp(c) => c.act_dim,
             BackboneConfig::Dit(c) => c.per(),
+            BackboneConfig::Chi(c) => c.per(),
         }
     }
 
@@ -144,14 +152,17 @@ impl BackboneConfig {
         match self {
             BackboneConfig::Mlp(c) => c.obs_dim,
             BackboneConfig::Dit(c) => c.cond_dim(),
+            BackboneConfig::Chi(c) => c.cond_dim(),
         }
     }
 
-    /// The shape of one sample: `[act]` (MLP) or `[horizon, in]` (DiT).
+    /// The shape of one sample: `[act]` (MLP), `[horizon, in]` (DiT) or
+    /// `[horizon, act]` (ChiUNet).
     pub fn sample_shape(&self) -> Vec<usize> {
         match self {
             BackboneConfig::Mlp(c) => vec![c.act_dim],
             BackboneConfig::Dit(c) => vec![c.horizon, c.in_dim],
+            BackboneConfig::Chi(c) => vec![c.horizon, c.act_dim],
         }
     }
 }
@@ -203,6 +214,7 @@ impl CdConfig {
         let mut bad: Vec<String> = match &self.backbone {
             BackboneConfig::Mlp(c) => c.validate(),
             BackboneConfig::Dit(c) => c.validate(),
+            BackboneConfig::Chi(c) => c.validate(),
         }
         .err()
         .into_iter()
@@ -297,6 +309,7 @@ impl CdConfig {
                 MlpKind::Dql => ARCH_DQL,
             },
             BackboneConfig::Dit(_) => ARCH_DIT,
+            BackboneConfig::Chi(_) => ARCH_CHI,
         }
     }
 
@@ -333,6 +346,7 @@ impl CdConfig {
         let mut e = match &self.backbone {
             BackboneConfig::Mlp(c) => c.expected_tensors(),
             BackboneConfig::Dit(c) => c.expected_tensors(),
+            BackboneConfig::Chi(c) => c.expected_tensors(),
         };
         for (name, n, k) in self.invdyn.iter().flat_map(|i| i.linears()) {
             e.push(Expected::required(format!("{name}.weight"), &[n, k]));
@@ -445,11 +459,13 @@ impl Layout {
 pub enum Net {
     Mlp(CdMlp),
     Dit(Dit1d),
+    Chi(ChiUnet1d),
 }
 
 enum NetBufs {
     Mlp(MlpBuffers),
     Dit(DitBuffers),
+    Chi(ChiBuffers),
 }
 
 impl NetBufs {
@@ -457,12 +473,14 @@ impl NetBufs {
         match self {
             NetBufs::Mlp(b) => &b.input,
             NetBufs::Dit(b) => b.get(dit1d::Buf::In),
+            NetBufs::Chi(b) => b.get(chi_unet::Buf::In),
         }
     }
     fn out(&self) -> &wgpu::Buffer {
         match self {
             NetBufs::Mlp(b) => &b.out,
             NetBufs::Dit(b) => b.get(dit1d::Buf::Out),
+            NetBufs::Chi(b) => b.get(chi_unet::Buf::Out),
         }
     }
 }
@@ -472,6 +490,7 @@ impl Net {
         match self {
             Net::Mlp(m) => m.dispatches_per_eval(),
             Net::Dit(d) => d.dispatches_per_eval(),
+            Net::Chi(c) => c.dispatches_per_eval(),
         }
     }
 
@@ -484,6 +503,11 @@ impl Net {
             Net::Dit(d) => {
                 let w = d.cfg.in_dim;
                 (dit1d::pad4(w), dit1d::pad4(w), w, 0)
+            }
+            // Token-major rows of act_dim; the net permutes them itself.
+            Net::Chi(c) => {
+                let a = c.cfg.act_dim;
+                (a, a, a, 0)
             }
         }
     }
@@ -630,6 +654,10 @@ impl CleanDiffuser {
                 Net::Dit(Dit1d::load(&gpu, file, c.clone())?),
                 gpu.storage("cd unused time table", 16),
             ),
+            BackboneConfig::Chi(c) => (
+                Net::Chi(ChiUnet1d::load(&gpu, file, c.clone())?),
+                gpu.storage("cd unused time table", 16),
+            ),
         };
         let invdyn = match &cfg.invdyn {
             Some(c) => Some(InvDyn::load(&gpu, file, c.clone())?),
@@ -683,6 +711,7 @@ impl CleanDiffuser {
         let net_bytes = match &self.net {
             Net::Mlp(m) => rows as u64 * m.bytes_per_row(),
             Net::Dit(d) => d.largest_buffer(rows, key.evals),
+            Net::Chi(c) => c.largest_buffer(rows, key.evals),
         };
         let biggest = (layout.total as u64 * 4).max(net_bytes);
         if biggest > gpu.max_binding() {
@@ -696,6 +725,7 @@ impl CleanDiffuser {
         let bufs = match &self.net {
             Net::Mlp(m) => NetBufs::Mlp(m.buffers(gpu, rows)),
             Net::Dit(d) => NetBufs::Dit(d.buffers(gpu, rows, key.evals)),
+            Net::Chi(c) => NetBufs::Chi(c.buffers(gpu, rows, key.evals)),
         };
         let state = gpu.storage("cd sampler state", layout.total as u64 * 4);
         let inv_bufs = self
@@ -735,6 +765,7 @@ impl CleanDiffuser {
         plan.net_bg = match (&self.net, &plan.bufs) {
             (Net::Mlp(m), NetBufs::Mlp(b)) => m.bind(gpu, params, b, &mut plan.bind_groups),
             (Net::Dit(d), NetBufs::Dit(b)) => d.bind(gpu, params, b, &mut plan.bind_groups),
+            (Net::Chi(c), NetBufs::Chi(b)) => c.bind(gpu, params, b, &mut plan.bind_groups),
             _ => unreachable!("a plan's buffers are its net's"),
         };
         plan.step_bg = plan.bind_groups.len();
@@ -855,6 +886,22 @@ impl CleanDiffuser {
                     ds,
                 );
             }
+            (Net::Chi(c), NetBufs::Chi(b)) => {
+                use chi_unet::Buf;
+                let features: Vec<f32> = times.iter().flat_map(|&t| c.time_features(t)).collect();
+                q.write_buffer(b.get(Buf::TimeFeatures), 0, bytemuck::cast_slice(&features));
+                // Every row's observations (zeros on the unconditional half
+                // and for an unconditional call: the null condition).
+                let (w, lw) = (c.cfg.cond_dim(), dit1d::pad4(c.cfg.cond_dim()));
+                let mut v = vec![0.0f32; n * passes * lw];
+                if conditional {
+                    for r in 0..n {
+                        v[r * lw..r * lw + w].copy_from_slice(&cond[r * w..(r + 1) * w]);
+                    }
+                }
+                q.write_buffer(b.get(Buf::CondIn), 0, bytemuck::cast_slice(&v));
+                c.encode_start(&self.gemm, plan.net_bg, times.len(), n * passes, ds);
+            }
             _ => unreachable!("a plan's buffers are its net's"),
         }
     }
@@ -864,6 +911,7 @@ impl CleanDiffuser {
         match &self.net {
             Net::Mlp(m) => m.encode(&self.gemm, plan.net_bg, plan.rows, ds),
             Net::Dit(d) => d.encode(&self.gemm, plan.net_bg, plan.rows, eval, ds),
+            Net::Chi(c) => c.encode(&self.gemm, plan.net_bg, plan.rows, eval, ds),
         }
     }
 
@@ -1248,7 +1296,7 @@ impl CleanDiffuser {
             noise_slots: if injected { draws } else { 1 },
             evals: match self.net {
                 Net::Mlp(_) => 0,
-                Net::Dit(_) => prog.evaluations(),
+                Net::Dit(_) | Net::Chi(_) => prog.evaluations(),
             },
         };
         let plan = self.plan(key)?;

@@ -1,5 +1,5 @@
-//! CleanDiffuser (CleanDiffuserTeam/CleanDiffuser) policies to `cd_idql_mlp`
-//! / `cd_dql_mlp` model files.
+//! CleanDiffuser (CleanDiffuserTeam/CleanDiffuser) policies to `cd_idql_mlp`,
+//! `cd_dql_mlp`, `cd_dit1d` and `cd_chiunet1d` model files.
 //!
 //! Input: a folder with `model.json` (the backbone / condition / diffusion
 //! classes with their constructor arguments, upstream names; the fixtures'
@@ -14,6 +14,7 @@ use crate::cd::{
 };
 use crate::error::{Error, Result};
 use crate::model::cd_mlp::{CdMlpConfig, MlpKind};
+use crate::model::chi_unet::{ChiClass, ChiUnet1dConfig};
 use crate::model::dit1d::{ConditionConfig, Dit1dConfig, DitClass, TimeEmbedding};
 use crate::weights::{ModelFile, ModelMeta, Tensor};
 use serde_json::Value;
@@ -209,9 +210,70 @@ pub fn convert_cleandiffuser(
                 condition,
             })
         }
+        "ChiUNet1d" => {
+            if !cond.is_empty() && cond != "IdentityCondition" {
+                return Err(bad(format!(
+                    "condition class {cond:?} is not supported with ChiUNet1d: expected IdentityCondition"
+                )));
+            }
+            let bool_kw = |name: &str, default: bool| -> Result<bool> {
+                match kw("net", name) {
+                    None => Ok(default),
+                    Some(v) => v
+                        .as_bool()
+                        .ok_or_else(|| bad(format!("net.kwargs.{name} = {v}: expected true or false"))),
+                }
+            };
+            if !bool_kw("obs_as_global_cond", true)? {
+                return Err(bad(
+                    "net.kwargs.obs_as_global_cond = false (the local-condition branch) is not \
+                     supported: upstream's own forward fails on it"
+                        .into(),
+                ));
+            }
+            let dim_mult = match kw("net", "dim_mult") {
+                None => vec![1, 2, 2],
+                Some(v) => v
+                    .as_array()
+                    .and_then(|a| {
+                        a.iter()
+                            .map(|x| x.as_u64().map(|x| x as usize))
+                            .collect::<Option<Vec<_>>>()
+                    })
+                    .ok_or_else(|| bad(format!("net.kwargs.dim_mult = {v}: expected integers")))?,
+            };
+            let timestep_emb_type = match kw("net", "timestep_emb_type")
+                .and_then(Value::as_str)
+                .unwrap_or("positional")
+            {
+                "fourier" => TimeEmbedding::Fourier,
+                "positional" => TimeEmbedding::Positional,
+                other => {
+                    return Err(bad(format!(
+                        "net.kwargs.timestep_emb_type = {other:?}: expected fourier or positional"
+                    )))
+                }
+            };
+            let horizon = mj["horizon"].as_u64().ok_or_else(|| {
+                bad("horizon (actions per sample) is missing from model.json".to_string())
+            })? as usize;
+            BackboneConfig::Chi(ChiUnet1dConfig {
+                class: ChiClass::ChiUNet1d,
+                act_dim: usize_kw("net", "act_dim", None)?,
+                obs_dim: usize_kw("net", "obs_dim", None)?,
+                to: usize_kw("net", "To", None)?,
+                model_dim: usize_kw("net", "model_dim", Some(256))?,
+                emb_dim: usize_kw("net", "emb_dim", Some(256))?,
+                kernel_size: usize_kw("net", "kernel_size", Some(5))?,
+                cond_predict_scale: bool_kw("cond_predict_scale", true)?,
+                dim_mult,
+                horizon,
+                timestep_emb_type,
+            })
+        }
         other => {
             return Err(bad(format!(
-                "backbone class {other:?} is not supported: expected IDQLMlp, DQLMlp or DiT1d"
+                "backbone class {other:?} is not supported: expected IDQLMlp, DQLMlp, DiT1d or ChiUNet1d"
             )))
         }
     };

@@ -54,6 +54,8 @@ pub const SHADERS: &[(&str, &str)] = &[
     ("cd_sde.wgsl", include_str!("../../shaders/cd_sde.wgsl")),
     // CleanDiffuser DiT1d (adaLN modulation, gated residual, broadcast add).
     ("dit.wgsl", include_str!("../../shaders/dit.wgsl")),
+    // Layout changes between a sampler's rows and a U-Net's channels.
+    ("permute.wgsl", include_str!("../../shaders/permute.wgsl")),
 ];
 
 /// Faster kernels for some adapters, each a variant of a family above with
@@ -162,10 +164,11 @@ pub enum Kernel {
     Ddpm,
     CdSde,
     Dit,
+    Permute,
 }
 
 impl Kernel {
-    pub const ALL: [Kernel; 15] = [
+    pub const ALL: [Kernel; 16] = [
         Kernel::Linear,
         Kernel::LayerNorm,
         Kernel::Attention,
@@ -181,6 +184,7 @@ impl Kernel {
         Kernel::Ddpm,
         Kernel::CdSde,
         Kernel::Dit,
+        Kernel::Permute,
     ];
 
     pub fn name(self) -> &'static str {
@@ -208,6 +212,7 @@ impl Kernel {
             Kernel::Ddpm => &[false],
             Kernel::CdSde => &[true, true, false, false],
             Kernel::Dit => &[true, true, false],
+            Kernel::Permute => &[true, false],
         }
     }
 

@@ -250,6 +250,50 @@ impl Dit1dConfig {
 
 pub use crate::cd::sde::NetTime;
 
+/// `map_noise`'s frequencies for a time embedding `emb_dim` wide: f32(2 pi
+/// freqs) with `freqs` the checkpoint's `diffusion.map_noise.freqs`
+/// (fourier), or `(1 / 10000) ** (arange(half) / half)` in f32 (positional).
+pub fn time_freqs(kind: TimeEmbedding, emb_dim: usize, file: &ModelFile) -> Result<Vec<f32>> {
+    Ok(match kind {
+        TimeEmbedding::Fourier => {
+            // (2 * np.pi * freqs): the Python float meets an f32 tensor.
+            let two_pi = (2.0 * std::f64::consts::PI) as f32;
+            file.get("diffusion.map_noise.freqs")?
+                .data
+                .iter()
+                .map(|&f| two_pi * f)
+                .collect()
+        }
+        TimeEmbedding::Positional => {
+            let half = emb_dim / 2;
+            (0..half)
+                .map(|j| {
+                    let x = j as f32 / half as f32;
+                    (1e-4f32 as f64).powf(x as f64) as f32
+                })
+                .collect()
+        }
+    })
+}
+
+/// `[cos(t f), sin(t f)]` for the frequencies `freqs`, zero-padded to a
+/// multiple of 4 (host: f32 products, trig correctly rounded; spec §7.6).
+/// Integer t meets `freqs.to(int64)`: truncated frequencies, exact products.
+pub fn time_features(freqs: &[f32], t: NetTime) -> Vec<f32> {
+    let half = freqs.len();
+    let mut v = vec![0.0f32; pad4(2 * half)];
+    for (j, &w) in freqs.iter().enumerate() {
+        let arg = match t {
+            // The int product is exact in f32 for any step count a schedule holds.
+            NetTime::Int(k) => (k * (w.trunc() as i64)) as f32,
+            NetTime::Float(t) => t * w,
+        };
+        v[j] = (arg as f64).cos() as f32;
+        v[half + j] = (arg as f64).sin() as f32;
+    }
+    v
+}
+
 /// The activation buffers.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Buf {
@@ -356,42 +400,25 @@ impl Dit1d {
         };
 
         let mut time_ops = Vec::new();
-        let freqs = match cfg.timestep_emb_type {
-            TimeEmbedding::Fourier => {
-                time_ops.push(linear(
-                    "diffusion.map_noise.mlp.0",
-                    e,
-                    e / 4,
-                    Buf::TimeFeatures,
-                    Buf::TimeHidden,
-                    MISH,
-                )?);
-                time_ops.push(linear(
-                    "diffusion.map_noise.mlp.2",
-                    e,
-                    e,
-                    Buf::TimeHidden,
-                    Buf::Time,
-                    BIAS,
-                )?);
-                // (2 * np.pi * freqs): the Python float meets an f32 tensor.
-                let two_pi = (2.0 * std::f64::consts::PI) as f32;
-                get("diffusion.map_noise.freqs")?
-                    .iter()
-                    .map(|&f| two_pi * f)
-                    .collect()
-            }
-            TimeEmbedding::Positional => {
-                // (1 / 10000) ** (arange(half) / half), in f32.
-                let half = e / 2;
-                (0..half)
-                    .map(|j| {
-                        let x = j as f32 / half as f32;
-                        (1e-4f32 as f64).powf(x as f64) as f32
-                    })
-                    .collect()
-            }
-        };
+        if cfg.timestep_emb_type == TimeEmbedding::Fourier {
+            time_ops.push(linear(
+                "diffusion.map_noise.mlp.0",
+                e,
+                e / 4,
+                Buf::TimeFeatures,
+                Buf::TimeHidden,
+                MISH,
+            )?);
+            time_ops.push(linear(
+                "diffusion.map_noise.mlp.2",
+                e,
+                e,
+                Buf::TimeHidden,
+                Buf::Time,
+                BIAS,
+            )?);
+        }
+        let freqs = time_freqs(cfg.timestep_emb_type, e, file)?;
 
         let mut cond_ops = Vec::new();
         if let Some(ConditionConfig::Mlp {
@@ -567,23 +594,9 @@ impl Dit1d {
         })
     }
 
-    /// The time features of one evaluation (host: f32 products, trig
-    /// correctly rounded; spec §7.6), `pad4(features)` wide.
+    /// The time features of one evaluation, `pad4(features)` wide.
     pub fn time_features(&self, t: NetTime) -> Vec<f32> {
-        let f = self.cfg.time_features();
-        let mut v = vec![0.0f32; pad4(f)];
-        let half = self.freqs.len();
-        for (j, &w) in self.freqs.iter().enumerate() {
-            let arg = match t {
-                // freqs.to(int64) truncates; the int product is exact in f32
-                // for any step count a schedule holds.
-                NetTime::Int(k) => (k * (w.trunc() as i64)) as f32,
-                NetTime::Float(t) => t * w,
-            };
-            v[j] = (arg as f64).cos() as f32;
-            v[half + j] = (arg as f64).sin() as f32;
-        }
-        v
+        time_features(&self.freqs, t)
     }
 
     fn dims(&self, b: Buf) -> usize {

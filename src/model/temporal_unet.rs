@@ -111,6 +111,7 @@ impl TemporalUnetConfig {
             kernel: KERNEL,
             final_kernel: KERNEL,
             emb_half: self.dim,
+            emb_ld: self.dim,
             film: false,
             groups: Groups::Fixed(GROUPS),
         }

@@ -71,6 +71,8 @@ pub struct Unet1dSpec {
     pub final_kernel: usize,
     /// Width of each half of the conditioning rows `e = [time, condition]`.
     pub emb_half: usize,
+    /// Row stride (floats) of the time and condition tables `e` is gathered from.
+    pub emb_ld: usize,
     /// Chi's `cond_predict_scale`: each block's Linear gives `2 out` columns,
     /// FiLM scale then bias (no +1); otherwise `out` columns added.
     pub film: bool,
@@ -786,6 +788,11 @@ impl Unet1d {
         rows * self.per_row
     }
 
+    /// Columns of every block's conditioning (the TB row width).
+    pub fn cond_cols(&self) -> usize {
+        self.tb_width
+    }
+
     /// Floats per network row.
     pub fn floats_per_row(&self) -> usize {
         self.per_row
@@ -900,6 +907,8 @@ impl Unet1d {
                 ld as u32,
                 t as u32,
                 per_row_t as u32,
+                self.spec.emb_ld as u32,
+                self.spec.emb_ld as u32,
             ],
             (rows * ld) as u64,
         ));

@@ -1,0 +1,446 @@
+//! CleanDiffuser `ChiUNet1d` (cleandiffuser/nn_diffusion/chiunet.py; docs/
+//! cleandiffuser.md §2.2): Chi et al.'s Diffusion Policy `ConditionalUnet1D`
+//! with the observations as a global condition.
+//!
+//! ```text
+//! x: (B, Ta, A) -> permute -> (B, A, Ta)
+//! emb  = map_emb(map_noise(t))                 Linear(e,4e) Mish Linear(4e,e)
+//! cond = global_cond_encoder(flatten(obs))     Linear(To obs, e)
+//! e'   = cat[emb, cond]
+//! each ChiResidualBlock(in, out):
+//!   h = Mish(GN(conv1 x));  s, b = cond_encoder(e') = Linear(Mish(e'))
+//!   h = s h + b            (FiLM, no +1; cond_predict_scale=False: h + s)
+//!   y = Mish(GN(conv2 h)) + residual_conv(x)
+//! the U-Net of model::unet1d over widths [A] + model_dim cumprod(dim_mult),
+//! final_conv, permute back.
+//! ```
+//!
+//! On the device: the time MLPs run once per call over every evaluation's
+//! time row and `global_cond_encoder` once over the batch, each last layer
+//! with a Mish epilogue (`e'` reaches the blocks only through Mish). Per
+//! evaluation: a permute of the sampler's token-major x into the trunk's
+//! channels-first arena, the trunk (its gather of `Mish(e')` rows, one GEMM
+//! for every block's `cond_encoder`, the convs and GroupNorms), and a
+//! permute of the output back.
+
+use super::dit1d::{self, pad4, TimeEmbedding};
+use super::unet1d::{Groups, Input, Naming, TrunkBuffers, Unet1d, Unet1dSpec};
+use crate::cd::sde::NetTime;
+use crate::gpu::gemm::{GemmCaps, Linear};
+use crate::gpu::{Dispatch, Gpu, Kernel};
+use crate::weights::{Expected, ModelFile};
+use crate::{Error, Result};
+use serde::{Deserialize, Serialize};
+
+const BIAS: u32 = 0;
+const MISH: u32 = 3;
+
+#[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq, Eq)]
+pub enum ChiClass {
+    ChiUNet1d,
+}
+
+/// `ChiUNet1d(act_dim, obs_dim, To, model_dim, emb_dim, kernel_size,
+/// cond_predict_scale, obs_as_global_cond=True, dim_mult,
+/// timestep_emb_type)` and the sample's horizon.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ChiUnet1dConfig {
+    pub class: ChiClass,
+    pub act_dim: usize,
+    pub obs_dim: usize,
+    #[serde(rename = "To")]
+    pub to: usize,
+    pub model_dim: usize,
+    pub emb_dim: usize,
+    pub kernel_size: usize,
+    pub cond_predict_scale: bool,
+    pub dim_mult: Vec<usize>,
+    /// Ta: actions per sample (a power of 2, as upstream asserts).
+    pub horizon: usize,
+    pub timestep_emb_type: TimeEmbedding,
+}
+
+impl ChiUnet1dConfig {
+    /// Values per sample: horizon x act_dim.
+    pub fn per(&self) -> usize {
+        self.horizon * self.act_dim
+    }
+
+    /// Values of one sample's condition: the flattened (To, obs_dim) observations.
+    pub fn cond_dim(&self) -> usize {
+        self.to * self.obs_dim
+    }
+
+    /// `[act_dim] + [model_dim * m for m in cumprod(dim_mult)]`.
+    pub fn widths(&self) -> Vec<usize> {
+        let mut w = vec![self.act_dim];
+        let mut m = 1usize;
+        for &k in &self.dim_mult {
+            m = m.saturating_mul(k);
+            w.push(self.model_dim.saturating_mul(m));
+        }
+        w
+    }
+
+    pub fn spec(&self) -> Unet1dSpec {
+        Unet1dSpec {
+            prefix: "diffusion.",
+            naming: Naming::Chi,
+            widths: self.widths(),
+            horizon: self.horizon,
+            kernel: self.kernel_size,
+            final_kernel: self.kernel_size,
+            emb_half: self.emb_dim,
+            emb_ld: pad4(self.emb_dim),
+            film: self.cond_predict_scale,
+            groups: Groups::MinChannels4,
+        }
+    }
+
+    pub fn validate(&self) -> std::result::Result<(), String> {
+        let mut bad = Vec::new();
+        for (name, v) in [
+            ("act_dim", self.act_dim),
+            ("obs_dim", self.obs_dim),
+            ("To", self.to),
+            ("model_dim", self.model_dim),
+            ("emb_dim", self.emb_dim),
+            ("horizon", self.horizon),
+        ] {
+            if v == 0 {
+                bad.push(format!("{name} must be positive"));
+            }
+        }
+        if self.dim_mult.is_empty() || self.dim_mult.contains(&0) || self.dim_mult.len() > 16 {
+            bad.push(format!(
+                "dim_mult {:?} must be 1 to 16 positive integers",
+                self.dim_mult
+            ));
+        }
+        if !self.horizon.is_power_of_two() {
+            bad.push(format!(
+                "horizon {} must be a power of 2 (ChiUNet1d asserts Ta = 2^n)",
+                self.horizon
+            ));
+        }
+        match self.timestep_emb_type {
+            TimeEmbedding::Fourier if !self.emb_dim.is_multiple_of(8) => bad.push(format!(
+                "emb_dim {} must be a multiple of 8 for the fourier embedding",
+                self.emb_dim
+            )),
+            TimeEmbedding::Positional if !self.emb_dim.is_multiple_of(2) => bad.push(format!(
+                "emb_dim {} must be even for the positional embedding",
+                self.emb_dim
+            )),
+            _ => {}
+        }
+        if bad.is_empty() {
+            bad = self.spec().validate();
+        }
+        if bad.is_empty() {
+            Ok(())
+        } else {
+            Err(bad.join("; "))
+        }
+    }
+
+    /// The linear layers outside the trunk: (checkpoint name, out, in).
+    fn linears(&self) -> Vec<(String, usize, usize)> {
+        let e = self.emb_dim;
+        let mut l = Vec::new();
+        if self.timestep_emb_type == TimeEmbedding::Fourier {
+            l.push(("diffusion.map_noise.mlp.0".to_string(), e, e / 4));
+            l.push(("diffusion.map_noise.mlp.2".to_string(), e, e));
+        }
+        l.push(("diffusion.map_emb.0".into(), 4 * e, e));
+        l.push(("diffusion.map_emb.2".into(), e, 4 * e));
+        l.push((
+            "diffusion.global_cond_encoder".into(),
+            e,
+            self.cond_dim(),
+        ));
+        l
+    }
+
+    pub fn expected_tensors(&self) -> Vec<Expected> {
+        let mut e = Vec::new();
+        for (name, n, k) in self.linears() {
+            e.push(Expected::required(format!("{name}.weight"), &[n, k]));
+            e.push(Expected::required(format!("{name}.bias"), &[n]));
+        }
+        if self.timestep_emb_type == TimeEmbedding::Fourier {
+            e.push(Expected::required(
+                "diffusion.map_noise.freqs",
+                &[self.emb_dim / 8],
+            ));
+        }
+        e.extend(self.spec().expected_tensors());
+        e
+    }
+}
+
+/// The per-plan buffers.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Buf {
+    /// [rows x horizon, act]: x, token-major (written by the sampler step).
+    In,
+    /// [rows x horizon, act]: the prediction, token-major.
+    Out,
+    /// [evals, features]; fourier's MLP rows; map_emb's hidden rows;
+    /// Mish(emb) per evaluation.
+    TimeFeatures,
+    TimeHidden,
+    TimeEmb,
+    MapHidden,
+    TimeMish,
+    /// [rows, To obs] (zeros on the unconditional half), then
+    /// Mish(global_cond_encoder(.)).
+    CondIn,
+    CondMish,
+    /// The trunk's arena, then x channels-first; its E and TB rows; row times.
+    Arena,
+    E,
+    Tb,
+    RowT,
+}
+
+pub struct ChiBuffers {
+    pub rows: usize,
+    bufs: Vec<(Buf, wgpu::Buffer)>,
+}
+
+impl ChiBuffers {
+    pub fn get(&self, b: Buf) -> &wgpu::Buffer {
+        &self.bufs.iter().find(|(k, _)| *k == b).expect("buffer").1
+    }
+}
+
+pub struct ChiUnet1d {
+    pub cfg: ChiUnet1dConfig,
+    pub trunk: Unet1d,
+    /// map_noise's frequencies (dit1d::time_freqs).
+    freqs: Vec<f32>,
+    /// The time MLPs over evaluation rows: (layer, src, dst, epilogue).
+    time_ops: Vec<(Linear, Buf, Buf, u32)>,
+    global_cond: Linear,
+}
+
+impl ChiUnet1d {
+    pub fn load(gpu: &Gpu, file: &ModelFile, cfg: ChiUnet1dConfig) -> Result<Self> {
+        cfg.validate().map_err(|reason| Error::BadMetadata {
+            path: file.path.clone(),
+            reason,
+        })?;
+        let lin = |name: &str, n: usize, k: usize| -> Result<Linear> {
+            Linear::upload(
+                gpu,
+                name,
+                &file.get(&format!("{name}.weight"))?.data,
+                &file.get(&format!("{name}.bias"))?.data,
+                n,
+                k,
+            )
+        };
+        let e = cfg.emb_dim;
+        let mut time_ops = Vec::new();
+        let mut src = Buf::TimeFeatures;
+        if cfg.timestep_emb_type == TimeEmbedding::Fourier {
+            let mlp0 = lin("diffusion.map_noise.mlp.0", e, e / 4)?;
+            time_ops.push((mlp0, Buf::TimeFeatures, Buf::TimeHidden, MISH));
+            let mlp2 = lin("diffusion.map_noise.mlp.2", e, e)?;
+            time_ops.push((mlp2, Buf::TimeHidden, Buf::TimeEmb, BIAS));
+            src = Buf::TimeEmb;
+        }
+        let map0 = lin("diffusion.map_emb.0", 4 * e, e)?;
+        time_ops.push((map0, src, Buf::MapHidden, MISH));
+        // Mish(emb): the blocks' cond_encoder starts with Mish.
+        let map2 = lin("diffusion.map_emb.2", e, 4 * e)?;
+        time_ops.push((map2, Buf::MapHidden, Buf::TimeMish, MISH));
+        Ok(ChiUnet1d {
+            freqs: dit1d::time_freqs(cfg.timestep_emb_type, e, file)?,
+            global_cond: lin("diffusion.global_cond_encoder", e, cfg.cond_dim())?,
+            trunk: Unet1d::load(gpu, file, cfg.spec())?,
+            time_ops,
+            cfg,
+        })
+    }
+
+    /// The time features of one evaluation, `pad4(features)` wide.
+    pub fn time_features(&self, t: NetTime) -> Vec<f32> {
+        dit1d::time_features(&self.freqs, t)
+    }
+
+    /// Floats of x channels-first for `rows` rows, after the trunk's regions.
+    fn input_off(&self, rows: usize) -> usize {
+        self.trunk.arena_floats(rows)
+    }
+
+    fn bytes(&self, b: Buf, rows: usize, evals: usize) -> u64 {
+        let c = &self.cfg;
+        let e = pad4(c.emb_dim);
+        let floats = match b {
+            Buf::In | Buf::Out => rows * c.per(),
+            Buf::TimeFeatures => evals * pad4(2 * self.freqs.len()),
+            Buf::TimeHidden | Buf::TimeEmb | Buf::TimeMish => evals * e,
+            Buf::MapHidden => evals * pad4(4 * c.emb_dim),
+            Buf::CondIn => rows * pad4(c.cond_dim()),
+            Buf::CondMish => rows * e,
+            Buf::Arena => self.input_off(rows) + rows * c.per(),
+            // plan_buffers sizes these.
+            Buf::E | Buf::Tb => 0,
+            Buf::RowT => rows,
+        };
+        (floats.max(1) * 4) as u64
+    }
+
+    const PLAIN: [Buf; 10] = [
+        Buf::In,
+        Buf::Out,
+        Buf::TimeFeatures,
+        Buf::TimeHidden,
+        Buf::TimeEmb,
+        Buf::MapHidden,
+        Buf::TimeMish,
+        Buf::CondIn,
+        Buf::CondMish,
+        Buf::Arena,
+    ];
+
+    /// Bytes of the largest single buffer, for the binding-size check.
+    pub fn largest_buffer(&self, rows: usize, evals: usize) -> u64 {
+        Self::PLAIN
+            .iter()
+            .map(|&b| self.bytes(b, rows, evals))
+            .max()
+            .unwrap_or(0)
+            .max((rows * pad4(self.trunk.cond_cols()) * 4) as u64)
+            .max((rows * pad4(2 * self.cfg.emb_dim) * 4) as u64)
+    }
+
+    pub fn buffers(&self, gpu: &Gpu, rows: usize, evals: usize) -> ChiBuffers {
+        let mut bufs: Vec<(Buf, wgpu::Buffer)> = Self::PLAIN
+            .iter()
+            .map(|&b| (b, gpu.storage("chiunet activations", self.bytes(b, rows, evals))))
+            .collect();
+        let (e, tb) = self.trunk.plan_buffers(gpu, rows);
+        bufs.push((Buf::E, e));
+        bufs.push((Buf::Tb, tb));
+        bufs.push((
+            Buf::RowT,
+            gpu.storage("chiunet row times", self.bytes(Buf::RowT, rows, evals)),
+        ));
+        ChiBuffers { rows, bufs }
+    }
+
+    /// Bind groups: time MLPs, the condition encoder, the input permute,
+    /// the trunk, the output permute; appended, returns the first's index.
+    pub fn bind(
+        &self,
+        gpu: &Gpu,
+        params: &wgpu::Buffer,
+        b: &ChiBuffers,
+        out: &mut Vec<wgpu::BindGroup>,
+    ) -> usize {
+        let first = out.len();
+        for (l, src, dst, _) in &self.time_ops {
+            out.push(gpu.bind(
+                Kernel::Linear,
+                params,
+                &[b.get(*src), &l.weight, &l.bias, b.get(*dst)],
+            ));
+        }
+        let g = &self.global_cond;
+        out.push(gpu.bind(
+            Kernel::Linear,
+            params,
+            &[b.get(Buf::CondIn), &g.weight, &g.bias, b.get(Buf::CondMish)],
+        ));
+        out.push(gpu.bind(
+            Kernel::Permute,
+            params,
+            &[b.get(Buf::In), b.get(Buf::Arena)],
+        ));
+        self.trunk.bind(
+            gpu,
+            params,
+            &TrunkBuffers {
+                arena: b.get(Buf::Arena),
+                e: b.get(Buf::E),
+                tb: b.get(Buf::Tb),
+                time: b.get(Buf::TimeMish),
+                cond: b.get(Buf::CondMish),
+                rowt: b.get(Buf::RowT),
+            },
+            out,
+        );
+        out.push(gpu.bind(
+            Kernel::Permute,
+            params,
+            &[b.get(Buf::Arena), b.get(Buf::Out)],
+        ));
+        first
+    }
+
+    pub fn dispatches_per_eval(&self) -> usize {
+        2 + self.trunk.dispatches_per_eval()
+    }
+
+    /// The per-call start: the time MLPs over `evals` feature rows (written
+    /// to `TimeFeatures` by the host) and `global_cond_encoder` over the
+    /// `rows` rows of `CondIn`.
+    pub fn encode_start(
+        &self,
+        caps: &GemmCaps,
+        first_bg: usize,
+        evals: usize,
+        rows: usize,
+        out: &mut Vec<Dispatch>,
+    ) {
+        for (i, (l, _, _, epilogue)) in self.time_ops.iter().enumerate() {
+            out.push(l.dispatch(caps, first_bg + i, evals, *epilogue));
+        }
+        out.push(
+            self.global_cond
+                .dispatch(caps, first_bg + self.time_ops.len(), rows, MISH),
+        );
+    }
+
+    fn permute(bg: usize, rows: usize, a: usize, b: usize, src: [usize; 3], dst: [usize; 3]) -> Dispatch {
+        let w = [rows, a, b, src[0], src[1], src[2], dst[0], dst[1], dst[2]].map(|v| v as u32);
+        Dispatch::new(Kernel::Permute, bg, &w, (rows * a * b) as u64)
+    }
+
+    /// One evaluation (`eval`: its time row) over `rows` network rows of
+    /// `In`, writing the prediction to `Out`.
+    pub fn encode(
+        &self,
+        caps: &GemmCaps,
+        first_bg: usize,
+        rows: usize,
+        eval: usize,
+        out: &mut Vec<Dispatch>,
+    ) {
+        let (h, a) = (self.cfg.horizon, self.cfg.act_dim);
+        let bg = first_bg + self.time_ops.len() + 1;
+        let x = self.input_off(rows);
+        // (r, t, c) at r h a + t a + c  ->  (r, c, t) at x + r a h + c h + t.
+        out.push(Self::permute(bg, rows, h, a, [0, h * a, a], [x, a * h, h]));
+        self.trunk.encode(
+            caps,
+            bg + 1,
+            rows,
+            rows,
+            eval,
+            false,
+            Input {
+                off: x as u32,
+                batch: rows,
+            },
+            out,
+        );
+        let eps = self.trunk.eps_offset(rows) as usize;
+        let bg_out = bg + 1 + self.trunk.dispatches_per_eval();
+        out.push(Self::permute(bg_out, rows, a, h, [eps, a * h, h], [0, h * a, a]));
+    }
+}
