@@ -155,11 +155,7 @@ impl ChiUnet1dConfig {
         }
         l.push(("diffusion.map_emb.0".into(), 4 * e, e));
         l.push(("diffusion.map_emb.2".into(), e, 4 * e));
-        l.push((
-            "diffusion.global_cond_encoder".into(),
-            e,
-            self.cond_dim(),
-        ));
+        l.push(("diffusion.global_cond_encoder".into(), e, self.cond_dim()));
         l
     }
 
@@ -321,7 +317,12 @@ impl ChiUnet1d {
     pub fn buffers(&self, gpu: &Gpu, rows: usize, evals: usize) -> ChiBuffers {
         let mut bufs: Vec<(Buf, wgpu::Buffer)> = Self::PLAIN
             .iter()
-            .map(|&b| (b, gpu.storage("chiunet activations", self.bytes(b, rows, evals))))
+            .map(|&b| {
+                (
+                    b,
+                    gpu.storage("chiunet activations", self.bytes(b, rows, evals)),
+                )
+            })
             .collect();
         let (e, tb) = self.trunk.plan_buffers(gpu, rows);
         bufs.push((Buf::E, e));
@@ -406,7 +407,14 @@ impl ChiUnet1d {
         );
     }
 
-    fn permute(bg: usize, rows: usize, a: usize, b: usize, src: [usize; 3], dst: [usize; 3]) -> Dispatch {
+    fn permute(
+        bg: usize,
+        rows: usize,
+        a: usize,
+        b: usize,
+        src: [usize; 3],
+        dst: [usize; 3],
+    ) -> Dispatch {
         let w = [rows, a, b, src[0], src[1], src[2], dst[0], dst[1], dst[2]].map(|v| v as u32);
         Dispatch::new(Kernel::Permute, bg, &w, (rows * a * b) as u64)
     }
@@ -441,6 +449,13 @@ impl ChiUnet1d {
         );
         let eps = self.trunk.eps_offset(rows) as usize;
         let bg_out = bg + 1 + self.trunk.dispatches_per_eval();
-        out.push(Self::permute(bg_out, rows, a, h, [eps, a * h, h], [0, h * a, a]));
+        out.push(Self::permute(
+            bg_out,
+            rows,
+            a,
+            h,
+            [eps, a * h, h],
+            [0, h * a, a],
+        ));
     }
 }

@@ -4,8 +4,8 @@
 
 use super::{fixtures, gpu, max_abs_diff, read_floats};
 use scoreflow::cd::sde::{NetTime, StepSchedule};
-use scoreflow::cd::{CdRequest, SdeClass, WarmStart};
 use scoreflow::cd::CleanDiffuser;
+use scoreflow::cd::{CdRequest, SdeClass, WarmStart};
 use scoreflow::convert::cd::CdOverrides;
 use scoreflow::weights::Tensor;
 use std::collections::HashMap;
