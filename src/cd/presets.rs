@@ -1,14 +1,15 @@
-//! CleanDiffuser DiT1d models at the pipelines' published sizes with random
-//! weights (`scoreflow synth dd_hopper`): benchmarks and checks of sizes no
-//! fixture ships (docs/cleandiffuser.md §4).
+//! CleanDiffuser DiT1d and ChiUNet1d models at the pipelines' published
+//! sizes with random weights (`scoreflow synth dd_hopper`): benchmarks and
+//! checks of sizes no fixture ships (docs/cleandiffuser.md §4).
 
 use super::{BackboneConfig, CdConfig, InvDynConfig, SdeClass, SdeConfig};
+use crate::model::chi_unet::{ChiClass, ChiUnet1dConfig};
 use crate::model::dit1d::{ConditionConfig, Dit1dConfig, DitClass, TimeEmbedding};
 use crate::weights::{ModelMeta, Tensor};
 use std::collections::BTreeMap;
 
 /// The preset names.
-pub const PRESETS: &[&str] = &["dd_hopper", "dp_pusht_dit"];
+pub const PRESETS: &[&str] = &["dd_hopper", "dp_pusht_dit", "dp_pusht_chiunet"];
 
 /// (config, sampler, steps, guidance) of a preset.
 fn preset(name: &str) -> Option<(CdConfig, &'static str, usize, f32)> {
@@ -91,13 +92,45 @@ fn preset(name: &str) -> Option<(CdConfig, &'static str, usize, f32)> {
             20,
             1.0,
         )),
+        // dp_pusht.py with nn=chi_unet: ChiUNet1d(2, 5, To 2, model_dim 256,
+        // emb 256, kernel 5, FiLM, dim_mult [1, 2, 2]) (68.9M parameters),
+        // 16 actions, IdentityCondition, legacy DDPM T = 5 (cosine betas,
+        // bounds +-1): 5 evaluations per call.
+        "dp_pusht_chiunet" => Some((
+            CdConfig {
+                backbone: BackboneConfig::Chi(ChiUnet1dConfig {
+                    class: ChiClass::ChiUNet1d,
+                    act_dim: 2,
+                    obs_dim: 5,
+                    to: 2,
+                    model_dim: 256,
+                    emb_dim: 256,
+                    kernel_size: 5,
+                    cond_predict_scale: true,
+                    dim_mult: vec![1, 2, 2],
+                    horizon: 16,
+                    timestep_emb_type: TimeEmbedding::Positional,
+                }),
+                invdyn: None,
+                diffusion: SdeConfig {
+                    class: SdeClass::Ddpm,
+                    diffusion_steps: 5,
+                    ..sde(SdeClass::Ddpm, "cosine", Some(32))
+                },
+                temperature: 1.0,
+            },
+            "ddpm",
+            5,
+            1.0,
+        )),
         _ => None,
     }
 }
 
 /// Random tensors for every tensor `cfg` expects (deterministic in `seed`):
-/// weights uniform in +-1/sqrt(fan_in), biases in +-0.05, FourierEmbedding's
-/// freqs in +-16 (upstream draws randn * 16).
+/// weights uniform in +-1/sqrt(fan_in) (fan_in: every axis after the first,
+/// so a conv's in x taps), norm scales (1-D weights) 1 +- 0.05, biases in
+/// +-0.05, FourierEmbedding's freqs in +-16 (upstream draws randn * 16).
 pub fn random_tensors(cfg: &CdConfig, seed: u64) -> BTreeMap<String, Tensor> {
     let mut state = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
     let mut uniform = move || {
@@ -109,15 +142,17 @@ pub fn random_tensors(cfg: &CdConfig, seed: u64) -> BTreeMap<String, Tensor> {
     let mut tensors = BTreeMap::new();
     for e in cfg.expected_tensors() {
         let n: usize = e.shape.iter().product();
-        let fan_in = *e.shape.last().unwrap() as f32;
-        let scale = if e.name.ends_with("freqs") {
-            16.0
+        let fan_in = e.shape[1..].iter().product::<usize>().max(1) as f32;
+        let (scale, offset) = if e.name.ends_with("freqs") {
+            (16.0, 0.0)
+        } else if e.shape.len() == 1 && e.name.ends_with(".weight") {
+            (0.05, 1.0)
         } else if e.shape.len() == 1 {
-            0.05
+            (0.05, 0.0)
         } else {
-            1.0 / fan_in.sqrt()
+            (1.0 / fan_in.sqrt(), 0.0)
         };
-        let data = (0..n).map(|_| uniform() * scale).collect();
+        let data = (0..n).map(|_| offset + uniform() * scale).collect();
         tensors.insert(
             e.name.clone(),
             Tensor {

@@ -418,7 +418,12 @@ pub fn convert_cleandiffuser(
         invdyn,
         backbone,
         diffusion,
-        temperature: o.temperature.unwrap_or(0.5),
+        // DiffusionPolicy / DiffusionBC's pusht and kitchen scripts call
+        // sample() without one (its default 1); the D4RL pipelines pass 0.5.
+        temperature: o.temperature.unwrap_or(match mj["pipeline"].as_str() {
+            Some("diffusion_policy" | "diffusion_bc") => 1.0,
+            _ => 0.5,
+        }),
     };
     cfg.validate().map_err(&bad)?;
     let meta = cfg.meta(
