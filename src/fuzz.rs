@@ -30,8 +30,8 @@ pub fn model_file(gpu: &Arc<Gpu>, data: &[u8]) {
 }
 
 /// Small CleanDiffuser DiT1d models, one per process (continuous SDE with
-/// inverse dynamics, rectified flow, EDM, legacy DDPM, discrete SDE), for
-/// [`cd_request`].
+/// inverse dynamics, rectified flow, EDM, legacy DDPM, discrete SDE), and
+/// two ChiUNet1d models (legacy DDPM; continuous SDE), for [`cd_request`].
 pub fn cd_models(gpu: &Arc<Gpu>) -> Vec<crate::cd::CleanDiffuser> {
     use crate::cd::{
         BackboneConfig, CdConfig, CleanDiffuser, EdmConfig, InvDynConfig, SdeClass, SdeConfig,
@@ -43,6 +43,36 @@ pub fn cd_models(gpu: &Arc<Gpu>) -> Vec<crate::cd::CleanDiffuser> {
         SdeClass::Edm,
         SdeClass::Ddpm,
         SdeClass::DiscreteDiffusionSDE,
+    ];
+    let chi = |i: usize, class: SdeClass| CdConfig {
+        backbone: BackboneConfig::Chi(crate::model::chi_unet::ChiUnet1dConfig {
+            class: crate::model::chi_unet::ChiClass::ChiUNet1d,
+            act_dim: 2,
+            obs_dim: 3,
+            to: 2,
+            model_dim: 8,
+            emb_dim: 8,
+            kernel_size: 3,
+            cond_predict_scale: i == 0,
+            dim_mult: vec![1, 2],
+            horizon: 4 << i,
+            timestep_emb_type: [TimeEmbedding::Positional, TimeEmbedding::Fourier][i],
+        }),
+        invdyn: None,
+        diffusion: SdeConfig {
+            class,
+            diffusion_steps: if class == SdeClass::Ddpm { 5 } else { 0 },
+            predict_noise: true,
+            noise_schedule: "cosine".into(),
+            x_min: (i == 0).then(|| vec![-1.0; 8]),
+            x_max: (i == 0).then(|| vec![1.0; 8]),
+            edm: None,
+        },
+        temperature: 1.0,
+    };
+    let chis = [
+        (chi(0, SdeClass::Ddpm), "ddpm"),
+        (chi(1, SdeClass::ContinuousDiffusionSDE), "ddim"),
     ];
     classes
         .iter()
@@ -93,6 +123,11 @@ pub fn cd_models(gpu: &Arc<Gpu>) -> Vec<crate::cd::CleanDiffuser> {
                 SdeClass::Ddpm => "ddpm",
                 _ => "ddim",
             };
+            (cfg, solver)
+        })
+        .chain(chis)
+        .enumerate()
+        .map(|(i, (cfg, solver))| {
             let meta = cfg.meta(solver, 3, 1.0, None);
             let tensors = crate::cd::presets::random_tensors(&cfg, i as u64 + 1);
             let bytes = crate::weights::model_bytes(&meta, &tensors).expect("model bytes");
