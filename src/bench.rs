@@ -312,7 +312,13 @@ pub fn bench_cd(
             batch,
             guidance,
             &cd.meta.diffusion.sampler,
-            out.schedule.len().saturating_sub(1),
+            // Legacy DDPM's schedule is its T levels, all of them steps;
+            // the others' holds steps + 1 times.
+            if cd.cfg.diffusion.class == crate::cd::SdeClass::Ddpm {
+                out.schedule.len()
+            } else {
+                out.schedule.len().saturating_sub(1)
+            },
         ),
         &times,
         &st,

@@ -58,6 +58,25 @@ fn cli_samples_a_diffusion_policy_chiunet() {
     // The info command names the backbone.
     let info = run_ok(scoreflow().arg("info").arg(&model));
     assert!(info.contains("ChiUNet1d"), "{info}");
+    // bench: legacy DDPM's 5 levels are its steps; 4 residual blocks per level.
+    let out = run_ok(scoreflow().arg("bench").arg(&model).args([
+        "--batch",
+        "2",
+        "--min-iters",
+        "1",
+        "--seconds",
+        "0",
+    ]));
+    let r: serde_json::Value = serde_json::from_str(out.lines().next().unwrap()).unwrap();
+    assert_eq!(r["steps"], 5, "{r}");
+    assert_eq!(r["layers"], 12, "{r}");
+    assert_eq!(
+        (
+            r["submits_per_call"].as_u64(),
+            r["readbacks_per_call"].as_u64()
+        ),
+        (Some(1), Some(1))
+    );
 }
 
 /// The fixture folder with `model.json` edited by `edit`.

@@ -144,10 +144,10 @@ impl Ref<'_> {
                     .map(|j| {
                         let mut s = b[o];
                         for i in 0..c {
-                            for n in 0..lin {
+                            for (n, xn) in x[i].iter().enumerate() {
                                 let kk = j as isize - 2 * n as isize + 1;
                                 if (0..4).contains(&kk) {
-                                    s += w[(i * c + o) * 4 + kk as usize] * x[i][n];
+                                    s += w[(i * c + o) * 4 + kk as usize] * xn;
                                 }
                             }
                         }

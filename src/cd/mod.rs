@@ -459,7 +459,8 @@ impl Layout {
 pub enum Net {
     Mlp(CdMlp),
     Dit(Dit1d),
-    Chi(ChiUnet1d),
+    // Boxed: the trunk's op list and regions make it the largest by far.
+    Chi(Box<ChiUnet1d>),
 }
 
 enum NetBufs {
@@ -655,7 +656,7 @@ impl CleanDiffuser {
                 gpu.storage("cd unused time table", 16),
             ),
             BackboneConfig::Chi(c) => (
-                Net::Chi(ChiUnet1d::load(&gpu, file, c.clone())?),
+                Net::Chi(Box::new(ChiUnet1d::load(&gpu, file, c.clone())?)),
                 gpu.storage("cd unused time table", 16),
             ),
         };
