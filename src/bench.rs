@@ -324,11 +324,13 @@ pub fn bench_cd(
         &st,
         st.evals,
         // Residual blocks of IDQLMlp (0 for DQLMlp's plain MLP), DiT's
-        // depth, ChiUNet's residual blocks (4 per level).
+        // depth, ChiUNet's residual blocks (4 per level), PearceMlp's FCs.
         match &cd.cfg.backbone {
             crate::cd::BackboneConfig::Mlp(c) => c.n_blocks,
             crate::cd::BackboneConfig::Dit(c) => c.depth,
             crate::cd::BackboneConfig::Chi(c) => 4 * c.dim_mult.len(),
+            // PearceMlp's three FC blocks.
+            crate::cd::BackboneConfig::Pearce(_) => 3,
         },
     ))
 }

@@ -54,7 +54,8 @@ struct SamplingArgs {
     /// Ancestral noise factor.
     #[arg(long, default_value_t = 1.0)]
     eta: f32,
-    /// Diffusion-X: extra denoising steps at the last noise level.
+    /// Diffusion-X: extra denoising steps at the last noise level (legacy
+    /// DDPM: `sample_x`'s extra_sample_steps at t = 0).
     #[arg(long, default_value_t = 0)]
     extra_steps: usize,
 }
@@ -548,6 +549,8 @@ fn sample_cd(
         init_noise: tensors.get("init_noise").map(|t| t.data.as_slice()),
         step_noise: tensors.get("step_noise").map(|t| t.data.as_slice()),
         seed: args.seed,
+        // Diffusion-X; legacy DDPM's sample_x extra_sample_steps.
+        diffusion_x: args.extra_steps,
         ..Default::default()
     })?;
     let mut result = BTreeMap::new();

@@ -20,6 +20,7 @@ use crate::gpu::{gemm::GemmCaps, CallStats, Dispatch, Gpu, Kernel, Recorder};
 use crate::model::cd_mlp::{CdMlp, CdMlpConfig, MlpBuffers, MlpKind};
 use crate::model::chi_unet::{self, ChiBuffers, ChiUnet1d, ChiUnet1dConfig};
 use crate::model::dit1d::{self, Dit1d, Dit1dConfig, DitBuffers};
+use crate::model::pearce_mlp::{self, PearceBuffers, PearceMlp, PearceMlpConfig};
 use crate::weights::{Expected, ModelFile, ModelMeta};
 use sde::{Coeffs, EdmStage, NetTime, NoiseSchedule, Op, Solver, StepSchedule, Steps};
 use serde::{Deserialize, Serialize};
@@ -36,7 +37,9 @@ pub const ARCH_DQL: &str = "cd_dql_mlp";
 pub const ARCH_DIT: &str = "cd_dit1d";
 /// `__metadata__.architecture` of a `ChiUNet1d` policy (DiffusionPolicy's U-Net).
 pub const ARCH_CHI: &str = "cd_chiunet1d";
-pub const ARCHITECTURES: &[&str] = &[ARCH_IDQL, ARCH_DQL, ARCH_DIT, ARCH_CHI];
+/// `__metadata__.architecture` of a `PearceMlp` policy (DiffusionBC).
+pub const ARCH_PEARCE: &str = "cd_pearce_mlp";
+pub const ARCHITECTURES: &[&str] = &[ARCH_IDQL, ARCH_DQL, ARCH_DIT, ARCH_CHI, ARCH_PEARCE];
 
 /// The most sampling steps or Diffusion-X repeats a call may ask for.
 pub const MAX_STEPS: usize = 10_000;
@@ -114,6 +117,7 @@ pub enum BackboneConfig {
     Mlp(CdMlpConfig),
     Dit(Dit1dConfig),
     Chi(ChiUnet1dConfig),
+    Pearce(PearceMlpConfig),
 }
 
 impl<'de> Deserialize<'de> for BackboneConfig {
@@ -130,8 +134,11 @@ impl<'de> Deserialize<'de> for BackboneConfig {
             Some("ChiUNet1d") => serde_json::from_value(v)
                 .map(BackboneConfig::Chi)
                 .map_err(D::Error::custom),
+            Some("PearceMlp") => serde_json::from_value(v)
+                .map(BackboneConfig::Pearce)
+                .map_err(D::Error::custom),
             other => Err(D::Error::custom(format!(
-                "backbone class {other:?}: expected IDQLMlp, DQLMlp, DiT1d or ChiUNet1d"
+                "backbone class {other:?}: expected IDQLMlp, DQLMlp, DiT1d, ChiUNet1d or PearceMlp"
             ))),
         }
     }
@@ -144,6 +151,7 @@ impl BackboneConfig {
             BackboneConfig::Mlp(c) => c.act_dim,
             BackboneConfig::Dit(c) => c.per(),
             BackboneConfig::Chi(c) => c.per(),
+            BackboneConfig::Pearce(c) => c.act_dim,
         }
     }
 
@@ -153,16 +161,18 @@ impl BackboneConfig {
             BackboneConfig::Mlp(c) => c.obs_dim,
             BackboneConfig::Dit(c) => c.cond_dim(),
             BackboneConfig::Chi(c) => c.cond_dim(),
+            BackboneConfig::Pearce(c) => c.cond_dim(),
         }
     }
 
-    /// The shape of one sample: `[act]` (MLP), `[horizon, in]` (DiT) or
+    /// The shape of one sample: `[act]` (MLPs), `[horizon, in]` (DiT) or
     /// `[horizon, act]` (ChiUNet).
     pub fn sample_shape(&self) -> Vec<usize> {
         match self {
             BackboneConfig::Mlp(c) => vec![c.act_dim],
             BackboneConfig::Dit(c) => vec![c.horizon, c.in_dim],
             BackboneConfig::Chi(c) => vec![c.horizon, c.act_dim],
+            BackboneConfig::Pearce(c) => vec![c.act_dim],
         }
     }
 }
@@ -215,6 +225,7 @@ impl CdConfig {
             BackboneConfig::Mlp(c) => c.validate(),
             BackboneConfig::Dit(c) => c.validate(),
             BackboneConfig::Chi(c) => c.validate(),
+            BackboneConfig::Pearce(c) => c.validate(),
         }
         .err()
         .into_iter()
@@ -310,6 +321,7 @@ impl CdConfig {
             },
             BackboneConfig::Dit(_) => ARCH_DIT,
             BackboneConfig::Chi(_) => ARCH_CHI,
+            BackboneConfig::Pearce(_) => ARCH_PEARCE,
         }
     }
 
@@ -347,6 +359,7 @@ impl CdConfig {
             BackboneConfig::Mlp(c) => c.expected_tensors(),
             BackboneConfig::Dit(c) => c.expected_tensors(),
             BackboneConfig::Chi(c) => c.expected_tensors(),
+            BackboneConfig::Pearce(c) => c.expected_tensors(),
         };
         for (name, n, k) in self.invdyn.iter().flat_map(|i| i.linears()) {
             e.push(Expected::required(format!("{name}.weight"), &[n, k]));
@@ -461,12 +474,14 @@ pub enum Net {
     Dit(Dit1d),
     // Boxed: the trunk's op list and regions make it the largest by far.
     Chi(Box<ChiUnet1d>),
+    Pearce(PearceMlp),
 }
 
 enum NetBufs {
     Mlp(MlpBuffers),
     Dit(DitBuffers),
     Chi(ChiBuffers),
+    Pearce(PearceBuffers),
 }
 
 impl NetBufs {
@@ -475,6 +490,7 @@ impl NetBufs {
             NetBufs::Mlp(b) => &b.input,
             NetBufs::Dit(b) => b.get(dit1d::Buf::In),
             NetBufs::Chi(b) => b.get(chi_unet::Buf::In),
+            NetBufs::Pearce(b) => b.get(pearce_mlp::Buf::In),
         }
     }
     fn out(&self) -> &wgpu::Buffer {
@@ -482,6 +498,7 @@ impl NetBufs {
             NetBufs::Mlp(b) => &b.out,
             NetBufs::Dit(b) => b.get(dit1d::Buf::Out),
             NetBufs::Chi(b) => b.get(chi_unet::Buf::Out),
+            NetBufs::Pearce(b) => b.get(pearce_mlp::Buf::Out),
         }
     }
 }
@@ -492,6 +509,7 @@ impl Net {
             Net::Mlp(m) => m.dispatches_per_eval(),
             Net::Dit(d) => d.dispatches_per_eval(),
             Net::Chi(c) => c.dispatches_per_eval(),
+            Net::Pearce(p) => p.dispatches_per_eval(),
         }
     }
 
@@ -509,6 +527,10 @@ impl Net {
             Net::Chi(c) => {
                 let a = c.cfg.act_dim;
                 (a, a, a, 0)
+            }
+            Net::Pearce(p) => {
+                let a = p.cfg.act_dim;
+                (dit1d::pad4(a), dit1d::pad4(a), a, 0)
             }
         }
     }
@@ -659,6 +681,10 @@ impl CleanDiffuser {
                 Net::Chi(Box::new(ChiUnet1d::load(&gpu, file, c.clone())?)),
                 gpu.storage("cd unused time table", 16),
             ),
+            BackboneConfig::Pearce(c) => (
+                Net::Pearce(PearceMlp::load(&gpu, file, c.clone())?),
+                gpu.storage("cd unused time table", 16),
+            ),
         };
         let invdyn = match &cfg.invdyn {
             Some(c) => Some(InvDyn::load(&gpu, file, c.clone())?),
@@ -713,6 +739,7 @@ impl CleanDiffuser {
             Net::Mlp(m) => rows as u64 * m.bytes_per_row(),
             Net::Dit(d) => d.largest_buffer(rows, key.evals),
             Net::Chi(c) => c.largest_buffer(rows, key.evals),
+            Net::Pearce(p) => p.largest_buffer(rows, key.evals),
         };
         let biggest = (layout.total as u64 * 4).max(net_bytes);
         if biggest > gpu.max_binding() {
@@ -727,6 +754,7 @@ impl CleanDiffuser {
             Net::Mlp(m) => NetBufs::Mlp(m.buffers(gpu, rows)),
             Net::Dit(d) => NetBufs::Dit(d.buffers(gpu, rows, key.evals)),
             Net::Chi(c) => NetBufs::Chi(c.buffers(gpu, rows, key.evals)),
+            Net::Pearce(p) => NetBufs::Pearce(p.buffers(gpu, rows, key.evals)),
         };
         let state = gpu.storage("cd sampler state", layout.total as u64 * 4);
         let inv_bufs = self
@@ -767,6 +795,7 @@ impl CleanDiffuser {
             (Net::Mlp(m), NetBufs::Mlp(b)) => m.bind(gpu, params, b, &mut plan.bind_groups),
             (Net::Dit(d), NetBufs::Dit(b)) => d.bind(gpu, params, b, &mut plan.bind_groups),
             (Net::Chi(c), NetBufs::Chi(b)) => c.bind(gpu, params, b, &mut plan.bind_groups),
+            (Net::Pearce(p), NetBufs::Pearce(b)) => p.bind(gpu, params, b, &mut plan.bind_groups),
             _ => unreachable!("a plan's buffers are its net's"),
         };
         plan.step_bg = plan.bind_groups.len();
@@ -903,16 +932,45 @@ impl CleanDiffuser {
                 q.write_buffer(b.get(Buf::CondIn), 0, bytemuck::cast_slice(&v));
                 c.encode_start(&self.gemm, plan.net_bg, times.len(), n * passes, ds);
             }
+            (Net::Pearce(p), NetBufs::Pearce(b)) => {
+                use pearce_mlp::Buf;
+                let features: Vec<f32> = times.iter().flat_map(|&t| p.time_features(t)).collect();
+                q.write_buffer(b.get(Buf::TimeFeatures), 0, bytemuck::cast_slice(&features));
+                // The conditional samples' frames, one row per frame.
+                let (od, ld) = (p.cfg.obs_dim, dit1d::pad4(p.cfg.obs_dim));
+                let frames = if conditional { n * p.cfg.to } else { 0 };
+                let mut v = vec![0.0f32; frames.max(1) * ld];
+                for f in 0..frames {
+                    v[f * ld..f * ld + od].copy_from_slice(&cond[f * od..(f + 1) * od]);
+                }
+                q.write_buffer(b.get(Buf::CondIn), 0, bytemuck::cast_slice(&v));
+                p.encode_start(
+                    &self.gemm,
+                    plan.net_bg,
+                    times.len(),
+                    if conditional { n } else { 0 },
+                    ds,
+                );
+            }
             _ => unreachable!("a plan's buffers are its net's"),
         }
     }
 
-    /// One network evaluation's dispatches (`eval`: its index in the call).
-    fn encode_eval(&self, plan: &Plan, eval: usize, ds: &mut Vec<Dispatch>) {
+    /// One network evaluation's dispatches (`eval`: its index in the call,
+    /// at network time `t`; the first `cond_rows` rows conditional).
+    fn encode_eval(
+        &self,
+        plan: &Plan,
+        eval: usize,
+        t: NetTime,
+        cond_rows: usize,
+        ds: &mut Vec<Dispatch>,
+    ) {
         match &self.net {
             Net::Mlp(m) => m.encode(&self.gemm, plan.net_bg, plan.rows, ds),
             Net::Dit(d) => d.encode(&self.gemm, plan.net_bg, plan.rows, eval, ds),
             Net::Chi(c) => c.encode(&self.gemm, plan.net_bg, plan.rows, eval, ds),
+            Net::Pearce(p) => p.encode(&self.gemm, plan.net_bg, plan.rows, cond_rows, eval, t, ds),
         }
     }
 
@@ -984,7 +1042,7 @@ impl CleanDiffuser {
         self.gpu
             .queue
             .write_buffer(plan.bufs.input(), 0, bytemuck::cast_slice(&input));
-        self.encode_eval(plan, 0, &mut ds);
+        self.encode_eval(plan, 0, t, if condition.is_some() { n } else { 0 }, &mut ds);
         if !plan.recorder.ensure_capacity(ds.len() as u64) {
             self.rebind(plan);
         }
@@ -1050,12 +1108,10 @@ impl CleanDiffuser {
         }
         if class == SdeClass::Ddpm {
             // Legacy DDPM: all T levels whatever `steps` says (as upstream,
-            // which warns and uses T); no warm start or Diffusion-X.
-            if warm_level.is_some() || diffusion_x > 0 {
-                return Err(Error::option(
-                    "warm_start / diffusion_x",
-                    "legacy DDPM sampling has neither",
-                ));
+            // which warns and uses T); no warm start. Diffusion-X is
+            // `sample_x`'s `extra_sample_steps` (DiffusionBC: 8).
+            if warm_level.is_some() {
+                return Err(Error::option("warm_start", "legacy DDPM sampling has none"));
             }
             let (beta, alpha, bar) =
                 sde::legacy_ddpm_tables(self.schedule, self.cfg.diffusion.diffusion_steps);
@@ -1072,6 +1128,7 @@ impl CleanDiffuser {
                 &alpha,
                 &bar,
                 self.cfg.diffusion.predict_noise,
+                diffusion_x,
             );
             return Ok((c, p));
         }
@@ -1297,7 +1354,7 @@ impl CleanDiffuser {
             noise_slots: if injected { draws } else { 1 },
             evals: match self.net {
                 Net::Mlp(_) => 0,
-                Net::Dit(_) | Net::Chi(_) => prog.evaluations(),
+                Net::Dit(_) | Net::Chi(_) | Net::Pearce(_) => prog.evaluations(),
             },
         };
         let plan = self.plan(key)?;
@@ -1318,6 +1375,7 @@ impl CleanDiffuser {
             .collect();
         let mut ds = Vec::new();
         self.stage_inputs(plan, r.condition, n, passes, conditional, &times, &mut ds);
+        let cond_rows = if conditional { n } else { 0 };
         let bounds = match (&self.cfg.diffusion.x_min, &self.cfg.diffusion.x_max) {
             (Some(lo), Some(hi)) => {
                 write(l.bounds, lo);
@@ -1459,7 +1517,7 @@ impl CleanDiffuser {
                     keep_x0,
                     ..
                 } => {
-                    self.encode_eval(plan, evals, &mut ds);
+                    self.encode_eval(plan, evals, times[evals], cond_rows, &mut ds);
                     evals += 1;
                     let next_k = step_ks.get(evals).copied().unwrap_or(0) as u32;
                     let z = match u.z {
@@ -1496,7 +1554,7 @@ impl CleanDiffuser {
                     stage,
                     ..
                 } => {
-                    self.encode_eval(plan, evals, &mut ds);
+                    self.encode_eval(plan, evals, times[evals], cond_rows, &mut ds);
                     evals += 1;
                     let (c_skip, c_out, _) = edm_pre(*sigma, sigma_data);
                     // x_weight = dot_sigma / sigma + dot_scale / scale = 1 / sigma (+ 0).

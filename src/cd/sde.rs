@@ -460,7 +460,8 @@ impl Coeffs {
 /// predict-x0 `x = 1/(1 - abar) (sqrt(alpha)(1 - abar_p) x + beta sqrt(abar_p) x0)`,
 /// plus `sqrt(beta (1 - abar_p)/(1 - abar)) z` for t > 0. The step kernel's
 /// legacy flag evaluates these in upstream's order: `x: outer, eps: inner`
-/// or `x: outer, x0: x weight, x0_prev: x0 weight`.
+/// or `x: outer, x0: x weight, x0_prev: x0 weight`. `DDPM.sample_x` then
+/// repeats the t = 0 update `extra` times (`extra_sample_steps`), noise-free.
 pub fn legacy_ddpm(
     p: &mut Steps,
     c: &Coeffs,
@@ -468,8 +469,10 @@ pub fn legacy_ddpm(
     alpha: &[f32],
     bar: &[f32],
     predict_noise: bool,
+    extra: usize,
 ) {
-    for t in (0..beta.len()).rev() {
+    let levels = (0..beta.len()).rev().chain(std::iter::repeat_n(0, extra));
+    for t in levels {
         let (b, a, ab) = (beta[t], alpha[t], bar[t]);
         let abp = if t > 0 { bar[t - 1] } else { 1.0 };
         let u = if predict_noise {

@@ -1,5 +1,5 @@
 //! CleanDiffuser (CleanDiffuserTeam/CleanDiffuser) policies to `cd_idql_mlp`,
-//! `cd_dql_mlp`, `cd_dit1d` and `cd_chiunet1d` model files.
+//! `cd_dql_mlp`, `cd_dit1d`, `cd_chiunet1d` and `cd_pearce_mlp` model files.
 //!
 //! Input: a folder with `model.json` (the backbone / condition / diffusion
 //! classes with their constructor arguments, upstream names; the fixtures'
@@ -16,6 +16,7 @@ use crate::error::{Error, Result};
 use crate::model::cd_mlp::{CdMlpConfig, MlpKind};
 use crate::model::chi_unet::{ChiClass, ChiUnet1dConfig};
 use crate::model::dit1d::{ConditionConfig, Dit1dConfig, DitClass, TimeEmbedding};
+use crate::model::pearce_mlp::{PearceClass, PearceMlpConfig};
 use crate::weights::{ModelFile, ModelMeta, Tensor};
 use serde_json::Value;
 use std::collections::{BTreeMap, HashMap};
@@ -34,6 +35,8 @@ pub struct CdOverrides {
     pub steps: Option<usize>,
     pub temperature: Option<f32>,
     pub w_cfg: Option<f32>,
+    /// Clip bounds `-b..b` on every sample element (model.json's `bounds`).
+    pub bounds: Option<f32>,
 }
 
 fn fail(path: &Path, reason: impl Into<String>) -> Error {
@@ -219,9 +222,9 @@ pub fn convert_cleandiffuser(
             let bool_kw = |name: &str, default: bool| -> Result<bool> {
                 match kw("net", name) {
                     None => Ok(default),
-                    Some(v) => v
-                        .as_bool()
-                        .ok_or_else(|| bad(format!("net.kwargs.{name} = {v}: expected true or false"))),
+                    Some(v) => v.as_bool().ok_or_else(|| {
+                        bad(format!("net.kwargs.{name} = {v}: expected true or false"))
+                    }),
                 }
             };
             if !bool_kw("obs_as_global_cond", true)? {
@@ -271,9 +274,45 @@ pub fn convert_cleandiffuser(
                 timestep_emb_type,
             })
         }
+        "PearceMlp" => {
+            if cond != "PearceObsCondition" {
+                return Err(bad(format!(
+                    "condition class {cond:?} is not supported with PearceMlp: expected PearceObsCondition"
+                )));
+            }
+            let emb_dim = usize_kw("net", "emb_dim", Some(128))?;
+            let cond_emb = usize_kw("cond", "emb_dim", Some(128))?;
+            if cond_emb != emb_dim {
+                return Err(bad(format!(
+                    "cond.kwargs.emb_dim = {cond_emb}: PearceMlp flattens (To, {emb_dim}) condition frames"
+                )));
+            }
+            let timestep_emb_type = match kw("net", "timestep_emb_type")
+                .and_then(Value::as_str)
+                .unwrap_or("positional")
+            {
+                "fourier" => TimeEmbedding::Fourier,
+                "positional" => TimeEmbedding::Positional,
+                other => {
+                    return Err(bad(format!(
+                        "net.kwargs.timestep_emb_type = {other:?}: expected fourier or positional"
+                    )))
+                }
+            };
+            BackboneConfig::Pearce(PearceMlpConfig {
+                class: PearceClass::PearceMlp,
+                act_dim: usize_kw("net", "act_dim", None)?,
+                to: usize_kw("net", "To", Some(1))?,
+                emb_dim,
+                hidden_dim: usize_kw("net", "hidden_dim", Some(512))?,
+                timestep_emb_type,
+                obs_dim: usize_kw("cond", "obs_dim", None)?,
+            })
+        }
         other => {
             return Err(bad(format!(
-                "backbone class {other:?} is not supported: expected IDQLMlp, DQLMlp, DiT1d or ChiUNet1d"
+                "backbone class {other:?} is not supported: expected IDQLMlp, DQLMlp, DiT1d, \
+                 ChiUNet1d or PearceMlp"
             )))
         }
     };
@@ -300,6 +339,10 @@ pub fn convert_cleandiffuser(
     }
     let act = backbone.per();
     let (x_min, x_max) = match mj.get("bounds").filter(|b| !b.is_null()) {
+        _ if o.bounds.is_some() => {
+            let v = o.bounds.unwrap_or_default();
+            (Some(vec![-v; act]), Some(vec![v; act]))
+        }
         None => (None, None),
         Some(b) => {
             let v = b["value"]

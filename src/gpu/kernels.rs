@@ -56,6 +56,14 @@ pub const SHADERS: &[(&str, &str)] = &[
     ("dit.wgsl", include_str!("../../shaders/dit.wgsl")),
     // Layout changes between a sampler's rows and a U-Net's channels.
     ("permute.wgsl", include_str!("../../shaders/permute.wgsl")),
+    // CleanDiffuser PearceMlp (concatenations, GroupNorm + GELU).
+    (
+        "pearce.wgsl",
+        concat!(
+            include_str!("../../shaders/activations.wgsl"),
+            include_str!("../../shaders/pearce.wgsl")
+        ),
+    ),
 ];
 
 /// Faster kernels for some adapters, each a variant of a family above with
@@ -165,10 +173,11 @@ pub enum Kernel {
     CdSde,
     Dit,
     Permute,
+    Pearce,
 }
 
 impl Kernel {
-    pub const ALL: [Kernel; 16] = [
+    pub const ALL: [Kernel; 17] = [
         Kernel::Linear,
         Kernel::LayerNorm,
         Kernel::Attention,
@@ -185,6 +194,7 @@ impl Kernel {
         Kernel::CdSde,
         Kernel::Dit,
         Kernel::Permute,
+        Kernel::Pearce,
     ];
 
     pub fn name(self) -> &'static str {
@@ -213,6 +223,7 @@ impl Kernel {
             Kernel::CdSde => &[true, true, false, false],
             Kernel::Dit => &[true, true, false],
             Kernel::Permute => &[true, false],
+            Kernel::Pearce => &[true, true, true, false],
         }
     }
 

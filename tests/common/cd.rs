@@ -44,6 +44,8 @@ impl CdCase {
             diffusion_steps: kw["diffusion_steps"].as_u64().map(|v| v as usize),
             noise_schedule: kw["noise_schedule"].as_str().map(String::from),
             predict_noise: kw["predict_noise"].as_bool(),
+            // The case's clip bounds (±value), which its model.json may not record.
+            bounds: d["x_max"]["value"].as_f64().map(|v| v as f32),
             ..Default::default()
         };
         let dir = cd_dir().join(self.json["model"].as_str().unwrap());
@@ -137,7 +139,11 @@ pub fn run_cases(names: &[String]) {
                 step_schedule: schedule,
                 temperature: call["temperature"].as_f64().map(|t| t as f32),
                 w_cfg: Some(w),
-                diffusion_x: call["diffusion_x_sampling_steps"].as_u64().unwrap_or(0) as usize,
+                // Diffusion-X, or legacy DDPM sample_x's extra steps.
+                diffusion_x: call["diffusion_x_sampling_steps"]
+                    .as_u64()
+                    .or(call["extra_sample_steps"].as_u64())
+                    .unwrap_or(0) as usize,
                 warm_start: warm,
                 prior: case
                     .input
