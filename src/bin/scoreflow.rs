@@ -522,7 +522,17 @@ fn sample_cd(
         ],
         " of a CleanDiffuser model",
     )?;
-    let cond = required(&tensors, input, "condition", "[n, cond]")?;
+    // [n, cond], or [n, To, obs] frames (ChiUNet1d, PearceMlp): n leads.
+    let cond = input_tensor(&tensors, input, "condition")?;
+    if cond.shape.len() < 2 {
+        return Err(Error::input(
+            "condition",
+            format!(
+                "has shape {:?}: expected [n, cond] (or [n, To, obs])",
+                cond.shape
+            ),
+        ));
+    }
     let solver = args
         .sampler
         .as_deref()
