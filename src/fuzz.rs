@@ -30,8 +30,9 @@ pub fn model_file(gpu: &Arc<Gpu>, data: &[u8]) {
 }
 
 /// Small CleanDiffuser DiT1d models, one per process (continuous SDE with
-/// inverse dynamics, rectified flow, EDM, legacy DDPM, discrete SDE), and
-/// two ChiUNet1d models (legacy DDPM; continuous SDE), for [`cd_request`].
+/// inverse dynamics, rectified flow, EDM, legacy DDPM, discrete SDE), two
+/// ChiUNet1d models (legacy DDPM; continuous SDE) and a PearceMlp (legacy
+/// DDPM), for [`cd_request`].
 pub fn cd_models(gpu: &Arc<Gpu>) -> Vec<crate::cd::CleanDiffuser> {
     use crate::cd::{
         BackboneConfig, CdConfig, CleanDiffuser, EdmConfig, InvDynConfig, SdeClass, SdeConfig,
@@ -70,9 +71,32 @@ pub fn cd_models(gpu: &Arc<Gpu>) -> Vec<crate::cd::CleanDiffuser> {
         },
         temperature: 1.0,
     };
+    let pearce = CdConfig {
+        backbone: BackboneConfig::Pearce(crate::model::pearce_mlp::PearceMlpConfig {
+            class: crate::model::pearce_mlp::PearceClass::PearceMlp,
+            act_dim: 3,
+            to: 2,
+            emb_dim: 6,
+            hidden_dim: 12,
+            timestep_emb_type: TimeEmbedding::Positional,
+            obs_dim: 2,
+        }),
+        invdyn: None,
+        diffusion: SdeConfig {
+            class: SdeClass::Ddpm,
+            diffusion_steps: 6,
+            predict_noise: true,
+            noise_schedule: "cosine".into(),
+            x_min: Some(vec![-1.0; 3]),
+            x_max: Some(vec![1.0; 3]),
+            edm: None,
+        },
+        temperature: 1.0,
+    };
     let chis = [
         (chi(0, SdeClass::Ddpm), "ddpm"),
         (chi(1, SdeClass::ContinuousDiffusionSDE), "ddim"),
+        (pearce, "ddpm"),
     ];
     classes
         .iter()

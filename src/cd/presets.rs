@@ -1,15 +1,21 @@
-//! CleanDiffuser DiT1d and ChiUNet1d models at the pipelines' published
+//! CleanDiffuser DiT1d, ChiUNet1d and PearceMlp models at the pipelines' published
 //! sizes with random weights (`scoreflow synth dd_hopper`): benchmarks and
 //! checks of sizes no fixture ships (docs/cleandiffuser.md §4).
 
 use super::{BackboneConfig, CdConfig, InvDynConfig, SdeClass, SdeConfig};
 use crate::model::chi_unet::{ChiClass, ChiUnet1dConfig};
 use crate::model::dit1d::{ConditionConfig, Dit1dConfig, DitClass, TimeEmbedding};
+use crate::model::pearce_mlp::{PearceClass, PearceMlpConfig};
 use crate::weights::{ModelMeta, Tensor};
 use std::collections::BTreeMap;
 
 /// The preset names.
-pub const PRESETS: &[&str] = &["dd_hopper", "dp_pusht_dit", "dp_pusht_chiunet"];
+pub const PRESETS: &[&str] = &[
+    "dd_hopper",
+    "dp_pusht_dit",
+    "dp_pusht_chiunet",
+    "dbc_kitchen_pearce",
+];
 
 /// (config, sampler, steps, guidance) of a preset.
 fn preset(name: &str) -> Option<(CdConfig, &'static str, usize, f32)> {
@@ -113,7 +119,6 @@ fn preset(name: &str) -> Option<(CdConfig, &'static str, usize, f32)> {
                 }),
                 invdyn: None,
                 diffusion: SdeConfig {
-                    class: SdeClass::Ddpm,
                     diffusion_steps: 5,
                     ..sde(SdeClass::Ddpm, "cosine", Some(32))
                 },
@@ -121,6 +126,32 @@ fn preset(name: &str) -> Option<(CdConfig, &'static str, usize, f32)> {
             },
             "ddpm",
             5,
+            1.0,
+        )),
+        // dbc_kitchen.py with nn=pearce_mlp: PearceMlp(9 actions, To 2,
+        // emb 128, hidden 512) behind PearceObsCondition(60 -> 128), legacy
+        // DDPM T = 50 (cosine), bounds +-1; the pipeline's sample_x adds 8
+        // noise-free t = 0 steps (`--extra-steps 8`).
+        "dbc_kitchen_pearce" => Some((
+            CdConfig {
+                backbone: BackboneConfig::Pearce(PearceMlpConfig {
+                    class: PearceClass::PearceMlp,
+                    act_dim: 9,
+                    to: 2,
+                    emb_dim: 128,
+                    hidden_dim: 512,
+                    timestep_emb_type: TimeEmbedding::Positional,
+                    obs_dim: 60,
+                }),
+                invdyn: None,
+                diffusion: SdeConfig {
+                    diffusion_steps: 50,
+                    ..sde(SdeClass::Ddpm, "cosine", Some(9))
+                },
+                temperature: 1.0,
+            },
+            "ddpm",
+            50,
             1.0,
         )),
         _ => None,
