@@ -64,7 +64,8 @@ fn unsupported_pearce_configurations_are_typed_errors() {
     let src = fixtures().join("cleandiffuser/dbc_pearce_small");
     let mj: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(src.join("model.json")).unwrap()).unwrap();
-    let edits: [(&str, fn(&mut serde_json::Value), &str); 3] = [
+    type Edit = fn(&mut serde_json::Value);
+    let edits: [(&str, Edit, &str); 3] = [
         (
             "cond",
             |m| m["cond"]["class"] = "IdentityCondition".into(),
