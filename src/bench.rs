@@ -331,6 +331,7 @@ pub fn bench_cd(
             crate::cd::BackboneConfig::Chi(c) => 4 * c.dim_mult.len(),
             // PearceMlp's three FC blocks.
             crate::cd::BackboneConfig::Pearce(_) => 3,
+            crate::cd::BackboneConfig::Janner(c) => 4 * c.dim_mult.len(),
         },
     ))
 }

@@ -20,6 +20,7 @@ use crate::gpu::{gemm::GemmCaps, CallStats, Dispatch, Gpu, Kernel, Recorder};
 use crate::model::cd_mlp::{CdMlp, CdMlpConfig, MlpBuffers, MlpKind};
 use crate::model::chi_unet::{self, ChiBuffers, ChiUnet1d, ChiUnet1dConfig};
 use crate::model::dit1d::{self, Dit1d, Dit1dConfig, DitBuffers};
+use crate::model::janner_unet::{self, JannerBuffers, JannerUnet1d, JannerUnet1dConfig};
 use crate::model::pearce_mlp::{self, PearceBuffers, PearceMlp, PearceMlpConfig};
 use crate::weights::{Expected, ModelFile, ModelMeta};
 use sde::{Coeffs, EdmStage, NetTime, NoiseSchedule, Op, Solver, StepSchedule, Steps};
@@ -39,7 +40,16 @@ pub const ARCH_DIT: &str = "cd_dit1d";
 pub const ARCH_CHI: &str = "cd_chiunet1d";
 /// `__metadata__.architecture` of a `PearceMlp` policy (DiffusionBC).
 pub const ARCH_PEARCE: &str = "cd_pearce_mlp";
-pub const ARCHITECTURES: &[&str] = &[ARCH_IDQL, ARCH_DQL, ARCH_DIT, ARCH_CHI, ARCH_PEARCE];
+/// `__metadata__.architecture` of a `JannerUNet1d` planner (Diffuser).
+pub const ARCH_JANNER: &str = "cd_jannerunet1d";
+pub const ARCHITECTURES: &[&str] = &[
+    ARCH_IDQL,
+    ARCH_DQL,
+    ARCH_DIT,
+    ARCH_CHI,
+    ARCH_PEARCE,
+    ARCH_JANNER,
+];
 
 /// The most sampling steps or Diffusion-X repeats a call may ask for.
 pub const MAX_STEPS: usize = 10_000;
@@ -118,6 +128,7 @@ pub enum BackboneConfig {
     Dit(Dit1dConfig),
     Chi(ChiUnet1dConfig),
     Pearce(PearceMlpConfig),
+    Janner(JannerUnet1dConfig),
 }
 
 impl<'de> Deserialize<'de> for BackboneConfig {
@@ -137,8 +148,12 @@ impl<'de> Deserialize<'de> for BackboneConfig {
             Some("PearceMlp") => serde_json::from_value(v)
                 .map(BackboneConfig::Pearce)
                 .map_err(D::Error::custom),
+            Some("JannerUNet1d") => serde_json::from_value(v)
+                .map(BackboneConfig::Janner)
+                .map_err(D::Error::custom),
             other => Err(D::Error::custom(format!(
-                "backbone class {other:?}: expected IDQLMlp, DQLMlp, DiT1d, ChiUNet1d or PearceMlp"
+                "backbone class {other:?}: expected IDQLMlp, DQLMlp, DiT1d, ChiUNet1d, \
+                 PearceMlp or JannerUNet1d"
             ))),
         }
     }
@@ -152,6 +167,7 @@ impl BackboneConfig {
             BackboneConfig::Dit(c) => c.per(),
             BackboneConfig::Chi(c) => c.per(),
             BackboneConfig::Pearce(c) => c.act_dim,
+            BackboneConfig::Janner(c) => c.per(),
         }
     }
 
@@ -162,6 +178,7 @@ impl BackboneConfig {
             BackboneConfig::Dit(c) => c.cond_dim(),
             BackboneConfig::Chi(c) => c.cond_dim(),
             BackboneConfig::Pearce(c) => c.cond_dim(),
+            BackboneConfig::Janner(c) => c.cond_dim(),
         }
     }
 
@@ -173,6 +190,7 @@ impl BackboneConfig {
             BackboneConfig::Dit(c) => vec![c.horizon, c.in_dim],
             BackboneConfig::Chi(c) => vec![c.horizon, c.act_dim],
             BackboneConfig::Pearce(c) => vec![c.act_dim],
+            BackboneConfig::Janner(c) => vec![c.horizon, c.in_dim],
         }
     }
 }
@@ -226,6 +244,7 @@ impl CdConfig {
             BackboneConfig::Dit(c) => c.validate(),
             BackboneConfig::Chi(c) => c.validate(),
             BackboneConfig::Pearce(c) => c.validate(),
+            BackboneConfig::Janner(c) => c.validate(),
         }
         .err()
         .into_iter()
@@ -287,6 +306,7 @@ impl CdConfig {
         if let Some(inv) = &self.invdyn {
             match &self.backbone {
                 BackboneConfig::Dit(c) if c.in_dim == inv.o_dim && c.horizon >= 2 => {}
+                BackboneConfig::Janner(c) if c.in_dim == inv.o_dim && c.horizon >= 2 => {}
                 _ => bad.push(format!(
                     "invdyn o_dim {} needs a DiT1d planner over states of that width and a \
                      horizon of at least 2 (its action comes from rows 0 and 1)",
@@ -322,6 +342,7 @@ impl CdConfig {
             BackboneConfig::Dit(_) => ARCH_DIT,
             BackboneConfig::Chi(_) => ARCH_CHI,
             BackboneConfig::Pearce(_) => ARCH_PEARCE,
+            BackboneConfig::Janner(_) => ARCH_JANNER,
         }
     }
 
@@ -360,6 +381,7 @@ impl CdConfig {
             BackboneConfig::Dit(c) => c.expected_tensors(),
             BackboneConfig::Chi(c) => c.expected_tensors(),
             BackboneConfig::Pearce(c) => c.expected_tensors(),
+            BackboneConfig::Janner(c) => c.expected_tensors(),
         };
         for (name, n, k) in self.invdyn.iter().flat_map(|i| i.linears()) {
             e.push(Expected::required(format!("{name}.weight"), &[n, k]));
@@ -475,6 +497,7 @@ pub enum Net {
     // Boxed: the trunk's op list and regions make it the largest by far.
     Chi(Box<ChiUnet1d>),
     Pearce(PearceMlp),
+    Janner(Box<JannerUnet1d>),
 }
 
 enum NetBufs {
@@ -482,6 +505,7 @@ enum NetBufs {
     Dit(DitBuffers),
     Chi(ChiBuffers),
     Pearce(PearceBuffers),
+    Janner(JannerBuffers),
 }
 
 impl NetBufs {
@@ -491,6 +515,7 @@ impl NetBufs {
             NetBufs::Dit(b) => b.get(dit1d::Buf::In),
             NetBufs::Chi(b) => b.get(chi_unet::Buf::In),
             NetBufs::Pearce(b) => b.get(pearce_mlp::Buf::In),
+            NetBufs::Janner(b) => b.get(janner_unet::Buf::In),
         }
     }
     fn out(&self) -> &wgpu::Buffer {
@@ -499,6 +524,7 @@ impl NetBufs {
             NetBufs::Dit(b) => b.get(dit1d::Buf::Out),
             NetBufs::Chi(b) => b.get(chi_unet::Buf::Out),
             NetBufs::Pearce(b) => b.get(pearce_mlp::Buf::Out),
+            NetBufs::Janner(b) => b.get(janner_unet::Buf::Out),
         }
     }
 }
@@ -510,6 +536,7 @@ impl Net {
             Net::Dit(d) => d.dispatches_per_eval(),
             Net::Chi(c) => c.dispatches_per_eval(),
             Net::Pearce(p) => p.dispatches_per_eval(),
+            Net::Janner(j) => j.dispatches_per_eval(),
         }
     }
 
@@ -531,6 +558,10 @@ impl Net {
             Net::Pearce(p) => {
                 let a = p.cfg.act_dim;
                 (dit1d::pad4(a), dit1d::pad4(a), a, 0)
+            }
+            Net::Janner(j) => {
+                let w = j.cfg.in_dim;
+                (w, w, w, 0)
             }
         }
     }
@@ -685,6 +716,10 @@ impl CleanDiffuser {
                 Net::Pearce(PearceMlp::load(&gpu, file, c.clone())?),
                 gpu.storage("cd unused time table", 16),
             ),
+            BackboneConfig::Janner(c) => (
+                Net::Janner(Box::new(JannerUnet1d::load(&gpu, file, c.clone())?)),
+                gpu.storage("cd unused time table", 16),
+            ),
         };
         let invdyn = match &cfg.invdyn {
             Some(c) => Some(InvDyn::load(&gpu, file, c.clone())?),
@@ -740,6 +775,7 @@ impl CleanDiffuser {
             Net::Dit(d) => d.largest_buffer(rows, key.evals),
             Net::Chi(c) => c.largest_buffer(rows, key.evals),
             Net::Pearce(p) => p.largest_buffer(rows, key.evals),
+            Net::Janner(j) => j.largest_buffer(rows, key.evals),
         };
         let biggest = (layout.total as u64 * 4).max(net_bytes);
         if biggest > gpu.max_binding() {
@@ -755,6 +791,7 @@ impl CleanDiffuser {
             Net::Dit(d) => NetBufs::Dit(d.buffers(gpu, rows, key.evals)),
             Net::Chi(c) => NetBufs::Chi(c.buffers(gpu, rows, key.evals)),
             Net::Pearce(p) => NetBufs::Pearce(p.buffers(gpu, rows, key.evals)),
+            Net::Janner(j) => NetBufs::Janner(j.buffers(gpu, rows, key.evals)),
         };
         let state = gpu.storage("cd sampler state", layout.total as u64 * 4);
         let inv_bufs = self
@@ -796,6 +833,7 @@ impl CleanDiffuser {
             (Net::Dit(d), NetBufs::Dit(b)) => d.bind(gpu, params, b, &mut plan.bind_groups),
             (Net::Chi(c), NetBufs::Chi(b)) => c.bind(gpu, params, b, &mut plan.bind_groups),
             (Net::Pearce(p), NetBufs::Pearce(b)) => p.bind(gpu, params, b, &mut plan.bind_groups),
+            (Net::Janner(j), NetBufs::Janner(b)) => j.bind(gpu, params, b, &mut plan.bind_groups),
             _ => unreachable!("a plan's buffers are its net's"),
         };
         plan.step_bg = plan.bind_groups.len();
@@ -952,6 +990,43 @@ impl CleanDiffuser {
                     ds,
                 );
             }
+            (Net::Janner(j), NetBufs::Janner(b)) => {
+                use janner_unet::Buf;
+                let features: Vec<f32> = times.iter().flat_map(|&t| j.time_features(t)).collect();
+                q.write_buffer(b.get(j.time_target()), 0, bytemuck::cast_slice(&features));
+                // Every row's condition embedding starts at zero (the null
+                // condition, and the unconditional half); the conditional
+                // rows then get the condition or the condition MLP's output.
+                let ld = dit1d::pad4(j.cfg.emb_dim);
+                let mut rows_v = vec![0.0f32; n * passes * ld];
+                let cd = j.cfg.cond_dim();
+                let padded = |w: usize| -> Vec<f32> {
+                    let lw = dit1d::pad4(w);
+                    let mut v = vec![0.0f32; n * lw];
+                    for r in 0..n {
+                        v[r * lw..r * lw + w].copy_from_slice(&cond[r * w..(r + 1) * w]);
+                    }
+                    v
+                };
+                match (&j.cfg.condition, conditional) {
+                    (Some(dit1d::ConditionConfig::Identity), true) => {
+                        rows_v[..n * ld].copy_from_slice(&padded(cd));
+                    }
+                    (Some(dit1d::ConditionConfig::Mlp { .. }), true) => {
+                        q.write_buffer(b.get(Buf::CondIn), 0, bytemuck::cast_slice(&padded(cd)));
+                    }
+                    _ => {}
+                }
+                q.write_buffer(b.get(Buf::Cond), 0, bytemuck::cast_slice(&rows_v));
+                let mlp = matches!(j.cfg.condition, Some(dit1d::ConditionConfig::Mlp { .. }));
+                j.encode_start(
+                    &self.gemm,
+                    plan.net_bg,
+                    times.len(),
+                    if conditional && mlp { n } else { 0 },
+                    ds,
+                );
+            }
             _ => unreachable!("a plan's buffers are its net's"),
         }
     }
@@ -971,6 +1046,7 @@ impl CleanDiffuser {
             Net::Dit(d) => d.encode(&self.gemm, plan.net_bg, plan.rows, eval, ds),
             Net::Chi(c) => c.encode(&self.gemm, plan.net_bg, plan.rows, eval, ds),
             Net::Pearce(p) => p.encode(&self.gemm, plan.net_bg, plan.rows, cond_rows, eval, t, ds),
+            Net::Janner(j) => j.encode(&self.gemm, plan.net_bg, plan.rows, eval, ds),
         }
     }
 
@@ -1354,7 +1430,7 @@ impl CleanDiffuser {
             noise_slots: if injected { draws } else { 1 },
             evals: match self.net {
                 Net::Mlp(_) => 0,
-                Net::Dit(_) | Net::Chi(_) | Net::Pearce(_) => prog.evaluations(),
+                Net::Dit(_) | Net::Chi(_) | Net::Pearce(_) | Net::Janner(_) => prog.evaluations(),
             },
         };
         let plan = self.plan(key)?;

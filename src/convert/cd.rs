@@ -1,5 +1,6 @@
 //! CleanDiffuser (CleanDiffuserTeam/CleanDiffuser) policies to `cd_idql_mlp`,
-//! `cd_dql_mlp`, `cd_dit1d`, `cd_chiunet1d` and `cd_pearce_mlp` model files.
+//! `cd_dql_mlp`, `cd_dit1d`, `cd_chiunet1d`, `cd_pearce_mlp` and
+//! `cd_jannerunet1d` model files.
 //!
 //! Input: a folder with `model.json` (the backbone / condition / diffusion
 //! classes with their constructor arguments, upstream names; the fixtures'
@@ -16,6 +17,7 @@ use crate::error::{Error, Result};
 use crate::model::cd_mlp::{CdMlpConfig, MlpKind};
 use crate::model::chi_unet::{ChiClass, ChiUnet1dConfig};
 use crate::model::dit1d::{ConditionConfig, Dit1dConfig, DitClass, TimeEmbedding};
+use crate::model::janner_unet::{JannerClass, JannerUnet1dConfig};
 use crate::model::pearce_mlp::{PearceClass, PearceMlpConfig};
 use crate::weights::{ModelFile, ModelMeta, Tensor};
 use serde_json::Value;
@@ -102,6 +104,52 @@ pub fn convert_cleandiffuser(
     };
     let net_class = class("net");
     let cond = class("cond");
+    // DiT1d's and JannerUNet1d's condition nets: none, IdentityCondition, or
+    // MLPCondition(in, emb_dim, hidden_dims, act).
+    let condition_net = |emb_dim: usize, backbone: &str| -> Result<Option<ConditionConfig>> {
+        Ok(match cond.as_str() {
+            "" => None,
+            "IdentityCondition" => Some(ConditionConfig::Identity),
+            "MLPCondition" => {
+                let out = usize_kw("cond", "out_dim", None)?;
+                if out != emb_dim {
+                    return Err(bad(format!(
+                        "cond.kwargs.out_dim = {out}: {backbone} adds it to its {emb_dim}-wide time embedding"
+                    )));
+                }
+                let hidden_dims = match kw("cond", "hidden_dims") {
+                    None => Vec::new(),
+                    Some(v) => v
+                        .as_array()
+                        .and_then(|a| {
+                            a.iter()
+                                .map(|x| x.as_u64().map(|x| x as usize))
+                                .collect::<Option<Vec<_>>>()
+                        })
+                        .ok_or_else(|| {
+                            bad(format!("cond.kwargs.hidden_dims = {v}: expected integers"))
+                        })?,
+                };
+                let act = match kw("cond", "act") {
+                    None => "ReLU".to_string(),
+                    Some(v) => v
+                        .as_str()
+                        .map(|s| s.trim_start_matches("nn.").trim_end_matches("()").to_string())
+                        .ok_or_else(|| bad(format!("cond.kwargs.act = {v}: expected a class name")))?,
+                };
+                Some(ConditionConfig::Mlp {
+                    in_dim: usize_kw("cond", "in_dim", None)?,
+                    hidden_dims,
+                    act,
+                })
+            }
+            other => {
+                return Err(bad(format!(
+                    "condition class {other:?} is not supported with {backbone}: expected MLPCondition or IdentityCondition"
+                )))
+            }
+        })
+    };
     let backbone = match net_class.as_str() {
         "IDQLMlp" | "DQLMlp" => {
             let kind = if net_class == "IDQLMlp" {
@@ -156,48 +204,7 @@ pub fn convert_cleandiffuser(
                     )))
                 }
             };
-            let condition = match cond.as_str() {
-                "" => None,
-                "IdentityCondition" => Some(ConditionConfig::Identity),
-                "MLPCondition" => {
-                    let out = usize_kw("cond", "out_dim", None)?;
-                    if out != emb_dim {
-                        return Err(bad(format!(
-                            "cond.kwargs.out_dim = {out}: DiT1d adds it to its {emb_dim}-wide time embedding"
-                        )));
-                    }
-                    let hidden_dims = match kw("cond", "hidden_dims") {
-                        None => Vec::new(),
-                        Some(v) => v
-                            .as_array()
-                            .and_then(|a| {
-                                a.iter()
-                                    .map(|x| x.as_u64().map(|x| x as usize))
-                                    .collect::<Option<Vec<_>>>()
-                            })
-                            .ok_or_else(|| {
-                                bad(format!("cond.kwargs.hidden_dims = {v}: expected integers"))
-                            })?,
-                    };
-                    let act = match kw("cond", "act") {
-                        None => "ReLU".to_string(),
-                        Some(v) => v
-                            .as_str()
-                            .map(|s| s.trim_start_matches("nn.").trim_end_matches("()").to_string())
-                            .ok_or_else(|| bad(format!("cond.kwargs.act = {v}: expected a class name")))?,
-                    };
-                    Some(ConditionConfig::Mlp {
-                        in_dim: usize_kw("cond", "in_dim", None)?,
-                        hidden_dims,
-                        act,
-                    })
-                }
-                other => {
-                    return Err(bad(format!(
-                        "condition class {other:?} is not supported with DiT1d: expected MLPCondition or IdentityCondition"
-                    )))
-                }
-            };
+            let condition = condition_net(emb_dim, "DiT1d")?;
             let horizon = mj["horizon"].as_u64().ok_or_else(|| {
                 bad("horizon (tokens per sample) is missing from model.json".to_string())
             })? as usize;
@@ -309,10 +316,60 @@ pub fn convert_cleandiffuser(
                 obs_dim: usize_kw("cond", "obs_dim", None)?,
             })
         }
+        "JannerUNet1d" => {
+            for (name, ok) in [("norm_type", "groupnorm"), ("attention", "false")] {
+                if let Some(v) = kw("net", name) {
+                    let text = v.as_str().map_or_else(|| v.to_string(), str::to_string);
+                    if text != ok {
+                        return Err(bad(format!(
+                            "net.kwargs.{name} = {v}: only {ok} (every pipeline's) is supported"
+                        )));
+                    }
+                }
+            }
+            let emb_dim = usize_kw("net", "emb_dim", Some(32))?;
+            let dim_mult = match kw("net", "dim_mult") {
+                None => vec![1, 2, 2, 2],
+                Some(v) => v
+                    .as_array()
+                    .and_then(|a| {
+                        a.iter()
+                            .map(|x| x.as_u64().map(|x| x as usize))
+                            .collect::<Option<Vec<_>>>()
+                    })
+                    .ok_or_else(|| bad(format!("net.kwargs.dim_mult = {v}: expected integers")))?,
+            };
+            let timestep_emb_type = match kw("net", "timestep_emb_type")
+                .and_then(Value::as_str)
+                .unwrap_or("positional")
+            {
+                "fourier" => TimeEmbedding::Fourier,
+                "positional" => TimeEmbedding::Positional,
+                other => {
+                    return Err(bad(format!(
+                        "net.kwargs.timestep_emb_type = {other:?}: expected fourier or positional"
+                    )))
+                }
+            };
+            let horizon = mj["horizon"].as_u64().ok_or_else(|| {
+                bad("horizon (trajectory length) is missing from model.json".to_string())
+            })? as usize;
+            BackboneConfig::Janner(JannerUnet1dConfig {
+                class: JannerClass::JannerUNet1d,
+                in_dim: usize_kw("net", "in_dim", None)?,
+                model_dim: usize_kw("net", "model_dim", Some(32))?,
+                emb_dim,
+                kernel_size: usize_kw("net", "kernel_size", Some(3))?,
+                dim_mult,
+                horizon,
+                timestep_emb_type,
+                condition: condition_net(emb_dim, "JannerUNet1d")?,
+            })
+        }
         other => {
             return Err(bad(format!(
                 "backbone class {other:?} is not supported: expected IDQLMlp, DQLMlp, DiT1d, \
-                 ChiUNet1d or PearceMlp"
+                 ChiUNet1d, PearceMlp or JannerUNet1d"
             )))
         }
     };
@@ -408,7 +465,8 @@ pub fn convert_cleandiffuser(
     // DPM-Solver++(2M) 15 steps, DiT planners DDIM 20 steps; all at
     // temperature 0.5 and w_cfg 1.
     let edp = mj["pipeline"].as_str() == Some("edp");
-    let dit = matches!(backbone, BackboneConfig::Dit(_));
+    // The planners (DiT1d, JannerUNet1d) default to 20 DDIM steps.
+    let dit = matches!(backbone, BackboneConfig::Dit(_) | BackboneConfig::Janner(_));
     let solver = o.solver.clone().unwrap_or_else(|| {
         if matches!(sde_class, SdeClass::ContinuousRectifiedFlow | SdeClass::Edm) {
             "euler".into()

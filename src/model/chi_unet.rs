@@ -24,7 +24,7 @@
 //! permute of the output back.
 
 use super::dit1d::{self, pad4, TimeEmbedding};
-use super::unet1d::{Groups, Input, Naming, TrunkBuffers, Unet1d, Unet1dSpec};
+use super::unet1d::{GatherBuffers, Groups, Input, Naming, TrunkBuffers, Unet1d, Unet1dSpec};
 use crate::cd::sde::NetTime;
 use crate::gpu::gemm::{GemmCaps, Linear};
 use crate::gpu::{Dispatch, Gpu, Kernel};
@@ -91,8 +91,8 @@ impl ChiUnet1dConfig {
             horizon: self.horizon,
             kernel: self.kernel_size,
             final_kernel: self.kernel_size,
-            emb_half: self.emb_dim,
-            emb_ld: pad4(self.emb_dim),
+            cond_in: 2 * self.emb_dim,
+            gather: Some((self.emb_dim, pad4(self.emb_dim))),
             film: self.cond_predict_scale,
             groups: Groups::MinChannels4,
         }
@@ -369,9 +369,11 @@ impl ChiUnet1d {
                 arena: b.get(Buf::Arena),
                 e: b.get(Buf::E),
                 tb: b.get(Buf::Tb),
-                time: b.get(Buf::TimeMish),
-                cond: b.get(Buf::CondMish),
-                rowt: b.get(Buf::RowT),
+                gather: Some(GatherBuffers {
+                    time: b.get(Buf::TimeMish),
+                    cond: b.get(Buf::CondMish),
+                    rowt: b.get(Buf::RowT),
+                }),
             },
             out,
         );

@@ -85,7 +85,7 @@ pub struct Dit1dConfig {
 /// Longest horizon the attention kernel holds (attention.wgsl's MAX_TOKENS).
 pub const MAX_HORIZON: usize = 128;
 
-fn activation(name: &str) -> std::result::Result<u32, String> {
+pub fn activation(name: &str) -> std::result::Result<u32, String> {
     match name {
         "SiLU" => Ok(SILU),
         "ReLU" => Ok(RELU),

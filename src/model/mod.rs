@@ -7,6 +7,7 @@ pub mod cd_mlp;
 pub mod chi_unet;
 pub mod dit1d;
 pub mod gmm;
+pub mod janner_unet;
 pub mod pearce_mlp;
 pub mod temporal_unet;
 pub mod unet1d;

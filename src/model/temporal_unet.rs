@@ -9,7 +9,7 @@
 //! MLPs run on the host in f64 (they depend only on t and on the returns
 //! value): the time MLP is tabulated for every t at load.
 
-use super::unet1d::{Groups, Naming, TrunkBuffers, Unet1d, Unet1dSpec};
+use super::unet1d::{GatherBuffers, Groups, Naming, TrunkBuffers, Unet1d, Unet1dSpec};
 pub use super::unet1d::{Input, View};
 use crate::gpu::{gemm, Dispatch, Gpu};
 use crate::weights::{Expected, ModelFile};
@@ -110,8 +110,8 @@ impl TemporalUnetConfig {
             horizon: self.horizon,
             kernel: KERNEL,
             final_kernel: KERNEL,
-            emb_half: self.dim,
-            emb_ld: self.dim,
+            cond_in: 2 * self.dim,
+            gather: Some((self.dim, self.dim)),
             film: false,
             groups: Groups::Fixed(GROUPS),
         }
@@ -331,9 +331,11 @@ impl TemporalUnet {
                 arena: b.arena,
                 e: b.e,
                 tb: b.tb,
-                time: &self.temb,
-                cond: b.remb,
-                rowt: b.rowt,
+                gather: Some(GatherBuffers {
+                    time: &self.temb,
+                    cond: b.remb,
+                    rowt: b.rowt,
+                }),
             },
             out,
         )

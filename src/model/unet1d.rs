@@ -37,6 +37,10 @@ pub enum Naming {
     /// CleanDiffuser `chiunet.py` (`conv{1,2}.{0,1}`, `cond_encoder.1`,
     /// `mids.{0,1}`, `final_conv.{0,1,3}`).
     Chi,
+    /// CleanDiffuser `jannerunet.py` (`conv{1,2}.{0,1}`, `emb_mlp.1`,
+    /// `mid_block{1,2}`, the resampling convs at module index 3 after the
+    /// attention slot, `final_conv.{0,1,3}`).
+    CdJanner,
 }
 
 /// GroupNorm groups of a layer of `c` channels.
@@ -69,10 +73,12 @@ pub struct Unet1dSpec {
     /// Taps of the residual blocks' convs and of final_conv's first conv.
     pub kernel: usize,
     pub final_kernel: usize,
-    /// Width of each half of the conditioning rows `e = [time, condition]`.
-    pub emb_half: usize,
-    /// Row stride (floats) of the time and condition tables `e` is gathered from.
-    pub emb_ld: usize,
+    /// Width of the conditioning rows `Mish(e)` the blocks' Linears read.
+    pub cond_in: usize,
+    /// `Some((half, ld))`: the trunk gathers `Mish(e) = [time, condition]`
+    /// itself (temporal_embed.wgsl), each half `half` wide, from tables of
+    /// row stride `ld`; None: the caller writes the E rows.
+    pub gather: Option<(usize, usize)>,
     /// Chi's `cond_predict_scale`: each block's Linear gives `2 out` columns,
     /// FiLM scale then bias (no +1); otherwise `out` columns added.
     pub film: bool,
@@ -136,8 +142,16 @@ impl Unet1dSpec {
 
     fn mid_name(&self, i: usize) -> String {
         match self.naming {
-            Naming::Janner => format!("mid_block{}", i + 1),
+            Naming::Janner | Naming::CdJanner => format!("mid_block{}", i + 1),
             Naming::Chi => format!("mids.{i}"),
+        }
+    }
+
+    /// Module index of a level's Downsample1d / Upsample1d.
+    fn resample_index(&self) -> usize {
+        match self.naming {
+            Naming::CdJanner => 3,
+            _ => 2,
         }
     }
 
@@ -149,7 +163,7 @@ impl Unet1dSpec {
                 format!("{p}.blocks.{k}.block.0"),
                 format!("{p}.blocks.{k}.block.2"),
             ),
-            Naming::Chi => (
+            Naming::Chi | Naming::CdJanner => (
                 format!("{p}.conv{}.0", k + 1),
                 format!("{p}.conv{}.1", k + 1),
             ),
@@ -160,6 +174,7 @@ impl Unet1dSpec {
         match self.naming {
             Naming::Janner => format!("{}{block}.time_mlp.1", self.prefix),
             Naming::Chi => format!("{}{block}.cond_encoder.1", self.prefix),
+            Naming::CdJanner => format!("{}{block}.emb_mlp.1", self.prefix),
         }
     }
 
@@ -172,7 +187,9 @@ impl Unet1dSpec {
                 format!("{p}.0.block.2"),
                 format!("{p}.1"),
             ],
-            Naming::Chi => [format!("{p}.0"), format!("{p}.1"), format!("{p}.3")],
+            Naming::Chi | Naming::CdJanner => {
+                [format!("{p}.0"), format!("{p}.1"), format!("{p}.3")]
+            }
         }
     }
 
@@ -209,7 +226,7 @@ impl Unet1dSpec {
                     let cols = self.cond_cols(co);
                     e.push(Expected::required(
                         format!("{l}.weight"),
-                        &[cols, 2 * self.emb_half],
+                        &[cols, self.cond_in],
                     ));
                     e.push(Expected::required(format!("{l}.bias"), &[cols]));
                     if ci != co {
@@ -282,7 +299,7 @@ impl Unet1dSpec {
             });
             if i + 1 < n {
                 s.push(Stage::Down {
-                    name: format!("downs.{i}.2"),
+                    name: format!("downs.{i}.{}", self.resample_index()),
                     c: co,
                     len,
                     input: skip_of(i),
@@ -338,7 +355,7 @@ impl Unet1dSpec {
                 output: block(&b),
             });
             s.push(Stage::Up {
-                name: format!("ups.{j}.2"),
+                name: format!("ups.{j}.{}", self.resample_index()),
                 c: cout,
                 len,
                 input: block(&b),
@@ -471,9 +488,14 @@ pub struct TrunkBuffers<'a> {
     /// [`Unet1d::plan_buffers`]).
     pub e: &'a wgpu::Buffer,
     pub tb: &'a wgpu::Buffer,
-    /// [T, emb_half] Mish(time part) rows, picked per evaluation (or per row).
+    /// What E is gathered from (a spec with `gather`).
+    pub gather: Option<GatherBuffers<'a>>,
+}
+
+pub struct GatherBuffers<'a> {
+    /// [T, half] Mish(time part) rows, picked per evaluation (or per row).
     pub time: &'a wgpu::Buffer,
-    /// [cond_rows, emb_half] Mish(condition part) rows.
+    /// [cond_rows, half] Mish(condition part) rows.
     pub cond: &'a wgpu::Buffer,
     /// Per-row time-table rows (u32), read when an evaluation asks for them.
     pub rowt: &'a wgpu::Buffer,
@@ -491,7 +513,7 @@ pub struct Unet1d {
     ops: Vec<Op>,
     regions: std::collections::BTreeMap<Reg, Region>,
     per_row: usize,
-    /// Every residual block's conditioning Linear, stacked: [tb_width, pad4(2 emb_half)].
+    /// Every residual block's conditioning Linear, stacked: [tb_width, pad4(cond_in)].
     cond_w: wgpu::Buffer,
     cond_b: wgpu::Buffer,
     tb_width: usize,
@@ -518,7 +540,7 @@ impl Unet1d {
         let packed = |p: &str| -> Result<Vec<f32>> {
             Ok([get(&format!("{p}.weight"))?, get(&format!("{p}.bias"))?].concat())
         };
-        let emb = 2 * spec.emb_half;
+        let emb = spec.cond_in;
         let kp = pad4(emb);
         let mut cond_w = Vec::new();
         let mut cond_b = Vec::new();
@@ -839,7 +861,7 @@ impl Unet1d {
     /// Buffers one plan of `rows` network rows needs besides the arena:
     /// (conditioning rows E, block conditioning columns TB).
     pub fn plan_buffers(&self, gpu: &Gpu, rows: usize) -> (wgpu::Buffer, wgpu::Buffer) {
-        let e = gpu.storage("Mish(e)", (rows * pad4(2 * self.spec.emb_half) * 4) as u64);
+        let e = gpu.storage("Mish(e)", (rows * pad4(self.spec.cond_in) * 4) as u64);
         let tb = gpu.storage(
             "block conditioning",
             (rows * pad4(self.tb_width) * 4) as u64,
@@ -857,7 +879,10 @@ impl Unet1d {
     ) -> usize {
         let first = out.len();
         let (arena, e, tb) = (b.arena, b.e, b.tb);
-        out.push(gpu.bind(Kernel::TemporalEmbed, params, &[b.time, b.cond, b.rowt, e]));
+        if self.spec.gather.is_some() {
+            let g = b.gather.as_ref().expect("the gather's tables");
+            out.push(gpu.bind(Kernel::TemporalEmbed, params, &[g.time, g.cond, g.rowt, e]));
+        }
         out.push(gpu.bind(Kernel::Linear, params, &[e, &self.cond_w, &self.cond_b, tb]));
         for op in &self.ops {
             out.push(match op {
@@ -874,9 +899,9 @@ impl Unet1d {
         first
     }
 
-    /// Dispatches per network evaluation.
+    /// Dispatches (and bind groups) per network evaluation.
     pub fn dispatches_per_eval(&self) -> usize {
-        2 + self.ops.len()
+        usize::from(self.spec.gather.is_some()) + 1 + self.ops.len()
     }
 
     /// The dispatches of one evaluation of `rows` rows (the first
@@ -895,43 +920,41 @@ impl Unet1d {
         input: Input,
         out: &mut Vec<Dispatch>,
     ) {
-        let half = self.spec.emb_half;
-        let ld = pad4(2 * half);
-        out.push(Dispatch::new(
-            Kernel::TemporalEmbed,
-            first_bg,
-            &[
-                rows as u32,
-                cond_rows as u32,
-                half as u32,
-                ld as u32,
-                t as u32,
-                per_row_t as u32,
-                self.spec.emb_ld as u32,
-                self.spec.emb_ld as u32,
-            ],
-            (rows * ld) as u64,
-        ));
-        let plan = gemm::plan(gemm_caps, rows, self.tb_width, 2 * half);
-        let params = plan.params(
-            rows,
-            self.tb_width,
-            2 * half,
-            ld / 4,
-            pad4(self.tb_width),
-            0,
-        );
+        let k = self.spec.cond_in;
+        let ld = pad4(k);
+        let mut bg = first_bg;
+        if let Some((half, table_ld)) = self.spec.gather {
+            out.push(Dispatch::new(
+                Kernel::TemporalEmbed,
+                bg,
+                &[
+                    rows as u32,
+                    cond_rows as u32,
+                    half as u32,
+                    ld as u32,
+                    t as u32,
+                    per_row_t as u32,
+                    table_ld as u32,
+                    table_ld as u32,
+                ],
+                (rows * ld) as u64,
+            ));
+            bg += 1;
+        }
+        let plan = gemm::plan(gemm_caps, rows, self.tb_width, k);
+        let params = plan.params(rows, self.tb_width, k, ld / 4, pad4(self.tb_width), 0);
         let mut lin = Dispatch::new(
             Kernel::Linear,
-            first_bg + 1,
+            bg,
             &params,
             plan.invocations(rows, self.tb_width),
         );
         lin.variant = gemm::pipeline_key(&params);
         out.push(lin);
         let tb_ld = pad4(self.tb_width) as u32;
+        let first_op = bg + 1;
         for (i, op) in self.ops.iter().enumerate() {
-            let bg = first_bg + 2 + i;
+            let bg = first_op + i;
             match op {
                 Op::Conv {
                     ci,

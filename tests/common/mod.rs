@@ -57,10 +57,39 @@ pub fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
 
 /// A unique scratch directory under the system temp dir.
 pub fn scratch(name: &str) -> PathBuf {
+    static SWEEP: std::sync::Once = std::sync::Once::new();
+    SWEEP.call_once(sweep_stale_scratch);
     let dir = std::env::temp_dir().join(format!("scoreflow-test-{}-{name}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
     dir
+}
+
+/// Removes the scratch folders of test processes that have exited (their
+/// pid is gone from /proc), so repeated runs do not pile model files up in
+/// the temp dir; a folder of a running process (this one, a parallel run)
+/// stays. Where there is no /proc it does nothing.
+fn sweep_stale_scratch() {
+    if !std::path::Path::new("/proc/self").exists() {
+        return;
+    }
+    let Ok(entries) = std::fs::read_dir(std::env::temp_dir()) else {
+        return;
+    };
+    for e in entries.flatten() {
+        let name = e.file_name();
+        let pid = name
+            .to_str()
+            .and_then(|n| n.strip_prefix("scoreflow-test-"))
+            .and_then(|rest| rest.split('-').next())
+            .and_then(|p| p.parse::<u32>().ok());
+        if let Some(pid) = pid {
+            if pid != std::process::id() && !std::path::Path::new(&format!("/proc/{pid}")).exists()
+            {
+                let _ = std::fs::remove_dir_all(e.path());
+            }
+        }
+    }
 }
 
 /// A fixture checkpoint converted to a scoreflow model file (in memory).
