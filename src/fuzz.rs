@@ -31,8 +31,8 @@ pub fn model_file(gpu: &Arc<Gpu>, data: &[u8]) {
 
 /// Small CleanDiffuser DiT1d models, one per process (continuous SDE with
 /// inverse dynamics, rectified flow, EDM, legacy DDPM, discrete SDE), two
-/// ChiUNet1d models (legacy DDPM; continuous SDE) and a PearceMlp (legacy
-/// DDPM), for [`cd_request`].
+/// ChiUNet1d models (legacy DDPM; continuous SDE), a PearceMlp (legacy
+/// DDPM) and a JannerUNet1d (discrete SDE), for [`cd_request`].
 pub fn cd_models(gpu: &Arc<Gpu>) -> Vec<crate::cd::CleanDiffuser> {
     use crate::cd::{
         BackboneConfig, CdConfig, CleanDiffuser, EdmConfig, InvDynConfig, SdeClass, SdeConfig,
@@ -93,10 +93,39 @@ pub fn cd_models(gpu: &Arc<Gpu>) -> Vec<crate::cd::CleanDiffuser> {
         },
         temperature: 1.0,
     };
+    let janner = CdConfig {
+        backbone: BackboneConfig::Janner(crate::model::janner_unet::JannerUnet1dConfig {
+            class: crate::model::janner_unet::JannerClass::JannerUNet1d,
+            in_dim: 3,
+            model_dim: 8,
+            emb_dim: 8,
+            kernel_size: 5,
+            dim_mult: vec![1, 2],
+            horizon: 8,
+            timestep_emb_type: TimeEmbedding::Fourier,
+            condition: Some(ConditionConfig::Mlp {
+                in_dim: 2,
+                hidden_dims: vec![4],
+                act: "Mish".into(),
+            }),
+        }),
+        invdyn: None,
+        diffusion: SdeConfig {
+            class: SdeClass::DiscreteDiffusionSDE,
+            diffusion_steps: 8,
+            predict_noise: false,
+            noise_schedule: "linear".into(),
+            x_min: None,
+            x_max: None,
+            edm: None,
+        },
+        temperature: 0.5,
+    };
     let chis = [
         (chi(0, SdeClass::Ddpm), "ddpm"),
         (chi(1, SdeClass::ContinuousDiffusionSDE), "ddim"),
         (pearce, "ddpm"),
+        (janner, "ddim"),
     ];
     classes
         .iter()

@@ -163,7 +163,7 @@ enum Command {
     },
     /// Write a model file with random weights at a published size.
     Synth {
-        /// BESO: kitchen or block_push; CleanDiffuser DiT1d: dd_hopper or dp_pusht_dit; ChiUNet1d: dp_pusht_chiunet; PearceMlp: dbc_kitchen_pearce.
+        /// BESO: kitchen or block_push; CleanDiffuser DiT1d: dd_hopper or dp_pusht_dit; ChiUNet1d: dp_pusht_chiunet; PearceMlp: dbc_kitchen_pearce; JannerUNet1d: diffuser_hopper.
         preset: String,
         #[arg(short, long)]
         output: PathBuf,

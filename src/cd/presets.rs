@@ -1,10 +1,11 @@
-//! CleanDiffuser DiT1d, ChiUNet1d and PearceMlp models at the pipelines' published
+//! CleanDiffuser DiT1d, ChiUNet1d, PearceMlp and JannerUNet1d models at the pipelines' published
 //! sizes with random weights (`scoreflow synth dd_hopper`): benchmarks and
 //! checks of sizes no fixture ships (docs/cleandiffuser.md §4).
 
 use super::{BackboneConfig, CdConfig, InvDynConfig, SdeClass, SdeConfig};
 use crate::model::chi_unet::{ChiClass, ChiUnet1dConfig};
 use crate::model::dit1d::{ConditionConfig, Dit1dConfig, DitClass, TimeEmbedding};
+use crate::model::janner_unet::{JannerClass, JannerUnet1dConfig};
 use crate::model::pearce_mlp::{PearceClass, PearceMlpConfig};
 use crate::weights::{ModelMeta, Tensor};
 use std::collections::BTreeMap;
@@ -15,6 +16,7 @@ pub const PRESETS: &[&str] = &[
     "dp_pusht_dit",
     "dp_pusht_chiunet",
     "dbc_kitchen_pearce",
+    "diffuser_hopper",
 ];
 
 /// (config, sampler, steps, guidance) of a preset.
@@ -152,6 +154,36 @@ fn preset(name: &str) -> Option<(CdConfig, &'static str, usize, f32)> {
             },
             "ddpm",
             50,
+            1.0,
+        )),
+        // diffuser_d4rl_mujoco.py, hopper: JannerUNet1d(11 + 3, model_dim
+        // 32, emb 32, dim_mult [1, 2, 2, 2], kernel 5), horizon 32,
+        // unconditional, DiscreteDiffusionSDE T = 20 predicting x0, ddpm 20
+        // steps at temperature 0.5 (the pipeline's value classifier guidance
+        // is not supported: this samples without it).
+        "diffuser_hopper" => Some((
+            CdConfig {
+                backbone: BackboneConfig::Janner(JannerUnet1dConfig {
+                    class: JannerClass::JannerUNet1d,
+                    in_dim: 14,
+                    model_dim: 32,
+                    emb_dim: 32,
+                    kernel_size: 5,
+                    dim_mult: vec![1, 2, 2, 2],
+                    horizon: 32,
+                    timestep_emb_type: TimeEmbedding::Positional,
+                    condition: None,
+                }),
+                invdyn: None,
+                diffusion: SdeConfig {
+                    diffusion_steps: 20,
+                    predict_noise: false,
+                    ..sde(SdeClass::DiscreteDiffusionSDE, "cosine", None)
+                },
+                temperature: 0.5,
+            },
+            "ddpm",
+            20,
             1.0,
         )),
         _ => None,
