@@ -109,6 +109,16 @@ fn unsupported_configurations_are_typed_errors() {
     assert!(e.contains("obs_as_global_cond"), "{e}");
     let e = convert(&edited("horizon", |m| m["horizon"] = 6.into()));
     assert!(e.contains("power of 2"), "{e}");
+    // Sizes no product may overflow from (a sample of 2^62 values).
+    let e = convert(&edited("huge", |m| m["horizon"] = (1u64 << 61).into()));
+    assert!(
+        e.contains("horizon 2305843009213693952: expected 1 to 65536"),
+        "{e}"
+    );
+    let e = convert(&edited("timeparams", |m| {
+        m["net"]["kwargs"]["timestep_emb_params"] = serde_json::json!({"max_positions": 1000})
+    }));
+    assert!(e.contains("timestep_emb_params"), "{e}");
     let e = convert(&edited("kernel", |m| {
         m["net"]["kwargs"]["kernel_size"] = 4.into()
     }));

@@ -160,6 +160,17 @@ impl<'de> Deserialize<'de> for BackboneConfig {
 }
 
 impl BackboneConfig {
+    /// The backbone's own checks (sizes, kernels, groups, activations).
+    pub fn validate(&self) -> std::result::Result<(), String> {
+        match self {
+            BackboneConfig::Mlp(c) => c.validate(),
+            BackboneConfig::Dit(c) => c.validate(),
+            BackboneConfig::Chi(c) => c.validate(),
+            BackboneConfig::Pearce(c) => c.validate(),
+            BackboneConfig::Janner(c) => c.validate(),
+        }
+    }
+
     /// Values per sample (the action, or horizon x in_dim).
     pub fn per(&self) -> usize {
         match self {
@@ -239,16 +250,7 @@ fn one() -> f32 {
 
 impl CdConfig {
     pub fn validate(&self) -> std::result::Result<(), String> {
-        let mut bad: Vec<String> = match &self.backbone {
-            BackboneConfig::Mlp(c) => c.validate(),
-            BackboneConfig::Dit(c) => c.validate(),
-            BackboneConfig::Chi(c) => c.validate(),
-            BackboneConfig::Pearce(c) => c.validate(),
-            BackboneConfig::Janner(c) => c.validate(),
-        }
-        .err()
-        .into_iter()
-        .collect();
+        let mut bad: Vec<String> = self.backbone.validate().err().into_iter().collect();
         let d = &self.diffusion;
         match d.class {
             SdeClass::DiscreteDiffusionSDE | SdeClass::Ddpm if d.diffusion_steps < 2 => bad.push(

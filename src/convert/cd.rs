@@ -104,6 +104,40 @@ pub fn convert_cleandiffuser(
     };
     let net_class = class("net");
     let cond = class("cond");
+    // `timestep_emb_type` and its `timestep_emb_params`: the positional
+    // embedding's max_positions and endpoint change its frequencies, so only
+    // upstream's defaults (10000, false) are accepted; fourier's `scale` only
+    // sets the init of `freqs`, which the checkpoint holds.
+    let time_embedding = || -> Result<TimeEmbedding> {
+        let kind = match kw("net", "timestep_emb_type")
+            .and_then(Value::as_str)
+            .unwrap_or("positional")
+        {
+            "fourier" => TimeEmbedding::Fourier,
+            "positional" => TimeEmbedding::Positional,
+            other => {
+                return Err(bad(format!(
+                    "net.kwargs.timestep_emb_type = {other:?}: expected fourier or positional"
+                )))
+            }
+        };
+        if let (TimeEmbedding::Positional, Some(p)) = (kind, kw("net", "timestep_emb_params")) {
+            let ok = p.as_object().is_some_and(|o| {
+                o.iter().all(|(k, v)| match k.as_str() {
+                    "max_positions" => v.as_f64() == Some(10000.0),
+                    "endpoint" => v.as_bool() == Some(false),
+                    _ => false,
+                })
+            });
+            if !ok {
+                return Err(bad(format!(
+                    "net.kwargs.timestep_emb_params = {p}: only the positional defaults \
+                     (max_positions 10000, endpoint false) are supported"
+                )));
+            }
+        }
+        Ok(kind)
+    };
     // DiT1d's and JannerUNet1d's condition nets: none, IdentityCondition, or
     // MLPCondition(in, emb_dim, hidden_dims, act).
     let condition_net = |emb_dim: usize, backbone: &str| -> Result<Option<ConditionConfig>> {
@@ -192,18 +226,7 @@ pub fn convert_cleandiffuser(
         }
         "DiT1d" => {
             let emb_dim = usize_kw("net", "emb_dim", None)?;
-            let timestep_emb_type = match kw("net", "timestep_emb_type")
-                .and_then(Value::as_str)
-                .unwrap_or("positional")
-            {
-                "fourier" => TimeEmbedding::Fourier,
-                "positional" => TimeEmbedding::Positional,
-                other => {
-                    return Err(bad(format!(
-                        "net.kwargs.timestep_emb_type = {other:?}: expected fourier or positional"
-                    )))
-                }
-            };
+            let timestep_emb_type = time_embedding()?;
             let condition = condition_net(emb_dim, "DiT1d")?;
             let horizon = mj["horizon"].as_u64().ok_or_else(|| {
                 bad("horizon (tokens per sample) is missing from model.json".to_string())
@@ -252,18 +275,7 @@ pub fn convert_cleandiffuser(
                     })
                     .ok_or_else(|| bad(format!("net.kwargs.dim_mult = {v}: expected integers")))?,
             };
-            let timestep_emb_type = match kw("net", "timestep_emb_type")
-                .and_then(Value::as_str)
-                .unwrap_or("positional")
-            {
-                "fourier" => TimeEmbedding::Fourier,
-                "positional" => TimeEmbedding::Positional,
-                other => {
-                    return Err(bad(format!(
-                        "net.kwargs.timestep_emb_type = {other:?}: expected fourier or positional"
-                    )))
-                }
-            };
+            let timestep_emb_type = time_embedding()?;
             let horizon = mj["horizon"].as_u64().ok_or_else(|| {
                 bad("horizon (actions per sample) is missing from model.json".to_string())
             })? as usize;
@@ -294,18 +306,7 @@ pub fn convert_cleandiffuser(
                     "cond.kwargs.emb_dim = {cond_emb}: PearceMlp flattens (To, {emb_dim}) condition frames"
                 )));
             }
-            let timestep_emb_type = match kw("net", "timestep_emb_type")
-                .and_then(Value::as_str)
-                .unwrap_or("positional")
-            {
-                "fourier" => TimeEmbedding::Fourier,
-                "positional" => TimeEmbedding::Positional,
-                other => {
-                    return Err(bad(format!(
-                        "net.kwargs.timestep_emb_type = {other:?}: expected fourier or positional"
-                    )))
-                }
-            };
+            let timestep_emb_type = time_embedding()?;
             BackboneConfig::Pearce(PearceMlpConfig {
                 class: PearceClass::PearceMlp,
                 act_dim: usize_kw("net", "act_dim", None)?,
@@ -339,18 +340,7 @@ pub fn convert_cleandiffuser(
                     })
                     .ok_or_else(|| bad(format!("net.kwargs.dim_mult = {v}: expected integers")))?,
             };
-            let timestep_emb_type = match kw("net", "timestep_emb_type")
-                .and_then(Value::as_str)
-                .unwrap_or("positional")
-            {
-                "fourier" => TimeEmbedding::Fourier,
-                "positional" => TimeEmbedding::Positional,
-                other => {
-                    return Err(bad(format!(
-                        "net.kwargs.timestep_emb_type = {other:?}: expected fourier or positional"
-                    )))
-                }
-            };
+            let timestep_emb_type = time_embedding()?;
             let horizon = mj["horizon"].as_u64().ok_or_else(|| {
                 bad("horizon (trajectory length) is missing from model.json".to_string())
             })? as usize;
@@ -373,6 +363,8 @@ pub fn convert_cleandiffuser(
             )))
         }
     };
+    // Sizes are checked before anything is allocated from them.
+    backbone.validate().map_err(&bad)?;
     let dclass = o.class.clone().unwrap_or_else(|| class("diffusion"));
     let sde_class = match dclass.as_str() {
         "DiscreteDiffusionSDE" => SdeClass::DiscreteDiffusionSDE,

@@ -62,6 +62,21 @@ impl CdMlpConfig {
         if self.act_dim == 0 || self.hidden_dim == 0 {
             bad.push("act_dim and hidden_dim must be positive".to_string());
         }
+        let big = crate::model::dit1d::MAX_DIM;
+        if [
+            self.obs_dim,
+            self.act_dim,
+            self.emb_dim,
+            self.hidden_dim,
+            self.n_blocks,
+        ]
+        .iter()
+        .any(|&v| v > big)
+        {
+            bad.push(format!(
+                "obs_dim, act_dim, emb_dim, hidden_dim and n_blocks must be at most {big}"
+            ));
+        }
         if self.emb_dim < 2 || !self.emb_dim.is_multiple_of(2) {
             bad.push(format!(
                 "emb_dim {} must be even and at least 2 (PositionalEmbedding halves it)",

@@ -24,7 +24,9 @@
 //! permute of the output back.
 
 use super::dit1d::{self, pad4, TimeEmbedding};
-use super::unet1d::{GatherBuffers, Groups, Input, Naming, TrunkBuffers, Unet1d, Unet1dSpec};
+use super::unet1d::{
+    GatherBuffers, Groups, Input, Naming, TrunkBuffers, Unet1d, Unet1dSpec, MAX_WIDTH,
+};
 use crate::cd::sde::NetTime;
 use crate::gpu::gemm::{GemmCaps, Linear};
 use crate::gpu::{Dispatch, Gpu, Kernel};
@@ -64,12 +66,12 @@ pub struct ChiUnet1dConfig {
 impl ChiUnet1dConfig {
     /// Values per sample: horizon x act_dim.
     pub fn per(&self) -> usize {
-        self.horizon * self.act_dim
+        self.horizon.saturating_mul(self.act_dim)
     }
 
     /// Values of one sample's condition: the flattened (To, obs_dim) observations.
     pub fn cond_dim(&self) -> usize {
-        self.to * self.obs_dim
+        self.to.saturating_mul(self.obs_dim)
     }
 
     /// `[act_dim] + [model_dim * m for m in cumprod(dim_mult)]`.
@@ -108,8 +110,8 @@ impl ChiUnet1dConfig {
             ("emb_dim", self.emb_dim),
             ("horizon", self.horizon),
         ] {
-            if v == 0 {
-                bad.push(format!("{name} must be positive"));
+            if v == 0 || v > MAX_WIDTH {
+                bad.push(format!("{name} {v}: expected 1 to {MAX_WIDTH}"));
             }
         }
         if self.dim_mult.is_empty() || self.dim_mult.contains(&0) || self.dim_mult.len() > 16 {

@@ -82,6 +82,10 @@ pub struct Dit1dConfig {
     pub condition: Option<ConditionConfig>,
 }
 
+/// Largest size of any dimension: far past any pipeline, small enough that
+/// no product of them overflows.
+pub const MAX_DIM: usize = 1 << 16;
+
 /// Longest horizon the attention kernel holds (attention.wgsl's MAX_TOKENS).
 pub const MAX_HORIZON: usize = 128;
 
@@ -100,7 +104,7 @@ pub fn activation(name: &str) -> std::result::Result<u32, String> {
 impl Dit1dConfig {
     /// Values per sample: horizon x in_dim.
     pub fn per(&self) -> usize {
-        self.horizon * self.in_dim
+        self.horizon.saturating_mul(self.in_dim)
     }
 
     /// Values of one sample's condition input (0: unconditional).
@@ -121,8 +125,9 @@ impl Dit1dConfig {
             ("n_heads", self.n_heads),
             ("horizon", self.horizon),
         ] {
-            if v == 0 {
-                bad.push(format!("{name} must be positive"));
+            // The cap keeps every size computed from these (6 d, 4 d, ...) in range.
+            if v == 0 || v > MAX_DIM {
+                bad.push(format!("{name} {v}: expected 1 to {MAX_DIM}"));
             }
         }
         if self.n_heads > 0 && !self.d_model.is_multiple_of(self.n_heads) {

@@ -22,7 +22,7 @@
 //! off in every pipeline) are not supported.
 
 use super::dit1d::{self, pad4, ConditionConfig, TimeEmbedding};
-use super::unet1d::{Groups, Input, Naming, TrunkBuffers, Unet1d, Unet1dSpec};
+use super::unet1d::{Groups, Input, Naming, TrunkBuffers, Unet1d, Unet1dSpec, MAX_WIDTH};
 use crate::cd::sde::NetTime;
 use crate::gpu::gemm::{GemmCaps, Linear};
 use crate::gpu::{Dispatch, Gpu, Kernel};
@@ -63,7 +63,7 @@ const FINAL_KERNEL: usize = 5;
 
 impl JannerUnet1dConfig {
     pub fn per(&self) -> usize {
-        self.horizon * self.in_dim
+        self.horizon.saturating_mul(self.in_dim)
     }
 
     pub fn cond_dim(&self) -> usize {
@@ -108,8 +108,8 @@ impl JannerUnet1dConfig {
             ("emb_dim", self.emb_dim),
             ("horizon", self.horizon),
         ] {
-            if v == 0 {
-                bad.push(format!("{name} must be positive"));
+            if v == 0 || v > MAX_WIDTH {
+                bad.push(format!("{name} {v}: expected 1 to {MAX_WIDTH}"));
             }
         }
         if self.dim_mult.is_empty() || self.dim_mult.contains(&0) || self.dim_mult.len() > 16 {

@@ -29,6 +29,9 @@ const BIAS: u32 = 0;
 const MISH: u32 = 3;
 const LEAKY_RELU: u32 = 7;
 const GN_EPS: f32 = 1e-5;
+/// Largest size of any dimension: far past any pipeline, small enough that
+/// no product of them overflows.
+const MAX_DIM: usize = 1 << 16;
 /// The literal upstream divides the skip by.
 const SKIP_DIV: f32 = 1.414;
 
@@ -56,7 +59,7 @@ pub struct PearceMlpConfig {
 impl PearceMlpConfig {
     /// Values of one sample's condition: its (To, obs_dim) observations.
     pub fn cond_dim(&self) -> usize {
-        self.to * self.obs_dim
+        self.to.saturating_mul(self.obs_dim)
     }
 
     /// GroupNorm1d(hidden, 8, 4)'s groups.
@@ -73,8 +76,8 @@ impl PearceMlpConfig {
             ("hidden_dim", self.hidden_dim),
             ("obs_dim", self.obs_dim),
         ] {
-            if v == 0 {
-                bad.push(format!("{name} must be positive"));
+            if v == 0 || v > MAX_DIM {
+                bad.push(format!("{name} {v}: expected 1 to {MAX_DIM}"));
             }
         }
         let g = self.groups();

@@ -27,6 +27,10 @@ use crate::Result;
 const GN_EPS: f32 = 1e-5;
 /// conv1d.wgsl's input window holds 3 stride + k values (12).
 pub const MAX_KERNEL: usize = 9;
+/// Longest horizon and widest layer a trunk accepts: far past any pipeline,
+/// and small enough that no size or offset computed from them overflows.
+pub const MAX_HORIZON: usize = 1 << 16;
+pub const MAX_WIDTH: usize = 1 << 16;
 
 /// The upstream module whose tensor names the trunk reads.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -107,6 +111,13 @@ impl Unet1dSpec {
             bad.push(
                 "the input width, every level's width and the horizon must be positive".into(),
             );
+            return bad;
+        }
+        if self.horizon > MAX_HORIZON || self.widths.iter().any(|&w| w > MAX_WIDTH) {
+            bad.push(format!(
+                "horizon {} and widths {:?} must be at most {MAX_HORIZON} and {MAX_WIDTH}",
+                self.horizon, self.widths
+            ));
             return bad;
         }
         for &w in &self.widths[1..] {
