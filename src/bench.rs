@@ -332,6 +332,7 @@ pub fn bench_cd(
             // PearceMlp's three FC blocks.
             crate::cd::BackboneConfig::Pearce(_) => 3,
             crate::cd::BackboneConfig::Janner(c) => 4 * c.dim_mult.len(),
+            crate::cd::BackboneConfig::ChiT(c) => c.num_layers,
         },
     ))
 }

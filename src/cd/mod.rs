@@ -18,6 +18,9 @@ pub mod sde;
 use crate::error::{finite, Error, Result};
 use crate::gpu::{gemm::GemmCaps, CallStats, Dispatch, Gpu, Kernel, Recorder};
 use crate::model::cd_mlp::{CdMlp, CdMlpConfig, MlpBuffers, MlpKind};
+use crate::model::chi_transformer::{
+    self, ChiTransformer, ChiTransformerBuffers, ChiTransformerConfig,
+};
 use crate::model::chi_unet::{self, ChiBuffers, ChiUnet1d, ChiUnet1dConfig};
 use crate::model::dit1d::{self, Dit1d, Dit1dConfig, DitBuffers};
 use crate::model::janner_unet::{self, JannerBuffers, JannerUnet1d, JannerUnet1dConfig};
@@ -42,6 +45,8 @@ pub const ARCH_CHI: &str = "cd_chiunet1d";
 pub const ARCH_PEARCE: &str = "cd_pearce_mlp";
 /// `__metadata__.architecture` of a `JannerUNet1d` planner (Diffuser).
 pub const ARCH_JANNER: &str = "cd_jannerunet1d";
+/// `__metadata__.architecture` of a `ChiTransformer` policy (DiffusionPolicy).
+pub const ARCH_CHIT: &str = "cd_chitransformer";
 pub const ARCHITECTURES: &[&str] = &[
     ARCH_IDQL,
     ARCH_DQL,
@@ -49,6 +54,7 @@ pub const ARCHITECTURES: &[&str] = &[
     ARCH_CHI,
     ARCH_PEARCE,
     ARCH_JANNER,
+    ARCH_CHIT,
 ];
 
 /// The most sampling steps or Diffusion-X repeats a call may ask for.
@@ -129,6 +135,7 @@ pub enum BackboneConfig {
     Chi(ChiUnet1dConfig),
     Pearce(PearceMlpConfig),
     Janner(JannerUnet1dConfig),
+    ChiT(ChiTransformerConfig),
 }
 
 impl<'de> Deserialize<'de> for BackboneConfig {
@@ -151,9 +158,12 @@ impl<'de> Deserialize<'de> for BackboneConfig {
             Some("JannerUNet1d") => serde_json::from_value(v)
                 .map(BackboneConfig::Janner)
                 .map_err(D::Error::custom),
+            Some("ChiTransformer") => serde_json::from_value(v)
+                .map(BackboneConfig::ChiT)
+                .map_err(D::Error::custom),
             other => Err(D::Error::custom(format!(
                 "backbone class {other:?}: expected IDQLMlp, DQLMlp, DiT1d, ChiUNet1d, \
-                 PearceMlp or JannerUNet1d"
+                 PearceMlp, JannerUNet1d or ChiTransformer"
             ))),
         }
     }
@@ -168,6 +178,7 @@ impl BackboneConfig {
             BackboneConfig::Chi(c) => c.validate(),
             BackboneConfig::Pearce(c) => c.validate(),
             BackboneConfig::Janner(c) => c.validate(),
+            BackboneConfig::ChiT(c) => c.validate(),
         }
     }
 
@@ -179,6 +190,7 @@ impl BackboneConfig {
             BackboneConfig::Chi(c) => c.per(),
             BackboneConfig::Pearce(c) => c.act_dim,
             BackboneConfig::Janner(c) => c.per(),
+            BackboneConfig::ChiT(c) => c.per(),
         }
     }
 
@@ -190,6 +202,7 @@ impl BackboneConfig {
             BackboneConfig::Chi(c) => c.cond_dim(),
             BackboneConfig::Pearce(c) => c.cond_dim(),
             BackboneConfig::Janner(c) => c.cond_dim(),
+            BackboneConfig::ChiT(c) => c.cond_dim(),
         }
     }
 
@@ -202,6 +215,7 @@ impl BackboneConfig {
             BackboneConfig::Chi(c) => vec![c.horizon, c.act_dim],
             BackboneConfig::Pearce(c) => vec![c.act_dim],
             BackboneConfig::Janner(c) => vec![c.horizon, c.in_dim],
+            BackboneConfig::ChiT(c) => vec![c.ta, c.act_dim],
         }
     }
 }
@@ -345,6 +359,7 @@ impl CdConfig {
             BackboneConfig::Chi(_) => ARCH_CHI,
             BackboneConfig::Pearce(_) => ARCH_PEARCE,
             BackboneConfig::Janner(_) => ARCH_JANNER,
+            BackboneConfig::ChiT(_) => ARCH_CHIT,
         }
     }
 
@@ -384,6 +399,7 @@ impl CdConfig {
             BackboneConfig::Chi(c) => c.expected_tensors(),
             BackboneConfig::Pearce(c) => c.expected_tensors(),
             BackboneConfig::Janner(c) => c.expected_tensors(),
+            BackboneConfig::ChiT(c) => c.expected_tensors(),
         };
         for (name, n, k) in self.invdyn.iter().flat_map(|i| i.linears()) {
             e.push(Expected::required(format!("{name}.weight"), &[n, k]));
@@ -500,6 +516,7 @@ pub enum Net {
     Chi(Box<ChiUnet1d>),
     Pearce(PearceMlp),
     Janner(Box<JannerUnet1d>),
+    ChiT(Box<ChiTransformer>),
 }
 
 enum NetBufs {
@@ -508,6 +525,7 @@ enum NetBufs {
     Chi(ChiBuffers),
     Pearce(PearceBuffers),
     Janner(JannerBuffers),
+    ChiT(ChiTransformerBuffers),
 }
 
 impl NetBufs {
@@ -518,6 +536,7 @@ impl NetBufs {
             NetBufs::Chi(b) => b.get(chi_unet::Buf::In),
             NetBufs::Pearce(b) => b.get(pearce_mlp::Buf::In),
             NetBufs::Janner(b) => b.get(janner_unet::Buf::In),
+            NetBufs::ChiT(b) => b.get(chi_transformer::Buf::In),
         }
     }
     fn out(&self) -> &wgpu::Buffer {
@@ -527,6 +546,7 @@ impl NetBufs {
             NetBufs::Chi(b) => b.get(chi_unet::Buf::Out),
             NetBufs::Pearce(b) => b.get(pearce_mlp::Buf::Out),
             NetBufs::Janner(b) => b.get(janner_unet::Buf::Out),
+            NetBufs::ChiT(b) => b.get(chi_transformer::Buf::Out),
         }
     }
 }
@@ -539,6 +559,7 @@ impl Net {
             Net::Chi(c) => c.dispatches_per_eval(),
             Net::Pearce(p) => p.dispatches_per_eval(),
             Net::Janner(j) => j.dispatches_per_eval(),
+            Net::ChiT(c) => c.dispatches_per_eval(),
         }
     }
 
@@ -564,6 +585,10 @@ impl Net {
             Net::Janner(j) => {
                 let w = j.cfg.in_dim;
                 (w, w, w, 0)
+            }
+            Net::ChiT(c) => {
+                let a = c.cfg.act_dim;
+                (dit1d::pad4(a), dit1d::pad4(a), a, 0)
             }
         }
     }
@@ -722,6 +747,10 @@ impl CleanDiffuser {
                 Net::Janner(Box::new(JannerUnet1d::load(&gpu, file, c.clone())?)),
                 gpu.storage("cd unused time table", 16),
             ),
+            BackboneConfig::ChiT(c) => (
+                Net::ChiT(Box::new(ChiTransformer::load(&gpu, file, c.clone())?)),
+                gpu.storage("cd unused time table", 16),
+            ),
         };
         let invdyn = match &cfg.invdyn {
             Some(c) => Some(InvDyn::load(&gpu, file, c.clone())?),
@@ -778,6 +807,7 @@ impl CleanDiffuser {
             Net::Chi(c) => c.largest_buffer(rows, key.evals),
             Net::Pearce(p) => p.largest_buffer(rows, key.evals),
             Net::Janner(j) => j.largest_buffer(rows, key.evals),
+            Net::ChiT(c) => c.largest_buffer(rows, key.evals),
         };
         let biggest = (layout.total as u64 * 4).max(net_bytes);
         if biggest > gpu.max_binding() {
@@ -794,6 +824,7 @@ impl CleanDiffuser {
             Net::Chi(c) => NetBufs::Chi(c.buffers(gpu, rows, key.evals)),
             Net::Pearce(p) => NetBufs::Pearce(p.buffers(gpu, rows, key.evals)),
             Net::Janner(j) => NetBufs::Janner(j.buffers(gpu, rows, key.evals)),
+            Net::ChiT(c) => NetBufs::ChiT(c.buffers(gpu, rows, key.evals)),
         };
         let state = gpu.storage("cd sampler state", layout.total as u64 * 4);
         let inv_bufs = self
@@ -836,6 +867,7 @@ impl CleanDiffuser {
             (Net::Chi(c), NetBufs::Chi(b)) => c.bind(gpu, params, b, &mut plan.bind_groups),
             (Net::Pearce(p), NetBufs::Pearce(b)) => p.bind(gpu, params, b, &mut plan.bind_groups),
             (Net::Janner(j), NetBufs::Janner(b)) => j.bind(gpu, params, b, &mut plan.bind_groups),
+            (Net::ChiT(c), NetBufs::ChiT(b)) => c.bind(gpu, params, b, &mut plan.bind_groups),
             _ => unreachable!("a plan's buffers are its net's"),
         };
         plan.step_bg = plan.bind_groups.len();
@@ -1029,6 +1061,23 @@ impl CleanDiffuser {
                     ds,
                 );
             }
+            (Net::ChiT(c), NetBufs::ChiT(b)) => {
+                use chi_transformer::Buf;
+                let features: Vec<f32> = times.iter().flat_map(|&t| c.time_features(t)).collect();
+                q.write_buffer(b.get(Buf::TimeFeatures), 0, bytemuck::cast_slice(&features));
+                // One row per (sample, frame): the conditional half's
+                // observations, zeros elsewhere (the null condition).
+                let (od, ld) = (c.cfg.obs_dim, dit1d::pad4(c.cfg.obs_dim));
+                let frames = n * passes * c.cfg.to;
+                let mut v = vec![0.0f32; frames * ld];
+                if conditional {
+                    for f in 0..n * c.cfg.to {
+                        v[f * ld..f * ld + od].copy_from_slice(&cond[f * od..(f + 1) * od]);
+                    }
+                }
+                q.write_buffer(b.get(Buf::ObsIn), 0, bytemuck::cast_slice(&v));
+                c.encode_start(&self.gemm, plan.net_bg, times.len(), n * passes, ds);
+            }
             _ => unreachable!("a plan's buffers are its net's"),
         }
     }
@@ -1049,6 +1098,7 @@ impl CleanDiffuser {
             Net::Chi(c) => c.encode(&self.gemm, plan.net_bg, plan.rows, eval, ds),
             Net::Pearce(p) => p.encode(&self.gemm, plan.net_bg, plan.rows, cond_rows, eval, t, ds),
             Net::Janner(j) => j.encode(&self.gemm, plan.net_bg, plan.rows, eval, ds),
+            Net::ChiT(c) => c.encode(&self.gemm, plan.net_bg, plan.rows, eval, ds),
         }
     }
 
@@ -1432,7 +1482,7 @@ impl CleanDiffuser {
             noise_slots: if injected { draws } else { 1 },
             evals: match self.net {
                 Net::Mlp(_) => 0,
-                Net::Dit(_) | Net::Chi(_) | Net::Pearce(_) | Net::Janner(_) => prog.evaluations(),
+                _ => prog.evaluations(),
             },
         };
         let plan = self.plan(key)?;

@@ -1,6 +1,6 @@
 //! CleanDiffuser (CleanDiffuserTeam/CleanDiffuser) policies to `cd_idql_mlp`,
 //! `cd_dql_mlp`, `cd_dit1d`, `cd_chiunet1d`, `cd_pearce_mlp` and
-//! `cd_jannerunet1d` model files.
+//! `cd_jannerunet1d` and `cd_chitransformer` model files.
 //!
 //! Input: a folder with `model.json` (the backbone / condition / diffusion
 //! classes with their constructor arguments, upstream names; the fixtures'
@@ -15,6 +15,7 @@ use crate::cd::{
 };
 use crate::error::{Error, Result};
 use crate::model::cd_mlp::{CdMlpConfig, MlpKind};
+use crate::model::chi_transformer::{ChiTransformerClass, ChiTransformerConfig};
 use crate::model::chi_unet::{ChiClass, ChiUnet1dConfig};
 use crate::model::dit1d::{ConditionConfig, Dit1dConfig, DitClass, TimeEmbedding};
 use crate::model::janner_unet::{JannerClass, JannerUnet1dConfig};
@@ -356,10 +357,43 @@ pub fn convert_cleandiffuser(
                 condition: condition_net(emb_dim, "JannerUNet1d")?,
             })
         }
+        "ChiTransformer" => {
+            if !cond.is_empty() && cond != "IdentityCondition" {
+                return Err(bad(format!(
+                    "condition class {cond:?} is not supported with ChiTransformer: expected IdentityCondition"
+                )));
+            }
+            let n_cond = usize_kw("net", "n_cond_layers", Some(0))?;
+            if n_cond != 0 {
+                return Err(bad(format!(
+                    "net.kwargs.n_cond_layers = {n_cond}: only 0 (the MLP memory encoder, every \
+                     pipeline's) is supported"
+                )));
+            }
+            let ta = usize_kw("net", "Ta", None)?;
+            if let Some(h) = mj["horizon"].as_u64() {
+                if h as usize != ta {
+                    return Err(bad(format!(
+                        "horizon {h} differs from net.kwargs.Ta = {ta} (the action tokens)"
+                    )));
+                }
+            }
+            BackboneConfig::ChiT(ChiTransformerConfig {
+                class: ChiTransformerClass::ChiTransformer,
+                act_dim: usize_kw("net", "act_dim", None)?,
+                obs_dim: usize_kw("net", "obs_dim", None)?,
+                ta,
+                to: usize_kw("net", "To", None)?,
+                d_model: usize_kw("net", "d_model", Some(256))?,
+                nhead: usize_kw("net", "nhead", Some(4))?,
+                num_layers: usize_kw("net", "num_layers", Some(8))?,
+                timestep_emb_type: time_embedding()?,
+            })
+        }
         other => {
             return Err(bad(format!(
                 "backbone class {other:?} is not supported: expected IDQLMlp, DQLMlp, DiT1d, \
-                 ChiUNet1d, PearceMlp or JannerUNet1d"
+                 ChiUNet1d, PearceMlp, JannerUNet1d or ChiTransformer"
             )))
         }
     };
@@ -538,6 +572,25 @@ pub fn convert_cleandiffuser(
         .into_iter()
         .filter(|(k, _)| k.starts_with("diffusion.") || k.starts_with("condition."))
         .collect();
+    if let BackboneConfig::ChiT(c) = &cfg.backbone {
+        // ChiTransformer's attention masks are parameters; the kernels apply
+        // upstream's by construction, so a checkpoint's must be those.
+        let (mask, memory_mask) = c.masks();
+        for (name, want) in [
+            ("diffusion.mask", mask),
+            ("diffusion.memory_mask", memory_mask),
+        ] {
+            if let Some(t) = tensors.remove(name) {
+                if t.data != want {
+                    return Err(bad(format!(
+                        "{name} is not upstream's causal / memory mask for Ta {} and To {}: \
+                         custom masks are not supported",
+                        c.ta, c.to
+                    )));
+                }
+            }
+        }
+    }
     if cfg.invdyn.is_some() {
         // `invdyn.save` = `Mlp.state_dict()`: keys mlp.*, kept under invdyn.
         let path = dir.join("invdyn.safetensors");

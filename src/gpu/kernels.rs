@@ -64,6 +64,11 @@ pub const SHADERS: &[(&str, &str)] = &[
             include_str!("../../shaders/pearce.wgsl")
         ),
     ),
+    // CleanDiffuser ChiTransformer (decoder queries on a time + obs memory).
+    (
+        "cross_attention.wgsl",
+        include_str!("../../shaders/cross_attention.wgsl"),
+    ),
 ];
 
 /// Faster kernels for some adapters, each a variant of a family above with
@@ -174,10 +179,11 @@ pub enum Kernel {
     Dit,
     Permute,
     Pearce,
+    CrossAttention,
 }
 
 impl Kernel {
-    pub const ALL: [Kernel; 17] = [
+    pub const ALL: [Kernel; 18] = [
         Kernel::Linear,
         Kernel::LayerNorm,
         Kernel::Attention,
@@ -195,6 +201,7 @@ impl Kernel {
         Kernel::Dit,
         Kernel::Permute,
         Kernel::Pearce,
+        Kernel::CrossAttention,
     ];
 
     pub fn name(self) -> &'static str {
@@ -223,7 +230,7 @@ impl Kernel {
             Kernel::CdSde => &[true, true, false, false],
             Kernel::Dit => &[true, true, false],
             Kernel::Permute => &[true, false],
-            Kernel::Pearce => &[true, true, true, false],
+            Kernel::Pearce | Kernel::CrossAttention => &[true, true, true, false],
         }
     }
 

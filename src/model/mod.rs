@@ -4,6 +4,7 @@
 
 pub mod beso_gpt;
 pub mod cd_mlp;
+pub mod chi_transformer;
 pub mod chi_unet;
 pub mod dit1d;
 pub mod gmm;
