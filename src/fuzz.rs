@@ -32,7 +32,8 @@ pub fn model_file(gpu: &Arc<Gpu>, data: &[u8]) {
 /// Small CleanDiffuser DiT1d models, one per process (continuous SDE with
 /// inverse dynamics, rectified flow, EDM, legacy DDPM, discrete SDE), two
 /// ChiUNet1d models (legacy DDPM; continuous SDE), a PearceMlp (legacy
-/// DDPM) and a JannerUNet1d (discrete SDE), for [`cd_request`].
+/// DDPM), a JannerUNet1d (discrete SDE) and a ChiTransformer (EDM), for
+/// [`cd_request`].
 pub fn cd_models(gpu: &Arc<Gpu>) -> Vec<crate::cd::CleanDiffuser> {
     use crate::cd::{
         BackboneConfig, CdConfig, CleanDiffuser, EdmConfig, InvDynConfig, SdeClass, SdeConfig,
@@ -121,11 +122,36 @@ pub fn cd_models(gpu: &Arc<Gpu>) -> Vec<crate::cd::CleanDiffuser> {
         },
         temperature: 0.5,
     };
+    let chit = CdConfig {
+        backbone: BackboneConfig::ChiT(crate::model::chi_transformer::ChiTransformerConfig {
+            class: crate::model::chi_transformer::ChiTransformerClass::ChiTransformer,
+            act_dim: 2,
+            obs_dim: 3,
+            ta: 6,
+            to: 2,
+            d_model: 8,
+            nhead: 2,
+            num_layers: 1,
+            timestep_emb_type: TimeEmbedding::Positional,
+        }),
+        invdyn: None,
+        diffusion: SdeConfig {
+            class: SdeClass::Edm,
+            diffusion_steps: 0,
+            predict_noise: true,
+            noise_schedule: "linear".into(),
+            x_min: None,
+            x_max: None,
+            edm: Some(EdmConfig::default()),
+        },
+        temperature: 1.0,
+    };
     let chis = [
         (chi(0, SdeClass::Ddpm), "ddpm"),
         (chi(1, SdeClass::ContinuousDiffusionSDE), "ddim"),
         (pearce, "ddpm"),
         (janner, "ddim"),
+        (chit, "euler"),
     ];
     classes
         .iter()

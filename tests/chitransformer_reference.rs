@@ -321,6 +321,7 @@ impl Ref<'_> {
     }
 }
 
+#[allow(clippy::too_many_arguments)]
 fn cfg(
     act_dim: usize,
     obs_dim: usize,

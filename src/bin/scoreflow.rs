@@ -163,7 +163,7 @@ enum Command {
     },
     /// Write a model file with random weights at a published size.
     Synth {
-        /// BESO: kitchen or block_push; CleanDiffuser DiT1d: dd_hopper or dp_pusht_dit; ChiUNet1d: dp_pusht_chiunet; PearceMlp: dbc_kitchen_pearce; JannerUNet1d: diffuser_hopper.
+        /// BESO: kitchen or block_push; CleanDiffuser DiT1d: dd_hopper or dp_pusht_dit; ChiUNet1d: dp_pusht_chiunet; PearceMlp: dbc_kitchen_pearce; JannerUNet1d: diffuser_hopper; ChiTransformer: dp_pusht_transformer.
         preset: String,
         #[arg(short, long)]
         output: PathBuf,

@@ -1,8 +1,9 @@
-//! CleanDiffuser DiT1d, ChiUNet1d, PearceMlp and JannerUNet1d models at the pipelines' published
+//! CleanDiffuser DiT1d, ChiUNet1d, ChiTransformer, PearceMlp and JannerUNet1d models at the pipelines' published
 //! sizes with random weights (`scoreflow synth dd_hopper`): benchmarks and
 //! checks of sizes no fixture ships (docs/cleandiffuser.md §4).
 
 use super::{BackboneConfig, CdConfig, InvDynConfig, SdeClass, SdeConfig};
+use crate::model::chi_transformer::{ChiTransformerClass, ChiTransformerConfig};
 use crate::model::chi_unet::{ChiClass, ChiUnet1dConfig};
 use crate::model::dit1d::{ConditionConfig, Dit1dConfig, DitClass, TimeEmbedding};
 use crate::model::janner_unet::{JannerClass, JannerUnet1dConfig};
@@ -17,6 +18,7 @@ pub const PRESETS: &[&str] = &[
     "dp_pusht_chiunet",
     "dbc_kitchen_pearce",
     "diffuser_hopper",
+    "dp_pusht_transformer",
 ];
 
 /// (config, sampler, steps, guidance) of a preset.
@@ -184,6 +186,32 @@ fn preset(name: &str) -> Option<(CdConfig, &'static str, usize, f32)> {
             },
             "ddpm",
             20,
+            1.0,
+        )),
+        // dp_pusht.py with nn=chi_transformer: ChiTransformer(2, 5, Ta 10,
+        // To 2, d 256, 4 heads, 4 layers), legacy DDPM T = 5, bounds +-1.
+        "dp_pusht_transformer" => Some((
+            CdConfig {
+                backbone: BackboneConfig::ChiT(ChiTransformerConfig {
+                    class: ChiTransformerClass::ChiTransformer,
+                    act_dim: 2,
+                    obs_dim: 5,
+                    ta: 10,
+                    to: 2,
+                    d_model: 256,
+                    nhead: 4,
+                    num_layers: 4,
+                    timestep_emb_type: TimeEmbedding::Positional,
+                }),
+                invdyn: None,
+                diffusion: SdeConfig {
+                    diffusion_steps: 5,
+                    ..sde(SdeClass::Ddpm, "cosine", Some(20))
+                },
+                temperature: 1.0,
+            },
+            "ddpm",
+            5,
             1.0,
         )),
         _ => None,
