@@ -98,8 +98,8 @@ fn converter_rejects_bad_configs() {
     let cases: Vec<(&str, Edit, &str)> = vec![
         (
             "cd-class",
-            Box::new(|j| j["net"]["class"] = "ChiTransformer".into()),
-            "ChiTransformer",
+            Box::new(|j| j["net"]["class"] = "SfBCUNet".into()),
+            "SfBCUNet",
         ),
         (
             "cd-temb",
