@@ -391,6 +391,8 @@ fn chitransformer_matches_an_f64_reference() {
     check(cfg(4, 2, 6, 1, 20, 4, 3, Positional), 2, 3);
     // 40 tokens: the per-query attention kernel.
     check(cfg(2, 2, 40, 2, 16, 2, 1, Positional), 1, 4);
+    // The limits: 128 action tokens, 63 frames (64 memory keys).
+    check(cfg(2, 2, 128, 63, 8, 2, 1, Positional), 1, 6);
 }
 
 #[test]

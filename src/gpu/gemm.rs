@@ -413,6 +413,7 @@ pub fn padded_rows(w: &[f32], n: usize, k: usize) -> Vec<f32> {
 
 /// A PyTorch `Linear` (weight [n, k], bias [n]) on the device, W laid out
 /// for the adapter's GEMM family.
+#[derive(Clone)]
 pub struct Linear {
     pub weight: wgpu::Buffer,
     pub bias: wgpu::Buffer,

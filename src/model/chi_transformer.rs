@@ -395,24 +395,16 @@ impl ChiTransformer {
                 first: 1,
             },
         ];
-        for (ops, rows, m0, mh, m) in [
-            (
-                &mut time_ops,
-                Rows::Evals,
-                Buf::TimeMem0,
-                Buf::TimeMemHidden,
-                Buf::TimeMem,
-            ),
-            (
-                &mut obs_ops,
-                Rows::Obs,
-                Buf::ObsMem0,
-                Buf::ObsMemHidden,
-                Buf::ObsMem,
-            ),
-        ] {
-            ops.push(linear(lin("encoder.0", 4 * d, d)?, m0, mh, MISH, rows));
-            ops.push(linear(lin("encoder.2", d, 4 * d)?, mh, m, BIAS, rows));
+        // The encoder (and below each layer's K, V) serves both memory parts:
+        // one upload, two ops.
+        let (enc0, enc2) = (lin("encoder.0", 4 * d, d)?, lin("encoder.2", d, 4 * d)?);
+        let memory = [
+            (Rows::Evals, Buf::TimeMem0, Buf::TimeMemHidden, Buf::TimeMem),
+            (Rows::Obs, Buf::ObsMem0, Buf::ObsMemHidden, Buf::ObsMem),
+        ];
+        for (ops, (rows, m0, mh, m)) in [&mut time_ops, &mut obs_ops].into_iter().zip(memory) {
+            ops.push(linear(enc0.clone(), m0, mh, MISH, rows));
+            ops.push(linear(enc2.clone(), mh, m, BIAS, rows));
         }
         let mut eval_ops = vec![
             linear(lin("act_emb", d, a)?, Buf::In, Buf::X0, BIAS, Rows::Tokens),
@@ -430,13 +422,15 @@ impl ChiTransformer {
             // The cross-attention's in_proj rows: q, then k and v.
             let ca_w = get(&format!("{l}.multihead_attn.in_proj_weight"))?;
             let ca_b = get(&format!("{l}.multihead_attn.in_proj_bias"))?;
-            let kv = |ops: &mut Vec<Op>, rows, src, dst| -> Result<()> {
-                let lin = upload(&l, &ca_w[d * d..], &ca_b[d..], 2 * d, d)?;
-                ops.push(linear(lin, src, dst, BIAS, rows));
-                Ok(())
-            };
-            kv(&mut time_ops, Rows::Evals, Buf::TimeMem, Buf::KvTime(i))?;
-            kv(&mut obs_ops, Rows::Obs, Buf::ObsMem, Buf::KvObs(i))?;
+            let kv = upload(&l, &ca_w[d * d..], &ca_b[d..], 2 * d, d)?;
+            time_ops.push(linear(
+                kv.clone(),
+                Buf::TimeMem,
+                Buf::KvTime(i),
+                BIAS,
+                Rows::Evals,
+            ));
+            obs_ops.push(linear(kv, Buf::ObsMem, Buf::KvObs(i), BIAS, Rows::Obs));
             let sa_in = upload(
                 &l,
                 get(&format!("{l}.self_attn.in_proj_weight"))?,
