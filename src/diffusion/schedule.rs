@@ -107,15 +107,18 @@ impl FromStr for Schedule {
 
 /// `torch.linspace(start, end, n)` in f32 on the CPU: `step = (end − start)/(n − 1)`, index
 /// `k < n/2` is `start + step·k` and every other index is `end − step·(n − 1 − k)`, so both
-/// endpoints are exact. `n = 1` gives `[start]`, as torch does (no division by zero).
+/// endpoints are exact. `n = 1` gives `[start]`, as torch does (no division by zero);
+/// `n = 0` gives nothing.
 ///
 /// The multiply-adds are **fused**: torch's x86 kernel is compiled for AVX2 with FMA
 /// contraction, and the CleanDiffuser fixtures' f32 `schedule_t` (torch.linspace with a
 /// non-zero start) match only the fused form. BESO's fixtures cannot tell the two apart.
 /// A torch build running its non-FMA kernel would differ by an ulp at some indices.
 pub fn linspace(start: f32, end: f32, n: usize) -> Vec<f32> {
-    if n == 1 {
-        return vec![start];
+    match n {
+        0 => return Vec::new(),
+        1 => return vec![start],
+        _ => {}
     }
     let step = (end - start) / (n - 1) as f32;
     (0..n)
