@@ -149,3 +149,22 @@ fn custom_masks_and_unsupported_options_are_typed_errors() {
     }));
     assert!(e.contains("multiple of nhead 3"), "{e}");
 }
+
+#[test]
+fn bench_takes_a_cleandiffuser_preset_name() {
+    let out = run_ok(scoreflow().args([
+        "bench",
+        "dp_pusht_transformer",
+        "--batch",
+        "1",
+        "--min-iters",
+        "1",
+        "--seconds",
+        "0",
+    ]));
+    let r: serde_json::Value = serde_json::from_str(out.lines().next().unwrap()).unwrap();
+    // ChiTransformer(d 256, 4 layers) under legacy DDPM T = 5: 11 per layer + 4.
+    assert_eq!(r["layers"], 4, "{r}");
+    assert_eq!(r["dispatches_per_eval"].as_f64(), Some(48.0), "{r}");
+    assert_eq!(r["steps"], 5, "{r}");
+}

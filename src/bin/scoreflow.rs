@@ -122,7 +122,8 @@ enum Command {
     Samplers,
     /// Time sample calls; one JSON object per line per setting.
     Bench {
-        /// A model file, or a preset with random weights: kitchen, block_push.
+        /// A model file, or a preset with random weights (kitchen, block_push,
+        /// or a CleanDiffuser one of `synth`).
         model: String,
         /// Comma-separated batch sizes.
         #[arg(long, default_value = "1,64")]
@@ -228,9 +229,13 @@ fn run(cli: Cli) -> Result<()> {
             let settings =
                 || (batches.iter()).flat_map(|&b| guidances.iter().map(move |&g| (b, g)));
             // Read once; the architecture picks the model type.
-            let file = match scoreflow::model::beso_gpt::preset(&model) {
-                Some(cfg) => {
-                    let (meta, tensors) = scoreflow::model::beso_gpt::random_model(&cfg, 0);
+            // A preset name gives random weights at its size (as `synth`).
+            let preset = match scoreflow::model::beso_gpt::preset(&model) {
+                Some(cfg) => Some(scoreflow::model::beso_gpt::random_model(&cfg, 0)),
+                None => scoreflow::cd::presets::random_model(&model, 0),
+            };
+            let file = match preset {
+                Some((meta, tensors)) => {
                     let bytes = scoreflow::weights::model_bytes(&meta, &tensors)?;
                     scoreflow::weights::ModelFile::from_bytes(PathBuf::from(&model), &bytes)?
                 }
