@@ -36,6 +36,8 @@ use std::sync::{Arc, Mutex};
 pub const ARCH_IDQL: &str = "cd_idql_mlp";
 /// `__metadata__.architecture` of a DQL / EDP (`DQLMlp`) policy.
 pub const ARCH_DQL: &str = "cd_dql_mlp";
+/// `__metadata__.architecture` of a `DVInvMlp` policy (Veteran's inverse dynamics).
+pub const ARCH_DVINV: &str = "cd_dvinv_mlp";
 /// `__metadata__.architecture` of a `DiT1d` policy or planner (CleanDiffuser's
 /// Decision Diffuser, DiffusionPolicy, DiffuserLite).
 pub const ARCH_DIT: &str = "cd_dit1d";
@@ -50,6 +52,7 @@ pub const ARCH_CHIT: &str = "cd_chitransformer";
 pub const ARCHITECTURES: &[&str] = &[
     ARCH_IDQL,
     ARCH_DQL,
+    ARCH_DVINV,
     ARCH_DIT,
     ARCH_CHI,
     ARCH_PEARCE,
@@ -143,7 +146,7 @@ impl<'de> Deserialize<'de> for BackboneConfig {
         use serde::de::Error as _;
         let v = serde_json::Value::deserialize(d)?;
         match v.get("class").and_then(|c| c.as_str()) {
-            Some("IDQLMlp" | "DQLMlp") => serde_json::from_value(v)
+            Some("IDQLMlp" | "DQLMlp" | "DVInvMlp") => serde_json::from_value(v)
                 .map(BackboneConfig::Mlp)
                 .map_err(D::Error::custom),
             Some("DiT1d") => serde_json::from_value(v)
@@ -162,7 +165,7 @@ impl<'de> Deserialize<'de> for BackboneConfig {
                 .map(BackboneConfig::ChiT)
                 .map_err(D::Error::custom),
             other => Err(D::Error::custom(format!(
-                "backbone class {other:?}: expected IDQLMlp, DQLMlp, DiT1d, ChiUNet1d, \
+                "backbone class {other:?}: expected IDQLMlp, DQLMlp, DVInvMlp, DiT1d, ChiUNet1d, \
                  PearceMlp, JannerUNet1d or ChiTransformer"
             ))),
         }
@@ -197,7 +200,7 @@ impl BackboneConfig {
     /// Values of one sample's condition input (0: unconditional).
     pub fn cond_dim(&self) -> usize {
         match self {
-            BackboneConfig::Mlp(c) => c.obs_dim,
+            BackboneConfig::Mlp(c) => c.cond_width(),
             BackboneConfig::Dit(c) => c.cond_dim(),
             BackboneConfig::Chi(c) => c.cond_dim(),
             BackboneConfig::Pearce(c) => c.cond_dim(),
@@ -292,7 +295,7 @@ impl CdConfig {
         let discrete = matches!(d.class, SdeClass::DiscreteDiffusionSDE | SdeClass::Ddpm);
         if !discrete && matches!(self.backbone, BackboneConfig::Mlp(_)) {
             bad.push(format!(
-                "IDQLMlp / DQLMlp embed integer steps: use DiscreteDiffusionSDE or DDPM, not {:?}",
+                "IDQLMlp / DQLMlp / DVInvMlp embed integer steps: use DiscreteDiffusionSDE or DDPM, not {:?}",
                 d.class
             ));
         }
@@ -354,6 +357,7 @@ impl CdConfig {
             BackboneConfig::Mlp(c) => match c.class {
                 MlpKind::Idql => ARCH_IDQL,
                 MlpKind::Dql => ARCH_DQL,
+                MlpKind::DvInv => ARCH_DVINV,
             },
             BackboneConfig::Dit(_) => ARCH_DIT,
             BackboneConfig::Chi(_) => ARCH_CHI,
@@ -914,8 +918,8 @@ impl CleanDiffuser {
         let mut v = vec![0.0f32; n * passes * ld];
         if conditional {
             for r in 0..n {
-                v[r * ld + at..r * ld + at + c.obs_dim]
-                    .copy_from_slice(&cond[r * c.obs_dim..(r + 1) * c.obs_dim]);
+                let w = c.cond_width();
+                v[r * ld + at..r * ld + at + w].copy_from_slice(&cond[r * w..(r + 1) * w]);
             }
         }
         v

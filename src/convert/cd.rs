@@ -186,11 +186,11 @@ pub fn convert_cleandiffuser(
         })
     };
     let backbone = match net_class.as_str() {
-        "IDQLMlp" | "DQLMlp" => {
-            let kind = if net_class == "IDQLMlp" {
-                MlpKind::Idql
-            } else {
-                MlpKind::Dql
+        "IDQLMlp" | "DQLMlp" | "DVInvMlp" => {
+            let kind = match net_class.as_str() {
+                "IDQLMlp" => MlpKind::Idql,
+                "DQLMlp" => MlpKind::Dql,
+                _ => MlpKind::DvInv,
             };
             if let Some(t) = kw("net", "timestep_emb_type") {
                 if t.as_str() != Some("positional") {
@@ -208,7 +208,7 @@ pub fn convert_cleandiffuser(
             // blocks), DQLMlp(emb 16, hidden 256).
             let (emb_default, blocks_default) = match kind {
                 MlpKind::Idql => (64, 3),
-                MlpKind::Dql => (16, 0),
+                MlpKind::Dql | MlpKind::DvInv => (16, 0),
             };
             BackboneConfig::Mlp(CdMlpConfig {
                 class: kind,
@@ -216,12 +216,12 @@ pub fn convert_cleandiffuser(
                 act_dim: usize_kw("net", "act_dim", None)?,
                 emb_dim: usize_kw("net", "emb_dim", Some(emb_default))?,
                 hidden_dim: match kind {
-                    MlpKind::Idql => usize_kw("net", "hidden_dim", Some(256))?,
+                    MlpKind::Idql | MlpKind::DvInv => usize_kw("net", "hidden_dim", Some(256))?,
                     MlpKind::Dql => 256,
                 },
                 n_blocks: match kind {
                     MlpKind::Idql => usize_kw("net", "n_blocks", Some(blocks_default))?,
-                    MlpKind::Dql => 0,
+                    MlpKind::Dql | MlpKind::DvInv => 0,
                 },
             })
         }
@@ -392,7 +392,7 @@ pub fn convert_cleandiffuser(
         }
         other => {
             return Err(bad(format!(
-                "backbone class {other:?} is not supported: expected IDQLMlp, DQLMlp, DiT1d, \
+                "backbone class {other:?} is not supported: expected IDQLMlp, DQLMlp, DVInvMlp, DiT1d, \
                  ChiUNet1d, PearceMlp, JannerUNet1d or ChiTransformer"
             )))
         }

@@ -1,6 +1,7 @@
 //! CleanDiffuser's MLP backbones (`cleandiffuser/nn_diffusion/idqlmlp.py`,
-//! `dqlmlp.py`; docs/cleandiffuser.md §2.4, §2.5): IDQL's LayerNorm
-//! residual MLP and DQL's plain Mish MLP, both on the input
+//! `dqlmlp.py`, `dvinvmlp.py`; docs/cleandiffuser.md §2.4, §2.5, §2.8):
+//! IDQL's LayerNorm residual MLP and DQL's (and Veteran's DVInvMlp's) plain
+//! Mish MLP, all on the input
 //! `cat[x_t, time_mlp(PE(t)), condition]`.
 //!
 //! The time branch depends only on the integer diffusion step, so it is
@@ -24,6 +25,11 @@ pub enum MlpKind {
     /// `DQLMlp(obs_dim, act_dim, emb_dim)`: three Linear + Mish of width 256.
     #[serde(rename = "DQLMlp")]
     Dql,
+    /// `DVInvMlp(obs_dim, act_dim, emb_dim, hidden_dim)` (Veteran's
+    /// diffusion inverse dynamics): DQLMlp's layers at `hidden_dim` on the
+    /// condition `[obs, next obs]` (2 obs_dim values).
+    #[serde(rename = "DVInvMlp")]
+    DvInv,
 }
 
 /// The constructor arguments of the backbone (upstream names).
@@ -34,7 +40,7 @@ pub struct CdMlpConfig {
     pub obs_dim: usize,
     pub act_dim: usize,
     pub emb_dim: usize,
-    /// IDQL's `hidden_dim`; DQLMlp's fixed 256.
+    /// IDQL's and DVInvMlp's `hidden_dim`; DQLMlp's fixed 256.
     pub hidden_dim: usize,
     /// IDQL's `n_blocks` (0 for DQL).
     #[serde(default)]
@@ -52,9 +58,17 @@ pub fn pad4(n: usize) -> usize {
 }
 
 impl CdMlpConfig {
+    /// Values of the condition: the observation, or DVInvMlp's `[obs, next obs]`.
+    pub fn cond_width(&self) -> usize {
+        match self.class {
+            MlpKind::DvInv => 2 * self.obs_dim,
+            _ => self.obs_dim,
+        }
+    }
+
     /// Input width: x_t, the time embedding, the condition.
     pub fn in_dim(&self) -> usize {
-        self.act_dim + self.emb_dim + self.obs_dim
+        self.act_dim + self.emb_dim + self.cond_width()
     }
 
     pub fn validate(&self) -> std::result::Result<(), String> {
@@ -87,8 +101,8 @@ impl CdMlpConfig {
             MlpKind::Idql if self.n_blocks == 0 => {
                 bad.push("IDQLMlp needs n_blocks >= 1".to_string())
             }
-            MlpKind::Dql if self.n_blocks != 0 => {
-                bad.push("DQLMlp has no n_blocks (give 0)".to_string())
+            MlpKind::Dql | MlpKind::DvInv if self.n_blocks != 0 => {
+                bad.push("DQLMlp and DVInvMlp have no n_blocks (give 0)".to_string())
             }
             _ => {}
         }
@@ -133,7 +147,7 @@ impl CdMlpConfig {
                 }
                 l.push(("diffusion.affine_out".into(), self.act_dim, h));
             }
-            MlpKind::Dql => {
+            MlpKind::Dql | MlpKind::DvInv => {
                 l.push(("diffusion.mid_layer.0".into(), h, self.in_dim()));
                 l.push(("diffusion.mid_layer.2".into(), h, h));
                 l.push(("diffusion.mid_layer.4".into(), h, h));
@@ -282,7 +296,7 @@ impl CdMlp {
                 }
                 ops.push(lin(3 + 2 * cfg.n_blocks, Buf::A, Buf::Out, BIAS)?);
             }
-            MlpKind::Dql => {
+            MlpKind::Dql | MlpKind::DvInv => {
                 ops.push(lin(2, Buf::In, Buf::A, MISH)?);
                 ops.push(lin(3, Buf::A, Buf::B, MISH)?);
                 ops.push(lin(4, Buf::B, Buf::A, MISH)?);
