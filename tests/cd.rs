@@ -114,7 +114,7 @@ fn converter_rejects_bad_configs() {
         (
             "cd-diff",
             Box::new(|j| j["diffusion"]["class"] = "EDM".into()),
-            "IDQLMlp / DQLMlp embed integer steps",
+            "DVInvMlp embed integer steps",
         ),
         (
             "cd-sched",
