@@ -108,17 +108,7 @@ impl ChiTransformerConfig {
                 self.d_model, self.nhead
             ));
         }
-        match self.timestep_emb_type {
-            TimeEmbedding::Fourier if !self.d_model.is_multiple_of(8) => bad.push(format!(
-                "d_model {} must be a multiple of 8 for the fourier embedding",
-                self.d_model
-            )),
-            TimeEmbedding::Positional if !self.d_model.is_multiple_of(2) => bad.push(format!(
-                "d_model {} must be even for the positional embedding",
-                self.d_model
-            )),
-            _ => {}
-        }
+        bad.extend(self.timestep_emb_type.check_width("d_model", self.d_model));
         if bad.is_empty() {
             Ok(())
         } else {

@@ -126,17 +126,7 @@ impl ChiUnet1dConfig {
                 self.horizon
             ));
         }
-        match self.timestep_emb_type {
-            TimeEmbedding::Fourier if !self.emb_dim.is_multiple_of(8) => bad.push(format!(
-                "emb_dim {} must be a multiple of 8 for the fourier embedding",
-                self.emb_dim
-            )),
-            TimeEmbedding::Positional if !self.emb_dim.is_multiple_of(2) => bad.push(format!(
-                "emb_dim {} must be even for the positional embedding",
-                self.emb_dim
-            )),
-            _ => {}
-        }
+        bad.extend(self.timestep_emb_type.check_width("emb_dim", self.emb_dim));
         if bad.is_empty() {
             bad = self.spec().validate();
         }

@@ -48,6 +48,22 @@ pub enum TimeEmbedding {
     Positional,
 }
 
+impl TimeEmbedding {
+    /// Why a `width`-wide embedding of this kind cannot be built (fourier's
+    /// freqs are width / 8, positional's halves are width / 2), if it cannot.
+    pub fn check_width(self, name: &str, width: usize) -> Option<String> {
+        match self {
+            TimeEmbedding::Fourier if !width.is_multiple_of(8) => Some(format!(
+                "{name} {width} must be a multiple of 8 for the fourier embedding"
+            )),
+            TimeEmbedding::Positional if !width.is_multiple_of(2) => Some(format!(
+                "{name} {width} must be even for the positional embedding"
+            )),
+            _ => None,
+        }
+    }
+}
+
 /// The condition network in front of the backbone.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 #[serde(tag = "class", deny_unknown_fields)]
@@ -142,17 +158,7 @@ impl Dit1dConfig {
                 self.d_model
             ));
         }
-        match self.timestep_emb_type {
-            TimeEmbedding::Fourier if !self.emb_dim.is_multiple_of(8) => bad.push(format!(
-                "emb_dim {} must be a multiple of 8 for the fourier embedding",
-                self.emb_dim
-            )),
-            TimeEmbedding::Positional if !self.emb_dim.is_multiple_of(2) => bad.push(format!(
-                "emb_dim {} must be even for the positional embedding",
-                self.emb_dim
-            )),
-            _ => {}
-        }
+        bad.extend(self.timestep_emb_type.check_width("emb_dim", self.emb_dim));
         if self.horizon > MAX_HORIZON {
             bad.push(format!(
                 "horizon {} exceeds the attention kernel's {MAX_HORIZON} tokens",
