@@ -25,7 +25,8 @@
 
 use super::dit1d::{self, pad4, TimeEmbedding};
 use super::unet1d::{
-    GatherBuffers, Groups, Input, Naming, TrunkBuffers, Unet1d, Unet1dSpec, MAX_WIDTH,
+    check_cleandiffuser_shape, cumprod_widths, GatherBuffers, Groups, Naming, TrunkBuffers, Unet1d,
+    Unet1dSpec, MAX_WIDTH,
 };
 use crate::cd::sde::NetTime;
 use crate::gpu::gemm::{GemmCaps, Linear};
@@ -76,13 +77,7 @@ impl ChiUnet1dConfig {
 
     /// `[act_dim] + [model_dim * m for m in cumprod(dim_mult)]`.
     pub fn widths(&self) -> Vec<usize> {
-        let mut w = vec![self.act_dim];
-        let mut m = 1usize;
-        for &k in &self.dim_mult {
-            m = m.saturating_mul(k);
-            w.push(self.model_dim.saturating_mul(m));
-        }
-        w
+        cumprod_widths(self.act_dim, self.model_dim, &self.dim_mult)
     }
 
     pub fn spec(&self) -> Unet1dSpec {
@@ -114,18 +109,11 @@ impl ChiUnet1dConfig {
                 bad.push(format!("{name} {v}: expected 1 to {MAX_WIDTH}"));
             }
         }
-        if self.dim_mult.is_empty() || self.dim_mult.contains(&0) || self.dim_mult.len() > 16 {
-            bad.push(format!(
-                "dim_mult {:?} must be 1 to 16 positive integers",
-                self.dim_mult
-            ));
-        }
-        if !self.horizon.is_power_of_two() {
-            bad.push(format!(
-                "horizon {} must be a power of 2 (ChiUNet1d asserts Ta = 2^n)",
-                self.horizon
-            ));
-        }
+        bad.extend(check_cleandiffuser_shape(
+            self.horizon,
+            &self.dim_mult,
+            "ChiUNet1d asserts Ta = 2^n",
+        ));
         bad.extend(self.timestep_emb_type.check_width("emb_dim", self.emb_dim));
         if bad.is_empty() {
             bad = self.spec().validate();
@@ -259,11 +247,6 @@ impl ChiUnet1d {
         dit1d::time_features(&self.freqs, t)
     }
 
-    /// Floats of x channels-first for `rows` rows, after the trunk's regions.
-    fn input_off(&self, rows: usize) -> usize {
-        self.trunk.arena_floats(rows)
-    }
-
     fn bytes(&self, b: Buf, rows: usize, evals: usize) -> u64 {
         let c = &self.cfg;
         let e = pad4(c.emb_dim);
@@ -274,7 +257,7 @@ impl ChiUnet1d {
             Buf::MapHidden => evals * pad4(4 * c.emb_dim),
             Buf::CondIn => rows * pad4(c.cond_dim()),
             Buf::CondMish => rows * e,
-            Buf::Arena => self.input_off(rows) + rows * c.per(),
+            Buf::Arena => self.trunk.sequence_arena_floats(rows),
             // plan_buffers sizes these.
             Buf::E | Buf::Tb => 0,
             Buf::RowT => rows,
@@ -401,18 +384,6 @@ impl ChiUnet1d {
         );
     }
 
-    fn permute(
-        bg: usize,
-        rows: usize,
-        a: usize,
-        b: usize,
-        src: [usize; 3],
-        dst: [usize; 3],
-    ) -> Dispatch {
-        let w = [rows, a, b, src[0], src[1], src[2], dst[0], dst[1], dst[2]].map(|v| v as u32);
-        Dispatch::new(Kernel::Permute, bg, &w, (rows * a * b) as u64)
-    }
-
     /// One evaluation (`eval`: its time row) over `rows` network rows of
     /// `In`, writing the prediction to `Out`.
     pub fn encode(
@@ -423,33 +394,12 @@ impl ChiUnet1d {
         eval: usize,
         out: &mut Vec<Dispatch>,
     ) {
-        let (h, a) = (self.cfg.horizon, self.cfg.act_dim);
         let bg = first_bg + self.time_ops.len() + 1;
-        let x = self.input_off(rows);
-        // (r, t, c) at r h a + t a + c  ->  (r, c, t) at x + r a h + c h + t.
-        out.push(Self::permute(bg, rows, h, a, [0, h * a, a], [x, a * h, h]));
-        self.trunk.encode(
-            caps,
-            bg + 1,
-            rows,
-            rows,
-            eval,
-            false,
-            Input {
-                off: x as u32,
-                batch: rows,
-            },
-            out,
-        );
-        let eps = self.trunk.eps_offset(rows) as usize;
+        out.push(self.trunk.permute_in(bg, rows));
+        let input = self.trunk.sequence_input(rows);
+        self.trunk
+            .encode(caps, bg + 1, rows, rows, eval, false, input, out);
         let bg_out = bg + 1 + self.trunk.dispatches_per_eval();
-        out.push(Self::permute(
-            bg_out,
-            rows,
-            a,
-            h,
-            [eps, a * h, h],
-            [0, h * a, a],
-        ));
+        out.push(self.trunk.permute_out(bg_out, rows));
     }
 }

@@ -81,6 +81,27 @@ pub enum ConditionConfig {
     Identity,
 }
 
+impl ConditionConfig {
+    /// What upstream's MLPCondition needs of its sizes and activation.
+    pub fn check(&self) -> Vec<String> {
+        let mut bad = Vec::new();
+        if let ConditionConfig::Mlp {
+            in_dim,
+            hidden_dims,
+            act,
+        } = self
+        {
+            if *in_dim == 0 || hidden_dims.contains(&0) {
+                bad.push("MLPCondition in_dim and hidden_dims must be positive".into());
+            }
+            if let Err(e) = activation(act) {
+                bad.push(e);
+            }
+        }
+        bad
+    }
+}
+
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct Dit1dConfig {
@@ -165,18 +186,8 @@ impl Dit1dConfig {
                 self.horizon
             ));
         }
-        if let Some(ConditionConfig::Mlp {
-            in_dim,
-            hidden_dims,
-            act,
-        }) = &self.condition
-        {
-            if *in_dim == 0 || hidden_dims.contains(&0) {
-                bad.push("MLPCondition in_dim and hidden_dims must be positive".into());
-            }
-            if let Err(e) = activation(act) {
-                bad.push(e);
-            }
+        if let Some(c) = &self.condition {
+            bad.extend(c.check());
         }
         if bad.is_empty() {
             Ok(())

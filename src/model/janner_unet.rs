@@ -22,7 +22,10 @@
 //! off in every pipeline) are not supported.
 
 use super::dit1d::{self, pad4, ConditionConfig, TimeEmbedding};
-use super::unet1d::{Groups, Input, Naming, TrunkBuffers, Unet1d, Unet1dSpec, MAX_WIDTH};
+use super::unet1d::{
+    check_cleandiffuser_shape, cumprod_widths, Groups, Naming, TrunkBuffers, Unet1d, Unet1dSpec,
+    MAX_WIDTH,
+};
 use crate::cd::sde::NetTime;
 use crate::gpu::gemm::{GemmCaps, Linear};
 use crate::gpu::{Dispatch, Gpu, Kernel};
@@ -76,13 +79,7 @@ impl JannerUnet1dConfig {
 
     /// `[in_dim] + [model_dim * m for m in cumprod(dim_mult)]`.
     pub fn widths(&self) -> Vec<usize> {
-        let mut w = vec![self.in_dim];
-        let mut m = 1usize;
-        for &k in &self.dim_mult {
-            m = m.saturating_mul(k);
-            w.push(self.model_dim.saturating_mul(m));
-        }
-        w
+        cumprod_widths(self.in_dim, self.model_dim, &self.dim_mult)
     }
 
     pub fn spec(&self) -> Unet1dSpec {
@@ -112,31 +109,14 @@ impl JannerUnet1dConfig {
                 bad.push(format!("{name} {v}: expected 1 to {MAX_WIDTH}"));
             }
         }
-        if self.dim_mult.is_empty() || self.dim_mult.contains(&0) || self.dim_mult.len() > 16 {
-            bad.push(format!(
-                "dim_mult {:?} must be 1 to 16 positive integers",
-                self.dim_mult
-            ));
-        }
-        if !self.horizon.is_power_of_two() {
-            bad.push(format!(
-                "horizon {} must be a power of 2 (JannerUNet1d asserts it)",
-                self.horizon
-            ));
-        }
+        bad.extend(check_cleandiffuser_shape(
+            self.horizon,
+            &self.dim_mult,
+            "JannerUNet1d asserts it",
+        ));
         bad.extend(self.timestep_emb_type.check_width("emb_dim", self.emb_dim));
-        if let Some(ConditionConfig::Mlp {
-            in_dim,
-            hidden_dims,
-            act,
-        }) = &self.condition
-        {
-            if *in_dim == 0 || hidden_dims.contains(&0) {
-                bad.push("MLPCondition in_dim and hidden_dims must be positive".into());
-            }
-            if let Err(e) = dit1d::activation(act) {
-                bad.push(e);
-            }
+        if let Some(c) = &self.condition {
+            bad.extend(c.check());
         }
         if bad.is_empty() {
             bad = self.spec().validate();
@@ -317,10 +297,6 @@ impl JannerUnet1d {
         }
     }
 
-    fn input_off(&self, rows: usize) -> usize {
-        self.trunk.arena_floats(rows)
-    }
-
     fn all_bufs(&self) -> Vec<Buf> {
         let mut v = vec![
             Buf::In,
@@ -354,7 +330,7 @@ impl JannerUnet1d {
             },
             Buf::Cond | Buf::Emb => rows * e,
             Buf::MapHidden => rows * pad4(4 * c.model_dim),
-            Buf::Arena => self.input_off(rows) + rows * c.per(),
+            Buf::Arena => self.trunk.sequence_arena_floats(rows),
             Buf::E | Buf::Tb => 0,
         };
         (floats.max(1) * 4) as u64
@@ -473,15 +449,8 @@ impl JannerUnet1d {
         eval: usize,
         out: &mut Vec<Dispatch>,
     ) {
-        let (h, w) = (self.cfg.horizon, self.cfg.in_dim);
         let mut bg = first_bg + self.time_ops.len() + self.cond_ops.len();
-        let x = self.input_off(rows);
-        let permute = |bg, a, b, src: [usize; 3], dst: [usize; 3]| {
-            let p = [rows, a, b, src[0], src[1], src[2], dst[0], dst[1], dst[2]].map(|v| v as u32);
-            Dispatch::new(Kernel::Permute, bg, &p, (rows * a * b) as u64)
-        };
-        // (r, t, c) at r h w + t w + c  ->  (r, c, t) at x + r w h + c h + t.
-        out.push(permute(bg, h, w, [0, h * w, w], [x, w * h, h]));
+        out.push(self.trunk.permute_in(bg, rows));
         bg += 1;
         // emb = cond + time row `eval` (dit.wgsl's broadcast add).
         let pe = pad4(self.cfg.emb_dim) as u32;
@@ -509,21 +478,10 @@ impl JannerUnet1d {
             out.push(l.dispatch(caps, bg, rows, *epilogue));
             bg += 1;
         }
-        self.trunk.encode(
-            caps,
-            bg,
-            rows,
-            rows,
-            0,
-            false,
-            Input {
-                off: x as u32,
-                batch: rows,
-            },
-            out,
-        );
+        let input = self.trunk.sequence_input(rows);
+        self.trunk
+            .encode(caps, bg, rows, rows, 0, false, input, out);
         bg += self.trunk.dispatches_per_eval();
-        let eps = self.trunk.eps_offset(rows) as usize;
-        out.push(permute(bg, w, h, [eps, w * h, h], [0, h * w, w]));
+        out.push(self.trunk.permute_out(bg, rows));
     }
 }

@@ -32,6 +32,39 @@ pub const MAX_KERNEL: usize = 9;
 pub const MAX_HORIZON: usize = 1 << 16;
 pub const MAX_WIDTH: usize = 1 << 16;
 
+/// CleanDiffuser's U-Net widths: `[in_dim] + [model_dim * m for m in
+/// cumprod(dim_mult)]` (saturating, so absurd sizes fail validation).
+pub fn cumprod_widths(in_dim: usize, model_dim: usize, dim_mult: &[usize]) -> Vec<usize> {
+    let mut w = vec![in_dim];
+    let mut m = 1usize;
+    for &k in dim_mult {
+        m = m.saturating_mul(k);
+        w.push(model_dim.saturating_mul(m));
+    }
+    w
+}
+
+/// What CleanDiffuser's U-Nets ask of `dim_mult` and the horizon (a power
+/// of 2: `assertion` says how upstream asserts it).
+pub fn check_cleandiffuser_shape(
+    horizon: usize,
+    dim_mult: &[usize],
+    assertion: &str,
+) -> Vec<String> {
+    let mut bad = Vec::new();
+    if dim_mult.is_empty() || dim_mult.contains(&0) || dim_mult.len() > 16 {
+        bad.push(format!(
+            "dim_mult {dim_mult:?} must be 1 to 16 positive integers"
+        ));
+    }
+    if !horizon.is_power_of_two() {
+        bad.push(format!(
+            "horizon {horizon} must be a power of 2 ({assertion})"
+        ));
+    }
+    bad
+}
+
 /// The upstream module whose tensor names the trunk reads.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Naming {
@@ -537,6 +570,20 @@ fn pad4(n: usize) -> usize {
     n.next_multiple_of(4)
 }
 
+/// permute.wgsl over `rows` blocks of `[a, b]` (offset, block stride, row
+/// stride of the source, then of the destination).
+fn permute(
+    bg: usize,
+    rows: usize,
+    a: usize,
+    b: usize,
+    src: [usize; 3],
+    dst: [usize; 3],
+) -> Dispatch {
+    let w = [rows, a, b, src[0], src[1], src[2], dst[0], dst[1], dst[2]].map(|v| v as u32);
+    Dispatch::new(Kernel::Permute, bg, &w, (rows * a * b) as u64)
+}
+
 impl Unet1d {
     /// Uploads the trunk's tensors of `file` (already checked against
     /// [`Unet1dSpec::expected_tensors`]).
@@ -819,6 +866,36 @@ impl Unet1d {
     /// Arena floats the network uses for `rows` network rows.
     pub fn arena_floats(&self, rows: usize) -> usize {
         rows * self.per_row
+    }
+
+    /// Arena floats for `rows` rows plus the channels-first input region the
+    /// sequence wrappers (ChiUNet1d, JannerUNet1d) permute x into.
+    pub fn sequence_arena_floats(&self, rows: usize) -> usize {
+        self.arena_floats(rows) + rows * self.spec.widths[0] * self.spec.horizon
+    }
+
+    /// That input region's view, after the trunk's regions.
+    pub fn sequence_input(&self, rows: usize) -> Input {
+        Input {
+            off: self.arena_floats(rows) as u32,
+            batch: rows,
+        }
+    }
+
+    /// The permute of a sampler's token-major rows `[rows, H, C]` (the bind
+    /// group's source) into [`Unet1d::sequence_input`], channels-first.
+    pub fn permute_in(&self, bg: usize, rows: usize) -> Dispatch {
+        let (h, c) = (self.spec.horizon, self.spec.widths[0]);
+        let x = self.arena_floats(rows);
+        // (r, t, c) at r h c + t c + c  ->  (r, c, t) at x + r c h + c h + t.
+        permute(bg, rows, h, c, [0, h * c, c], [x, c * h, h])
+    }
+
+    /// The permute of the output `[rows, C, H]` back to token-major rows.
+    pub fn permute_out(&self, bg: usize, rows: usize) -> Dispatch {
+        let (h, c) = (self.spec.horizon, self.spec.widths[0]);
+        let eps = self.eps_offset(rows) as usize;
+        permute(bg, rows, c, h, [eps, c * h, h], [0, h * c, c])
     }
 
     /// Columns of every block's conditioning (the TB row width).
