@@ -6,62 +6,26 @@
 //! and 12, widths not multiples of 4, two condition layers, batch 5.
 
 mod common;
+use common::reference::{mish, random_model, Rng};
 use common::*;
 use scoreflow::cd::sde::NetTime;
-use scoreflow::cd::{BackboneConfig, CdConfig, CleanDiffuser, SdeClass, SdeConfig};
+use scoreflow::cd::{BackboneConfig, CleanDiffuser};
 use scoreflow::model::dit1d::{ConditionConfig, Dit1dConfig, DitClass, TimeEmbedding};
-use scoreflow::weights::{model_bytes, ModelFile, ModelMeta, Tensor};
+use scoreflow::weights::{ModelFile, Tensor};
 use std::collections::BTreeMap;
 
-struct Rng(u64);
-impl Rng {
-    fn next(&mut self) -> f32 {
-        self.0 ^= self.0 << 13;
-        self.0 ^= self.0 >> 7;
-        self.0 ^= self.0 << 17;
-        ((self.0 >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
-    }
-}
-
-fn model(cfg: &Dit1dConfig, seed: u64) -> (ModelMeta, BTreeMap<String, Tensor>) {
-    let mut rng = Rng(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1);
-    let backbone = BackboneConfig::Dit(cfg.clone());
-    let cd = CdConfig {
-        invdyn: None,
-        backbone,
-        diffusion: SdeConfig {
-            class: SdeClass::ContinuousDiffusionSDE,
-            diffusion_steps: 0,
-            predict_noise: true,
-            noise_schedule: "linear".into(),
-            x_min: None,
-            x_max: None,
-            edm: None,
-        },
-        temperature: 1.0,
-    };
-    let mut tensors = BTreeMap::new();
-    for e in cd.expected_tensors() {
-        let n: usize = e.shape.iter().product();
-        let fan_in = *e.shape.last().unwrap() as f32;
-        let scale = if e.name.ends_with("freqs") {
+fn model(cfg: &Dit1dConfig, seed: u64) -> (ModelFile, BTreeMap<String, Tensor>) {
+    random_model(BackboneConfig::Dit(cfg.clone()), seed, |name, shape, r| {
+        let fan_in = *shape.last().unwrap() as f32;
+        let scale = if name.ends_with("freqs") {
             3.0
-        } else if e.shape.len() == 1 {
+        } else if shape.len() == 1 {
             0.2
         } else {
             1.5 / fan_in.sqrt()
         };
-        let data = (0..n).map(|_| rng.next() * scale).collect();
-        tensors.insert(
-            e.name.clone(),
-            Tensor {
-                shape: e.shape.clone(),
-                data,
-            },
-        );
-    }
-    let meta = cd.meta("ddim", 4, 1.0, None);
-    (meta, tensors)
+        r * scale
+    })
 }
 
 struct Ref<'a> {
@@ -69,9 +33,6 @@ struct Ref<'a> {
     w: &'a BTreeMap<String, Tensor>,
 }
 
-fn mish(x: f64) -> f64 {
-    x * x.exp().ln_1p().tanh()
-}
 fn silu(x: f64) -> f64 {
     x / (1.0 + (-x).exp())
 }
@@ -242,9 +203,7 @@ impl Ref<'_> {
 }
 
 fn check(cfg: Dit1dConfig, n: usize, seed: u64) {
-    let (meta, tensors) = model(&cfg, seed);
-    let bytes = model_bytes(&meta, &tensors).unwrap();
-    let file = ModelFile::from_bytes("dit reference".into(), &bytes).unwrap();
+    let (file, tensors) = model(&cfg, seed);
     let m = CleanDiffuser::from_file(gpu(), &file).unwrap();
     let r = Ref {
         c: &cfg,
@@ -322,9 +281,7 @@ fn dit1d_portable_kernels_match_too() {
 
 fn portable_matches(c: Dit1dConfig, seed: u64) {
     let gpu = scoreflow::Gpu::portable(None).unwrap();
-    let (meta, tensors) = model(&c, seed);
-    let bytes = model_bytes(&meta, &tensors).unwrap();
-    let file = ModelFile::from_bytes("dit reference".into(), &bytes).unwrap();
+    let (file, _) = model(&c, seed);
     let m = CleanDiffuser::from_file(gpu, &file).unwrap();
     let fast = CleanDiffuser::from_file(common::gpu(), &file).unwrap();
     let per = c.horizon * c.in_dim;

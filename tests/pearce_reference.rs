@@ -6,76 +6,34 @@
 //! float t, with and without the condition, batch 4.
 
 mod common;
+use common::reference::{gelu, map_noise, random_model, Rng};
 use common::*;
 use scoreflow::cd::sde::NetTime;
-use scoreflow::cd::{BackboneConfig, CdConfig, CleanDiffuser, SdeClass, SdeConfig};
+use scoreflow::cd::{BackboneConfig, CleanDiffuser};
 use scoreflow::model::dit1d::TimeEmbedding;
 use scoreflow::model::pearce_mlp::{PearceClass, PearceMlpConfig};
-use scoreflow::weights::{model_bytes, ModelFile, Tensor};
+use scoreflow::weights::{ModelFile, Tensor};
 use std::collections::BTreeMap;
 
-struct Rng(u64);
-impl Rng {
-    fn next(&mut self) -> f32 {
-        self.0 ^= self.0 << 13;
-        self.0 ^= self.0 >> 7;
-        self.0 ^= self.0 << 17;
-        ((self.0 >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
-    }
-}
-
 fn model(cfg: &PearceMlpConfig, seed: u64) -> (ModelFile, BTreeMap<String, Tensor>) {
-    let mut rng = Rng(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1);
-    let cd = CdConfig {
-        invdyn: None,
-        backbone: BackboneConfig::Pearce(cfg.clone()),
-        diffusion: SdeConfig {
-            class: SdeClass::ContinuousDiffusionSDE,
-            diffusion_steps: 0,
-            predict_noise: true,
-            noise_schedule: "linear".into(),
-            x_min: None,
-            x_max: None,
-            edm: None,
+    random_model(
+        BackboneConfig::Pearce(cfg.clone()),
+        seed,
+        |name, shape, r| {
+            let fan_in = shape[1..].iter().product::<usize>().max(1) as f32;
+            if name.ends_with("freqs") {
+                3.0 * r
+            } else if name.ends_with("model.1.weight") {
+                1.0 + 0.3 * r
+            } else if shape.len() == 1 {
+                0.2 * r
+            } else {
+                1.5 * r / fan_in.sqrt()
+            }
         },
-        temperature: 1.0,
-    };
-    let mut tensors = BTreeMap::new();
-    for e in cd.expected_tensors() {
-        let n: usize = e.shape.iter().product();
-        let fan_in = e.shape[1..].iter().product::<usize>().max(1) as f32;
-        let norm_weight = e.name.ends_with("model.1.weight");
-        let data = (0..n)
-            .map(|_| {
-                let r = rng.next();
-                if e.name.ends_with("freqs") {
-                    3.0 * r
-                } else if norm_weight {
-                    1.0 + 0.3 * r
-                } else if e.shape.len() == 1 {
-                    0.2 * r
-                } else {
-                    1.5 * r / fan_in.sqrt()
-                }
-            })
-            .collect();
-        tensors.insert(
-            e.name.clone(),
-            Tensor {
-                shape: e.shape.clone(),
-                data,
-            },
-        );
-    }
-    let meta = cd.meta("ddim", 4, 1.0, None);
-    let bytes = model_bytes(&meta, &tensors).unwrap();
-    let file = ModelFile::from_bytes("pearce reference".into(), &bytes).unwrap();
-    (file, tensors)
+    )
 }
 
-fn mish(x: f64) -> f64 {
-    x * x.exp().ln_1p().tanh()
-}
 fn leaky(x: f64) -> f64 {
     if x >= 0.0 {
         x
@@ -83,21 +41,6 @@ fn leaky(x: f64) -> f64 {
         0.01 * x
     }
 }
-/// std has no erf: Simpson's rule on 2/sqrt(pi) exp(-t^2) (error far below f32's).
-fn erf(x: f64) -> f64 {
-    let n = 2000;
-    let h = x / n as f64;
-    let f = |t: f64| (-t * t).exp();
-    let mut s = f(0.0) + f(x);
-    for i in 1..n {
-        s += f(i as f64 * h) * if i % 2 == 1 { 4.0 } else { 2.0 };
-    }
-    s * h / 3.0 * 2.0 / std::f64::consts::PI.sqrt()
-}
-fn gelu(x: f64) -> f64 {
-    0.5 * x * (1.0 + erf(x / std::f64::consts::SQRT_2))
-}
-
 struct Ref<'a> {
     c: &'a PearceMlpConfig,
     w: &'a BTreeMap<String, Tensor>,
@@ -146,37 +89,13 @@ impl Ref<'_> {
     fn forward(&self, x: &[f64], t: NetTime, obs: Option<&[f32]>) -> Vec<f64> {
         let c = self.c;
         let e = c.emb_dim;
-        let freqs: Vec<f64> = match c.timestep_emb_type {
-            TimeEmbedding::Positional => (0..e / 2)
-                .map(|j| (1e-4f64).powf(j as f64 / (e / 2) as f64))
-                .collect(),
-            TimeEmbedding::Fourier => self
-                .t("diffusion.map_noise.freqs")
-                .iter()
-                .map(|f| 2.0 * std::f64::consts::PI * f)
-                .collect(),
-        };
         let traw = match t {
             NetTime::Int(k) => k as f64,
             NetTime::Float(t) => t as f64,
         };
-        let args: Vec<f64> = freqs
-            .iter()
-            .map(|&f| match t {
-                NetTime::Int(k) => (k as f64) * f.trunc(),
-                NetTime::Float(_) => traw * f,
-            })
-            .collect();
-        let mut te: Vec<f64> = args.iter().map(|a| a.cos()).collect();
-        te.extend(args.iter().map(|a| a.sin()));
-        if c.timestep_emb_type == TimeEmbedding::Fourier {
-            let h: Vec<f64> = self
-                .linear("diffusion.map_noise.mlp.0", &te)
-                .into_iter()
-                .map(mish)
-                .collect();
-            te = self.linear("diffusion.map_noise.mlp.2", &h);
-        }
+        let te = map_noise(c.timestep_emb_type, e, t, &|n| {
+            self.t(&format!("diffusion.{n}"))
+        });
         let h: Vec<f64> = self
             .linear("diffusion.act_emb.0", x)
             .into_iter()

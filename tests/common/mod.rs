@@ -2,6 +2,7 @@
 //! Shared test helpers: fixture paths, safetensors I/O, one GPU per process.
 
 pub mod cd;
+pub mod reference;
 
 use scoreflow::weights::{read_safetensors, Tensor};
 use std::collections::HashMap;
