@@ -223,16 +223,7 @@ pub enum Buf {
     Ff,
 }
 
-pub struct ChiTransformerBuffers {
-    pub rows: usize,
-    bufs: Vec<(Buf, wgpu::Buffer)>,
-}
-
-impl ChiTransformerBuffers {
-    pub fn get(&self, b: Buf) -> &wgpu::Buffer {
-        &self.bufs.iter().find(|(k, _)| *k == b).expect("buffer").1
-    }
-}
+pub type ChiTransformerBuffers = super::Buffers<Buf>;
 
 /// Which rows an op runs over.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -589,7 +580,7 @@ impl ChiTransformer {
                 )
             })
             .collect();
-        ChiTransformerBuffers { rows, bufs }
+        ChiTransformerBuffers::new(bufs)
     }
 
     fn weight(&self, w: W) -> &wgpu::Buffer {

@@ -181,16 +181,7 @@ pub enum Buf {
     RowT,
 }
 
-pub struct ChiBuffers {
-    pub rows: usize,
-    bufs: Vec<(Buf, wgpu::Buffer)>,
-}
-
-impl ChiBuffers {
-    pub fn get(&self, b: Buf) -> &wgpu::Buffer {
-        &self.bufs.iter().find(|(k, _)| *k == b).expect("buffer").1
-    }
-}
+pub type ChiBuffers = super::Buffers<Buf>;
 
 pub struct ChiUnet1d {
     pub cfg: ChiUnet1dConfig,
@@ -306,7 +297,7 @@ impl ChiUnet1d {
             Buf::RowT,
             gpu.storage("chiunet row times", self.bytes(Buf::RowT, rows, evals)),
         ));
-        ChiBuffers { rows, bufs }
+        ChiBuffers::new(bufs)
     }
 
     /// Bind groups: time MLPs, the condition encoder, the input permute,

@@ -368,17 +368,7 @@ enum Op {
     },
 }
 
-pub struct DitBuffers {
-    pub rows: usize,
-    pub evals: usize,
-    bufs: Vec<(Buf, wgpu::Buffer)>,
-}
-
-impl DitBuffers {
-    pub fn get(&self, b: Buf) -> &wgpu::Buffer {
-        &self.bufs.iter().find(|(k, _)| *k == b).expect("buffer").1
-    }
-}
+pub type DitBuffers = super::Buffers<Buf>;
 
 pub struct Dit1d {
     pub cfg: Dit1dConfig,
@@ -699,7 +689,7 @@ impl Dit1d {
                 (b, gpu.storage("dit activations", bytes))
             })
             .collect();
-        DitBuffers { rows, evals, bufs }
+        DitBuffers::new(bufs)
     }
 
     fn buf<'a>(&'a self, bufs: &'a DitBuffers, b: Buf) -> &'a wgpu::Buffer {

@@ -195,16 +195,7 @@ pub enum Buf {
     Tb,
 }
 
-pub struct JannerBuffers {
-    pub rows: usize,
-    bufs: Vec<(Buf, wgpu::Buffer)>,
-}
-
-impl JannerBuffers {
-    pub fn get(&self, b: Buf) -> &wgpu::Buffer {
-        &self.bufs.iter().find(|(k, _)| *k == b).expect("buffer").1
-    }
-}
+pub type JannerBuffers = super::Buffers<Buf>;
 
 type LinearOp = (Linear, Buf, Buf, u32);
 
@@ -359,7 +350,7 @@ impl JannerUnet1d {
         let (e, tb) = self.trunk.plan_buffers(gpu, rows);
         bufs.push((Buf::E, e));
         bufs.push((Buf::Tb, tb));
-        JannerBuffers { rows, bufs }
+        JannerBuffers::new(bufs)
     }
 
     /// Bind groups: time MLP, condition MLP, then per evaluation the input

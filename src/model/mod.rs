@@ -92,6 +92,25 @@ pub trait Network: Send + Sync {
     fn layers(&self) -> usize;
 }
 
+/// A plan's activation buffers under the model's own buffer names (each
+/// CleanDiffuser backbone has a `Buf` enum).
+pub struct Buffers<B> {
+    bufs: Vec<(B, wgpu::Buffer)>,
+}
+
+impl<B: Copy + PartialEq + std::fmt::Debug> Buffers<B> {
+    pub fn new(bufs: Vec<(B, wgpu::Buffer)>) -> Self {
+        Buffers { bufs }
+    }
+
+    pub fn get(&self, b: B) -> &wgpu::Buffer {
+        match self.bufs.iter().find(|(k, _)| *k == b) {
+            Some((_, buf)) => buf,
+            None => panic!("no {b:?} buffer in this plan"),
+        }
+    }
+}
+
 /// Loads the network a model file describes.
 pub fn load(gpu: &Gpu, file: &crate::weights::ModelFile) -> crate::Result<Box<dyn Network>> {
     match file.meta.architecture.as_str() {

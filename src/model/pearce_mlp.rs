@@ -186,16 +186,7 @@ const ALL: [Buf; 16] = [
     Buf::Cat,
 ];
 
-pub struct PearceBuffers {
-    pub rows: usize,
-    bufs: Vec<(Buf, wgpu::Buffer)>,
-}
-
-impl PearceBuffers {
-    pub fn get(&self, b: Buf) -> &wgpu::Buffer {
-        &self.bufs.iter().find(|(k, _)| *k == b).expect("buffer").1
-    }
-}
+pub type PearceBuffers = super::Buffers<Buf>;
 
 /// One dispatch of the op list (besides its bind group).
 enum Op {
@@ -394,7 +385,7 @@ impl PearceMlp {
                 )
             })
             .collect();
-        PearceBuffers { rows, bufs }
+        PearceBuffers::new(bufs)
     }
 
     fn ops(&self) -> impl Iterator<Item = &Op> {
