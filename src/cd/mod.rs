@@ -679,6 +679,18 @@ pub struct CleanDiffuser {
     plans: Mutex<HashMap<PlanKey, Arc<Mutex<Plan>>>>,
 }
 
+/// `rows` rows of `width` values at the padded stride `pad4(width)`: the
+/// rows of `src` first, zeros after (the unconditional CFG half, the null
+/// condition).
+fn padded_condition(src: &[f32], width: usize, rows: usize) -> Vec<f32> {
+    let ld = dit1d::pad4(width);
+    let mut v = vec![0.0f32; rows.max(1) * ld];
+    for (r, row) in src.chunks_exact(width.max(1)).take(rows).enumerate() {
+        v[r * ld..r * ld + width].copy_from_slice(row);
+    }
+    v
+}
+
 fn check_len(name: &str, v: &[f32], want: usize, shape: &str) -> Result<()> {
     if v.len() != want {
         return Err(Error::input(
@@ -956,14 +968,7 @@ impl CleanDiffuser {
                 };
                 q.write_buffer(b.get(target), 0, bytemuck::cast_slice(&features));
                 let ld = dit1d::pad4(d.cfg.emb_dim);
-                let padded = |w: usize| -> Vec<f32> {
-                    let lw = dit1d::pad4(w);
-                    let mut v = vec![0.0f32; n * lw];
-                    for r in 0..n {
-                        v[r * lw..r * lw + w].copy_from_slice(&cond[r * w..(r + 1) * w]);
-                    }
-                    v
-                };
+                let padded = |w: usize| padded_condition(cond, w, n);
                 match (&d.cfg.condition, conditional) {
                     (Some(ConditionConfig::Mlp { in_dim, .. }), true) => q.write_buffer(
                         b.get(Buf::CondIn),
@@ -998,13 +1003,8 @@ impl CleanDiffuser {
                 q.write_buffer(b.get(Buf::TimeFeatures), 0, bytemuck::cast_slice(&features));
                 // Every row's observations (zeros on the unconditional half
                 // and for an unconditional call: the null condition).
-                let (w, lw) = (c.cfg.cond_dim(), dit1d::pad4(c.cfg.cond_dim()));
-                let mut v = vec![0.0f32; n * passes * lw];
-                if conditional {
-                    for r in 0..n {
-                        v[r * lw..r * lw + w].copy_from_slice(&cond[r * w..(r + 1) * w]);
-                    }
-                }
+                let src = if conditional { cond } else { &[] };
+                let v = padded_condition(src, c.cfg.cond_dim(), n * passes);
                 q.write_buffer(b.get(Buf::CondIn), 0, bytemuck::cast_slice(&v));
                 c.encode_start(&self.gemm, plan.net_bg, times.len(), n * passes, ds);
             }
@@ -1013,12 +1013,8 @@ impl CleanDiffuser {
                 let features: Vec<f32> = times.iter().flat_map(|&t| p.time_features(t)).collect();
                 q.write_buffer(b.get(Buf::TimeFeatures), 0, bytemuck::cast_slice(&features));
                 // The conditional samples' frames, one row per frame.
-                let (od, ld) = (p.cfg.obs_dim, dit1d::pad4(p.cfg.obs_dim));
-                let frames = if conditional { n * p.cfg.to } else { 0 };
-                let mut v = vec![0.0f32; frames.max(1) * ld];
-                for f in 0..frames {
-                    v[f * ld..f * ld + od].copy_from_slice(&cond[f * od..(f + 1) * od]);
-                }
+                let src = if conditional { cond } else { &[] };
+                let v = padded_condition(src, p.cfg.obs_dim, n * p.cfg.to);
                 q.write_buffer(b.get(Buf::CondIn), 0, bytemuck::cast_slice(&v));
                 p.encode_start(
                     &self.gemm,
@@ -1035,23 +1031,15 @@ impl CleanDiffuser {
                 // Every row's condition embedding starts at zero (the null
                 // condition, and the unconditional half); the conditional
                 // rows then get the condition or the condition MLP's output.
-                let ld = dit1d::pad4(j.cfg.emb_dim);
-                let mut rows_v = vec![0.0f32; n * passes * ld];
-                let cd = j.cfg.cond_dim();
-                let padded = |w: usize| -> Vec<f32> {
-                    let lw = dit1d::pad4(w);
-                    let mut v = vec![0.0f32; n * lw];
-                    for r in 0..n {
-                        v[r * lw..r * lw + w].copy_from_slice(&cond[r * w..(r + 1) * w]);
-                    }
-                    v
-                };
+                let (e, cd) = (j.cfg.emb_dim, j.cfg.cond_dim());
+                let mut rows_v = padded_condition(&[], e, n * passes);
                 match (&j.cfg.condition, conditional) {
                     (Some(dit1d::ConditionConfig::Identity), true) => {
-                        rows_v[..n * ld].copy_from_slice(&padded(cd));
+                        rows_v = padded_condition(cond, e, n * passes);
                     }
                     (Some(dit1d::ConditionConfig::Mlp { .. }), true) => {
-                        q.write_buffer(b.get(Buf::CondIn), 0, bytemuck::cast_slice(&padded(cd)));
+                        let v = padded_condition(cond, cd, n);
+                        q.write_buffer(b.get(Buf::CondIn), 0, bytemuck::cast_slice(&v));
                     }
                     _ => {}
                 }
@@ -1071,14 +1059,8 @@ impl CleanDiffuser {
                 q.write_buffer(b.get(Buf::TimeFeatures), 0, bytemuck::cast_slice(&features));
                 // One row per (sample, frame): the conditional half's
                 // observations, zeros elsewhere (the null condition).
-                let (od, ld) = (c.cfg.obs_dim, dit1d::pad4(c.cfg.obs_dim));
-                let frames = n * passes * c.cfg.to;
-                let mut v = vec![0.0f32; frames * ld];
-                if conditional {
-                    for f in 0..n * c.cfg.to {
-                        v[f * ld..f * ld + od].copy_from_slice(&cond[f * od..(f + 1) * od]);
-                    }
-                }
+                let src = if conditional { cond } else { &[] };
+                let v = padded_condition(src, c.cfg.obs_dim, n * passes * c.cfg.to);
                 q.write_buffer(b.get(Buf::ObsIn), 0, bytemuck::cast_slice(&v));
                 c.encode_start(&self.gemm, plan.net_bg, times.len(), n * passes, ds);
             }
