@@ -103,6 +103,19 @@ pub fn convert_cleandiffuser(
             None => default.ok_or_else(|| bad(format!("{k}.kwargs.{name} is missing"))),
         }
     };
+    let usize_list_kw = |k: &str, name: &str, default: &[usize]| -> Result<Vec<usize>> {
+        match kw(k, name) {
+            None => Ok(default.to_vec()),
+            Some(v) => v
+                .as_array()
+                .and_then(|a| {
+                    a.iter()
+                        .map(|x| x.as_u64().map(|x| x as usize))
+                        .collect::<Option<Vec<_>>>()
+                })
+                .ok_or_else(|| bad(format!("{k}.kwargs.{name} = {v}: expected integers"))),
+        }
+    };
     let net_class = class("net");
     let cond = class("cond");
     // `timestep_emb_type` and its `timestep_emb_params`: the positional
@@ -152,19 +165,7 @@ pub fn convert_cleandiffuser(
                         "cond.kwargs.out_dim = {out}: {backbone} adds it to its {emb_dim}-wide time embedding"
                     )));
                 }
-                let hidden_dims = match kw("cond", "hidden_dims") {
-                    None => Vec::new(),
-                    Some(v) => v
-                        .as_array()
-                        .and_then(|a| {
-                            a.iter()
-                                .map(|x| x.as_u64().map(|x| x as usize))
-                                .collect::<Option<Vec<_>>>()
-                        })
-                        .ok_or_else(|| {
-                            bad(format!("cond.kwargs.hidden_dims = {v}: expected integers"))
-                        })?,
-                };
+                let hidden_dims = usize_list_kw("cond", "hidden_dims", &[])?;
                 let act = match kw("cond", "act") {
                     None => "ReLU".to_string(),
                     Some(v) => v
@@ -265,17 +266,7 @@ pub fn convert_cleandiffuser(
                         .into(),
                 ));
             }
-            let dim_mult = match kw("net", "dim_mult") {
-                None => vec![1, 2, 2],
-                Some(v) => v
-                    .as_array()
-                    .and_then(|a| {
-                        a.iter()
-                            .map(|x| x.as_u64().map(|x| x as usize))
-                            .collect::<Option<Vec<_>>>()
-                    })
-                    .ok_or_else(|| bad(format!("net.kwargs.dim_mult = {v}: expected integers")))?,
-            };
+            let dim_mult = usize_list_kw("net", "dim_mult", &[1, 2, 2])?;
             let timestep_emb_type = time_embedding()?;
             let horizon = mj["horizon"].as_u64().ok_or_else(|| {
                 bad("horizon (actions per sample) is missing from model.json".to_string())
@@ -330,17 +321,7 @@ pub fn convert_cleandiffuser(
                 }
             }
             let emb_dim = usize_kw("net", "emb_dim", Some(32))?;
-            let dim_mult = match kw("net", "dim_mult") {
-                None => vec![1, 2, 2, 2],
-                Some(v) => v
-                    .as_array()
-                    .and_then(|a| {
-                        a.iter()
-                            .map(|x| x.as_u64().map(|x| x as usize))
-                            .collect::<Option<Vec<_>>>()
-                    })
-                    .ok_or_else(|| bad(format!("net.kwargs.dim_mult = {v}: expected integers")))?,
-            };
+            let dim_mult = usize_list_kw("net", "dim_mult", &[1, 2, 2, 2])?;
             let timestep_emb_type = time_embedding()?;
             let horizon = mj["horizon"].as_u64().ok_or_else(|| {
                 bad("horizon (trajectory length) is missing from model.json".to_string())
