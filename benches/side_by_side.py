@@ -1,14 +1,22 @@
 """scoreflow and PyTorch (and ONNX Runtime, when installed) on the same
 model sizes, batch sizes and settings, back to back in one run, with ratios.
 
-    python3 benches/side_by_side.py [--models kitchen] [--batches 1,64] [--guidances 1,1.25] [--device cpu|cuda]
+    python3 benches/side_by_side.py [--models kitchen] [--batches 1,64] [--guidances 1,1.25]
+                                    [--device cpu|cuda] [--onnx] [--rounds N]
 
 scoreflow runs `target/release/scoreflow bench` (build it first with
 `cargo build --release`); PyTorch runs benches/pytorch_baseline.py (eager,
 upstream BESO's two-pass CFG). Prints a markdown table; the raw JSON lines
 go to benches/results/side_by_side.jsonl.
+
+With --rounds N the two sides alternate N times (scoreflow, peer, scoreflow,
+peer, ...). On a shared machine the speed available to a process drifts by
+2x within minutes, so one back-to-back pair can favour either side; the
+table then gives each side's median over the rounds and the median, min and
+max of the per-round ratios (each ratio from one scoreflow run and the peer
+run right after it).
 """
-import argparse, json, os, subprocess, sys
+import argparse, json, os, statistics, subprocess, sys
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
@@ -19,6 +27,17 @@ def run_lines(cmd):
     return [json.loads(l) for l in out.splitlines() if l.startswith("{")]
 
 
+def load1():
+    try:
+        return float(open("/proc/loadavg").read().split()[0])
+    except OSError:
+        return None
+
+
+def peer_name(r):
+    return r["framework"] + ("" if r.get("cfg_mode") in (None, "none") else f" ({r['cfg_mode']})")
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--models", default="kitchen")
@@ -27,36 +46,57 @@ def main():
     ap.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
     ap.add_argument("--onnx", action="store_true")
     ap.add_argument("--seconds", default="2")
+    ap.add_argument("--rounds", type=int, default=1, help="alternate the two sides this many times")
     a = ap.parse_args()
+    if a.rounds < 1:
+        ap.error("--rounds must be at least 1")
     rows = []
-    for model in a.models.split(","):
-        rows += run_lines([os.path.join(ROOT, "target/release/scoreflow"), "bench", model,
-                           "--batch", a.batches, "--guidance", a.guidances, "--seconds", a.seconds])
-        cmd = [sys.executable, os.path.join(HERE, "pytorch_baseline.py"), "--device", a.device,
-               "--models", model, "--batches", a.batches, "--guidances", a.guidances,
-               "--min-seconds", a.seconds,
-               "--out", os.path.join(HERE, "results", f"side_by_side_{a.device}_{model}.peer.jsonl")]
-        if a.onnx:
-            cmd.append("--onnx")
-        rows += run_lines(cmd)
+    for rnd in range(a.rounds):
+        for model in a.models.split(","):
+            before = load1()
+            ours = run_lines([os.path.join(ROOT, "target/release/scoreflow"), "bench", model,
+                              "--batch", a.batches, "--guidance", a.guidances, "--seconds", a.seconds])
+            cmd = [sys.executable, os.path.join(HERE, "pytorch_baseline.py"), "--device", a.device,
+                   "--models", model, "--batches", a.batches, "--guidances", a.guidances,
+                   "--min-seconds", a.seconds,
+                   "--out", os.path.join(HERE, "results", f"side_by_side_{a.device}_{model}.peer.jsonl")]
+            if a.onnx:
+                cmd.append("--onnx")
+            peers = run_lines(cmd)
+            for r in ours + peers:
+                r["round"] = rnd
+                r["load1_round_start"] = before
+            rows += ours + peers
     os.makedirs(os.path.join(HERE, "results"), exist_ok=True)
     with open(os.path.join(HERE, "results", "side_by_side.jsonl"), "w") as f:
         for r in rows:
             f.write(json.dumps(r) + "\n")
-    ours = {(r["model"], r["batch"], float(r["guidance"])): r for r in rows if "adapter" in r}
-    print(f"adapter: {next(iter(ours.values()))['adapter'] if ours else '?'}\n")
-    print("| model | batch | guidance | peer | peer median s | scoreflow median s | speed-up | peer actions/s | scoreflow actions/s |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    ours = {}
+    for r in rows:
+        if "adapter" in r:
+            ours[(r["round"], r["model"], r["batch"], float(r["guidance"]))] = r
+    adapter = next(iter(ours.values()))["adapter"] if ours else "?"
+    print(f"adapter: {adapter}; rounds: {a.rounds}\n")
+    # (model, batch, guidance, peer) -> [(peer median, our median)] over rounds
+    pairs = {}
     for r in rows:
         if "framework" not in r:
             continue
         key = (r["model"], r["batch"], float(r["guidance"]))
-        if key not in ours:
-            continue
-        s = ours[key]
-        peer = r["framework"] + ("" if r.get("cfg_mode") in (None, "none") else f" ({r['cfg_mode']})")
-        print(f"| {key[0]} | {key[1]} | {key[2]:g} | {peer} | {r['median_s']:.4f} | {s['median_s']:.4f} | "
-              f"{r['median_s'] / s['median_s']:.2f}x | {r['actions_per_s']:.1f} | {s['actions_per_s']:.1f} |")
+        s = ours.get((r["round"],) + key)
+        if s is not None:
+            pairs.setdefault(key + (peer_name(r),), []).append((r["median_s"], s["median_s"], s["batch"]))
+    print("| model | batch | guidance | peer | peer median s | scoreflow median s | speed-up"
+          + (" (median of rounds) | min | max" if a.rounds > 1 else "")
+          + " | peer actions/s | scoreflow actions/s |")
+    print("|---|---|---|---|---|---|---|" + ("---|---|" if a.rounds > 1 else "") + "---|---|")
+    for (model, batch, g, peer), ps in pairs.items():
+        pm = statistics.median(p for p, _, _ in ps)
+        sm = statistics.median(s for _, s, _ in ps)
+        ratios = [p / s for p, s, _ in ps]
+        extra = f" | {min(ratios):.2f}x | {max(ratios):.2f}x" if a.rounds > 1 else ""
+        print(f"| {model} | {batch} | {g:g} | {peer} | {pm:.4f} | {sm:.4f} | "
+              f"{statistics.median(ratios):.2f}x{extra} | {batch / pm:.1f} | {batch / sm:.1f} |")
 
 
 if __name__ == "__main__":

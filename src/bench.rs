@@ -48,7 +48,21 @@ pub fn bench(
 struct Times {
     median: f64,
     p99: f64,
+    min: f64,
+    /// Process CPU seconds per call (all threads, llvmpipe's included), where
+    /// the platform reports it: on a shared machine the wall clock also
+    /// counts time other jobs took from us, this does not.
+    cpu: Option<f64>,
     iters: usize,
+}
+
+/// CPU seconds this process has used (user + system, all threads), from
+/// /proc on Linux; None elsewhere.
+fn process_cpu_seconds() -> Option<f64> {
+    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
+    let fields: Vec<&str> = stat.rsplit_once(')')?.1.split_whitespace().collect();
+    let ticks = fields.get(11)?.parse::<f64>().ok()? + fields.get(12)?.parse::<f64>().ok()?;
+    Some(ticks / 100.0) // USER_HZ
 }
 
 /// Runs `call` once plus `warmup - 1` more, then times it: at least
@@ -67,6 +81,7 @@ fn time_calls<T>(
     }
     let mut times = Vec::new();
     let start = Instant::now();
+    let cpu0 = process_cpu_seconds();
     while times.len() < max_iters
         && (times.len() < min_iters || start.elapsed().as_secs_f64() < min_seconds)
     {
@@ -74,6 +89,9 @@ fn time_calls<T>(
         out = call()?;
         times.push(t0.elapsed().as_secs_f64());
     }
+    let cpu = cpu0
+        .zip(process_cpu_seconds())
+        .map(|(a, b)| (b - a) / times.len() as f64);
     times.sort_by(|a, b| a.partial_cmp(b).unwrap());
     let p99 = times[((times.len() as f64 * 0.99).ceil() as usize).clamp(1, times.len()) - 1];
     Ok((
@@ -81,6 +99,8 @@ fn time_calls<T>(
         Times {
             median: times[times.len() / 2],
             p99,
+            min: times[0],
+            cpu,
             iters: times.len(),
         },
     ))
@@ -106,6 +126,8 @@ fn row(
         "steps": steps,
         "median_s": t.median,
         "p99_s": t.p99,
+        "min_s": t.min,
+        "cpu_s_per_call": t.cpu,
         "actions_per_s": batch as f64 / t.median,
         "iters": t.iters,
         "submits_per_call": st.submits,
