@@ -10,7 +10,9 @@
 //! Env: KERNELS_BATCHES (default 1,64,256), KERNELS_SECONDS (per timing,
 //! default 0.2).
 
-use scoreflow::gpu::kernels::{ATTENTION_SG8, ATTENTION_SG8_TOKENS, LAYERNORM_SUBGROUP};
+use scoreflow::gpu::kernels::{
+    ATTENTION_SG8, ATTENTION_SG8_TOKENS, LAYERNORM_SUBGROUP, LAYERNORM_SUBGROUP_VEC4,
+};
 use scoreflow::gpu::{Dispatch, Gpu, Kernel, Recorder};
 use scoreflow::model::beso_gpt::preset;
 use std::sync::Arc;
@@ -152,7 +154,11 @@ fn main() {
                     (m as u64).div_ceil(64 / max as u64) * 64,
                 );
                 dsp.variant = LAYERNORM_SUBGROUP;
-                cases.push(("layernorm_subgroup", dsp, 0.0, ln_bytes));
+                cases.push(("layernorm_subgroup", dsp.clone(), 0.0, ln_bytes));
+                if gpu.has_variant(Kernel::LayerNorm, LAYERNORM_SUBGROUP_VEC4) {
+                    dsp.variant = LAYERNORM_SUBGROUP_VEC4;
+                    cases.push(("layernorm_subgroup_vec4", dsp, 0.0, ln_bytes));
+                }
             }
             let rows_c = batch * t;
             let gather = [

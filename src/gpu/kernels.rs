@@ -85,6 +85,12 @@ pub const VARIANTS: &[Variant] = &[
         ),
     },
     Variant {
+        kernel: Kernel::LayerNorm,
+        variant: LAYERNORM_SUBGROUP_VEC4,
+        file: "layernorm_sg4.wgsl",
+        source: include_str!("../../shaders/layernorm_sg4.wgsl"),
+    },
+    Variant {
         kernel: Kernel::Attention,
         variant: ATTENTION_SG8,
         file: "attention_sg8.wgsl",
@@ -126,6 +132,46 @@ pub const VARIANTS: &[Variant] = &[
 
 /// LayerNorm with one subgroup per row (any subgroup size).
 pub const LAYERNORM_SUBGROUP: u32 = 1;
+/// The same with vec4 loads, for features and row stride multiples of 4.
+pub const LAYERNORM_SUBGROUP_VEC4: u32 = 2;
+
+/// Rows per 64-invocation workgroup of the subgroup LayerNorm kernels (at
+/// least 64 / the largest subgroup size), or None where the adapter lacks
+/// them: the argument [`layernorm`] takes.
+pub fn layernorm_rows_per_wg(gpu: &super::Gpu) -> Option<u32> {
+    gpu.subgroups
+        .filter(|_| {
+            gpu.has_variant(Kernel::LayerNorm, LAYERNORM_SUBGROUP)
+                && gpu.has_variant(Kernel::LayerNorm, LAYERNORM_SUBGROUP_VEC4)
+        })
+        .map(|(_, max)| (64 / max.clamp(1, 64)).max(1))
+}
+
+/// The LayerNorm dispatch for `rows` rows of `d` features at a stride of `ld`
+/// floats: the vec4 subgroup kernel where d and ld are multiples of 4, the
+/// scalar subgroup one otherwise, and the portable one (a row per
+/// invocation) where `rows_per_wg` is None.
+pub fn layernorm(
+    bind_group: usize,
+    rows: usize,
+    d: usize,
+    ld: usize,
+    eps: f32,
+    rows_per_wg: Option<u32>,
+) -> super::recorder::Dispatch {
+    let words = [rows as u32, d as u32, ld as u32, eps.to_bits()];
+    let mut dispatch =
+        super::recorder::Dispatch::new(Kernel::LayerNorm, bind_group, &words, rows as u64);
+    if let Some(per) = rows_per_wg {
+        dispatch.variant = if d % 4 == 0 && ld % 4 == 0 {
+            LAYERNORM_SUBGROUP_VEC4
+        } else {
+            LAYERNORM_SUBGROUP
+        };
+        dispatch.invocations = (rows as u64).div_ceil(per.max(1) as u64) * 64;
+    }
+    dispatch
+}
 /// Attention for at most [`ATTENTION_SG8_TOKENS`] tokens, subgroups of exactly 8.
 pub const ATTENTION_SG8: u32 = 1;
 pub const ATTENTION_SG8_TOKENS: usize = 16;

@@ -137,8 +137,8 @@ pub struct BesoGpt {
 use super::{Activations, ChunkInputs, Dims, EvalArgs, Network};
 use crate::diffusion::coeffs::{karras_precond, ln_cr};
 use crate::gpu::kernels::{
-    ATTENTION_SG8, ATTENTION_SG8X32, ATTENTION_SG8X32_TOKENS, ATTENTION_SG8_TOKENS,
-    LAYERNORM_SUBGROUP,
+    layernorm, layernorm_rows_per_wg, ATTENTION_SG8, ATTENTION_SG8X32, ATTENTION_SG8X32_TOKENS,
+    ATTENTION_SG8_TOKENS,
 };
 use crate::gpu::{Dispatch, Gpu, Kernel};
 use crate::weights::ModelFile;
@@ -300,10 +300,7 @@ impl BesoGpt {
             weight_bytes,
             gemm: gpu.gemm.clone(),
             // At least 64 / (largest subgroup) subgroups share a workgroup.
-            ln_rows_per_wg: gpu
-                .subgroups
-                .filter(|_| gpu.has_variant(Kernel::LayerNorm, LAYERNORM_SUBGROUP))
-                .map(|(_, max)| (64 / max.clamp(1, 64)).max(1)),
+            ln_rows_per_wg: layernorm_rows_per_wg(gpu),
             attention_sg8: gpu.has_variant(Kernel::Attention, ATTENTION_SG8),
             attention_sg8x32: gpu.has_variant(Kernel::Attention, ATTENTION_SG8X32),
         })
@@ -489,17 +486,14 @@ impl Network for BesoGpt {
             (m as u64) * d as u64,
         ));
         let ln = |bg: usize, m: u32, out: &mut Vec<Dispatch>| {
-            let mut dispatch = Dispatch::new(
-                Kernel::LayerNorm,
+            out.push(layernorm(
                 bg,
-                &[m, d as u32, pad4(d) as u32, f(1e-5)],
-                m as u64,
-            );
-            if let Some(rows) = self.ln_rows_per_wg {
-                dispatch.variant = LAYERNORM_SUBGROUP;
-                dispatch.invocations = (m as u64).div_ceil(rows as u64) * 64;
-            }
-            out.push(dispatch);
+                m as usize,
+                d,
+                pad4(d),
+                1e-5,
+                self.ln_rows_per_wg,
+            ));
         };
         // The adapter's GEMM family; only the tile shape follows the sizes.
         let lin = |bg: usize, m: u32, l: &Linear, epilogue: u32, out: &mut Vec<Dispatch>| {

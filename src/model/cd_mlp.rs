@@ -11,6 +11,7 @@
 //! runs on the GPU: `Kernel::Linear` GEMMs (bias, Mish or residual
 //! epilogues) and `Kernel::LayerNorm`.
 
+use crate::gpu::kernels::{layernorm, layernorm_rows_per_wg};
 use crate::gpu::{gemm, Dispatch, Gpu, Kernel};
 use crate::weights::{Expected, ModelFile};
 use crate::{Error, Result};
@@ -216,6 +217,8 @@ pub struct CdMlp {
     ops: Vec<Op>,
     /// [steps, emb_dim]: `time_mlp(PE(k))` for every integer step k.
     pub temb: Vec<f32>,
+    /// Rows per workgroup of the subgroup LayerNorm kernels, where the adapter has them.
+    ln_rows_per_wg: Option<u32>,
 }
 
 impl CdMlp {
@@ -303,7 +306,12 @@ impl CdMlp {
                 ops.push(lin(5, Buf::A, Buf::Out, BIAS)?);
             }
         }
-        Ok(CdMlp { cfg, ops, temb })
+        Ok(CdMlp {
+            cfg,
+            ops,
+            temb,
+            ln_rows_per_wg: layernorm_rows_per_wg(gpu),
+        })
     }
 
     /// Row strides (floats) of the input and output buffers.
@@ -379,11 +387,13 @@ impl CdMlp {
                 Op::Linear { lin, epilogue, .. } => {
                     out.push(lin.dispatch(caps, first_bg + i, rows, *epilogue))
                 }
-                Op::LayerNorm { .. } => out.push(Dispatch::new(
-                    Kernel::LayerNorm,
+                Op::LayerNorm { .. } => out.push(layernorm(
                     first_bg + i,
-                    &[rows as u32, h as u32, pad4(h) as u32, LN_EPS.to_bits()],
-                    rows as u64,
+                    rows,
+                    h,
+                    pad4(h),
+                    LN_EPS,
+                    self.ln_rows_per_wg,
                 )),
             }
         }

@@ -26,8 +26,8 @@ use super::dit1d::{self, pad4, TimeEmbedding};
 use crate::cd::sde::NetTime;
 use crate::gpu::gemm::{GemmCaps, Linear};
 use crate::gpu::kernels::{
-    ATTENTION_SG8, ATTENTION_SG8X32, ATTENTION_SG8X32_TOKENS, ATTENTION_SG8_TOKENS,
-    LAYERNORM_SUBGROUP,
+    layernorm, layernorm_rows_per_wg, ATTENTION_SG8, ATTENTION_SG8X32, ATTENTION_SG8X32_TOKENS,
+    ATTENTION_SG8_TOKENS,
 };
 use crate::gpu::{Dispatch, Gpu, Kernel};
 use crate::weights::{Expected, ModelFile};
@@ -491,10 +491,7 @@ impl ChiTransformer {
             pos_emb,
             cond_pos_emb,
             norms,
-            ln_rows_per_wg: gpu
-                .subgroups
-                .filter(|_| gpu.has_variant(Kernel::LayerNorm, LAYERNORM_SUBGROUP))
-                .map(|(_, max)| (64 / max.clamp(1, 64)).max(1)),
+            ln_rows_per_wg: layernorm_rows_per_wg(gpu),
             attention_sg8: gpu.has_variant(Kernel::Attention, ATTENTION_SG8),
             attention_sg8x32: gpu.has_variant(Kernel::Attention, ATTENTION_SG8X32),
             cfg,
@@ -698,13 +695,7 @@ impl ChiTransformer {
                 out.push(Dispatch::new(Kernel::Dit, bg, &words, m as u64 * d as u64));
             }
             Op::LayerNorm { .. } => {
-                let words = [tok as u32, d as u32, pad4(d) as u32, LN_EPS.to_bits()];
-                let mut ln = Dispatch::new(Kernel::LayerNorm, bg, &words, tok as u64);
-                if let Some(per) = self.ln_rows_per_wg {
-                    ln.variant = LAYERNORM_SUBGROUP;
-                    ln.invocations = (tok as u64).div_ceil(per as u64) * 64;
-                }
-                out.push(ln);
+                out.push(layernorm(bg, tok, d, pad4(d), LN_EPS, self.ln_rows_per_wg));
             }
             Op::SelfAttention => {
                 let words = [
