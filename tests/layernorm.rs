@@ -60,7 +60,11 @@ fn every_layernorm_kernel_matches_the_reference() {
             let bg = gpu.bind(Kernel::LayerNorm, &rec.params, &[&xb, &ab, &yb]);
             let dispatch = layernorm(0, rows, d, ld, 1e-5, rows_per_wg);
             let got = rec
-                .run(&[bg], &[dispatch.clone()], &[(&yb, 0, (rows * ld) as u64)])
+                .run(
+                    &[bg],
+                    std::slice::from_ref(&dispatch),
+                    &[(&yb, 0, (rows * ld) as u64)],
+                )
                 .expect("run");
             let mut worst = 0f32;
             for (i, (&g, &w)) in got.iter().zip(&want).enumerate() {

@@ -163,7 +163,7 @@ pub fn layernorm(
     let mut dispatch =
         super::recorder::Dispatch::new(Kernel::LayerNorm, bind_group, &words, rows as u64);
     if let Some(per) = rows_per_wg {
-        dispatch.variant = if d % 4 == 0 && ld % 4 == 0 {
+        dispatch.variant = if d.is_multiple_of(4) && ld.is_multiple_of(4) {
             LAYERNORM_SUBGROUP_VEC4
         } else {
             LAYERNORM_SUBGROUP
