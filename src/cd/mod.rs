@@ -1,31 +1,32 @@
 //! CleanDiffuser policies (CleanDiffuserTeam/CleanDiffuser; docs/
-//! cleandiffuser.md): a backbone (IDQL's or DQL's MLP with
-//! `IdentityCondition`, [`crate::model::cd_mlp`]; or `DiT1d` with its
-//! condition network, [`crate::model::dit1d`]) sampled by
-//! `DiscreteDiffusionSDE` or `ContinuousDiffusionSDE` ([`sde`]). A model
-//! type of its own, like [`crate::dd`]: alpha/sigma schedules rather than
-//! the engine's sigma parametrisation.
+//! cleandiffuser.md): a backbone with its condition network (IDQL's, DQL's
+//! and DVInvMlp's MLPs, DiT1d, ChiUNet1d, PearceMlp, JannerUNet1d,
+//! ChiTransformer; each a file under [`crate::model`], driven through
+//! [`backbone::Net`]) sampled by `DiscreteDiffusionSDE`,
+//! `ContinuousDiffusionSDE`, legacy DDPM / EDM or rectified flow ([`sde`]).
+//! A model type of its own, like [`crate::dd`]: alpha/sigma schedules
+//! rather than the engine's sigma parametrisation.
 //!
 //! One `sample` call records the whole chain (the start, every network
 //! evaluation with both CFG halves as one doubled batch, each fused
 //! clip + solver update + blend) as one encoder, one compute pass, one
 //! submit and one readback.
 
+pub mod backbone;
 pub mod critic;
 pub mod presets;
 pub mod sde;
 
 use crate::error::{finite, Error, Result};
 use crate::gpu::{gemm::GemmCaps, CallStats, Dispatch, Gpu, Kernel, Recorder};
-use crate::model::cd_mlp::{CdMlp, CdMlpConfig, MlpBuffers, MlpKind};
-use crate::model::chi_transformer::{
-    self, ChiTransformer, ChiTransformerBuffers, ChiTransformerConfig,
-};
-use crate::model::chi_unet::{self, ChiBuffers, ChiUnet1d, ChiUnet1dConfig};
-use crate::model::dit1d::{self, Dit1d, Dit1dConfig, DitBuffers};
-use crate::model::janner_unet::{self, JannerBuffers, JannerUnet1d, JannerUnet1dConfig};
-use crate::model::pearce_mlp::{self, PearceBuffers, PearceMlp, PearceMlpConfig};
+use crate::model::cd_mlp::{CdMlpConfig, MlpKind};
+use crate::model::chi_transformer::ChiTransformerConfig;
+use crate::model::chi_unet::ChiUnet1dConfig;
+use crate::model::dit1d::{self, Dit1dConfig};
+use crate::model::janner_unet::JannerUnet1dConfig;
+use crate::model::pearce_mlp::PearceMlpConfig;
 use crate::weights::{Expected, ModelFile, ModelMeta};
+use backbone::{Io, Net, Stage};
 use sde::{Coeffs, EdmStage, NetTime, NoiseSchedule, Op, Solver, StepSchedule, Steps};
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
@@ -512,92 +513,6 @@ impl Layout {
     }
 }
 
-/// The backbone on the device.
-pub enum Net {
-    Mlp(CdMlp),
-    Dit(Dit1d),
-    // Boxed: the trunk's op list and regions make it the largest by far.
-    Chi(Box<ChiUnet1d>),
-    Pearce(PearceMlp),
-    Janner(Box<JannerUnet1d>),
-    ChiT(Box<ChiTransformer>),
-}
-
-enum NetBufs {
-    Mlp(MlpBuffers),
-    Dit(DitBuffers),
-    Chi(ChiBuffers),
-    Pearce(PearceBuffers),
-    Janner(JannerBuffers),
-    ChiT(ChiTransformerBuffers),
-}
-
-impl NetBufs {
-    fn input(&self) -> &wgpu::Buffer {
-        match self {
-            NetBufs::Mlp(b) => &b.input,
-            NetBufs::Dit(b) => b.get(dit1d::Buf::In),
-            NetBufs::Chi(b) => b.get(chi_unet::Buf::In),
-            NetBufs::Pearce(b) => b.get(pearce_mlp::Buf::In),
-            NetBufs::Janner(b) => b.get(janner_unet::Buf::In),
-            NetBufs::ChiT(b) => b.get(chi_transformer::Buf::In),
-        }
-    }
-    fn out(&self) -> &wgpu::Buffer {
-        match self {
-            NetBufs::Mlp(b) => &b.out,
-            NetBufs::Dit(b) => b.get(dit1d::Buf::Out),
-            NetBufs::Chi(b) => b.get(chi_unet::Buf::Out),
-            NetBufs::Pearce(b) => b.get(pearce_mlp::Buf::Out),
-            NetBufs::Janner(b) => b.get(janner_unet::Buf::Out),
-            NetBufs::ChiT(b) => b.get(chi_transformer::Buf::Out),
-        }
-    }
-}
-
-impl Net {
-    pub fn dispatches_per_eval(&self) -> usize {
-        match self {
-            Net::Mlp(m) => m.dispatches_per_eval(),
-            Net::Dit(d) => d.dispatches_per_eval(),
-            Net::Chi(c) => c.dispatches_per_eval(),
-            Net::Pearce(p) => p.dispatches_per_eval(),
-            Net::Janner(j) => j.dispatches_per_eval(),
-            Net::ChiT(c) => c.dispatches_per_eval(),
-        }
-    }
-
-    /// Row strides of the network's input and output rows, the values per
-    /// row (a sample is per / seg rows) and the time-embedding width the
-    /// step kernel copies into the input (MLP) or 0.
-    fn io(&self) -> (usize, usize, usize, usize) {
-        match self {
-            Net::Mlp(m) => (m.ld_in(), m.ld_out(), m.cfg.act_dim, m.cfg.emb_dim),
-            Net::Dit(d) => {
-                let w = d.cfg.in_dim;
-                (dit1d::pad4(w), dit1d::pad4(w), w, 0)
-            }
-            // Token-major rows of act_dim; the net permutes them itself.
-            Net::Chi(c) => {
-                let a = c.cfg.act_dim;
-                (a, a, a, 0)
-            }
-            Net::Pearce(p) => {
-                let a = p.cfg.act_dim;
-                (dit1d::pad4(a), dit1d::pad4(a), a, 0)
-            }
-            Net::Janner(j) => {
-                let w = j.cfg.in_dim;
-                (w, w, w, 0)
-            }
-            Net::ChiT(c) => {
-                let a = c.cfg.act_dim;
-                (dit1d::pad4(a), dit1d::pad4(a), a, 0)
-            }
-        }
-    }
-}
-
 /// The inverse dynamics on the device.
 pub struct InvDyn {
     pub cfg: InvDynConfig,
@@ -628,7 +543,8 @@ impl InvDyn {
 struct Plan {
     layout: Layout,
     rows: usize,
-    bufs: NetBufs,
+    /// The backbone's activation buffers ([`Net::buffers`]).
+    bufs: Box<dyn std::any::Any + Send + Sync>,
     /// The inverse dynamics' hidden and output rows ([n, h], [n, h], [n, a]).
     inv_bufs: Vec<wgpu::Buffer>,
     inv_bg: usize,
@@ -666,7 +582,7 @@ pub struct CleanDiffuser {
     gpu: Arc<Gpu>,
     pub meta: ModelMeta,
     pub cfg: CdConfig,
-    pub net: Net,
+    pub net: Box<dyn Net>,
     schedule: NoiseSchedule,
     pub alpha_table: Vec<f32>,
     pub sigma_table: Vec<f32>,
@@ -739,34 +655,12 @@ impl CleanDiffuser {
         file.check(&cfg.expected_tensors())?;
         let schedule: NoiseSchedule = cfg.diffusion.noise_schedule.parse()?;
         let (_, alpha_table, sigma_table) = sde::tables(schedule, cfg.diffusion.diffusion_steps);
-        let (net, temb) = match &cfg.backbone {
-            BackboneConfig::Mlp(c) => {
-                let net = CdMlp::load(&gpu, file, c.clone(), cfg.diffusion.diffusion_steps)?;
-                let temb = gpu.upload("cd time embeddings", &net.temb);
-                (Net::Mlp(net), temb)
-            }
-            // DiT's time rows are computed per call; the step kernel's
-            // embedding binding is then unused.
-            BackboneConfig::Dit(c) => (
-                Net::Dit(Dit1d::load(&gpu, file, c.clone())?),
-                gpu.storage("cd unused time table", 16),
-            ),
-            BackboneConfig::Chi(c) => (
-                Net::Chi(Box::new(ChiUnet1d::load(&gpu, file, c.clone())?)),
-                gpu.storage("cd unused time table", 16),
-            ),
-            BackboneConfig::Pearce(c) => (
-                Net::Pearce(PearceMlp::load(&gpu, file, c.clone())?),
-                gpu.storage("cd unused time table", 16),
-            ),
-            BackboneConfig::Janner(c) => (
-                Net::Janner(Box::new(JannerUnet1d::load(&gpu, file, c.clone())?)),
-                gpu.storage("cd unused time table", 16),
-            ),
-            BackboneConfig::ChiT(c) => (
-                Net::ChiT(Box::new(ChiTransformer::load(&gpu, file, c.clone())?)),
-                gpu.storage("cd unused time table", 16),
-            ),
+        let net = backbone::load(&gpu, file, &cfg.backbone, cfg.diffusion.diffusion_steps)?;
+        // The step kernel's time-embedding binding; unused (a stub) where
+        // the backbone computes its time rows per call.
+        let temb = match net.time_table() {
+            Some(table) => gpu.upload("cd time embeddings", table),
+            None => gpu.storage("cd unused time table", 16),
         };
         let invdyn = match &cfg.invdyn {
             Some(c) => Some(InvDyn::load(&gpu, file, c.clone())?),
@@ -817,14 +711,7 @@ impl CleanDiffuser {
             .map_or(0, |i| key.n * dit1d::pad4(2 * i.cfg.o_dim));
         let layout = Layout::new(key.n * per, per, key.noise_slots, inv_len);
         let rows = key.n * key.passes;
-        let net_bytes = match &self.net {
-            Net::Mlp(m) => rows as u64 * m.bytes_per_row(),
-            Net::Dit(d) => d.largest_buffer(rows, key.evals),
-            Net::Chi(c) => c.largest_buffer(rows, key.evals),
-            Net::Pearce(p) => p.largest_buffer(rows, key.evals),
-            Net::Janner(j) => j.largest_buffer(rows, key.evals),
-            Net::ChiT(c) => c.largest_buffer(rows, key.evals),
-        };
+        let net_bytes = self.net.largest_buffer(rows, key.evals);
         let biggest = (layout.total as u64 * 4).max(net_bytes);
         if biggest > gpu.max_binding() {
             return Err(Error::TooLarge(format!(
@@ -834,14 +721,7 @@ impl CleanDiffuser {
                 gpu.adapter.name
             )));
         }
-        let bufs = match &self.net {
-            Net::Mlp(m) => NetBufs::Mlp(m.buffers(gpu, rows)),
-            Net::Dit(d) => NetBufs::Dit(d.buffers(gpu, rows, key.evals)),
-            Net::Chi(c) => NetBufs::Chi(c.buffers(gpu, rows, key.evals)),
-            Net::Pearce(p) => NetBufs::Pearce(p.buffers(gpu, rows, key.evals)),
-            Net::Janner(j) => NetBufs::Janner(j.buffers(gpu, rows, key.evals)),
-            Net::ChiT(c) => NetBufs::ChiT(c.buffers(gpu, rows, key.evals)),
-        };
+        let bufs = self.net.buffers(gpu, rows, key.evals);
         let state = gpu.storage("cd sampler state", layout.total as u64 * 4);
         let inv_bufs = self
             .invdyn
@@ -877,20 +757,19 @@ impl CleanDiffuser {
         let gpu = &self.gpu;
         let params = &plan.recorder.params;
         plan.bind_groups.clear();
-        plan.net_bg = match (&self.net, &plan.bufs) {
-            (Net::Mlp(m), NetBufs::Mlp(b)) => m.bind(gpu, params, b, &mut plan.bind_groups),
-            (Net::Dit(d), NetBufs::Dit(b)) => d.bind(gpu, params, b, &mut plan.bind_groups),
-            (Net::Chi(c), NetBufs::Chi(b)) => c.bind(gpu, params, b, &mut plan.bind_groups),
-            (Net::Pearce(p), NetBufs::Pearce(b)) => p.bind(gpu, params, b, &mut plan.bind_groups),
-            (Net::Janner(j), NetBufs::Janner(b)) => j.bind(gpu, params, b, &mut plan.bind_groups),
-            (Net::ChiT(c), NetBufs::ChiT(b)) => c.bind(gpu, params, b, &mut plan.bind_groups),
-            _ => unreachable!("a plan's buffers are its net's"),
-        };
+        plan.net_bg = self
+            .net
+            .bind(gpu, params, &*plan.bufs, &mut plan.bind_groups);
         plan.step_bg = plan.bind_groups.len();
         plan.bind_groups.push(gpu.bind(
             Kernel::CdSde,
             params,
-            &[plan.bufs.out(), &self.temb, &plan.state, plan.bufs.input()],
+            &[
+                self.net.output(&*plan.bufs),
+                &self.temb,
+                &plan.state,
+                self.net.input(&*plan.bufs),
+            ],
         ));
         plan.rng_bg = plan.bind_groups.len();
         plan.bind_groups
@@ -913,33 +792,7 @@ impl CleanDiffuser {
         }
     }
 
-    /// The MLP's input rows: condition on the conditional half, zeros on
-    /// the unconditional one (CFG's null condition is zeros after the
-    /// condition net); x and the time embedding are filled by the GPU.
-    fn input_rows(
-        &self,
-        m: &CdMlp,
-        cond: &[f32],
-        n: usize,
-        passes: usize,
-        conditional: bool,
-    ) -> Vec<f32> {
-        let c = &m.cfg;
-        let ld = m.ld_in();
-        let at = c.act_dim + c.emb_dim;
-        let mut v = vec![0.0f32; n * passes * ld];
-        if conditional {
-            for r in 0..n {
-                let w = c.cond_width();
-                v[r * ld + at..r * ld + at + w].copy_from_slice(&cond[r * w..(r + 1) * w]);
-            }
-        }
-        v
-    }
-
-    /// Writes a call's network-side inputs: the MLP's condition columns, or
-    /// DiT's time features (one row per evaluation) and condition rows.
-    /// DiT's dispatches for the time MLP and condition net go into `ds`.
+    /// Writes a call's network-side inputs ([`Net::stage`]).
     #[allow(clippy::too_many_arguments)]
     fn stage_inputs(
         &self,
@@ -951,121 +804,17 @@ impl CleanDiffuser {
         times: &[NetTime],
         ds: &mut Vec<Dispatch>,
     ) {
-        let q = &self.gpu.queue;
-        match (&self.net, &plan.bufs) {
-            (Net::Mlp(m), NetBufs::Mlp(b)) => q.write_buffer(
-                &b.input,
-                0,
-                bytemuck::cast_slice(&self.input_rows(m, cond, n, passes, conditional)),
-            ),
-            (Net::Dit(d), NetBufs::Dit(b)) => {
-                use dit1d::{Buf, ConditionConfig};
-                let features: Vec<f32> = times.iter().flat_map(|&t| d.time_features(t)).collect();
-                let target = match d.cfg.timestep_emb_type {
-                    // Positional: the features are the embedding.
-                    dit1d::TimeEmbedding::Positional => Buf::Time,
-                    dit1d::TimeEmbedding::Fourier => Buf::TimeFeatures,
-                };
-                q.write_buffer(b.get(target), 0, bytemuck::cast_slice(&features));
-                let ld = dit1d::pad4(d.cfg.emb_dim);
-                let padded = |w: usize| padded_condition(cond, w, n);
-                match (&d.cfg.condition, conditional) {
-                    (Some(ConditionConfig::Mlp { in_dim, .. }), true) => q.write_buffer(
-                        b.get(Buf::CondIn),
-                        0,
-                        bytemuck::cast_slice(&padded(*in_dim)),
-                    ),
-                    (Some(ConditionConfig::Identity), true) => q.write_buffer(
-                        b.get(Buf::Cond),
-                        0,
-                        bytemuck::cast_slice(&padded(d.cfg.emb_dim)),
-                    ),
-                    // Unconditional rows are zeros (the null condition); a plan
-                    // may have held conditional rows on an earlier call.
-                    _ => q.write_buffer(
-                        b.get(Buf::Cond),
-                        0,
-                        bytemuck::cast_slice(&vec![0.0f32; n * ld]),
-                    ),
-                }
-                d.encode_start(
-                    &self.gemm,
-                    plan.net_bg,
-                    times.len(),
-                    n,
-                    conditional && matches!(d.cfg.condition, Some(ConditionConfig::Mlp { .. })),
-                    ds,
-                );
-            }
-            (Net::Chi(c), NetBufs::Chi(b)) => {
-                use chi_unet::Buf;
-                let features: Vec<f32> = times.iter().flat_map(|&t| c.time_features(t)).collect();
-                q.write_buffer(b.get(Buf::TimeFeatures), 0, bytemuck::cast_slice(&features));
-                // Every row's observations (zeros on the unconditional half
-                // and for an unconditional call: the null condition).
-                let src = if conditional { cond } else { &[] };
-                let v = padded_condition(src, c.cfg.cond_dim(), n * passes);
-                q.write_buffer(b.get(Buf::CondIn), 0, bytemuck::cast_slice(&v));
-                c.encode_start(&self.gemm, plan.net_bg, times.len(), n * passes, ds);
-            }
-            (Net::Pearce(p), NetBufs::Pearce(b)) => {
-                use pearce_mlp::Buf;
-                let features: Vec<f32> = times.iter().flat_map(|&t| p.time_features(t)).collect();
-                q.write_buffer(b.get(Buf::TimeFeatures), 0, bytemuck::cast_slice(&features));
-                // The conditional samples' frames, one row per frame.
-                let src = if conditional { cond } else { &[] };
-                let v = padded_condition(src, p.cfg.obs_dim, n * p.cfg.to);
-                q.write_buffer(b.get(Buf::CondIn), 0, bytemuck::cast_slice(&v));
-                p.encode_start(
-                    &self.gemm,
-                    plan.net_bg,
-                    times.len(),
-                    if conditional { n } else { 0 },
-                    ds,
-                );
-            }
-            (Net::Janner(j), NetBufs::Janner(b)) => {
-                use janner_unet::Buf;
-                let features: Vec<f32> = times.iter().flat_map(|&t| j.time_features(t)).collect();
-                q.write_buffer(b.get(j.time_target()), 0, bytemuck::cast_slice(&features));
-                // Every row's condition embedding starts at zero (the null
-                // condition, and the unconditional half); the conditional
-                // rows then get the condition or the condition MLP's output.
-                let (e, cd) = (j.cfg.emb_dim, j.cfg.cond_dim());
-                let mut rows_v = padded_condition(&[], e, n * passes);
-                match (&j.cfg.condition, conditional) {
-                    (Some(dit1d::ConditionConfig::Identity), true) => {
-                        rows_v = padded_condition(cond, e, n * passes);
-                    }
-                    (Some(dit1d::ConditionConfig::Mlp { .. }), true) => {
-                        let v = padded_condition(cond, cd, n);
-                        q.write_buffer(b.get(Buf::CondIn), 0, bytemuck::cast_slice(&v));
-                    }
-                    _ => {}
-                }
-                q.write_buffer(b.get(Buf::Cond), 0, bytemuck::cast_slice(&rows_v));
-                let mlp = matches!(j.cfg.condition, Some(dit1d::ConditionConfig::Mlp { .. }));
-                j.encode_start(
-                    &self.gemm,
-                    plan.net_bg,
-                    times.len(),
-                    if conditional && mlp { n } else { 0 },
-                    ds,
-                );
-            }
-            (Net::ChiT(c), NetBufs::ChiT(b)) => {
-                use chi_transformer::Buf;
-                let features: Vec<f32> = times.iter().flat_map(|&t| c.time_features(t)).collect();
-                q.write_buffer(b.get(Buf::TimeFeatures), 0, bytemuck::cast_slice(&features));
-                // One row per (sample, frame): the conditional half's
-                // observations, zeros elsewhere (the null condition).
-                let src = if conditional { cond } else { &[] };
-                let v = padded_condition(src, c.cfg.obs_dim, n * passes * c.cfg.to);
-                q.write_buffer(b.get(Buf::ObsIn), 0, bytemuck::cast_slice(&v));
-                c.encode_start(&self.gemm, plan.net_bg, times.len(), n * passes, ds);
-            }
-            _ => unreachable!("a plan's buffers are its net's"),
-        }
+        let stage = Stage {
+            queue: &self.gpu.queue,
+            gemm: &self.gemm,
+            net_bg: plan.net_bg,
+            cond,
+            n,
+            passes,
+            conditional,
+            times,
+        };
+        self.net.stage(&stage, &*plan.bufs, ds);
     }
 
     /// One network evaluation's dispatches (`eval`: its index in the call,
@@ -1078,14 +827,8 @@ impl CleanDiffuser {
         cond_rows: usize,
         ds: &mut Vec<Dispatch>,
     ) {
-        match &self.net {
-            Net::Mlp(m) => m.encode(&self.gemm, plan.net_bg, plan.rows, ds),
-            Net::Dit(d) => d.encode(&self.gemm, plan.net_bg, plan.rows, eval, ds),
-            Net::Chi(c) => c.encode(&self.gemm, plan.net_bg, plan.rows, eval, ds),
-            Net::Pearce(p) => p.encode(&self.gemm, plan.net_bg, plan.rows, cond_rows, eval, t, ds),
-            Net::Janner(j) => j.encode(&self.gemm, plan.net_bg, plan.rows, eval, ds),
-            Net::ChiT(c) => c.encode(&self.gemm, plan.net_bg, plan.rows, eval, ds),
-        }
+        self.net
+            .encode(&self.gemm, plan.net_bg, plan.rows, eval, t, cond_rows, ds);
     }
 
     /// One backbone evaluation on `x` [n, act] at integer step `k` with
@@ -1117,7 +860,7 @@ impl CleanDiffuser {
         if let Some(cv) = condition {
             check_len("condition", cv, n * bc.cond_dim(), "[n, cond]")?;
         }
-        if let (Net::Mlp(_), NetTime::Float(_)) = (&self.net, t) {
+        if self.net.integer_steps_only() && matches!(t, NetTime::Float(_)) {
             return Err(Error::input("t", "the MLP backbones take integer steps"));
         }
         let plan = self.plan(PlanKey {
@@ -1128,24 +871,22 @@ impl CleanDiffuser {
         })?;
         let mut plan = plan.lock().unwrap();
         let plan = &mut *plan;
-        let (ld_in, ldo, seg, emb) = self.net.io();
+        let Io {
+            ld_in,
+            ld_out: ldo,
+            seg,
+            ..
+        } = self.net.io();
         let mut ds = Vec::new();
         let zeros = vec![0.0; n * bc.cond_dim()];
         let tokens = per / seg;
         // The input rows: the MLP's hold the condition and time embedding
         // beside x (written whole below); DiT's time and condition rows are
         // staged, with their dispatches, like a sample call's.
-        let mut input = match (&self.net, t) {
-            (Net::Mlp(m), NetTime::Int(k)) => {
-                let mut v = self.input_rows(m, condition.unwrap_or(&zeros), n, 1, true);
-                let te = &m.temb[k as usize * emb..(k as usize + 1) * emb];
-                for r in 0..n {
-                    v[r * ld_in + per..r * ld_in + per + emb].copy_from_slice(te);
-                }
-                v
-            }
-            _ => {
-                let cond = condition.unwrap_or(&zeros);
+        let cond = condition.unwrap_or(&zeros);
+        let mut input = match self.net.predict_input(cond, n, t) {
+            Some(v) => v,
+            None => {
                 self.stage_inputs(plan, cond, n, 1, condition.is_some(), &[t], &mut ds);
                 vec![0.0f32; n * tokens * ld_in]
             }
@@ -1155,7 +896,7 @@ impl CleanDiffuser {
         }
         self.gpu
             .queue
-            .write_buffer(plan.bufs.input(), 0, bytemuck::cast_slice(&input));
+            .write_buffer(self.net.input(&*plan.bufs), 0, bytemuck::cast_slice(&input));
         self.encode_eval(plan, 0, t, if condition.is_some() { n } else { 0 }, &mut ds);
         if !plan.recorder.ensure_capacity(ds.len() as u64) {
             self.rebind(plan);
@@ -1164,7 +905,7 @@ impl CleanDiffuser {
         let out = plan.recorder.run(
             &plan.bind_groups,
             &ds,
-            &[(plan.bufs.out(), 0, (rows * ldo * 4) as u64)],
+            &[(self.net.output(&*plan.bufs), 0, (rows * ldo * 4) as u64)],
         )?;
         Ok((0..rows)
             .flat_map(|r| out[r * ldo..r * ldo + seg].to_vec())
@@ -1466,9 +1207,10 @@ impl CleanDiffuser {
             n,
             passes,
             noise_slots: if injected { draws } else { 1 },
-            evals: match self.net {
-                Net::Mlp(_) => 0,
-                _ => prog.evaluations(),
+            evals: if self.net.buffers_per_eval() {
+                prog.evaluations()
+            } else {
+                0
             },
         };
         let plan = self.plan(key)?;
@@ -1526,7 +1268,12 @@ impl CleanDiffuser {
         }
 
         let nn = (n * per) as u32;
-        let (ld_in, ld_out, seg, emb) = self.net.io();
+        let Io {
+            ld_in,
+            ld_out,
+            seg,
+            temb: emb,
+        } = self.net.io();
         let mut draw = 0u32;
         // The slot of the next draw (drawn here when not injected).
         let mut noise = |ds: &mut Vec<Dispatch>| -> u32 {
