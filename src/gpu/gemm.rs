@@ -7,8 +7,9 @@
 //! 2 residual `Y += ...`, 3 Mish). Each family is one WGSL file with one entry point
 //! `main`; the tile shape travels in the parameter record (word 8, `rows`),
 //! and Sg8 also compiles one pipeline per tile height (`override ROWS`).
-//! [`GemmCaps::build_pipelines`] makes an adapter's set, keyed by `rows`;
-//! [`pipeline_key`] reads the key back from a dispatch's parameters.
+//! [`LinearFamily::keys`] names an adapter's set, keyed by `rows` (`Gpu`
+//! compiles each on first use); [`pipeline_key`] reads the key back from a
+//! dispatch's parameters.
 //!
 //! - [`LinearFamily::Sg8`] (`linear_sg8.wgsl`): subgroup broadcast, for CPU
 //!   adapters (lavapipe) whose subgroup size is fixed at 8.
@@ -45,9 +46,10 @@ pub const TILED_SOURCE: &str = concat!(
 );
 
 /// Tile heights `linear_sg8.wgsl` implements (`tile_r12` ...): 12 for a
-/// batch-1 policy of 11 tokens, 24 for its CFG-doubled batch, 32 for
-/// large M (the widest that does not lose to spilled registers).
-pub const SG8_ROWS: [u32; 3] = [12, 24, 32];
+/// batch-1 policy of 11 tokens, 24 for its CFG-doubled batch, 32 and 64
+/// for large M (64 rows amortise each per-lane W load over twice the FMAs
+/// of 32; its spilled accumulators cost less than the loads it saves).
+pub const SG8_ROWS: [u32; 4] = [12, 24, 32, 64];
 
 /// Which linear kernel (WGSL file) an adapter uses.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -81,25 +83,39 @@ impl LinearFamily {
         build(device, layout, file, source, &[])
     }
 
-    /// The family's pipelines keyed by the `rows` of the plans they serve:
-    /// Sg8 one per tile height, Tiled one under both 64 and 16, Portable one
-    /// under 4.
+    /// The keys ([`pipeline_key`]: the `rows` of the plans they serve) of
+    /// the family's pipelines: Sg8 one per tile height, Tiled 64 and 16,
+    /// Portable 4.
+    pub fn keys(self) -> Vec<u32> {
+        match self {
+            LinearFamily::Sg8 => SG8_ROWS.to_vec(),
+            LinearFamily::Tiled => vec![64, 16],
+            LinearFamily::Portable => vec![4],
+        }
+    }
+
+    /// The pipeline for plans with key `key` (one of [`LinearFamily::keys`]).
+    pub fn pipeline(
+        self,
+        device: &wgpu::Device,
+        layout: &wgpu::BindGroupLayout,
+        key: u32,
+    ) -> wgpu::ComputePipeline {
+        match self {
+            LinearFamily::Sg8 => LinearFamily::build_sg8_rows(device, layout, key),
+            LinearFamily::Tiled | LinearFamily::Portable => self.build(device, layout),
+        }
+    }
+
+    /// Every pipeline of the family, keyed as [`LinearFamily::keys`].
     pub fn pipelines(
         self,
         device: &wgpu::Device,
         layout: &wgpu::BindGroupLayout,
     ) -> Vec<(u32, wgpu::ComputePipeline)> {
-        match self {
-            LinearFamily::Sg8 => SG8_ROWS
-                .iter()
-                .map(|&rows| (rows, LinearFamily::build_sg8_rows(device, layout, rows)))
-                .collect(),
-            LinearFamily::Tiled => {
-                let p = self.build(device, layout);
-                vec![(64, p.clone()), (16, p)]
-            }
-            LinearFamily::Portable => vec![(4, self.build(device, layout))],
-        }
+        (self.keys().into_iter())
+            .map(|key| (key, self.pipeline(device, layout, key)))
+            .collect()
     }
 
     /// An Sg8 pipeline for plans with `rows` only (it ignores Params.rows),
@@ -246,7 +262,7 @@ impl LinearPlan {
 }
 
 /// The pipeline a linear dispatch needs, from its parameter words (as made
-/// by [`LinearPlan::params`]): the key [`GemmCaps::build_pipelines`] gave it.
+/// by [`LinearPlan::params`]): one of [`LinearFamily::keys`].
 pub fn pipeline_key(params: &[u32]) -> u32 {
     params[8]
 }
@@ -311,7 +327,8 @@ impl GemmCaps {
 
     /// Every pipeline [`plan`] can ask for on this device, keyed as
     /// [`pipeline_key`] reads them. `layout` is the bind group layout of
-    /// `Kernel::Linear`. On lavapipe the three Sg8 pipelines take 0.2-0.4 s.
+    /// `Kernel::Linear`. On lavapipe the four Sg8 pipelines take 0.5-1 s
+    /// together (the engine compiles each on first use instead).
     pub fn build_pipelines(
         &self,
         device: &wgpu::Device,
@@ -640,14 +657,14 @@ mod tests {
     #[test]
     fn kitchen_plans() {
         // Batch 1 of 11 tokens: 12-row tiles, 24 for its CFG-doubled batch;
-        // large batches: 32-row tiles.
+        // large batches: 64-row tiles.
         let c = caps(wgpu::DeviceType::Cpu, Some((8, 8)), 2);
         assert_eq!(plan(&c, 11, 1080, 360).rows, 12);
         assert_eq!(plan(&c, 22, 1080, 360).rows, 24);
         // 12 tiles on 2 threads: two full workgroups of 6, not 8 + 4.
         assert_eq!(plan(&c, 11, 360, 360).wg_tiles, 6);
-        assert_eq!(plan(&c, 704, 1080, 360).rows, 32);
-        assert_eq!(plan(&c, 1408, 360, 1440).rows, 32);
+        assert_eq!(plan(&c, 704, 1080, 360).rows, 64);
+        assert_eq!(plan(&c, 1408, 360, 1440).rows, 64);
     }
 
     /// Runs `plan` once on the engine's device; returns Y.

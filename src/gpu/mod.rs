@@ -113,7 +113,10 @@ pub struct Gpu {
     pub timestamps: bool,
     pipelines: Vec<(wgpu::ComputePipeline, wgpu::BindGroupLayout)>,
     /// Linear-layer pipelines of this adapter's GEMM family, by tile rows.
-    linear: Vec<(u32, wgpu::ComputePipeline)>,
+    /// The linear family's pipelines by key, each compiled on first use: on
+    /// lavapipe the Sg8 tiles take 0.05-0.5 s each, and a batch-1 policy
+    /// needs one or two of them.
+    linear: Vec<(u32, std::sync::OnceLock<wgpu::ComputePipeline>)>,
     /// The kernel variants this adapter qualifies for (kernels::VARIANTS).
     variants: Vec<((Kernel, u32), wgpu::ComputePipeline)>,
     /// What the GEMM variant choice depends on (see gemm.rs).
@@ -229,7 +232,9 @@ impl Gpu {
         let scope = device.push_error_scope(wgpu::ErrorFilter::Validation);
         let pipelines: Vec<_> = Kernel::ALL.iter().map(|k| k.build(&device)).collect();
         let gemm = gemm::GemmCaps::from_adapter(&info, features, &limits);
-        let linear = gemm.build_pipelines(&device, &pipelines[Kernel::Linear as usize].1);
+        let linear = (gemm.family().keys().into_iter())
+            .map(|key| (key, std::sync::OnceLock::new()))
+            .collect();
         let subgroups = features
             .contains(wgpu::Features::SUBGROUP)
             .then_some((info.subgroup_min_size, info.subgroup_max_size));
@@ -281,8 +286,10 @@ impl Gpu {
     /// The pipeline of `variant` (a linear tile shape) within kernel `k`.
     pub fn pipeline_variant(&self, k: Kernel, variant: u32) -> &wgpu::ComputePipeline {
         if k == Kernel::Linear {
-            if let Some((_, p)) = self.linear.iter().find(|(v, _)| *v == variant) {
-                return p;
+            if let Some((key, p)) = self.linear.iter().find(|(v, _)| *v == variant) {
+                return p.get_or_init(|| {
+                    (self.gemm.family()).pipeline(&self.device, self.layout(k), *key)
+                });
             }
         } else if variant != 0 {
             // Callers ask only for what `has_variant` offered: a variant's
