@@ -51,6 +51,11 @@ def main():
     if a.rounds < 1:
         ap.error("--rounds must be at least 1")
     rows = []
+    peer_file = lambda model: os.path.join(HERE, "results", f"side_by_side_{a.device}_{model}.peer.jsonl")
+    # Each round appends to the peer files: start them empty.
+    for model in a.models.split(","):
+        if os.path.exists(peer_file(model)):
+            os.remove(peer_file(model))
     for rnd in range(a.rounds):
         for model in a.models.split(","):
             before = load1()
@@ -58,8 +63,7 @@ def main():
                               "--batch", a.batches, "--guidance", a.guidances, "--seconds", a.seconds])
             cmd = [sys.executable, os.path.join(HERE, "pytorch_baseline.py"), "--device", a.device,
                    "--models", model, "--batches", a.batches, "--guidances", a.guidances,
-                   "--min-seconds", a.seconds,
-                   "--out", os.path.join(HERE, "results", f"side_by_side_{a.device}_{model}.peer.jsonl")]
+                   "--min-seconds", a.seconds, "--out", peer_file(model), "--append"]
             if a.onnx:
                 cmd.append("--onnx")
             peers = run_lines(cmd)

@@ -13,7 +13,7 @@ struct Params {
     tiles_n: u32,  // ceil(n / columns per tile)
     epilogue: u32, // see activations.wgsl; 2: Y += (+bias)
     wg_tiles: u32, // linear_sg8.wgsl: tiles (busy subgroups) per workgroup, 1..8
-    rows: u32,     // tile height: sg8 12, 24 or 32 (unless ROWS is set); tiled 64 or 16
+    rows: u32,     // tile height: sg8 12, 24, 32 or 64 (unless ROWS is set); tiled 64 or 16
 }
 
 @group(0) @binding(0) var<uniform> p: Params;

@@ -49,9 +49,10 @@ struct Times {
     median: f64,
     p99: f64,
     min: f64,
-    /// Process CPU seconds per call (all threads, llvmpipe's included), where
-    /// the platform reports it: on a shared machine the wall clock also
-    /// counts time other jobs took from us, this does not.
+    /// Process CPU seconds per call, the mean over the timed calls (all
+    /// threads, llvmpipe's included; /proc's 10 ms ticks), where the
+    /// platform reports it: on a shared machine the wall clock also counts
+    /// time other jobs took from us, this does not.
     cpu: Option<f64>,
     iters: usize,
 }

@@ -90,3 +90,27 @@ fn every_layernorm_kernel_matches_the_reference() {
         assert!(seen.contains(&LAYERNORM_SUBGROUP) && seen.contains(&LAYERNORM_SUBGROUP_VEC4));
     }
 }
+
+/// A linear dispatch whose tile key the adapter's GEMM family lacks is a
+/// typed error naming the key, not a panic or a silent fallback; the
+/// recorder stays usable afterwards.
+#[test]
+fn an_unknown_linear_tile_is_an_error() {
+    let gpu = Gpu::new().expect("adapter");
+    let mut rec = Recorder::new(gpu.clone(), 1);
+    rec.ensure_capacity(1);
+    let buf = gpu.upload("x", &[0.0f32; 16]);
+    let bg = gpu.bind(Kernel::Linear, &rec.params, &[&buf, &buf, &buf, &buf]);
+    let mut d = scoreflow::gpu::Dispatch::new(Kernel::Linear, 0, &[1, 1, 1, 1, 4, 1, 0, 1, 7], 1);
+    d.variant = 7; // no family has a 7-row tile
+    let err = rec
+        .run(std::slice::from_ref(&bg), &[d], &[(&buf, 0, 16)])
+        .expect_err("an unknown tile");
+    assert!(err.to_string().contains("key 7"), "{err}");
+    // A valid LayerNorm dispatch on the same recorder still runs.
+    let ab = gpu.upload("affine", &[1.0f32, 1.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0]);
+    let y = gpu.upload("y", &[0.0f32; 16]);
+    let bg = gpu.bind(Kernel::LayerNorm, &rec.params, &[&buf, &ab, &y]);
+    let ln = layernorm(0, 1, 4, 4, 1e-5, layernorm_rows_per_wg(&gpu));
+    rec.run(&[bg], &[ln], &[(&y, 0, 16)]).expect("a valid call");
+}

@@ -112,7 +112,6 @@ pub struct Gpu {
     /// Timestamps can be written between dispatches (profiling).
     pub timestamps: bool,
     pipelines: Vec<(wgpu::ComputePipeline, wgpu::BindGroupLayout)>,
-    /// Linear-layer pipelines of this adapter's GEMM family, by tile rows.
     /// The linear family's pipelines by key, each compiled on first use: on
     /// lavapipe the Sg8 tiles take 0.05-0.5 s each, and a batch-1 policy
     /// needs one or two of them.
@@ -283,14 +282,49 @@ impl Gpu {
         &self.pipelines[k as usize].0
     }
 
-    /// The pipeline of `variant` (a linear tile shape) within kernel `k`.
-    pub fn pipeline_variant(&self, k: Kernel, variant: u32) -> &wgpu::ComputePipeline {
-        if k == Kernel::Linear {
-            if let Some((key, p)) = self.linear.iter().find(|(v, _)| *v == variant) {
-                return p.get_or_init(|| {
-                    (self.gemm.family()).pipeline(&self.device, self.layout(k), *key)
+    /// Compiles the linear pipelines `dispatches` use that are not built
+    /// yet, each under its own error scopes, so a failure is an error that
+    /// names the tile (and is not cached: a later call tries again).
+    pub fn prepare(&self, dispatches: &[Dispatch]) -> Result<()> {
+        for d in dispatches.iter().filter(|d| d.kernel == Kernel::Linear) {
+            let Some((key, slot)) = self.linear.iter().find(|(v, _)| *v == d.variant) else {
+                return Err(Error::Gpu {
+                    during: "linear pipeline choice".into(),
+                    reason: format!("no {:?} pipeline has key {}", self.gemm.family(), d.variant),
+                });
+            };
+            if slot.get().is_some() {
+                continue;
+            }
+            let validation = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
+            let internal = self.device.push_error_scope(wgpu::ErrorFilter::Internal);
+            let pipeline =
+                (self.gemm.family()).pipeline(&self.device, self.layout(Kernel::Linear), *key);
+            let internal = pollster::block_on(internal.pop());
+            let validation = pollster::block_on(validation.pop());
+            if let Some(e) = validation.or(internal) {
+                return Err(Error::Gpu {
+                    during: format!(
+                        "pipeline creation ({:?} linear, key {key})",
+                        self.gemm.family()
+                    ),
+                    reason: e.to_string(),
                 });
             }
+            let _ = slot.set(pipeline);
+        }
+        Ok(())
+    }
+
+    /// The pipeline of `variant` (a linear tile shape) within kernel `k`.
+    /// Linear pipelines are compiled here if [`Gpu::prepare`] did not.
+    pub fn pipeline_variant(&self, k: Kernel, variant: u32) -> &wgpu::ComputePipeline {
+        if k == Kernel::Linear {
+            let (key, p) = (self.linear.iter())
+                .find(|(v, _)| *v == variant)
+                .unwrap_or_else(|| panic!("no linear pipeline has key {variant}"));
+            return p
+                .get_or_init(|| (self.gemm.family()).pipeline(&self.device, self.layout(k), *key));
         } else if variant != 0 {
             // Callers ask only for what `has_variant` offered: a variant's
             // Params differ from the family's own, so no silent fallback.

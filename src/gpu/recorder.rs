@@ -188,6 +188,7 @@ impl Recorder {
             });
         }
         let timer = self.timer.as_ref().filter(|_| timed > 0);
+        gpu.prepare(dispatches)?;
 
         let validation = gpu.device.push_error_scope(wgpu::ErrorFilter::Validation);
         let oom = gpu.device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
