@@ -94,6 +94,15 @@ impl LinearFamily {
         }
     }
 
+    /// The key whose pipeline serves plans with key `key`: Tiled's 64- and
+    /// 16-row plans share one (the tile height is a run-time parameter).
+    pub fn shared_key(self, key: u32) -> u32 {
+        match self {
+            LinearFamily::Tiled => 64,
+            _ => key,
+        }
+    }
+
     /// The pipeline for plans with key `key` (one of [`LinearFamily::keys`]).
     pub fn pipeline(
         self,

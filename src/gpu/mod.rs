@@ -231,7 +231,12 @@ impl Gpu {
         let scope = device.push_error_scope(wgpu::ErrorFilter::Validation);
         let pipelines: Vec<_> = Kernel::ALL.iter().map(|k| k.build(&device)).collect();
         let gemm = gemm::GemmCaps::from_adapter(&info, features, &limits);
-        let linear = (gemm.family().keys().into_iter())
+        let family = gemm.family();
+        let mut shared: Vec<u32> = (family.keys().into_iter())
+            .map(|key| family.shared_key(key))
+            .collect();
+        shared.dedup();
+        let linear = (shared.into_iter())
             .map(|key| (key, std::sync::OnceLock::new()))
             .collect();
         let subgroups = features
@@ -287,7 +292,11 @@ impl Gpu {
     /// names the tile (and is not cached: a later call tries again).
     pub fn prepare(&self, dispatches: &[Dispatch]) -> Result<()> {
         for d in dispatches.iter().filter(|d| d.kernel == Kernel::Linear) {
-            let Some((key, slot)) = self.linear.iter().find(|(v, _)| *v == d.variant) else {
+            let family = self.gemm.family();
+            let wanted = family.shared_key(d.variant);
+            let known = family.keys().contains(&d.variant);
+            let Some((key, slot)) = (self.linear.iter()).find(|(v, _)| known && *v == wanted)
+            else {
                 return Err(Error::Gpu {
                     during: "linear pipeline choice".into(),
                     reason: format!("no {:?} pipeline has key {}", self.gemm.family(), d.variant),
@@ -320,8 +329,9 @@ impl Gpu {
     /// Linear pipelines are compiled here if [`Gpu::prepare`] did not.
     pub fn pipeline_variant(&self, k: Kernel, variant: u32) -> &wgpu::ComputePipeline {
         if k == Kernel::Linear {
+            let wanted = self.gemm.family().shared_key(variant);
             let (key, p) = (self.linear.iter())
-                .find(|(v, _)| *v == variant)
+                .find(|(v, _)| *v == wanted)
                 .unwrap_or_else(|| panic!("no linear pipeline has key {variant}"));
             return p
                 .get_or_init(|| (self.gemm.family()).pipeline(&self.device, self.layout(k), *key));
