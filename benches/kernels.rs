@@ -11,7 +11,8 @@
 //! default 0.2).
 
 use scoreflow::gpu::kernels::{
-    ATTENTION_SG8, ATTENTION_SG8_TOKENS, LAYERNORM_SUBGROUP, LAYERNORM_SUBGROUP_VEC4,
+    ATTENTION_SG8, ATTENTION_SG8_TOKENS, ATTENTION_SG8_VEC4, LAYERNORM_SUBGROUP,
+    LAYERNORM_SUBGROUP_VEC4,
 };
 use scoreflow::gpu::{Dispatch, Gpu, Kernel, Recorder};
 use scoreflow::model::beso_gpt::preset;
@@ -133,7 +134,11 @@ fn main() {
                     (batch * heads * 8) as u64,
                 );
                 dsp.variant = ATTENTION_SG8;
-                cases.push(("attention_sg8", dsp, att_flops, att_bytes));
+                cases.push(("attention_sg8", dsp.clone(), att_flops, att_bytes));
+                if gpu.has_variant(Kernel::Attention, ATTENTION_SG8_VEC4) && hs % 4 == 0 {
+                    dsp.variant = ATTENTION_SG8_VEC4;
+                    cases.push(("attention_sg8_vec4", dsp, att_flops, att_bytes));
+                }
             }
             let ln_params = [m as u32, d as u32, pad4(d) as u32, f(1e-5)];
             let ln_bytes = (2 * m * d * 4) as f64;

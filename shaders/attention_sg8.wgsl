@@ -1,4 +1,4 @@
-// @needs attention_sg8_common.wgsl (prepended by gpu/kernels.rs)
+// @needs attention_common.wgsl attention_sg8_common.wgsl (prepended by gpu/kernels.rs)
 // Multi-head self-attention (causal or not) for at most 16 tokens, any head size,
 // on adapters whose subgroups have exactly 8 lanes (lavapipe). Same Params
 // and bindings as attention.wgsl.
@@ -9,32 +9,6 @@
 // l owns queries l and l + 8 and loads keys and values l and l + 8, one
 // channel at a time, and broadcasts them; the 16 x 16 scores and the
 // softmax stay in registers. Each q, k and v element is loaded once.
-
-// Masked softmax of a query's scores over keys 0..15 (key j counts when
-// j < keys): exp(s - max) / sum, masked keys exactly 0.
-fn softmax(s: array<vec4<f32>, 4>, keys: u32) -> array<vec4<f32>, 4> {
-    let base = vec4<u32>(0u, 1u, 2u, 3u);
-    var m = -3.4028235e38;
-    for (var g = 0u; g < 4u; g++) {
-        let keep = base + 4u * g < vec4<u32>(keys);
-        let v = select(vec4<f32>(-3.4028235e38), s[g], keep);
-        m = max(m, max(max(v.x, v.y), max(v.z, v.w)));
-    }
-    var e: array<vec4<f32>, 4>;
-    var sum = 0.0;
-    for (var g = 0u; g < 4u; g++) {
-        let keep = base + 4u * g < vec4<u32>(keys);
-        e[g] = select(vec4<f32>(0.0), exp(s[g] - m), keep);
-        sum += e[g].x;
-        sum += e[g].y;
-        sum += e[g].z;
-        sum += e[g].w;
-    }
-    for (var g = 0u; g < 4u; g++) {
-        e[g] = e[g] / sum;
-    }
-    return e;
-}
 
 @compute @workgroup_size(64)
 fn main(

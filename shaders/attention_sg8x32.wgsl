@@ -1,4 +1,4 @@
-// @needs attention_sg8_common.wgsl (prepended by gpu/kernels.rs)
+// @needs attention_common.wgsl attention_sg8_common.wgsl (prepended by gpu/kernels.rs)
 // Multi-head self-attention (causal or not) for 17 to 32 tokens on
 // adapters whose subgroups have exactly 8 lanes (lavapipe): the 32-token
 // form of attention_sg8.wgsl (same Params and bindings), for DiT planners'

@@ -2,6 +2,27 @@
 
 use std::path::Path;
 
+/// `// @needs a.wgsl b.wgsl` on the first line: the engine builds this file
+/// after those (gpu/gemm.rs, gpu/kernels.rs), so validate them together. A
+/// needed file may need another in turn (linear_sg8 <- linear_epilogue <-
+/// activations).
+fn with_needs(dir: &Path, src: &str) -> String {
+    let mut out = String::new();
+    if let Some(needed) = src
+        .lines()
+        .next()
+        .and_then(|l| l.strip_prefix("// @needs "))
+    {
+        for name in needed
+            .split_whitespace()
+            .take_while(|w| w.ends_with(".wgsl"))
+        {
+            out += &with_needs(dir, &std::fs::read_to_string(dir.join(name)).unwrap());
+        }
+    }
+    out + src
+}
+
 #[test]
 fn every_wgsl_file_validates() {
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("shaders");
@@ -11,21 +32,7 @@ fn every_wgsl_file_validates() {
         if path.extension().and_then(|e| e.to_str()) != Some("wgsl") {
             continue;
         }
-        let mut src = std::fs::read_to_string(&path).unwrap();
-        // `// @needs a.wgsl` on the first line: the engine builds this file
-        // after that one (gpu/gemm.rs), so validate the two together.
-        // A needed file may need another in turn (linear_sg8 <- linear_epilogue
-        // <- activations).
-        let mut head = src.clone();
-        while let Some(needed) = head
-            .lines()
-            .next()
-            .and_then(|l| l.strip_prefix("// @needs "))
-        {
-            let needed = needed.split_whitespace().next().unwrap();
-            head = std::fs::read_to_string(dir.join(needed)).unwrap();
-            src = head.clone() + &src;
-        }
+        let src = with_needs(&dir, &std::fs::read_to_string(&path).unwrap());
         let module = naga::front::wgsl::parse_str(&src)
             .unwrap_or_else(|e| panic!("{}: {}", path.display(), e.emit_to_string(&src)));
         naga::valid::Validator::new(

@@ -102,6 +102,15 @@ pub const VARIANTS: &[Variant] = &[
     },
     Variant {
         kernel: Kernel::Attention,
+        variant: ATTENTION_SG8_VEC4,
+        file: "attention_sg8v4.wgsl",
+        source: concat!(
+            include_str!("../../shaders/attention_sg8_common.wgsl"),
+            include_str!("../../shaders/attention_sg8v4.wgsl")
+        ),
+    },
+    Variant {
+        kernel: Kernel::Attention,
         variant: ATTENTION_SG8X32,
         file: "attention_sg8x32.wgsl",
         source: concat!(
@@ -178,6 +187,20 @@ pub const ATTENTION_SG8_TOKENS: usize = 16;
 /// Attention for at most [`ATTENTION_SG8X32_TOKENS`] tokens, subgroups of exactly 8.
 pub const ATTENTION_SG8X32: u32 = 2;
 pub const ATTENTION_SG8X32_TOKENS: usize = 32;
+/// [`ATTENTION_SG8`] with vec4 loads and stores (bitwise the same results),
+/// for head sizes, d and row strides multiples of 4.
+pub const ATTENTION_SG8_VEC4: u32 = 3;
+
+/// [`ATTENTION_SG8`], or [`ATTENTION_SG8_VEC4`] where the adapter has it
+/// (`vec4`) and the dispatch's record (attention_common.wgsl's Params:
+/// head_size, ld_qkv, ld_y, d at words 3..=6) is 4-aligned.
+pub fn attention_sg8(params: &[u32], vec4: bool) -> u32 {
+    if vec4 && params[3..=6].iter().all(|w| w.is_multiple_of(4)) {
+        ATTENTION_SG8_VEC4
+    } else {
+        ATTENTION_SG8
+    }
+}
 /// Conv1d with stride 1 and at most [`CONV1D_SG8_TAPS`] taps, and the
 /// k=4 stride-2 pad-1 ConvTranspose1d, subgroups of exactly 8.
 pub const CONV1D_SG8: u32 = 1;

@@ -131,14 +131,15 @@ pub struct BesoGpt {
     ln_rows_per_wg: Option<u32>,
     /// The 8-lane subgroup attention kernels run here (up to 16 / 32 tokens).
     attention_sg8: bool,
+    attention_sg8_vec4: bool,
     attention_sg8x32: bool,
 }
 
 use super::{Activations, ChunkInputs, Dims, EvalArgs, Network};
 use crate::diffusion::coeffs::{karras_precond, ln_cr};
 use crate::gpu::kernels::{
-    layernorm, layernorm_rows_per_wg, ATTENTION_SG8, ATTENTION_SG8X32, ATTENTION_SG8X32_TOKENS,
-    ATTENTION_SG8_TOKENS,
+    attention_sg8, layernorm, layernorm_rows_per_wg, ATTENTION_SG8, ATTENTION_SG8X32,
+    ATTENTION_SG8X32_TOKENS, ATTENTION_SG8_TOKENS, ATTENTION_SG8_VEC4,
 };
 use crate::gpu::{Dispatch, Gpu, Kernel};
 use crate::weights::ModelFile;
@@ -302,6 +303,7 @@ impl BesoGpt {
             // At least 64 / (largest subgroup) subgroups share a workgroup.
             ln_rows_per_wg: layernorm_rows_per_wg(gpu),
             attention_sg8: gpu.has_variant(Kernel::Attention, ATTENTION_SG8),
+            attention_sg8_vec4: gpu.has_variant(Kernel::Attention, ATTENTION_SG8_VEC4),
             attention_sg8x32: gpu.has_variant(Kernel::Attention, ATTENTION_SG8X32),
         })
     }
@@ -525,7 +527,7 @@ impl Network for BesoGpt {
             );
             // One (row, head) per 8-lane subgroup, up to 16 or 32 tokens.
             let variant = if self.attention_sg8 && tokens <= ATTENTION_SG8_TOKENS {
-                Some(ATTENTION_SG8)
+                Some(attention_sg8(&attention.params, self.attention_sg8_vec4))
             } else if self.attention_sg8x32 && tokens <= ATTENTION_SG8X32_TOKENS {
                 Some(ATTENTION_SG8X32)
             } else {

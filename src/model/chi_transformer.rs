@@ -26,8 +26,8 @@ use super::dit1d::{self, pad4, TimeEmbedding};
 use crate::cd::sde::NetTime;
 use crate::gpu::gemm::{GemmCaps, Linear};
 use crate::gpu::kernels::{
-    layernorm, layernorm_rows_per_wg, ATTENTION_SG8, ATTENTION_SG8X32, ATTENTION_SG8X32_TOKENS,
-    ATTENTION_SG8_TOKENS,
+    attention_sg8, layernorm, layernorm_rows_per_wg, ATTENTION_SG8, ATTENTION_SG8X32,
+    ATTENTION_SG8X32_TOKENS, ATTENTION_SG8_TOKENS, ATTENTION_SG8_VEC4,
 };
 use crate::gpu::{Dispatch, Gpu, Kernel};
 use crate::weights::{Expected, ModelFile};
@@ -282,6 +282,7 @@ pub struct ChiTransformer {
     norms: Vec<wgpu::Buffer>,
     ln_rows_per_wg: Option<u32>,
     attention_sg8: bool,
+    attention_sg8_vec4: bool,
     attention_sg8x32: bool,
 }
 
@@ -493,6 +494,7 @@ impl ChiTransformer {
             norms,
             ln_rows_per_wg: layernorm_rows_per_wg(gpu),
             attention_sg8: gpu.has_variant(Kernel::Attention, ATTENTION_SG8),
+            attention_sg8_vec4: gpu.has_variant(Kernel::Attention, ATTENTION_SG8_VEC4),
             attention_sg8x32: gpu.has_variant(Kernel::Attention, ATTENTION_SG8X32),
             cfg,
         })
@@ -716,7 +718,7 @@ impl ChiTransformer {
                     (rows * c.nhead * c.ta) as u64,
                 );
                 let variant = if self.attention_sg8 && c.ta <= ATTENTION_SG8_TOKENS {
-                    Some(ATTENTION_SG8)
+                    Some(attention_sg8(&att.params, self.attention_sg8_vec4))
                 } else if self.attention_sg8x32 && c.ta <= ATTENTION_SG8X32_TOKENS {
                     Some(ATTENTION_SG8X32)
                 } else {
