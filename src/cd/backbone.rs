@@ -48,6 +48,18 @@ pub struct Stage<'a> {
     pub times: &'a [NetTime],
 }
 
+impl Stage<'_> {
+    fn write(&self, buf: &wgpu::Buffer, v: &[f32]) {
+        self.queue.write_buffer(buf, 0, bytemuck::cast_slice(v));
+    }
+
+    /// Writes every evaluation's time features, in order, to `buf`.
+    fn write_times(&self, buf: &wgpu::Buffer, features: impl Fn(NetTime) -> Vec<f32>) {
+        let v: Vec<f32> = self.times.iter().flat_map(|&t| features(t)).collect();
+        self.write(buf, &v);
+    }
+}
+
 /// One architecture as the sampler drives it; `Bufs` are a plan's
 /// activation buffers.
 pub trait Backbone: Send + Sync + 'static {
@@ -277,7 +289,7 @@ impl Backbone for CdMlp {
     }
     fn stage(&self, s: &Stage, b: &MlpBuffers, _ds: &mut Vec<Dispatch>) {
         let v = self.input_rows(s.cond, s.n, s.passes, s.conditional);
-        s.queue.write_buffer(&b.input, 0, bytemuck::cast_slice(&v));
+        s.write(&b.input, &v);
     }
     fn encode(
         &self,
@@ -351,38 +363,24 @@ impl Backbone for Dit1d {
     }
     fn stage(&self, s: &Stage, b: &DitBuffers, ds: &mut Vec<Dispatch>) {
         use dit1d::Buf;
-        let features: Vec<f32> = s
-            .times
-            .iter()
-            .flat_map(|&t| self.time_features(t))
-            .collect();
         let target = match self.cfg.timestep_emb_type {
             // Positional: the features are the embedding.
             dit1d::TimeEmbedding::Positional => Buf::Time,
             dit1d::TimeEmbedding::Fourier => Buf::TimeFeatures,
         };
-        s.queue
-            .write_buffer(b.get(target), 0, bytemuck::cast_slice(&features));
+        s.write_times(b.get(target), |t| self.time_features(t));
         let ld = dit1d::pad4(self.cfg.emb_dim);
         let padded = |w: usize| padded_condition(s.cond, w, s.n);
         match (&self.cfg.condition, s.conditional) {
-            (Some(ConditionConfig::Mlp { in_dim, .. }), true) => s.queue.write_buffer(
-                b.get(Buf::CondIn),
-                0,
-                bytemuck::cast_slice(&padded(*in_dim)),
-            ),
-            (Some(ConditionConfig::Identity), true) => s.queue.write_buffer(
-                b.get(Buf::Cond),
-                0,
-                bytemuck::cast_slice(&padded(self.cfg.emb_dim)),
-            ),
+            (Some(ConditionConfig::Mlp { in_dim, .. }), true) => {
+                s.write(b.get(Buf::CondIn), &padded(*in_dim))
+            }
+            (Some(ConditionConfig::Identity), true) => {
+                s.write(b.get(Buf::Cond), &padded(self.cfg.emb_dim))
+            }
             // Unconditional rows are zeros (the null condition); a plan
             // may have held conditional rows on an earlier call.
-            _ => s.queue.write_buffer(
-                b.get(Buf::Cond),
-                0,
-                bytemuck::cast_slice(&vec![0.0f32; s.n * ld]),
-            ),
+            _ => s.write(b.get(Buf::Cond), &vec![0.0f32; s.n * ld]),
         }
         let mlp = matches!(self.cfg.condition, Some(ConditionConfig::Mlp { .. }));
         self.encode_start(
@@ -446,19 +444,12 @@ impl Backbone for ChiUnet1d {
     }
     fn stage(&self, s: &Stage, b: &ChiBuffers, ds: &mut Vec<Dispatch>) {
         use chi_unet::Buf;
-        let features: Vec<f32> = s
-            .times
-            .iter()
-            .flat_map(|&t| self.time_features(t))
-            .collect();
-        s.queue
-            .write_buffer(b.get(Buf::TimeFeatures), 0, bytemuck::cast_slice(&features));
+        s.write_times(b.get(Buf::TimeFeatures), |t| self.time_features(t));
         // Every row's observations (zeros on the unconditional half and for
         // an unconditional call: the null condition).
         let src = if s.conditional { s.cond } else { &[] };
         let v = padded_condition(src, self.cfg.cond_dim(), s.n * s.passes);
-        s.queue
-            .write_buffer(b.get(Buf::CondIn), 0, bytemuck::cast_slice(&v));
+        s.write(b.get(Buf::CondIn), &v);
         self.encode_start(s.gemm, s.net_bg, s.times.len(), s.n * s.passes, ds);
     }
     fn encode(
@@ -512,18 +503,11 @@ impl Backbone for PearceMlp {
     }
     fn stage(&self, s: &Stage, b: &PearceBuffers, ds: &mut Vec<Dispatch>) {
         use pearce_mlp::Buf;
-        let features: Vec<f32> = s
-            .times
-            .iter()
-            .flat_map(|&t| self.time_features(t))
-            .collect();
-        s.queue
-            .write_buffer(b.get(Buf::TimeFeatures), 0, bytemuck::cast_slice(&features));
+        s.write_times(b.get(Buf::TimeFeatures), |t| self.time_features(t));
         // The conditional samples' frames, one row per frame.
         let src = if s.conditional { s.cond } else { &[] };
         let v = padded_condition(src, self.cfg.obs_dim, s.n * self.cfg.to);
-        s.queue
-            .write_buffer(b.get(Buf::CondIn), 0, bytemuck::cast_slice(&v));
+        s.write(b.get(Buf::CondIn), &v);
         let cond_rows = if s.conditional { s.n } else { 0 };
         self.encode_start(s.gemm, s.net_bg, s.times.len(), cond_rows, ds);
     }
@@ -578,16 +562,7 @@ impl Backbone for JannerUnet1d {
     }
     fn stage(&self, s: &Stage, b: &JannerBuffers, ds: &mut Vec<Dispatch>) {
         use janner_unet::Buf;
-        let features: Vec<f32> = s
-            .times
-            .iter()
-            .flat_map(|&t| self.time_features(t))
-            .collect();
-        s.queue.write_buffer(
-            b.get(self.time_target()),
-            0,
-            bytemuck::cast_slice(&features),
-        );
+        s.write_times(b.get(self.time_target()), |t| self.time_features(t));
         // Every row's condition embedding starts at zero (the null
         // condition, and the unconditional half); the conditional rows then
         // get the condition or the condition MLP's output.
@@ -600,13 +575,11 @@ impl Backbone for JannerUnet1d {
             }
             (Some(ConditionConfig::Mlp { .. }), true) => {
                 let v = padded_condition(s.cond, cd, s.n);
-                s.queue
-                    .write_buffer(b.get(Buf::CondIn), 0, bytemuck::cast_slice(&v));
+                s.write(b.get(Buf::CondIn), &v);
             }
             _ => {}
         }
-        s.queue
-            .write_buffer(b.get(Buf::Cond), 0, bytemuck::cast_slice(&rows_v));
+        s.write(b.get(Buf::Cond), &rows_v);
         let mlp = matches!(self.cfg.condition, Some(ConditionConfig::Mlp { .. }));
         let cond_rows = if s.conditional && mlp { s.n } else { 0 };
         self.encode_start(s.gemm, s.net_bg, s.times.len(), cond_rows, ds);
@@ -662,19 +635,12 @@ impl Backbone for ChiTransformer {
     }
     fn stage(&self, s: &Stage, b: &ChiTransformerBuffers, ds: &mut Vec<Dispatch>) {
         use chi_transformer::Buf;
-        let features: Vec<f32> = s
-            .times
-            .iter()
-            .flat_map(|&t| self.time_features(t))
-            .collect();
-        s.queue
-            .write_buffer(b.get(Buf::TimeFeatures), 0, bytemuck::cast_slice(&features));
+        s.write_times(b.get(Buf::TimeFeatures), |t| self.time_features(t));
         // One row per (sample, frame): the conditional half's observations,
         // zeros elsewhere (the null condition).
         let src = if s.conditional { s.cond } else { &[] };
         let v = padded_condition(src, self.cfg.obs_dim, s.n * s.passes * self.cfg.to);
-        s.queue
-            .write_buffer(b.get(Buf::ObsIn), 0, bytemuck::cast_slice(&v));
+        s.write(b.get(Buf::ObsIn), &v);
         self.encode_start(s.gemm, s.net_bg, s.times.len(), s.n * s.passes, ds);
     }
     fn encode(
