@@ -210,16 +210,6 @@ fn bind(gpu: &Gpu, layout: &wgpu::BindGroupLayout, p: &Problem, family: LinearFa
     }
 }
 
-/// CPU seconds this process (all its threads, llvmpipe's included) has used,
-/// from /proc (Linux; None elsewhere). Other jobs on a shared machine slow
-/// the wall clock but not this, so GFLOP per CPU-second is load-independent.
-fn cpu_seconds() -> Option<f64> {
-    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
-    let fields: Vec<&str> = stat.rsplit_once(')')?.1.split_whitespace().collect();
-    let ticks: f64 = fields.get(11)?.parse::<f64>().ok()? + fields.get(12)?.parse::<f64>().ok()?;
-    Some(ticks / 100.0) // USER_HZ
-}
-
 /// Runs `reps` dispatches in one pass and one submit; returns the seconds
 /// from submit to completion.
 fn run(
@@ -546,13 +536,13 @@ fn main() {
             let t1 = run(gpu, &pp.pipeline, &bound, inv, 1);
             let reps = ((seconds / t1) as usize).clamp(1, 500);
             let mut best = f64::INFINITY;
-            let cpu0 = cpu_seconds();
+            let cpu0 = scoreflow::bench::process_cpu_seconds();
             for _ in 0..runs.max(1) {
                 best = best.min(run(gpu, &pp.pipeline, &bound, inv, reps) / reps as f64);
             }
             // CPU seconds per dispatch (all threads): on a shared machine the
             // wall clock also counts other jobs, this does not.
-            let cpu = match (cpu0, cpu_seconds()) {
+            let cpu = match (cpu0, scoreflow::bench::process_cpu_seconds()) {
                 (Some(a), Some(b)) if b > a => (b - a) / (reps * runs.max(1)) as f64,
                 _ => 0.0,
             };

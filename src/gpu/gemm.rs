@@ -86,11 +86,11 @@ impl LinearFamily {
     /// The keys ([`pipeline_key`]: the `rows` of the plans they serve) of
     /// the family's pipelines: Sg8 one per tile height, Tiled 64 and 16,
     /// Portable 4.
-    pub fn keys(self) -> Vec<u32> {
+    pub fn keys(self) -> &'static [u32] {
         match self {
-            LinearFamily::Sg8 => SG8_ROWS.to_vec(),
-            LinearFamily::Tiled => vec![64, 16],
-            LinearFamily::Portable => vec![4],
+            LinearFamily::Sg8 => &SG8_ROWS,
+            LinearFamily::Tiled => &[64, 16],
+            LinearFamily::Portable => &[4],
         }
     }
 
@@ -122,8 +122,8 @@ impl LinearFamily {
         device: &wgpu::Device,
         layout: &wgpu::BindGroupLayout,
     ) -> Vec<(u32, wgpu::ComputePipeline)> {
-        (self.keys().into_iter())
-            .map(|key| (key, self.pipeline(device, layout, key)))
+        (self.keys().iter())
+            .map(|&key| (key, self.pipeline(device, layout, key)))
             .collect()
     }
 

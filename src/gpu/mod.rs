@@ -232,8 +232,8 @@ impl Gpu {
         let pipelines: Vec<_> = Kernel::ALL.iter().map(|k| k.build(&device)).collect();
         let gemm = gemm::GemmCaps::from_adapter(&info, features, &limits);
         let family = gemm.family();
-        let mut shared: Vec<u32> = (family.keys().into_iter())
-            .map(|key| family.shared_key(key))
+        let mut shared: Vec<u32> = (family.keys().iter())
+            .map(|&key| family.shared_key(key))
             .collect();
         shared.dedup();
         let linear = (shared.into_iter())
