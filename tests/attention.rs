@@ -2,20 +2,10 @@
 //! reference, causal and not, at several head sizes and token counts; the
 //! two give bitwise the same result (the same fma chain per output).
 
+mod common;
+use common::reference::uniform as fill;
 use scoreflow::gpu::kernels::{ATTENTION_SG8, ATTENTION_SG8_VEC4};
 use scoreflow::gpu::{Dispatch, Gpu, Kernel, Recorder};
-
-fn fill(seed: u64, n: usize) -> Vec<f32> {
-    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-    (0..n)
-        .map(|_| {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            (s >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0
-        })
-        .collect()
-}
 
 #[test]
 fn vec4_attention_matches_the_scalar_kernel_bitwise() {

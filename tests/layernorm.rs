@@ -3,21 +3,16 @@
 //! multiples of 4, row strides with padding, and row counts that leave
 //! workgroups part-full. Padding past d in each output row is left as it was.
 
+mod common;
+use common::reference::uniform;
 use scoreflow::gpu::kernels::{
     layernorm, layernorm_rows_per_wg, LAYERNORM_SUBGROUP, LAYERNORM_SUBGROUP_VEC4,
 };
 use scoreflow::gpu::{Gpu, Kernel, Recorder};
 
+/// Uniform values in [-1, 1) plus `offset`.
 fn fill(seed: u64, n: usize, offset: f32) -> Vec<f32> {
-    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-    (0..n)
-        .map(|_| {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            ((s >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0) + offset
-        })
-        .collect()
+    uniform(seed, n).into_iter().map(|v| v + offset).collect()
 }
 
 #[test]

@@ -20,6 +20,12 @@ impl Rng {
     }
 }
 
+/// `n` values uniform in [-1, 1) from a hashed `seed` (any seed, 0 included).
+pub fn uniform(seed: u64, n: usize) -> Vec<f32> {
+    let mut r = Rng(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1);
+    (0..n).map(|_| r.next()).collect()
+}
+
 /// A model file of `backbone` (under a continuous SDE) with every tensor it
 /// expects drawn as `init(name, shape, r)`, r uniform in [-1, 1).
 pub fn random_model(
