@@ -113,7 +113,11 @@ fn converter_rejects_bad_configs() {
         ),
         (
             "cd-diff",
-            Box::new(|j| j["diffusion"]["class"] = "EDM".into()),
+            Box::new(|j| {
+                // EDM's own kwargs: the SDE's predict_noise etc. are not its arguments.
+                j["diffusion"]["class"] = "EDM".into();
+                j["diffusion"]["kwargs"] = serde_json::json!({"ema_rate": 0.995});
+            }),
             "DVInvMlp embed integer steps",
         ),
         (

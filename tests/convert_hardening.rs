@@ -622,3 +622,108 @@ fn cd_bounds_shape_must_fit_one_sample() {
     );
     convert_cleandiffuser(&dir, &o).unwrap();
 }
+
+#[test]
+fn cd_unknown_net_and_cond_kwargs_are_errors() {
+    let o = CdOverrides::default();
+    let files = &["state_dict.safetensors", "invdyn.safetensors"];
+    type Edit = Box<dyn Fn(&mut Value)>;
+    let cases: Vec<(&str, &str, Edit, &str)> = vec![
+        (
+            "netkw",
+            "dd_small",
+            Box::new(|m| m["net"]["kwargs"]["n_head"] = json!(3)),
+            "net.kwargs.n_head is not an argument of DiT1d",
+        ),
+        (
+            "condkw",
+            "dd_small",
+            Box::new(|m| m["cond"]["kwargs"]["activation"] = json!("SiLU")),
+            "cond.kwargs.activation is not an argument of MLPCondition",
+        ),
+        (
+            "invdynkw",
+            "dd_small",
+            Box::new(|m| m["invdyn"]["hidden"] = json!(64)),
+            "invdyn.hidden is not an argument of MlpInvDynamic",
+        ),
+        (
+            "mlpparams",
+            "idql_small",
+            Box::new(|m| m["net"]["kwargs"]["timestep_emb_params"] = json!({"max_positions": 100})),
+            "timestep_emb_params",
+        ),
+        (
+            "edmxmin",
+            "edm_dit_small",
+            Box::new(|m| m["diffusion"]["kwargs"]["x_min"] = json!(-1.0)),
+            "diffusion.kwargs.x_min is not an argument of EDM",
+        ),
+        (
+            "classifier",
+            "idql_small",
+            Box::new(|m| m["diffusion"]["kwargs"]["classifier"] = json!("CumRewClassifier")),
+            "classifier guidance is not supported",
+        ),
+        (
+            "ddpmparams",
+            "dp_dit_small",
+            Box::new(|m| m["diffusion"]["kwargs"]["beta_schedule_params"] = json!({"s": 0.01})),
+            "beta_schedule_params",
+        ),
+        (
+            "rfdisc",
+            "rf_dit_small",
+            Box::new(|m| m["diffusion"]["kwargs"]["discretization"] = json!("sigmoid")),
+            "discretization",
+        ),
+    ];
+    for (tag, name, edit, want) in cases {
+        let present: Vec<&str> = files
+            .iter()
+            .copied()
+            .filter(|f| cd_fixture(name).join(f).is_file())
+            .collect();
+        let dir = cd_run(tag, name, &present, edit);
+        let e = err_text(convert_cleandiffuser(&dir, &o));
+        assert!(e.contains(want), "{tag}: {e}");
+    }
+}
+
+#[test]
+fn cd_mlp_condition_act_defaults_to_upstreams_leaky_relu() {
+    // DiffuserLite builds MLPCondition(1, emb, hidden_dims=[emb]) with no act.
+    let dir = cd_run(
+        "noact",
+        "dd_small",
+        &["state_dict.safetensors", "invdyn.safetensors"],
+        |m| {
+            m["cond"]["kwargs"].as_object_mut().unwrap().remove("act");
+        },
+    );
+    let (meta, _) = convert_cleandiffuser(&dir, &CdOverrides::default()).unwrap();
+    let text = meta.config.to_string();
+    assert!(text.contains("\"act\":\"LeakyReLU\""), "{text}");
+}
+
+#[test]
+fn cd_invdyn_weights_without_an_entry_are_an_error() {
+    let dir = cd_run(
+        "invdynnoentry",
+        "dd_small",
+        &["state_dict.safetensors", "invdyn_ckpt_latest.pt"],
+        |m| {
+            m.as_object_mut().unwrap().remove("invdyn");
+        },
+    );
+    let e = err_text(convert_cleandiffuser(&dir, &CdOverrides::default()));
+    assert_has(
+        &e,
+        &[
+            "invdyn_ckpt_latest.pt",
+            "no `invdyn` entry",
+            "o_dim",
+            "to convert the planner alone",
+        ],
+    );
+}

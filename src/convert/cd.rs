@@ -29,6 +29,170 @@ use std::path::{Path, PathBuf};
 /// upstream's `MlpInvDynamic.save` (`torch.save(mlp.state_dict())`).
 pub const INVDYN_FILES: &[&str] = &["invdyn.safetensors", "invdyn_ckpt_latest.pt"];
 
+/// Every keyword argument of upstream's constructor `class` (a backbone,
+/// condition or diffusion class), or `None` for a class scoreflow lacks.
+/// Upstream rejects any other keyword (TypeError), so one here must not
+/// silently become its default: a misspelt `n_heads` or `act` would run
+/// another network.
+pub fn upstream_kwargs(class: &str) -> Option<&'static [&'static str]> {
+    Some(match class {
+        "IDQLMlp" => &[
+            "obs_dim",
+            "act_dim",
+            "emb_dim",
+            "hidden_dim",
+            "n_blocks",
+            "dropout",
+            "timestep_emb_type",
+            "timestep_emb_params",
+        ],
+        "DQLMlp" => &[
+            "obs_dim",
+            "act_dim",
+            "emb_dim",
+            "timestep_emb_type",
+            "timestep_emb_params",
+        ],
+        "DVInvMlp" => &[
+            "obs_dim",
+            "act_dim",
+            "emb_dim",
+            "hidden_dim",
+            "timestep_emb_type",
+            "timestep_emb_params",
+        ],
+        "DiT1d" => &[
+            "in_dim",
+            "emb_dim",
+            "d_model",
+            "n_heads",
+            "depth",
+            "dropout",
+            "timestep_emb_type",
+            "timestep_emb_params",
+        ],
+        "ChiUNet1d" => &[
+            "act_dim",
+            "obs_dim",
+            "To",
+            "model_dim",
+            "emb_dim",
+            "kernel_size",
+            "cond_predict_scale",
+            "obs_as_global_cond",
+            "dim_mult",
+            "timestep_emb_type",
+            "timestep_emb_params",
+        ],
+        "PearceMlp" => &[
+            "act_dim",
+            "To",
+            "timestep_emb_type",
+            "emb_dim",
+            "hidden_dim",
+            "timestep_emb_params",
+        ],
+        "JannerUNet1d" => &[
+            "in_dim",
+            "model_dim",
+            "emb_dim",
+            "kernel_size",
+            "dim_mult",
+            "norm_type",
+            "attention",
+            "timestep_emb_type",
+            "timestep_emb_params",
+        ],
+        "ChiTransformer" => &[
+            "act_dim",
+            "obs_dim",
+            "Ta",
+            "To",
+            "d_model",
+            "nhead",
+            "num_layers",
+            "p_drop_emb",
+            "p_drop_attn",
+            "n_cond_layers",
+            "timestep_emb_type",
+            "timestep_emb_params",
+        ],
+        "IdentityCondition" => &["dropout"],
+        "MLPCondition" => &["in_dim", "out_dim", "hidden_dims", "act", "dropout"],
+        "PearceObsCondition" => &["obs_dim", "emb_dim", "flatten", "dropout"],
+        "DiscreteDiffusionSDE" | "ContinuousDiffusionSDE" => &[
+            "nn_diffusion",
+            "nn_condition",
+            "fix_mask",
+            "loss_weight",
+            "classifier",
+            "grad_clip_norm",
+            "ema_rate",
+            "optim_params",
+            "epsilon",
+            "diffusion_steps",
+            "discretization",
+            "noise_schedule",
+            "noise_schedule_params",
+            "x_max",
+            "x_min",
+            "predict_noise",
+            "device",
+        ],
+        "ContinuousRectifiedFlow" => &[
+            "nn_diffusion",
+            "nn_condition",
+            "fix_mask",
+            "loss_weight",
+            "classifier",
+            "grad_clip_norm",
+            "ema_rate",
+            "optim_params",
+            "diffusion_steps",
+            "discretization",
+            "x_max",
+            "x_min",
+            "device",
+        ],
+        "EDM" => &[
+            "nn_diffusion",
+            "nn_condition",
+            "fix_mask",
+            "loss_weight",
+            "classifier",
+            "grad_clip_norm",
+            "diffusion_steps",
+            "ema_rate",
+            "optim_params",
+            "sigma_data",
+            "sigma_min",
+            "sigma_max",
+            "rho",
+            "P_mean",
+            "P_std",
+            "device",
+        ],
+        "DDPM" => &[
+            "nn_diffusion",
+            "nn_condition",
+            "fix_mask",
+            "loss_weight",
+            "classifier",
+            "grad_clip_norm",
+            "diffusion_steps",
+            "ema_rate",
+            "optim_params",
+            "x_max",
+            "x_min",
+            "predict_noise",
+            "beta_schedule",
+            "beta_schedule_params",
+            "device",
+        ],
+        _ => return None,
+    })
+}
+
 /// Diffusion settings to take instead of model.json's (a case may sample
 /// the weights through another `DiscreteDiffusionSDE`), and call defaults.
 #[derive(Clone, Debug, Default)]
@@ -127,6 +291,24 @@ pub fn convert_cleandiffuser(
     let cond = str_at("cond.class")?.unwrap_or_default();
     let diffusion_class = str_at("diffusion.class")?.unwrap_or_default();
     let pipeline = str_at("pipeline")?;
+    // Each class's kwargs are its constructor's (an unknown class is
+    // reported below, where the class is matched).
+    for (k, class) in [
+        ("net", &net_class),
+        ("cond", &cond),
+        ("diffusion", &diffusion_class),
+    ] {
+        let (Some(allowed), Some(kwargs)) = (upstream_kwargs(class), mj[k]["kwargs"].as_object())
+        else {
+            continue;
+        };
+        if let Some(name) = kwargs.keys().find(|n| !allowed.contains(&n.as_str())) {
+            return Err(bad(format!(
+                "{k}.kwargs.{name} is not an argument of {class}: expected one of {}",
+                allowed.join(", ")
+            )));
+        }
+    }
     // model.json's top-level `horizon`: `what` says what it counts.
     let horizon_at = |what: &str| -> Result<Option<usize>> {
         match &mj["horizon"] {
@@ -227,7 +409,8 @@ pub fn convert_cleandiffuser(
                 }
                 let hidden_dims = usize_list_kw("cond", "hidden_dims", &[])?;
                 let act = match kw("cond", "act") {
-                    None => "ReLU".to_string(),
+                    // Upstream's default, act=nn.LeakyReLU() (DiffuserLite relies on it).
+                    None => "LeakyReLU".to_string(),
                     Some(v) => v
                         .as_str()
                         .map(|s| s.trim_start_matches("nn.").trim_end_matches("()").to_string())
@@ -260,6 +443,7 @@ pub fn convert_cleandiffuser(
                     )));
                 }
             }
+            time_embedding()?; // its timestep_emb_params
             if !cond.is_empty() && cond != "IdentityCondition" {
                 return Err(bad(format!(
                     "condition class {cond:?} is not supported with {net_class}: expected IdentityCondition"
@@ -448,54 +632,31 @@ pub fn convert_cleandiffuser(
             )))
         }
     };
-    if matches!(
-        sde_class,
-        SdeClass::DiscreteDiffusionSDE | SdeClass::ContinuousDiffusionSDE
-    ) {
-        // Upstream's constructor would reject any other keyword (TypeError);
-        // a misspelt `predict_noise` must not silently become the default.
-        const SDE_KWARGS: &[&str] = &[
-            "nn_diffusion",
-            "nn_condition",
-            "fix_mask",
-            "loss_weight",
-            "classifier",
-            "grad_clip_norm",
-            "ema_rate",
-            "optim_params",
-            "epsilon",
-            "diffusion_steps",
-            "discretization",
-            "noise_schedule",
-            "noise_schedule_params",
-            "x_max",
-            "x_min",
-            "predict_noise",
-            "device",
-        ];
-        let kwargs = mj["diffusion"]["kwargs"].as_object();
-        if let Some(k) = kwargs.and_then(|o| o.keys().find(|k| !SDE_KWARGS.contains(&k.as_str()))) {
+    // Only upstream's defaults of the arguments that change sampling (the
+    // class lists above say which class takes which).
+    if let Some(d) = kw("diffusion", "discretization") {
+        if d.as_str() != Some("uniform") {
             return Err(bad(format!(
-                "diffusion.kwargs.{k} is not an argument of {dclass}: expected one of {}",
-                SDE_KWARGS.join(", ")
+                "diffusion.kwargs.discretization = {d}: only upstream's default \"uniform\" \
+                 is supported"
             )));
         }
-        if let Some(d) = kw("diffusion", "discretization").filter(|d| !d.is_null()) {
-            if d.as_str() != Some("uniform") {
-                return Err(bad(format!(
-                    "diffusion.kwargs.discretization = {d}: only upstream's default \"uniform\" \
-                     is supported"
-                )));
-            }
-        }
-        if let Some(p) = kw("diffusion", "noise_schedule_params").filter(|p| !p.is_null()) {
+    }
+    for name in ["noise_schedule_params", "beta_schedule_params"] {
+        if let Some(p) = kw("diffusion", name) {
             if p.as_object().is_none_or(|o| !o.is_empty()) {
                 return Err(bad(format!(
-                    "diffusion.kwargs.noise_schedule_params = {p}: only the schedules' default \
-                     parameters are supported"
+                    "diffusion.kwargs.{name} = {p}: only the schedules' default parameters \
+                     are supported"
                 )));
             }
         }
+    }
+    if let Some(c) = kw("diffusion", "classifier") {
+        return Err(bad(format!(
+            "diffusion.kwargs.classifier = {c}: classifier guidance is not supported \
+             (classifier-free guidance is, by --guidance)"
+        )));
     }
     if let Some(e) = kw("diffusion", "epsilon") {
         if e.as_f64().is_none_or(|e| (e - 1e-3).abs() > 1e-12) {
@@ -691,8 +852,28 @@ pub fn convert_cleandiffuser(
     // The Decision Diffuser pipeline's inverse dynamics: model.json's
     // `invdyn` entry needs its weights in the folder.
     let (invdyn, invdyn_path) = match mj.get("invdyn").filter(|v| !v.is_null()) {
-        None => (None, None),
+        None => {
+            // Weights the entry would have read are not dropped silently.
+            if let Some(name) = INVDYN_FILES.iter().find(|n| dir.join(n).is_file()) {
+                return Err(bad(format!(
+                    "this folder has {name} (inverse dynamics) but model.json has no `invdyn` \
+                     entry: add {{\"invdyn\": {{\"o_dim\": .., \"a_dim\": .., \"hidden_dim\": \
+                     .., \"out_activation\": \"Tanh\"}}}} (MlpInvDynamic's arguments), or move \
+                     {name} out of the folder to convert the planner alone"
+                )));
+            }
+            (None, None)
+        }
         Some(v) => {
+            const INVDYN_KEYS: &[&str] = &["o_dim", "a_dim", "hidden_dim", "out_activation"];
+            if let Some(k) =
+                (v.as_object()).and_then(|o| o.keys().find(|k| !INVDYN_KEYS.contains(&k.as_str())))
+            {
+                return Err(bad(format!(
+                    "invdyn.{k} is not an argument of MlpInvDynamic: expected one of {}",
+                    INVDYN_KEYS.join(", ")
+                )));
+            }
             let get = |k: &str| {
                 v[k].as_u64().map(|x| x as usize).ok_or_else(|| {
                     bad(format!(
