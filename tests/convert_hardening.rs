@@ -727,3 +727,19 @@ fn cd_invdyn_weights_without_an_entry_are_an_error() {
         ],
     );
 }
+
+#[test]
+fn cd_untrainable_positional_is_positional() {
+    // Upstream's UntrainablePositionalEmbedding has PositionalEmbedding's forward.
+    let o = CdOverrides::default();
+    let files = &["state_dict.safetensors"];
+    for name in ["idql_small", "dp_chiunet_small"] {
+        let (meta_ref, t_ref) = convert_cleandiffuser(&cd_fixture(name), &o).unwrap();
+        let dir = cd_run(&format!("untrainpos-{name}"), name, files, |m| {
+            m["net"]["kwargs"]["timestep_emb_type"] = json!("untrainable_positional")
+        });
+        let (meta, t) = convert_cleandiffuser(&dir, &o).unwrap();
+        assert_eq!(meta.config, meta_ref.config, "{name}");
+        assert_eq!(t.len(), t_ref.len(), "{name}");
+    }
+}

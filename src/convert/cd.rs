@@ -370,10 +370,13 @@ pub fn convert_cleandiffuser(
             .unwrap_or("positional")
         {
             "fourier" => TimeEmbedding::Fourier,
-            "positional" => TimeEmbedding::Positional,
+            // Upstream's UntrainablePositionalEmbedding computes the same
+            // features as PositionalEmbedding (neither has parameters).
+            "positional" | "untrainable_positional" => TimeEmbedding::Positional,
             other => {
                 return Err(bad(format!(
-                    "net.kwargs.timestep_emb_type = {other:?}: expected fourier or positional"
+                    "net.kwargs.timestep_emb_type = {other:?}: expected fourier, positional or \
+                     untrainable_positional"
                 )))
             }
         };
@@ -437,7 +440,7 @@ pub fn convert_cleandiffuser(
                 _ => MlpKind::DvInv,
             };
             if let Some(t) = kw("net", "timestep_emb_type") {
-                if t.as_str() != Some("positional") {
+                if !matches!(t.as_str(), Some("positional" | "untrainable_positional")) {
                     return Err(bad(format!(
                         "net.kwargs.timestep_emb_type = {t}: only \"positional\" is supported for {net_class}"
                     )));
