@@ -743,3 +743,56 @@ fn cd_untrainable_positional_is_positional() {
         assert_eq!(t.len(), t_ref.len(), "{name}");
     }
 }
+
+#[test]
+fn dd_unsupported_switches_are_errors() {
+    let o = DdOverrides::default();
+    for (ptr, value, parts) in [
+        (
+            "/diffusion_kwargs_eval/predict_epsilon",
+            json!(false),
+            vec![
+                "`diffusion_kwargs_eval.predict_epsilon` is false",
+                "predict_epsilon = true",
+            ],
+        ),
+        (
+            "/diffusion_kwargs_eval/clip_denoised",
+            json!(false),
+            vec![
+                "`diffusion_kwargs_eval.clip_denoised` is false",
+                "clip_denoised = true",
+            ],
+        ),
+        (
+            "/diffusion_kwargs_train/ar_inv",
+            json!(true),
+            vec!["`diffusion_kwargs_train.ar_inv` is true", "ARInvModel"],
+        ),
+        (
+            "/model_kwargs_train/calc_energy",
+            json!(true),
+            vec![
+                "`model_kwargs_train.calc_energy` is true",
+                "calc_energy = false",
+            ],
+        ),
+        (
+            "/Config/predict_epsilon",
+            json!("yes"),
+            vec!["`Config.predict_epsilon`", "expected true or false"],
+        ),
+    ] {
+        let mut c = dd_config();
+        if ptr.starts_with("/Config/") {
+            // Config is the last place looked: drop the earlier sections' key.
+            for s in ["diffusion_kwargs_eval", "diffusion_kwargs_train"] {
+                c[s].as_object_mut().unwrap().remove("predict_epsilon");
+            }
+        }
+        *c.pointer_mut(ptr).unwrap_or_else(|| panic!("{ptr}")) = value;
+        let dir = dd_run("switches", Some(&c), |_| {});
+        let e = err_text(convert_dd(&dir, &o));
+        assert_has(&e, &parts);
+    }
+}

@@ -115,6 +115,21 @@ fn config_f32(config: Option<&Value>, path: &Path, keys: &[&str]) -> Result<Opti
     }
 }
 
+/// Like [`config_usize`], for true or false.
+fn config_bool(
+    config: Option<&Value>,
+    path: &Path,
+    keys: &[&str],
+) -> Result<Option<(String, bool)>> {
+    match config.and_then(|c| lookup(c, keys)) {
+        None => Ok(None),
+        Some((k, v)) => v
+            .as_bool()
+            .map(|b| Some((k.to_string(), b)))
+            .ok_or_else(|| fail(path, format!("`{k}` is {v}: expected true or false"))),
+    }
+}
+
 /// Converts a Decision Diffuser checkpoint into model metadata and tensors.
 pub fn convert_dd(
     path: &Path,
@@ -199,6 +214,34 @@ pub fn convert_dd(
         ));
     }
 
+    // Switches of upstream's model and diffusion that change inference: only
+    // the released models' settings are implemented, so another is an error
+    // rather than a silently different sampler.
+    for (name, want, what) in [
+        ("predict_epsilon", true, "the network predicts the noise"),
+        ("clip_denoised", true, "x0 is clipped to [-1, 1]"),
+        ("returns_condition", true, "returns-conditioned"),
+        ("ar_inv", false, "the MLP inverse dynamics, not ARInvModel"),
+        ("calc_energy", false, "no energy parameterisation"),
+    ] {
+        let keys: Vec<String> = ["diffusion_kwargs_eval", "model_kwargs_eval"]
+            .iter()
+            .chain(&["diffusion_kwargs_train", "model_kwargs_train", "Config"])
+            .map(|section| format!("{section}.{name}"))
+            .collect();
+        let keys: Vec<&str> = keys.iter().map(String::as_str).collect();
+        if let Some((key, v)) = config_bool(config.as_ref(), &config_path, &keys)? {
+            if v != want {
+                return Err(fail(
+                    &config_path,
+                    format!(
+                        "`{key}` is {v}: only {name} = {want} ({what}; upstream's default) \
+                         is supported"
+                    ),
+                ));
+            }
+        }
+    }
     let cfg_usize = |keys: &[&str]| config_usize(config.as_ref(), &config_path, keys);
     let cfg_f32 = |keys: &[&str]| config_f32(config.as_ref(), &config_path, keys);
     // Whatever config.json says must agree with the tensors.
