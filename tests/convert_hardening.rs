@@ -796,3 +796,34 @@ fn dd_unsupported_switches_are_errors() {
         assert_has(&e, &parts);
     }
 }
+
+#[test]
+fn beso_other_classes_and_embeddings_are_refused_by_name() {
+    for (tag, from, to, want) in [
+        (
+            "vision",
+            "score_gpts.DiffusionGPT",
+            "score_gpts.VisionDiffusionGPT",
+            "`agents.model.inner_model._target_` is \"beso.agents.diffusion_agents.k_diffusion.score_gpts.VisionDiffusionGPT\": only upstream BESO's DiffusionGPT",
+        ),
+        (
+            "fourier",
+            "embedding_type: Linear",
+            "embedding_type: GaussianFourier",
+            "`agents.model.inner_model.time_embedding_fn.embedding_type` is \"GaussianFourier\": only the Linear sigma embedding",
+        ),
+        (
+            "wrapper",
+            "score_wrappers.GCDenoiser",
+            "score_wrappers.OtherDenoiser",
+            "`agents.model._target_`",
+        ),
+    ] {
+        let dir = beso_run(tag, |c| {
+            assert!(c.contains(from), "{from}");
+            c.replace(from, to)
+        });
+        let e = err_text(convert_beso(&dir, None));
+        assert!(e.contains(want), "{tag}: {e}");
+    }
+}

@@ -205,7 +205,47 @@ fn find_config(dir: &Path) -> Result<PathBuf> {
     ))
 }
 
+/// A config value for an error message: a string in full (class paths
+/// are long), anything else by its kind.
+fn shown(v: &serde_yaml::Value) -> String {
+    v.as_str()
+        .map_or_else(|| super::hydra::kind(v), |s| format!("{s:?}"))
+}
+
+/// The classes (Hydra `_target_`s) and time embedding the converter
+/// implements: another one would need other tensors or another forward,
+/// so it is refused by name. An absent key is upstream's default.
+fn check_classes(cfg: &HydraConfig) -> Result<()> {
+    for (key, want) in [
+        ("agents.model._target_", "GCDenoiser"),
+        (&format!("{INNER}._target_") as &str, "DiffusionGPT"),
+        ("agents.input_encoder._target_", "NoEncoder"),
+    ] {
+        if let Some(v) = cfg.get(key) {
+            let class = v.as_str().map(|t| t.rsplit('.').next().unwrap_or(t));
+            if class != Some(want) {
+                return Err(cfg.error(format!(
+                    "config `{key}` is {}: only upstream BESO's {want} is supported",
+                    shown(v)
+                )));
+            }
+        }
+    }
+    let key = format!("{INNER}.time_embedding_fn.embedding_type");
+    if let Some(v) = cfg.get(&key) {
+        if v.as_str() != Some("Linear") {
+            return Err(cfg.error(format!(
+                "config `{key}` is {}: only the Linear sigma embedding (every released \
+                 BESO config's) is supported",
+                shown(v)
+            )));
+        }
+    }
+    Ok(())
+}
+
 fn model_config(cfg: &HydraConfig) -> Result<BesoGptConfig> {
+    check_classes(cfg)?;
     let k = |name: &str| format!("{INNER}.{name}");
     let goal_conditioned = cfg.bool(&k("goal_conditioned"))?;
     // DiffusionGPT drops the goal tokens entirely without goal conditioning.

@@ -189,7 +189,7 @@ impl HydraConfig {
 }
 
 /// A short description of a value for error messages.
-fn kind(v: &Value) -> String {
+pub(crate) fn kind(v: &Value) -> String {
     match v {
         Value::Null => "null".into(),
         Value::Bool(b) => format!("the bool {b}"),
