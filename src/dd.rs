@@ -559,6 +559,7 @@ impl DecisionDiffuser {
         let c = &self.cfg;
         let (b, h, o) = (r.batch, c.horizon, c.obs_dim);
         let steps = c.n_timesteps;
+        crate::engine::check_result_size(b, h * o)?;
         self.check_common(("cond_obs", r.cond_obs, o), r.returns, b)?;
         let per = h * o;
         let n = b * per;
@@ -727,10 +728,12 @@ impl DecisionDiffuser {
                 }
             }
         }
+        crate::error::finite_output("samples", &samples)?;
         let obs_comb: Vec<f32> = (0..b)
             .flat_map(|row| samples[row * per..row * per + 2 * o].to_vec())
             .collect();
         let actions = self.inverse_dynamics(&obs_comb);
+        crate::error::finite_output("actions", &actions)?;
         Ok(DdOutput {
             samples,
             obs_comb,

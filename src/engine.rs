@@ -17,6 +17,22 @@ use std::sync::{Arc, Mutex};
 /// Most denoising steps a call may ask for.
 pub const MAX_STEPS: usize = 10_000;
 
+/// `Ok` when a result of `rows` x `per_row` values is within
+/// [`MAX_RESULT_VALUES`] (checked: no wrap-around), else `TooLarge`.
+pub fn check_result_size(rows: usize, per_row: usize) -> Result<()> {
+    match rows.checked_mul(per_row.max(1)) {
+        Some(n) if n <= MAX_RESULT_VALUES => Ok(()),
+        _ => Err(Error::TooLarge(format!(
+            "a batch of {rows} rows of {per_row} values: the result would exceed \
+             {MAX_RESULT_VALUES} values; split it into several calls"
+        ))),
+    }
+}
+
+/// The most values one call's result may hold (2^32: 16 GiB of x0); a
+/// larger batch is refused rather than allocated until memory runs out.
+pub const MAX_RESULT_VALUES: usize = 1 << 32;
+
 /// A model loaded onto a device: load once, sample many (from many threads).
 pub struct Model {
     gpu: Arc<Gpu>,
@@ -282,7 +298,14 @@ impl Model {
         if b == 0 {
             return Err(Error::input("batch", "is 0: expected at least one row"));
         }
-        let per_obs = b * c.obs_dim;
+        // Sizes in checked arithmetic: a huge batch must not wrap around
+        // into a length that some small slice happens to match.
+        check_result_size(b, c.obs_seq_len * c.action_dim)?;
+        let times = |a: usize, k: usize| {
+            a.checked_mul(k)
+                .ok_or_else(|| Error::TooLarge(format!("a batch of {b} rows")))
+        };
+        let per_obs = times(b, c.obs_dim)?;
         if c.obs_dim == 0 {
             // An unconditional model: x spans the whole window.
             if !r.obs.is_empty() || !r.goal.is_empty() {
@@ -316,7 +339,7 @@ impl Model {
                 ),
             ));
         }
-        let goal_len = b * c.goal_seq_len * c.obs_dim;
+        let goal_len = times(b, c.goal_seq_len * c.obs_dim)?;
         if r.goal.len() != goal_len {
             return Err(Error::input(
                 "goal",
@@ -328,7 +351,7 @@ impl Model {
                 ),
             ));
         }
-        let n = b * t * c.action_dim;
+        let n = times(b, t * c.action_dim)?;
         finite("obs", r.obs)?;
         finite("goal", r.goal)?;
         if let Some(x) = r.x_init {
@@ -526,6 +549,7 @@ impl Model {
         let x0 = plan
             .recorder
             .run(&plan.bind_groups, &plan.dispatches, &outputs)?;
+        crate::error::finite_output("x0", &x0)?;
         let profile = (plan.dispatches.iter())
             .zip(&plan.recorder.profile)
             .map(|(d, s)| (d.kernel, d.variant, *s))
@@ -552,12 +576,13 @@ impl Model {
         }
         let c = self.net.dims();
         let t = c.obs_seq_len;
+        check_result_size(batch, t * c.action_dim)?;
         let slots = 8u64;
         let rows = self.chunk_rows(t, 2, slots as u32).min(batch);
         let chunks = batch.div_ceil(rows);
         let act = self.net.activation_bytes(rows * 2, t);
-        let state = slots * (batch * t * c.action_dim * 4) as u64;
-        let inputs = (batch * (t + c.goal_seq_len) * c.obs_dim * 4) as u64;
+        let state = slots * (batch as u64 * (t * c.action_dim) as u64 * 4);
+        let inputs = batch as u64 * ((t + c.goal_seq_len) * c.obs_dim) as u64 * 4;
         Ok(serde_json::json!({
             "batch": batch,
             "chunks": chunks,

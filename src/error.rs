@@ -50,6 +50,16 @@ pub enum Error {
     TooLarge(String),
     #[error("GPU error during {during}: {reason}")]
     Gpu { during: String, reason: String },
+    /// A result came back with NaN or inf: never returned as a sample.
+    #[error(
+        "the sampled `{what}` has {value} at flat index {index}: the model's weights or \
+             the call's settings overflow float32"
+    )]
+    NonFinite {
+        what: String,
+        index: usize,
+        value: f32,
+    },
 }
 
 pub type Result<T> = std::result::Result<T, Error>;
@@ -66,6 +76,19 @@ impl Error {
             name: name.to_string(),
             reason: reason.into(),
         }
+    }
+}
+
+/// `Ok` when every value of the result `what` is finite, else
+/// [`Error::NonFinite`] at the first that is not.
+pub fn finite_output(what: &str, v: &[f32]) -> Result<()> {
+    match v.iter().position(|x| !x.is_finite()) {
+        None => Ok(()),
+        Some(index) => Err(Error::NonFinite {
+            what: what.to_string(),
+            index,
+            value: v[index],
+        }),
     }
 }
 

@@ -205,6 +205,8 @@ impl Policy {
                 "is 0: expected at least one environment",
             ));
         }
+        // Bad settings fail here, not at the first step.
+        model.resolve(&settings)?;
         let noise = NoiseStream::new(settings.seed);
         Ok(Policy {
             model,
@@ -219,18 +221,32 @@ impl Policy {
     }
 
     /// Clears one environment's history (upstream `agent.reset()`).
-    pub fn reset(&mut self, env: usize) {
-        self.envs[env] = History::default();
+    pub fn reset(&mut self, env: usize) -> Result<()> {
+        let n = self.envs.len();
+        let h = self.envs.get_mut(env).ok_or_else(|| {
+            Error::input(
+                "env",
+                format!("is {env}: expected an environment index below {n}"),
+            )
+        })?;
+        *h = History::default();
+        Ok(())
     }
 
     /// One action per environment, in environment units. `obs` is
     /// [n_envs, S] and `goal` [n_envs, G, S], both in environment units.
     pub fn act(&mut self, obs: &[f32], goal: &[f32]) -> Result<Vec<f32>> {
         let a = self.model.dims().action_dim;
+        let before = self.noise.clone();
         let x_new: Vec<f32> = (0..self.envs.len() * a)
             .map(|_| self.noise.normal())
             .collect();
-        self.act_with_noise(obs, goal, &x_new)
+        let out = self.act_with_noise(obs, goal, &x_new);
+        if out.is_err() {
+            // A failed step leaves the policy as it was, noise stream included.
+            self.noise = before;
+        }
+        out
     }
 
     /// As [`act`](Self::act), with the fresh standard-normal draw for each
@@ -263,8 +279,11 @@ impl Policy {
                 ));
             }
         }
+        // The step works on a copy of the histories, kept only if every
+        // sample call succeeds: an error leaves the policy unchanged.
+        let mut envs = self.envs.clone();
         let norm = &self.model.normalizer;
-        for (e, h) in self.envs.iter_mut().enumerate() {
+        for (e, h) in envs.iter_mut().enumerate() {
             if h.obs.len() == c.obs_seq_len {
                 h.obs.pop_front();
             }
@@ -277,16 +296,16 @@ impl Policy {
             .unwrap_or(self.model.meta.diffusion.sigma_max);
         let mut out = vec![0.0; n * a];
         // Environments with the same history length share one sample call.
-        let mut lengths: Vec<usize> = self.envs.iter().map(|h| h.obs.len()).collect();
+        let mut lengths: Vec<usize> = envs.iter().map(|h| h.obs.len()).collect();
         lengths.sort_unstable();
         lengths.dedup();
         for t in lengths {
-            let members: Vec<usize> = (0..n).filter(|&e| self.envs[e].obs.len() == t).collect();
+            let members: Vec<usize> = (0..n).filter(|&e| envs[e].obs.len() == t).collect();
             let mut o = Vec::with_capacity(members.len() * t * s);
             let mut gl = Vec::with_capacity(members.len() * g * s);
             let mut x = Vec::with_capacity(members.len() * t * a);
             for &e in &members {
-                let h = &self.envs[e];
+                let h = &envs[e];
                 h.obs.iter().for_each(|v| o.extend_from_slice(v));
                 gl.extend_from_slice(&scaled_goal[e * g * s..(e + 1) * g * s]);
                 // Previous clipped actions, then fresh noise at sigma_max.
@@ -306,7 +325,7 @@ impl Policy {
                 let mut act = res.x0[at..at + a].to_vec();
                 norm.clip(&mut act);
                 out[e * a..(e + 1) * a].copy_from_slice(&norm.action_out(&act));
-                let h = &mut self.envs[e];
+                let h = &mut envs[e];
                 if h.actions.len() == c.obs_seq_len - 1 {
                     h.actions.pop_front();
                 }
@@ -315,12 +334,14 @@ impl Policy {
                 }
             }
         }
+        self.envs = envs;
         Ok(out)
     }
 }
 
 /// Host-side standard normals for the policy's fresh action noise
 /// (SplitMix64 + Box-Muller): reproducible from the seed.
+#[derive(Clone, Debug)]
 pub struct NoiseStream {
     state: u64,
     spare: Option<f32>,

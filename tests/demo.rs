@@ -69,3 +69,50 @@ fn demo_policy_reaches_goals_both_ways() {
         "modes left {left}, right {right}"
     );
 }
+
+#[test]
+fn a_failed_step_leaves_the_policy_unchanged() {
+    let model = demo_model();
+    let (s, a) = (4, 2);
+    let goal = vec![0.3; s];
+    let obs = |k: usize| vec![0.1 * k as f32; s];
+    let x_new = |k: usize| vec![0.05 * k as f32 - 0.1; a];
+    // Reference: three steps in a row.
+    let mut reference = Policy::new(model.clone(), 1, ddim3()).unwrap();
+    let want: Vec<Vec<f32>> = (0..3)
+        .map(|k| reference.act_with_noise(&obs(k), &goal, &x_new(k)).unwrap())
+        .collect();
+    // The same steps with a failing call (bad settings) between the first two.
+    let mut policy = Policy::new(model.clone(), 1, ddim3()).unwrap();
+    assert_eq!(
+        policy.act_with_noise(&obs(0), &goal, &x_new(0)).unwrap(),
+        want[0]
+    );
+    policy.settings.steps = Some(0);
+    assert!(policy.act_with_noise(&obs(1), &goal, &x_new(1)).is_err());
+    policy.settings = ddim3();
+    for (k, w) in want.iter().enumerate().skip(1) {
+        assert_eq!(
+            &policy.act_with_noise(&obs(k), &goal, &x_new(k)).unwrap(),
+            w
+        );
+    }
+    // `act` draws its own noise: a failed call does not consume it either.
+    let mut p1 = Policy::new(model.clone(), 1, ddim3()).unwrap();
+    let mut p2 = Policy::new(model.clone(), 1, ddim3()).unwrap();
+    let first = p1.act(&obs(0), &goal).unwrap();
+    assert!(p1.act(&obs(1), &[f32::NAN; 4]).is_err());
+    assert_eq!(p2.act(&obs(0), &goal).unwrap(), first);
+    assert_eq!(
+        p1.act(&obs(1), &goal).unwrap(),
+        p2.act(&obs(1), &goal).unwrap()
+    );
+    // Bad settings and indices are errors, not panics.
+    let bad = Settings {
+        steps: Some(0),
+        ..ddim3()
+    };
+    assert!(Policy::new(model.clone(), 1, bad).is_err());
+    assert!(p1.reset(1).is_err());
+    p1.reset(0).unwrap();
+}

@@ -256,3 +256,89 @@ fn bad_requests() {
     // The valid request still works after all of that.
     model.sample(&ok).unwrap();
 }
+
+#[test]
+fn schedules_that_underflow_or_overflow_are_refused() {
+    let model = load_model("tiny");
+    let c = model.dims();
+    let (obs, goal) = (
+        vec![0.1; c.obs_seq_len * c.obs_dim],
+        vec![0.2; c.goal_seq_len * c.obs_dim],
+    );
+    for (schedule, sigma_max, rho) in [("karras", 1.0, 0.05), ("ve", 1e30, 7.0)] {
+        let r = scoreflow::SampleRequest {
+            obs: &obs,
+            goal: &goal,
+            batch: 1,
+            x_init: None,
+            step_noise: None,
+            settings: scoreflow::Settings {
+                sampler: Some("euler".into()),
+                schedule: Some(schedule.into()),
+                steps: Some(10),
+                sigma_max: Some(sigma_max),
+                rho: Some(rho),
+                ..Default::default()
+            },
+        };
+        let (e, m) = msg(model.sample(&r));
+        assert!(matches!(e, Error::BadOption { .. }), "{schedule}: {m}");
+        assert_has(&m, &[schedule, "expected every sigma positive"]);
+    }
+}
+
+#[test]
+fn batches_whose_sizes_overflow_are_too_large_not_wrapped() {
+    let model = load_model("tiny");
+    let c = model.dims();
+    // 2^62 + 1 rows: batch x S wraps to S in release builds.
+    let batch = (1usize << 62) + 1;
+    let (obs, goal) = (
+        vec![0.1; c.obs_seq_len * c.obs_dim],
+        vec![0.2; c.goal_seq_len * c.obs_dim],
+    );
+    let r = scoreflow::SampleRequest {
+        obs: &obs,
+        goal: &goal,
+        batch,
+        x_init: None,
+        step_noise: None,
+        settings: Default::default(),
+    };
+    let (e, m) = msg(model.sample(&r));
+    assert!(matches!(e, Error::TooLarge(_)), "{m}");
+    assert_has(&m, &["split it into several calls"]);
+    let (e, _) = msg(model.memory_report(usize::MAX));
+    assert!(matches!(e, Error::TooLarge(_)));
+}
+
+#[test]
+fn a_result_that_overflows_is_an_error_not_a_sample() {
+    // Weights that overflow float32 in the head: x0 would be inf or NaN.
+    let mut f = fixture_model("tiny");
+    let name = f
+        .tensors
+        .keys()
+        .find(|k| k.ends_with("action_pred.weight"))
+        .unwrap()
+        .clone();
+    let t = f.tensors.get_mut(&name).unwrap();
+    t.data.iter_mut().for_each(|w| *w = w.signum() * 3e38);
+    let model = scoreflow::Model::from_file(gpu(), &f).unwrap();
+    let c = model.dims();
+    let (obs, goal) = (
+        vec![0.1; 2 * c.obs_seq_len * c.obs_dim],
+        vec![0.2; 2 * c.goal_seq_len * c.obs_dim],
+    );
+    let r = scoreflow::SampleRequest {
+        obs: &obs,
+        goal: &goal,
+        batch: 2,
+        x_init: None,
+        step_noise: None,
+        settings: Default::default(),
+    };
+    let (e, m) = msg(model.sample(&r));
+    assert!(matches!(e, Error::NonFinite { .. }), "{m}");
+    assert_has(&m, &["`x0`", "overflow float32"]);
+}

@@ -1133,6 +1133,7 @@ impl CleanDiffuser {
         if n == 0 {
             return Err(Error::input("n", "is 0: expected at least one sample"));
         }
+        crate::engine::check_result_size(n, per)?;
         check_len("condition", r.condition, n * bc.cond_dim(), "[n, cond]")?;
         let d = &self.meta.diffusion;
         let solver = r.solver.unwrap_or(self.default_solver);
@@ -1473,7 +1474,7 @@ impl CleanDiffuser {
             .zip(&plan.recorder.profile)
             .map(|(d, secs)| (d.kernel, d.variant, *secs))
             .collect();
-        let action = inv.map(|i| {
+        let action: Option<Vec<f32>> = inv.map(|i| {
             let (a, la) = (i.cfg.a_dim, dit1d::pad4(i.cfg.a_dim));
             let rows = read.split_off(n * per);
             (0..n)
@@ -1481,6 +1482,10 @@ impl CleanDiffuser {
                 .collect()
         });
         let x0 = read;
+        crate::error::finite_output("x0", &x0)?;
+        if let Some(a) = &action {
+            crate::error::finite_output("action", a)?;
+        }
         let mut stats = plan.recorder.stats;
         stats.evals = prog.evaluations();
         stats.chunks = 1;

@@ -215,6 +215,24 @@ pub fn sigmas(
         Schedule::Iddpm => iddpm(n, smin, smax)?,
         Schedule::CosineBeta => cosine_betas(n),
     };
+    // The network is evaluated at every sigma but the appended 0: one that
+    // underflowed to 0 (karras at a tiny rho) or whose square overflows f32
+    // (the preconditioning's sigma^2 + sigma_data^2) would make it NaN.
+    if let Some((i, s)) = out
+        .iter()
+        .enumerate()
+        .find(|(_, &s)| !(s > 0.0 && (s * s).is_finite()))
+    {
+        return Err(Error::option(
+            "schedule",
+            format!(
+                "{} with sigma_min {sigma_min}, sigma_max {sigma_max}, rho {rho} and {n} steps \
+                 gives sigma {s} at step {i}: expected every sigma positive with a finite \
+                 square in f32 (raise rho or sigma_min, or lower sigma_max)",
+                schedule.name()
+            ),
+        ));
+    }
     out.push(0.0);
     Ok(out)
 }
