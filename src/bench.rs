@@ -160,10 +160,11 @@ pub fn profile_cd(
     cd: &crate::cd::CleanDiffuser,
     batch: usize,
     guidance: f32,
+    run: CdRun,
     calls: usize,
 ) -> Result<serde_json::Value> {
     let condition = cd_condition(cd, batch);
-    let req = cd_request(&condition, batch, guidance);
+    let req = cd_request(&condition, batch, guidance, run);
     profile_calls(
         cd.gpu().timestamps,
         calls,
@@ -301,12 +302,27 @@ fn cd_condition(cd: &crate::cd::CleanDiffuser, batch: usize) -> Vec<f32> {
         .collect()
 }
 
-/// The file's sampler, steps and temperature at `guidance`, GPU noise.
-fn cd_request(condition: &[f32], batch: usize, guidance: f32) -> crate::cd::CdRequest<'_> {
+/// A CleanDiffuser bench's solver and steps; `None` is the model file's.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct CdRun {
+    pub solver: Option<crate::cd::sde::Solver>,
+    pub steps: Option<usize>,
+}
+
+/// `run`'s solver and steps (else the file's), the file's temperature, at
+/// `guidance`, GPU noise.
+fn cd_request(
+    condition: &[f32],
+    batch: usize,
+    guidance: f32,
+    run: CdRun,
+) -> crate::cd::CdRequest<'_> {
     crate::cd::CdRequest {
         condition,
         n: batch,
         w_cfg: Some(guidance),
+        solver: run.solver,
+        steps: run.steps,
         ..Default::default()
     }
 }
@@ -317,13 +333,14 @@ pub fn bench_cd(
     model_name: &str,
     batch: usize,
     guidance: f32,
+    run: CdRun,
     warmup: usize,
     min_iters: usize,
     max_iters: usize,
     min_seconds: f64,
 ) -> Result<serde_json::Value> {
     let condition = cd_condition(cd, batch);
-    let req = cd_request(&condition, batch, guidance);
+    let req = cd_request(&condition, batch, guidance, run);
     let (out, times) = time_calls(warmup, min_iters, max_iters, min_seconds, || {
         cd.sample(&req)
     })?;
@@ -334,7 +351,10 @@ pub fn bench_cd(
         (
             batch,
             guidance,
-            &cd.meta.diffusion.sampler,
+            &run.solver.map_or_else(
+                || cd.meta.diffusion.sampler.clone(),
+                |s| s.name().to_string(),
+            ),
             // Legacy DDPM's schedule is its T levels, all of them steps;
             // the others' holds steps + 1 times.
             if cd.cfg.diffusion.class == crate::cd::SdeClass::Ddpm {

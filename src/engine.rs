@@ -136,14 +136,20 @@ impl Model {
     }
 
     pub fn from_file(gpu: Arc<Gpu>, file: &ModelFile) -> Result<Model> {
-        if file.meta.architecture == crate::dd::ARCHITECTURE {
-            // A DDPM planner with its own sampling loop, not a k-diffusion denoiser.
+        let arch = file.meta.architecture.as_str();
+        // DDPM / CleanDiffuser planners have their own sampling loops, not a
+        // k-diffusion denoiser's.
+        let other = if arch == crate::dd::ARCHITECTURE {
+            Some("a Decision Diffuser model: load it with scoreflow::dd::DecisionDiffuser")
+        } else if crate::cd::ARCHITECTURES.contains(&arch) {
+            Some("a CleanDiffuser model: load it with scoreflow::cd::CleanDiffuser")
+        } else {
+            None
+        };
+        if let Some(what) = other {
             return Err(Error::BadMetadata {
                 path: file.path.clone(),
-                reason: format!(
-                    "{} is a Decision Diffuser model: load it with scoreflow::dd::DecisionDiffuser",
-                    crate::dd::ARCHITECTURE
-                ),
+                reason: format!("{arch} is {what}"),
             });
         }
         let d = &file.meta.diffusion;

@@ -392,6 +392,42 @@ fn cli_benches_a_cleandiffuser_model() {
         assert!(r["median_s"].as_f64().unwrap() > 0.0);
         assert!(r["steps"].as_u64().unwrap() > 0);
     }
+    // --sampler and --steps reach the CleanDiffuser solver.
+    let rows = bench_rows(
+        &model,
+        &[
+            "--batch",
+            "2",
+            "--sampler",
+            "ddim",
+            "--steps",
+            "3",
+            "--min-iters",
+            "1",
+            "--seconds",
+            "0",
+        ],
+    );
+    assert_eq!(
+        (&rows[0]["sampler"], &rows[0]["steps"]),
+        (&"ddim".into(), &3.into())
+    );
+    let out = scoreflow()
+        .arg("bench")
+        .arg(&model)
+        .args([
+            "--sampler",
+            "euler_ancestral",
+            "--min-iters",
+            "1",
+            "--seconds",
+            "0",
+        ])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let e = String::from_utf8_lossy(&out.stderr);
+    assert!(e.contains("euler_ancestral"), "{e}");
 }
 
 #[test]
@@ -436,4 +472,17 @@ fn multistep_solvers_survive_repeated_step_levels() {
             );
         }
     }
+}
+
+#[test]
+fn a_cleandiffuser_file_given_to_model_points_to_cleandiffuser() {
+    let (meta, tensors) = convert_cleandiffuser(&idql_dir(), &CdOverrides::default()).unwrap();
+    let bytes = scoreflow::weights::model_bytes(&meta, &tensors).unwrap();
+    let file = scoreflow::weights::ModelFile::from_bytes(idql_dir(), &bytes).unwrap();
+    let e = match scoreflow::Model::from_file(gpu(), &file) {
+        Ok(_) => panic!("a CleanDiffuser file loaded as a BESO model"),
+        Err(e) => e.to_string(),
+    };
+    assert!(e.contains("scoreflow::cd::CleanDiffuser"), "{e}");
+    assert!(!e.contains("unknown sampler"), "{e}");
 }

@@ -534,4 +534,17 @@ fn cli_benches_a_dd_model() {
         assert!(r["median_s"].as_f64().unwrap() > 0.0);
         assert!(r["dispatches_per_eval"].as_f64().unwrap() > 0.0);
     }
+    // The planner's chain is fixed: a sampler or step count is refused.
+    let out = scoreflow()
+        .arg("bench")
+        .arg(&model)
+        .args(["--steps", "3", "--min-iters", "1", "--seconds", "0"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let e = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        e.contains("--steps") && e.contains("Decision Diffuser"),
+        "{e}"
+    );
 }

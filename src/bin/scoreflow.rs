@@ -159,10 +159,13 @@ enum Command {
         /// Comma-separated guidance values.
         #[arg(long, default_value = "1")]
         guidance: String,
-        #[arg(long, default_value = "ddim")]
-        sampler: String,
-        #[arg(long, default_value_t = 3)]
-        steps: usize,
+        /// The sampler (BESO default ddim) or CleanDiffuser solver (default:
+        /// the model file's).
+        #[arg(long)]
+        sampler: Option<String>,
+        /// Sampling steps (BESO default 3; CleanDiffuser: the model file's).
+        #[arg(long)]
+        steps: Option<usize>,
         /// Measured calls: at least this many...
         #[arg(long, default_value_t = 5)]
         min_iters: usize,
@@ -291,6 +294,20 @@ fn run(cli: Cli) -> Result<()> {
             };
             let arch = file.meta.architecture.as_str();
             if arch == scoreflow::dd::ARCHITECTURE {
+                // Upstream's planner always runs its N-step DDPM chain.
+                if let Some(name) = [
+                    ("--sampler", sampler.is_some()),
+                    ("--steps", steps.is_some()),
+                ]
+                .into_iter()
+                .find_map(|(n, given)| given.then_some(n))
+                {
+                    return Err(scoreflow::Error::option(
+                        name,
+                        "is not used by a Decision Diffuser model, which always runs its \
+                         N-step DDPM chain: leave it out",
+                    ));
+                }
                 let dd = scoreflow::dd::DecisionDiffuser::from_file(gpu, &file)?;
                 for (b, g) in settings() {
                     let row =
@@ -301,11 +318,17 @@ fn run(cli: Cli) -> Result<()> {
             }
             if scoreflow::cd::ARCHITECTURES.contains(&arch) {
                 let cd = scoreflow::cd::CleanDiffuser::from_file(gpu, &file)?;
+                let solver = sampler
+                    .as_deref()
+                    .map(str::parse::<scoreflow::cd::sde::Solver>)
+                    .transpose()?;
+                let run = scoreflow::bench::CdRun { solver, steps };
                 for (b, g) in settings() {
-                    let mut row =
-                        scoreflow::bench::bench_cd(&cd, &model, b, g, 1, min_iters, 1000, seconds)?;
+                    let mut row = scoreflow::bench::bench_cd(
+                        &cd, &model, b, g, run, 1, min_iters, 1000, seconds,
+                    )?;
                     if profile {
-                        add_profile(&mut row, scoreflow::bench::profile_cd(&cd, b, g, 5)?);
+                        add_profile(&mut row, scoreflow::bench::profile_cd(&cd, b, g, run, 5)?);
                     }
                     println!("{row}");
                 }
@@ -316,8 +339,8 @@ fn run(cli: Cli) -> Result<()> {
                 let s = scoreflow::bench::BenchSetting {
                     batch: b,
                     guidance: g,
-                    sampler: sampler.clone(),
-                    steps,
+                    sampler: sampler.clone().unwrap_or_else(|| "ddim".into()),
+                    steps: steps.unwrap_or(3),
                 };
                 let mut row = scoreflow::bench::bench(&m, &model, &s, 2, min_iters, 1000, seconds)?;
                 if profile {
@@ -406,6 +429,13 @@ fn info(path: &Path, memory: bool) -> Result<()> {
     });
     println!("{}", serde_json::to_string_pretty(&info).unwrap());
     if memory {
+        let arch = m.architecture.as_str();
+        if arch == scoreflow::dd::ARCHITECTURE || scoreflow::cd::ARCHITECTURES.contains(&arch) {
+            return Err(scoreflow::Error::option(
+                "memory",
+                format!("is available for BESO models only; this is a {arch} model"),
+            ));
+        }
         let gpu = Gpu::new()?;
         let model = Model::from_file(gpu, &file)?;
         for batch in [1usize, 64, 1024, 4096] {
