@@ -415,3 +415,66 @@ fn cli_injects_noise_into_a_model_without_observations() {
     assert!(e.contains("refusing to overwrite"), "{e}");
     assert_eq!(std::fs::read_to_string(&other).unwrap(), "keep me");
 }
+
+#[test]
+fn temperature_reaches_cleandiffuser_and_is_refused_elsewhere() {
+    let dir = scratch("cli-temp");
+    let model = dir.join("idql.safetensors");
+    run_ok(
+        scoreflow()
+            .args(["convert", "cleandiffuser"])
+            .arg(fixtures().join("cleandiffuser/idql_small"))
+            .arg("-o")
+            .arg(&model),
+    );
+    // idql_small: obs 4 -> act 2 (README); deterministic DDIM from injected noise.
+    let (n, obs, act) = (3, 4, 2);
+    let input = dir.join("in.safetensors");
+    write_input(
+        &input,
+        &[
+            (
+                "condition",
+                vec![n, obs],
+                (0..n * obs).map(|i| i as f32 * 0.1).collect(),
+            ),
+            (
+                "init_noise",
+                vec![n, act],
+                (0..n * act).map(|i| 1.0 - i as f32 * 0.3).collect(),
+            ),
+        ],
+    );
+    let x0 = |extra: &[&str], tag: &str| {
+        let out = dir.join(format!("{tag}.safetensors"));
+        run_ok(&mut sample_cmd(
+            &model,
+            &input,
+            &out,
+            &[&["--sampler", "ddim"], extra].concat(),
+        ));
+        read(&out)["x0"].data.clone()
+    };
+    let default = x0(&[], "default");
+    // The pipeline's 0.5, given explicitly, is the default; 1.0 differs.
+    assert_eq!(x0(&["--temperature", "0.5"], "t05"), default);
+    assert_ne!(x0(&["--temperature", "1.0"], "t1"), default);
+    // BESO has no temperature.
+    let beso = convert(&dir, "tiny");
+    let e = String::from_utf8_lossy(
+        &sample_cmd(
+            &beso,
+            &input,
+            &dir.join("b.safetensors"),
+            &["--temperature", "1"],
+        )
+        .output()
+        .unwrap()
+        .stderr,
+    )
+    .to_string();
+    assert!(
+        e.contains("--temperature") && e.contains("CleanDiffuser models only"),
+        "{e}"
+    );
+}

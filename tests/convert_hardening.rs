@@ -827,3 +827,34 @@ fn beso_other_classes_and_embeddings_are_refused_by_name() {
         assert!(e.contains(want), "{tag}: {e}");
     }
 }
+
+#[test]
+fn cd_temperature_from_model_json_and_pipeline_names_checked() {
+    let o = CdOverrides::default();
+    let files = &["state_dict.safetensors"];
+    // dp_chiunet_small: pipeline diffusion_policy, temperature 1 by default.
+    let t_of = |meta: &scoreflow::weights::ModelMeta| meta.config["temperature"].as_f64();
+    let (meta, _) = convert_cleandiffuser(&cd_fixture("dp_chiunet_small"), &o).unwrap();
+    assert_eq!(t_of(&meta), Some(1.0));
+    let dir = cd_run("temp-json", "dp_chiunet_small", files, |m| {
+        m["temperature"] = json!(0.7)
+    });
+    let (meta, _) = convert_cleandiffuser(&dir, &o).unwrap();
+    assert!((t_of(&meta).unwrap() - 0.7).abs() < 1e-6);
+    for (tag, edit, want) in [
+        (
+            "temp-bad",
+            Box::new(|m: &mut Value| m["temperature"] = json!("1.0")) as Box<dyn Fn(&mut Value)>,
+            "temperature = \"1.0\": expected a finite number",
+        ),
+        (
+            "pipe-bad",
+            Box::new(|m: &mut Value| m["pipeline"] = json!("dp_pusht")),
+            "pipeline = \"dp_pusht\": expected one of",
+        ),
+    ] {
+        let dir = cd_run(tag, "dp_chiunet_small", files, edit);
+        let e = err_text(convert_cleandiffuser(&dir, &o));
+        assert!(e.contains(want), "{tag}: {e}");
+    }
+}

@@ -64,6 +64,10 @@ struct SamplingArgs {
     /// DDPM: `sample_x`'s extra_sample_steps at t = 0) [default: 0].
     #[arg(long)]
     extra_steps: Option<usize>,
+    /// CleanDiffuser: upstream's `temperature`, the scale of the initial
+    /// noise [default: the model file's, from its pipeline or model.json].
+    #[arg(long, allow_negative_numbers = true)]
+    temperature: Option<f32>,
 }
 
 impl SamplingArgs {
@@ -104,6 +108,7 @@ impl SamplingArgs {
             ("--s-noise", self.s_noise.is_some()),
             ("--eta", self.eta.is_some()),
             ("--extra-steps", self.extra_steps.is_some()),
+            ("--temperature", self.temperature.is_some()),
         ]
         .into_iter()
         .filter_map(|(flag, given)| given.then_some(flag))
@@ -456,6 +461,13 @@ fn sample(model_path: &Path, input: &Path, output: &Path, args: &SamplingArgs) -
         return sample_cd(&file, input, output, args);
     }
     let arch = file.meta.architecture.as_str();
+    if args.temperature.is_some() {
+        return Err(Error::option(
+            "--temperature",
+            "applies to CleanDiffuser models only: BESO's samplers start from sigma_max \
+             noise (--sigma-max)",
+        ));
+    }
     if !scoreflow::model::ARCHITECTURES.contains(&arch) {
         return Err(Error::UnknownArchitecture {
             found: arch.to_string(),
@@ -651,10 +663,16 @@ fn sample_cd(
 ) -> Result<()> {
     refuse_options(
         args,
-        &["--sampler", "--steps", "--schedule", "--extra-steps"],
+        &[
+            "--sampler",
+            "--steps",
+            "--schedule",
+            "--extra-steps",
+            "--temperature",
+        ],
         "does not apply to a CleanDiffuser model (a DiffusionSDE over its own \
          alpha/sigma schedule); --sampler, --steps, --schedule (sample_step_schedule), \
-         --extra-steps (Diffusion-X), --guidance and --seed do",
+         --extra-steps (Diffusion-X), --temperature, --guidance and --seed do",
     )?;
     let tensors = read_inputs(input)?;
     only_inputs(
@@ -695,7 +713,9 @@ fn sample_cd(
     // Upstream's legacy DDPM runs all T levels whatever the step count, and
     // its legacy EDM has no step schedule or Diffusion-X.
     let legacy = match cd.cfg.diffusion.class {
-        scoreflow::cd::SdeClass::Ddpm => Some(("DDPM", &["--sampler", "--extra-steps"][..])),
+        scoreflow::cd::SdeClass::Ddpm => {
+            Some(("DDPM", &["--sampler", "--extra-steps", "--temperature"][..]))
+        }
         scoreflow::cd::SdeClass::Edm => Some(("EDM", &["--sampler", "--steps"][..])),
         _ => None,
     };
@@ -750,6 +770,7 @@ fn sample_cd(
             seed: args.seed,
             // Diffusion-X; legacy DDPM's sample_x extra_sample_steps.
             diffusion_x: args.extra_steps.unwrap_or(0),
+            temperature: args.temperature,
             ..Default::default()
         })
         .map_err(as_flags)?;

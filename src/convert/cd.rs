@@ -291,6 +291,45 @@ pub fn convert_cleandiffuser(
     let cond = str_at("cond.class")?.unwrap_or_default();
     let diffusion_class = str_at("diffusion.class")?.unwrap_or_default();
     let pipeline = str_at("pipeline")?;
+    // The pipeline names whose sampling defaults this converter knows; a
+    // misspelt one must not silently take another pipeline's.
+    const PIPELINES: &[&str] = &[
+        "adaptdiffuser",
+        "decision_diffuser",
+        "diffuser",
+        "diffuserlite",
+        "diffusion_bc",
+        "diffusion_policy",
+        "dql",
+        "edp",
+        "idql",
+        "veteran",
+    ];
+    if let Some(p) = pipeline.as_deref().filter(|p| !PIPELINES.contains(p)) {
+        return Err(bad(format!(
+            "pipeline = {p:?}: expected one of {} (it picks the pipeline's sampling defaults), \
+             or leave it out and give `temperature` (and the solver at sample time)",
+            PIPELINES.join(", ")
+        )));
+    }
+    // Upstream's `temperature` (the initial noise's scale) varies by task
+    // config, so model.json may give it; otherwise DiffusionPolicy /
+    // DiffusionBC's pusht and kitchen scripts call sample() without one
+    // (its default 1) and the D4RL pipelines' configs mostly give 0.5.
+    let temperature = match (
+        o.temperature,
+        mj.get("temperature").filter(|v| !v.is_null()),
+    ) {
+        (Some(t), _) => t,
+        (None, Some(v)) => match v.as_f64() {
+            Some(t) if t.is_finite() => t as f32,
+            _ => return Err(bad(format!("temperature = {v}: expected a finite number"))),
+        },
+        (None, None) => match pipeline.as_deref() {
+            Some("diffusion_policy" | "diffusion_bc") => 1.0,
+            _ => 0.5,
+        },
+    };
     // Each class's kwargs are its constructor's (an unknown class is
     // reported below, where the class is matched).
     for (k, class) in [
@@ -899,12 +938,7 @@ pub fn convert_cleandiffuser(
         invdyn,
         backbone,
         diffusion,
-        // DiffusionPolicy / DiffusionBC's pusht and kitchen scripts call
-        // sample() without one (its default 1); the D4RL pipelines pass 0.5.
-        temperature: o.temperature.unwrap_or(match pipeline.as_deref() {
-            Some("diffusion_policy" | "diffusion_bc") => 1.0,
-            _ => 0.5,
-        }),
+        temperature,
     };
     cfg.validate().map_err(&bad)?;
     let meta = cfg.meta(
