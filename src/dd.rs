@@ -16,7 +16,6 @@ use crate::gpu::{gemm::GemmCaps, CallStats, Dispatch, Gpu, Kernel, Recorder};
 use crate::model::temporal_unet::{Input, NetBuffers, TemporalUnet, TemporalUnetConfig};
 use crate::weights::{Expected, ModelFile, ModelMeta};
 use serde::{Deserialize, Serialize};
-use std::collections::HashMap;
 use std::path::Path;
 use std::sync::{Arc, Mutex};
 
@@ -226,7 +225,7 @@ pub struct DecisionDiffuser {
     sched: Schedule,
     inv: Vec<(Vec<f32>, Vec<f32>, usize, usize)>,
     gemm: GemmCaps,
-    plans: Mutex<HashMap<PlanKey, Arc<Mutex<Plan>>>>,
+    plans: crate::gpu::PlanCache<PlanKey, Plan>,
 }
 
 /// [B, H, O] -> [B, O, H] (the network's channels-first rows).
@@ -311,8 +310,25 @@ impl DecisionDiffuser {
             net,
             sched,
             inv,
-            plans: Mutex::new(HashMap::new()),
+            plans: Default::default(),
         })
+    }
+
+    /// Drops the buffers and bind groups built for earlier call shapes
+    /// (the next call of each shape builds them again).
+    pub fn clear_plans(&self) {
+        self.plans.clear();
+    }
+
+    /// Keeps the buffers of at most `n` call shapes (default
+    /// [`crate::gpu::DEFAULT_PLANS`]), dropping the least recently used.
+    pub fn set_plan_capacity(&self, n: usize) {
+        self.plans.set_capacity(n);
+    }
+
+    /// Call shapes whose buffers are held now.
+    pub fn cached_plans(&self) -> usize {
+        self.plans.len()
     }
 
     pub fn gpu(&self) -> &Arc<Gpu> {
@@ -381,51 +397,47 @@ impl DecisionDiffuser {
     }
 
     fn plan(&self, key: PlanKey) -> Result<Arc<Mutex<Plan>>> {
-        let mut plans = self.plans.lock().unwrap();
-        if let Some(p) = plans.get(&key) {
-            return Ok(p.clone());
-        }
-        let gpu = &self.gpu;
-        let c = &self.cfg;
-        let per_chunk = self.chunk_rows(&key)?;
-        let mut chunks = Vec::new();
-        let mut b0 = 0;
-        while b0 < key.batch {
-            let b = per_chunk.min(key.batch - b0);
-            let n = b * c.obs_dim * c.horizon;
-            let x_off = self.net.arena_floats(b * key.passes);
-            let noise_off = x_off + n;
-            let cond_off = noise_off + key.noise_slots * n;
-            let chain_off = cond_off + b * c.obs_dim;
-            chunks.push(Chunk {
-                b0,
-                batch: b,
-                arena: gpu.storage("dd arena", self.arena_floats(&key, b) as u64 * 4),
-                remb: gpu.storage("returns embedding", (b * c.dim * 4) as u64),
-                rowt: gpu.storage("row timesteps", (b * key.passes * 4) as u64),
-                buffers: self.net.plan_buffers(gpu, b * key.passes),
-                net_bg: 0,
-                ddpm_bg: 0,
-                rng_bg: 0,
-                x_off: x_off as u32,
-                noise_off: noise_off as u32,
-                cond_off: cond_off as u32,
-                chain_off: chain_off as u32,
-            });
-            b0 += b;
-        }
-        let per_chain = c.n_timesteps * (self.net.dispatches_per_eval() + 2) + 2;
-        let recorder = Recorder::new(gpu.clone(), (per_chain * chunks.len()) as u64);
-        let mut plan = Plan {
-            chunks,
-            recorder,
-            bind_groups: Vec::new(),
-            dispatches: Vec::new(),
-        };
-        self.rebind(&mut plan);
-        let plan = Arc::new(Mutex::new(plan));
-        plans.insert(key, plan.clone());
-        Ok(plan)
+        self.plans.get_or_build(key, || {
+            let gpu = &self.gpu;
+            let c = &self.cfg;
+            let per_chunk = self.chunk_rows(&key)?;
+            let mut chunks = Vec::new();
+            let mut b0 = 0;
+            while b0 < key.batch {
+                let b = per_chunk.min(key.batch - b0);
+                let n = b * c.obs_dim * c.horizon;
+                let x_off = self.net.arena_floats(b * key.passes);
+                let noise_off = x_off + n;
+                let cond_off = noise_off + key.noise_slots * n;
+                let chain_off = cond_off + b * c.obs_dim;
+                chunks.push(Chunk {
+                    b0,
+                    batch: b,
+                    arena: gpu.storage("dd arena", self.arena_floats(&key, b) as u64 * 4),
+                    remb: gpu.storage("returns embedding", (b * c.dim * 4) as u64),
+                    rowt: gpu.storage("row timesteps", (b * key.passes * 4) as u64),
+                    buffers: self.net.plan_buffers(gpu, b * key.passes),
+                    net_bg: 0,
+                    ddpm_bg: 0,
+                    rng_bg: 0,
+                    x_off: x_off as u32,
+                    noise_off: noise_off as u32,
+                    cond_off: cond_off as u32,
+                    chain_off: chain_off as u32,
+                });
+                b0 += b;
+            }
+            let per_chain = c.n_timesteps * (self.net.dispatches_per_eval() + 2) + 2;
+            let recorder = Recorder::new(gpu.clone(), (per_chain * chunks.len()) as u64);
+            let mut plan = Plan {
+                chunks,
+                recorder,
+                bind_groups: Vec::new(),
+                dispatches: Vec::new(),
+            };
+            self.rebind(&mut plan);
+            Ok(plan)
+        })
     }
 
     /// (Re)creates every bind group; only when buffers were (re)allocated.

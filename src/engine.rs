@@ -10,7 +10,6 @@ use crate::gpu::{CallStats, Dispatch, Gpu, Kernel, Recorder};
 use crate::model::{self, Activations, ChunkInputs, Dims, EvalArgs, Network};
 use crate::policy::Normalizer;
 use crate::weights::{ModelFile, ModelMeta};
-use std::collections::HashMap;
 use std::path::Path;
 use std::sync::{Arc, Mutex};
 
@@ -39,7 +38,7 @@ pub struct Model {
     pub meta: ModelMeta,
     pub net: Box<dyn Network>,
     pub normalizer: Normalizer,
-    plans: Mutex<HashMap<PlanKey, Arc<Mutex<Plan>>>>,
+    plans: crate::gpu::PlanCache<PlanKey, Plan>,
     /// Caps the rows of one chunk below what the device allows (tests).
     max_chunk_rows: Option<usize>,
     /// Time every dispatch of later calls (`SampleOutput::profile`).
@@ -182,7 +181,7 @@ impl Model {
             meta: file.meta.clone(),
             net,
             normalizer,
-            plans: Mutex::new(HashMap::new()),
+            plans: Default::default(),
             max_chunk_rows: None,
             profiling: Default::default(),
         })
@@ -191,7 +190,7 @@ impl Model {
     /// Caps the batch rows per chunk (to test chunking on small batches).
     pub fn set_max_chunk_rows(&mut self, rows: Option<usize>) {
         self.max_chunk_rows = rows;
-        self.plans.lock().unwrap().clear();
+        self.plans.clear();
     }
 
     /// Later calls also time each dispatch on the device, where the adapter
@@ -199,6 +198,23 @@ impl Model {
     pub fn set_profiling(&self, on: bool) {
         self.profiling
             .store(on, std::sync::atomic::Ordering::Relaxed);
+    }
+
+    /// Drops the buffers and bind groups built for earlier call shapes
+    /// (the next call of each shape builds them again).
+    pub fn clear_plans(&self) {
+        self.plans.clear();
+    }
+
+    /// Keeps the buffers of at most `n` call shapes (default
+    /// [`crate::gpu::DEFAULT_PLANS`]), dropping the least recently used.
+    pub fn set_plan_capacity(&self, n: usize) {
+        self.plans.set_capacity(n);
+    }
+
+    /// Call shapes whose buffers are held now.
+    pub fn cached_plans(&self) -> usize {
+        self.plans.len()
     }
 
     pub fn gpu(&self) -> &Arc<Gpu> {
@@ -613,49 +629,45 @@ impl Model {
     }
 
     fn plan(&self, key: PlanKey, slots: u32) -> Result<Arc<Mutex<Plan>>> {
-        let mut plans = self.plans.lock().unwrap();
-        if let Some(p) = plans.get(&key) {
-            return Ok(p.clone());
-        }
-        let gpu = &self.gpu;
-        let c = self.net.dims();
-        let slots = slots.max(8);
-        let per_chunk = self.chunk_rows(key.t, key.passes, slots);
-        let mut chunks = Vec::new();
-        let mut b0 = 0;
-        while b0 < key.batch {
-            let rows = per_chunk.min(key.batch - b0);
-            chunks.push(Chunk {
-                b0,
-                rows,
-                obs: gpu.storage("obs", (rows * key.t * c.obs_dim * 4) as u64),
-                goal: gpu.storage("goal", (rows * c.goal_seq_len * c.obs_dim * 4) as u64),
-                state: gpu.storage(
-                    "state",
-                    slots as u64 * (rows * key.t * c.action_dim * 4) as u64,
-                ),
-                state_slots: slots,
-            });
-            b0 += rows;
-        }
-        let act = self
-            .net
-            .activations(gpu, per_chunk.min(key.batch) * key.passes, key.t);
-        let layers_per_eval = 3 + 7 * self.net.layers() as u64;
-        let recorder = Recorder::new(gpu.clone(), layers_per_eval * 4 * chunks.len() as u64);
-        let mut plan = Plan {
-            chunks,
-            act,
-            recorder,
-            bind_groups: Vec::new(),
-            layers: 0,
-            chunk_bgs: Vec::new(),
-            dispatches: Vec::new(),
-        };
-        self.rebind(&mut plan);
-        let plan = Arc::new(Mutex::new(plan));
-        plans.insert(key, plan.clone());
-        Ok(plan)
+        self.plans.get_or_build(key, || {
+            let gpu = &self.gpu;
+            let c = self.net.dims();
+            let slots = slots.max(8);
+            let per_chunk = self.chunk_rows(key.t, key.passes, slots);
+            let mut chunks = Vec::new();
+            let mut b0 = 0;
+            while b0 < key.batch {
+                let rows = per_chunk.min(key.batch - b0);
+                chunks.push(Chunk {
+                    b0,
+                    rows,
+                    obs: gpu.storage("obs", (rows * key.t * c.obs_dim * 4) as u64),
+                    goal: gpu.storage("goal", (rows * c.goal_seq_len * c.obs_dim * 4) as u64),
+                    state: gpu.storage(
+                        "state",
+                        slots as u64 * (rows * key.t * c.action_dim * 4) as u64,
+                    ),
+                    state_slots: slots,
+                });
+                b0 += rows;
+            }
+            let act = self
+                .net
+                .activations(gpu, per_chunk.min(key.batch) * key.passes, key.t);
+            let layers_per_eval = 3 + 7 * self.net.layers() as u64;
+            let recorder = Recorder::new(gpu.clone(), layers_per_eval * 4 * chunks.len() as u64);
+            let mut plan = Plan {
+                chunks,
+                act,
+                recorder,
+                bind_groups: Vec::new(),
+                layers: 0,
+                chunk_bgs: Vec::new(),
+                dispatches: Vec::new(),
+            };
+            self.rebind(&mut plan);
+            Ok(plan)
+        })
     }
 
     fn grow_state(&self, plan: &mut Plan, key: PlanKey, slots: u32) {

@@ -21,6 +21,13 @@ pub mod policy;
 pub mod sim;
 pub mod weights;
 
+pub use cd::sde::{Solver, StepSchedule};
+pub use cd::{CdOutput, CdRequest, CleanDiffuser};
+pub use diffusion::samplers::SamplerOptions;
 pub use engine::{Model, SampleOutput, SampleRequest, Settings};
 pub use error::{Error, Result};
-pub use gpu::Gpu;
+/// The glam version of the public API (`sim::PointMass` takes `glam::Vec2`).
+pub use glam;
+pub use gpu::{CallStats, Gpu};
+pub use model::Dims;
+pub use policy::Policy;

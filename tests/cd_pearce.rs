@@ -68,7 +68,8 @@ fn unsupported_pearce_configurations_are_typed_errors() {
     let edits: [(&str, Edit, &str); 3] = [
         (
             "cond",
-            |m| m["cond"]["class"] = "IdentityCondition".into(),
+            // Its own kwargs: PearceObsCondition's are not IdentityCondition's.
+            |m| m["cond"] = serde_json::json!({"class": "IdentityCondition"}),
             "PearceObsCondition",
         ),
         (

@@ -234,3 +234,36 @@ fn profiling_times_every_dispatch_and_changes_no_result() {
     }
     assert!(model.sample(&case.request()).unwrap().profile.is_empty());
 }
+
+#[test]
+fn the_plan_cache_is_bounded() {
+    let model = load_model("tiny");
+    let c = model.dims();
+    let call = |b: usize| {
+        let obs = vec![0.1; b * c.obs_seq_len * c.obs_dim];
+        let goal = vec![0.2; b * c.goal_seq_len * c.obs_dim];
+        let r = scoreflow::SampleRequest {
+            obs: &obs,
+            goal: &goal,
+            batch: b,
+            x_init: None,
+            step_noise: None,
+            settings: scoreflow::Settings {
+                steps: Some(2),
+                ..Default::default()
+            },
+        };
+        model.sample(&r).unwrap().x0
+    };
+    let first = call(3);
+    for b in 1..=(scoreflow::gpu::DEFAULT_PLANS + 4) {
+        call(b);
+    }
+    assert_eq!(model.cached_plans(), scoreflow::gpu::DEFAULT_PLANS);
+    model.set_plan_capacity(4);
+    assert_eq!(model.cached_plans(), 4);
+    model.clear_plans();
+    assert_eq!(model.cached_plans(), 0);
+    // A rebuilt plan gives the same bits.
+    assert_eq!(call(3), first);
+}

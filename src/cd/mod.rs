@@ -29,7 +29,6 @@ use crate::weights::{Expected, ModelFile, ModelMeta};
 use backbone::{Io, Net, Stage};
 use sde::{Coeffs, EdmStage, NetTime, NoiseSchedule, Op, Solver, StepSchedule, Steps};
 use serde::{Deserialize, Serialize};
-use std::collections::HashMap;
 use std::path::Path;
 use std::sync::{Arc, Mutex};
 
@@ -605,7 +604,7 @@ pub struct CleanDiffuser {
     gemm: GemmCaps,
     /// Time every dispatch of later calls (`CdOutput::profile`).
     profiling: std::sync::atomic::AtomicBool,
-    plans: Mutex<HashMap<PlanKey, Arc<Mutex<Plan>>>>,
+    plans: crate::gpu::PlanCache<PlanKey, Plan>,
 }
 
 /// `rows` rows of `width` values at the padded stride `pad4(width)`: the
@@ -692,8 +691,25 @@ impl CleanDiffuser {
             sigma_table,
             default_solver,
             temb,
-            plans: Mutex::new(HashMap::new()),
+            plans: Default::default(),
         })
+    }
+
+    /// Drops the buffers and bind groups built for earlier call shapes
+    /// (the next call of each shape builds them again).
+    pub fn clear_plans(&self) {
+        self.plans.clear();
+    }
+
+    /// Keeps the buffers of at most `n` call shapes (default
+    /// [`crate::gpu::DEFAULT_PLANS`]), dropping the least recently used.
+    pub fn set_plan_capacity(&self, n: usize) {
+        self.plans.set_capacity(n);
+    }
+
+    /// Call shapes whose buffers are held now.
+    pub fn cached_plans(&self) -> usize {
+        self.plans.len()
     }
 
     pub fn gpu(&self) -> &Arc<Gpu> {
@@ -712,58 +728,54 @@ impl CleanDiffuser {
     }
 
     fn plan(&self, key: PlanKey) -> Result<Arc<Mutex<Plan>>> {
-        let mut plans = self.plans.lock().unwrap();
-        if let Some(p) = plans.get(&key) {
-            return Ok(p.clone());
-        }
-        let gpu = &self.gpu;
-        let per = self.cfg.backbone.per();
-        let inv_len = self
-            .invdyn
-            .as_ref()
-            .map_or(0, |i| key.n * dit1d::pad4(2 * i.cfg.o_dim));
-        let layout = Layout::new(key.n * per, per, key.noise_slots, inv_len);
-        let rows = key.n * key.passes;
-        let net_bytes = self.net.largest_buffer(rows, key.evals);
-        let biggest = (layout.total as u64 * 4).max(net_bytes);
-        if biggest > gpu.max_binding() {
-            return Err(Error::TooLarge(format!(
+        self.plans.get_or_build(key, || {
+            let gpu = &self.gpu;
+            let per = self.cfg.backbone.per();
+            let inv_len = self
+                .invdyn
+                .as_ref()
+                .map_or(0, |i| key.n * dit1d::pad4(2 * i.cfg.o_dim));
+            let layout = Layout::new(key.n * per, per, key.noise_slots, inv_len);
+            let rows = key.n * key.passes;
+            let net_bytes = self.net.largest_buffer(rows, key.evals);
+            let biggest = (layout.total as u64 * 4).max(net_bytes);
+            if biggest > gpu.max_binding() {
+                return Err(Error::TooLarge(format!(
                 "{} samples need a {biggest}-byte buffer; this device binds at most {} bytes ({})",
                 key.n,
                 gpu.max_binding(),
                 gpu.adapter.name
             )));
-        }
-        let bufs = self.net.buffers(gpu, rows, key.evals);
-        let state = gpu.storage("cd sampler state", layout.total as u64 * 4);
-        let inv_bufs = self
-            .invdyn
-            .iter()
-            .flat_map(|i| i.layers.iter().map(|l| l.n))
-            .map(|width| {
-                gpu.storage(
-                    "cd inverse dynamics",
-                    (key.n * dit1d::pad4(width) * 4) as u64,
-                )
-            })
-            .collect();
-        let mut plan = Plan {
-            layout,
-            rows,
-            bufs,
-            inv_bufs,
-            inv_bg: 0,
-            state,
-            recorder: Recorder::new(gpu.clone(), 64),
-            bind_groups: Vec::new(),
-            net_bg: 0,
-            step_bg: 0,
-            rng_bg: 0,
-        };
-        self.rebind(&mut plan);
-        let plan = Arc::new(Mutex::new(plan));
-        plans.insert(key, plan.clone());
-        Ok(plan)
+            }
+            let bufs = self.net.buffers(gpu, rows, key.evals);
+            let state = gpu.storage("cd sampler state", layout.total as u64 * 4);
+            let inv_bufs = self
+                .invdyn
+                .iter()
+                .flat_map(|i| i.layers.iter().map(|l| l.n))
+                .map(|width| {
+                    gpu.storage(
+                        "cd inverse dynamics",
+                        (key.n * dit1d::pad4(width) * 4) as u64,
+                    )
+                })
+                .collect();
+            let mut plan = Plan {
+                layout,
+                rows,
+                bufs,
+                inv_bufs,
+                inv_bg: 0,
+                state,
+                recorder: Recorder::new(gpu.clone(), 64),
+                bind_groups: Vec::new(),
+                net_bg: 0,
+                step_bg: 0,
+                rng_bg: 0,
+            };
+            self.rebind(&mut plan);
+            Ok(plan)
+        })
     }
 
     fn rebind(&self, plan: &mut Plan) {
@@ -847,13 +859,17 @@ impl CleanDiffuser {
     /// One backbone evaluation on `x` [n, act] at integer step `k` with
     /// condition [n, obs] (None: zeros): `trace_out` of a fixture. One submit.
     pub fn predict(&self, x: &[f32], k: usize, condition: Option<&[f32]>) -> Result<Vec<f32>> {
-        if k >= self.cfg.diffusion.diffusion_steps.max(1) {
+        let levels = self.cfg.diffusion.diffusion_steps;
+        if levels == 0 {
             return Err(Error::input(
                 "k",
-                format!(
-                    "step {k}: expected 0 to {}",
-                    self.cfg.diffusion.diffusion_steps.saturating_sub(1)
-                ),
+                "this model's time is continuous: use predict_at with NetTime::Float",
+            ));
+        }
+        if k >= levels {
+            return Err(Error::input(
+                "k",
+                format!("step {k}: expected 0 to {}", levels - 1),
             ));
         }
         self.predict_at(x, NetTime::Int(k as i64), condition)
@@ -866,13 +882,30 @@ impl CleanDiffuser {
         let bc = &self.cfg.backbone;
         let per = bc.per();
         let n = x.len() / per.max(1);
-        if n == 0 {
-            return Err(Error::input("x", "is empty: expected [n, per]"));
+        let sample = bc.sample_shape();
+        if n == 0 || !x.len().is_multiple_of(per.max(1)) {
+            return Err(Error::input(
+                "x",
+                format!(
+                    "has {} values: expected [n, {}] with n >= 1, a multiple of {per}",
+                    x.len(),
+                    sample
+                        .iter()
+                        .map(|d| d.to_string())
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                ),
+            ));
         }
-        check_len("x", x, n * per, &format!("[n, {:?}]", bc.sample_shape()))?;
         if let Some(cv) = condition {
-            check_len("condition", cv, n * bc.cond_dim(), "[n, cond]")?;
+            check_len(
+                "condition",
+                cv,
+                n * bc.cond_dim(),
+                &format!("[n={n}, {}]", bc.cond_dim()),
+            )?;
         }
+        finite("x", x)?;
         if self.net.integer_steps_only() && matches!(t, NetTime::Float(_)) {
             return Err(Error::input("t", "the MLP backbones take integer steps"));
         }
@@ -1123,7 +1156,7 @@ impl CleanDiffuser {
         let bc = &self.cfg.backbone;
         let (n, per) = (r.n, bc.per());
         let shape = format!(
-            "[n, {}]",
+            "[n={n}, {}]",
             bc.sample_shape()
                 .iter()
                 .map(|d| d.to_string())
@@ -1134,7 +1167,12 @@ impl CleanDiffuser {
             return Err(Error::input("n", "is 0: expected at least one sample"));
         }
         crate::engine::check_result_size(n, per)?;
-        check_len("condition", r.condition, n * bc.cond_dim(), "[n, cond]")?;
+        check_len(
+            "condition",
+            r.condition,
+            n * bc.cond_dim(),
+            &format!("[n={n}, cond={}]", bc.cond_dim()),
+        )?;
         let d = &self.meta.diffusion;
         let solver = r.solver.unwrap_or(self.default_solver);
         let w = r.w_cfg.unwrap_or(d.guidance);
@@ -1163,7 +1201,12 @@ impl CleanDiffuser {
             (None, None) => {}
             (Some(p), Some(m)) => {
                 check_len("prior", p, n * per, &shape)?;
-                check_len("fix_mask", m, per, &shape.replacen("n, ", "", 1))?;
+                check_len(
+                    "fix_mask",
+                    m,
+                    per,
+                    &shape.replacen(&format!("n={n}, "), "", 1),
+                )?;
             }
             _ => {
                 return Err(Error::input(
@@ -1198,7 +1241,12 @@ impl CleanDiffuser {
         let inv = match (&self.invdyn, r.obs) {
             (_, None) => None,
             (Some(i), Some(o)) => {
-                check_len("obs", o, n * i.cfg.o_dim, "[n, o_dim]")?;
+                check_len(
+                    "obs",
+                    o,
+                    n * i.cfg.o_dim,
+                    &format!("[n={n}, o_dim={}]", i.cfg.o_dim),
+                )?;
                 Some(i)
             }
             (None, Some(_)) => {

@@ -2,9 +2,11 @@
 
 pub mod gemm;
 pub mod kernels;
+mod plans;
 mod recorder;
 
 pub use kernels::{Kernel, SHADERS};
+pub use plans::{PlanCache, DEFAULT_PLANS};
 pub use recorder::{CallStats, Dispatch, Recorder, PARAM_STRIDE};
 
 use crate::error::{Error, Result};
