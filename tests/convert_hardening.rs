@@ -858,3 +858,18 @@ fn cd_temperature_from_model_json_and_pipeline_names_checked() {
         assert!(e.contains(want), "{tag}: {e}");
     }
 }
+
+#[test]
+fn cd_diffuserlite_defaults_are_its_scripts() {
+    // rf_dit_small is a DiffuserLite planner: 3 quad_continuous Euler steps.
+    let (meta, _) =
+        convert_cleandiffuser(&cd_fixture("rf_dit_small"), &CdOverrides::default()).unwrap();
+    assert_eq!(
+        (
+            meta.diffusion.steps,
+            meta.diffusion.schedule.as_str(),
+            meta.diffusion.sampler.as_str()
+        ),
+        (3, "quad_continuous", "euler")
+    );
+}

@@ -873,8 +873,13 @@ pub fn convert_cleandiffuser(
             "ddpm".into()
         }
     });
+    // DiffuserLite's planners sample 3 quad_continuous steps (its scripts'
+    // `sample_steps=3, sample_step_schedule="quad_continuous"`).
+    let diffuserlite = pipeline.as_deref() == Some("diffuserlite");
     let mut steps = o.steps.unwrap_or(if edp {
         15
+    } else if diffuserlite {
+        3
     } else if dit {
         20
     } else {
@@ -941,7 +946,7 @@ pub fn convert_cleandiffuser(
         temperature,
     };
     cfg.validate().map_err(&bad)?;
-    let meta = cfg.meta(
+    let mut meta = cfg.meta(
         &solver,
         steps,
         o.w_cfg.unwrap_or(1.0),
@@ -952,6 +957,9 @@ pub fn convert_cleandiffuser(
             dir.display()
         )),
     );
+    if diffuserlite {
+        meta.diffusion.schedule = "quad_continuous".into();
+    }
     let all = read_weights(dir)?;
     let expected = cfg.expected_tensors();
     // The network's tensors (backbone and condition net): any the config
