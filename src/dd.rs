@@ -265,6 +265,7 @@ impl DecisionDiffuser {
             path: file.path.clone(),
             reason,
         };
+        gpu.check_alive("loading a model")?;
         if file.meta.architecture != ARCHITECTURE {
             return Err(bad(format!(
                 "architecture {:?} is not a Decision Diffuser model ({ARCHITECTURE:?})",

@@ -135,6 +135,7 @@ impl Model {
     }
 
     pub fn from_file(gpu: Arc<Gpu>, file: &ModelFile) -> Result<Model> {
+        gpu.check_alive("loading a model")?;
         let arch = file.meta.architecture.as_str();
         // DDPM / CleanDiffuser planners have their own sampling loops, not a
         // k-diffusion denoiser's.

@@ -142,6 +142,12 @@ fn a_lost_device_is_an_error_and_a_new_engine_works() {
         .sample(&case.request())
         .expect_err("error after device loss");
     assert!(matches!(e, Error::Gpu { .. }), "{e}");
+    // Loading onto the lost device is refused, not a model that cannot run.
+    match Model::from_file(gpu.clone(), &fixture_model("tiny")) {
+        Err(Error::Gpu { reason, .. }) => assert!(reason.contains("lost"), "{reason}"),
+        Err(e) => panic!("unexpected error {e}"),
+        Ok(_) => panic!("a model loaded onto a lost device"),
+    }
     // Recreate without restarting the process.
     let fresh = Model::from_file(Gpu::new().unwrap(), &fixture_model("tiny")).unwrap();
     let out = fresh.sample(&case.request()).unwrap();

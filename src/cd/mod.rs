@@ -639,6 +639,7 @@ impl CleanDiffuser {
             path: file.path.clone(),
             reason,
         };
+        gpu.check_alive("loading a model")?;
         if !ARCHITECTURES.contains(&file.meta.architecture.as_str()) {
             return Err(bad(format!(
                 "architecture {:?} is not a CleanDiffuser policy ({})",

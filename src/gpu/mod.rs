@@ -361,6 +361,17 @@ impl Gpu {
         self.lost.load(std::sync::atomic::Ordering::SeqCst)
     }
 
+    /// `Err` once the device is lost: nothing built on it would run.
+    pub fn check_alive(&self, during: &str) -> Result<()> {
+        if self.is_lost() {
+            return Err(Error::Gpu {
+                during: during.into(),
+                reason: "the device was lost; create a new Gpu".into(),
+            });
+        }
+        Ok(())
+    }
+
     /// Largest storage binding, in bytes, a kernel may see: at most 2 GiB,
     /// so every float index and slot offset fits the shaders' u32 arithmetic
     /// (Metal reports its whole buffer size, many GiB, as the binding limit).
