@@ -226,6 +226,8 @@ pub struct DecisionDiffuser {
     inv: Vec<(Vec<f32>, Vec<f32>, usize, usize)>,
     gemm: GemmCaps,
     plans: crate::gpu::PlanCache<PlanKey, Plan>,
+    /// Bytes of the buffers created at load (weights and tables).
+    weight_bytes: u64,
 }
 
 /// [B, H, O] -> [B, O, H] (the network's channels-first rows).
@@ -266,6 +268,7 @@ impl DecisionDiffuser {
             reason,
         };
         gpu.check_alive("loading a model")?;
+        let bytes_before = gpu.created.bytes();
         if file.meta.architecture != ARCHITECTURE {
             return Err(bad(format!(
                 "architecture {:?} is not a Decision Diffuser model ({ARCHITECTURE:?})",
@@ -303,7 +306,9 @@ impl DecisionDiffuser {
             ));
         }
         let net = TemporalUnet::load(&gpu, file, cfg.unet(), cfg.n_timesteps)?;
+        let weight_bytes = gpu.created.bytes().saturating_sub(bytes_before);
         Ok(DecisionDiffuser {
+            weight_bytes,
             gemm: GemmCaps::of(&gpu),
             gpu,
             meta: file.meta.clone(),
@@ -313,6 +318,35 @@ impl DecisionDiffuser {
             inv,
             plans: Default::default(),
         })
+    }
+
+    /// GPU memory a planning call of `batch` rows allocates (guided, GPU
+    /// noise), measured by building that call's buffers once; they are
+    /// dropped again.
+    pub fn memory_report(&self, batch: usize) -> Result<serde_json::Value> {
+        if batch == 0 {
+            return Err(Error::input("batch", "is 0: expected at least one row"));
+        }
+        crate::engine::check_result_size(batch, self.cfg.horizon * self.cfg.obs_dim)?;
+        let key = PlanKey {
+            batch,
+            passes: 2,
+            noise_slots: 1,
+            chain: false,
+        };
+        let before = self.gpu.created.bytes();
+        let plan = self.build_plan(key)?;
+        let call = self.gpu.created.bytes().saturating_sub(before);
+        let chunks = plan.chunks.len();
+        drop(plan);
+        Ok(serde_json::json!({
+            "batch": batch,
+            "chunks": chunks,
+            "weights_bytes": self.weight_bytes,
+            "call_bytes": call,
+            "total_bytes": self.weight_bytes + call,
+            "max_binding_bytes": self.gpu.max_binding(),
+        }))
     }
 
     /// Drops the buffers and bind groups built for earlier call shapes
@@ -398,47 +432,50 @@ impl DecisionDiffuser {
     }
 
     fn plan(&self, key: PlanKey) -> Result<Arc<Mutex<Plan>>> {
-        self.plans.get_or_build(key, || {
-            let gpu = &self.gpu;
-            let c = &self.cfg;
-            let per_chunk = self.chunk_rows(&key)?;
-            let mut chunks = Vec::new();
-            let mut b0 = 0;
-            while b0 < key.batch {
-                let b = per_chunk.min(key.batch - b0);
-                let n = b * c.obs_dim * c.horizon;
-                let x_off = self.net.arena_floats(b * key.passes);
-                let noise_off = x_off + n;
-                let cond_off = noise_off + key.noise_slots * n;
-                let chain_off = cond_off + b * c.obs_dim;
-                chunks.push(Chunk {
-                    b0,
-                    batch: b,
-                    arena: gpu.storage("dd arena", self.arena_floats(&key, b) as u64 * 4),
-                    remb: gpu.storage("returns embedding", (b * c.dim * 4) as u64),
-                    rowt: gpu.storage("row timesteps", (b * key.passes * 4) as u64),
-                    buffers: self.net.plan_buffers(gpu, b * key.passes),
-                    net_bg: 0,
-                    ddpm_bg: 0,
-                    rng_bg: 0,
-                    x_off: x_off as u32,
-                    noise_off: noise_off as u32,
-                    cond_off: cond_off as u32,
-                    chain_off: chain_off as u32,
-                });
-                b0 += b;
-            }
-            let per_chain = c.n_timesteps * (self.net.dispatches_per_eval() + 2) + 2;
-            let recorder = Recorder::new(gpu.clone(), (per_chain * chunks.len()) as u64);
-            let mut plan = Plan {
-                chunks,
-                recorder,
-                bind_groups: Vec::new(),
-                dispatches: Vec::new(),
-            };
-            self.rebind(&mut plan);
-            Ok(plan)
-        })
+        self.plans.get_or_build(key, || self.build_plan(key))
+    }
+
+    /// The buffers and bind groups of one call shape.
+    fn build_plan(&self, key: PlanKey) -> Result<Plan> {
+        let gpu = &self.gpu;
+        let c = &self.cfg;
+        let per_chunk = self.chunk_rows(&key)?;
+        let mut chunks = Vec::new();
+        let mut b0 = 0;
+        while b0 < key.batch {
+            let b = per_chunk.min(key.batch - b0);
+            let n = b * c.obs_dim * c.horizon;
+            let x_off = self.net.arena_floats(b * key.passes);
+            let noise_off = x_off + n;
+            let cond_off = noise_off + key.noise_slots * n;
+            let chain_off = cond_off + b * c.obs_dim;
+            chunks.push(Chunk {
+                b0,
+                batch: b,
+                arena: gpu.storage("dd arena", self.arena_floats(&key, b) as u64 * 4),
+                remb: gpu.storage("returns embedding", (b * c.dim * 4) as u64),
+                rowt: gpu.storage("row timesteps", (b * key.passes * 4) as u64),
+                buffers: self.net.plan_buffers(gpu, b * key.passes),
+                net_bg: 0,
+                ddpm_bg: 0,
+                rng_bg: 0,
+                x_off: x_off as u32,
+                noise_off: noise_off as u32,
+                cond_off: cond_off as u32,
+                chain_off: chain_off as u32,
+            });
+            b0 += b;
+        }
+        let per_chain = c.n_timesteps * (self.net.dispatches_per_eval() + 2) + 2;
+        let recorder = Recorder::new(gpu.clone(), (per_chain * chunks.len()) as u64);
+        let mut plan = Plan {
+            chunks,
+            recorder,
+            bind_groups: Vec::new(),
+            dispatches: Vec::new(),
+        };
+        self.rebind(&mut plan);
+        Ok(plan)
     }
 
     /// (Re)creates every bind group; only when buffers were (re)allocated.

@@ -486,3 +486,34 @@ fn a_cleandiffuser_file_given_to_model_points_to_cleandiffuser() {
     assert!(e.contains("scoreflow::cd::CleanDiffuser"), "{e}");
     assert!(!e.contains("unknown sampler"), "{e}");
 }
+
+#[test]
+fn info_memory_reports_cleandiffuser_call_buffers() {
+    let model = scratch("cd-info-memory").join("idql.safetensors");
+    run_ok(
+        scoreflow()
+            .args(["convert", "cleandiffuser"])
+            .arg(idql_dir())
+            .arg("-o")
+            .arg(&model),
+    );
+    let out = run_ok(scoreflow().arg("info").arg(&model).arg("--memory"));
+    let rows: Vec<serde_json::Value> = out
+        .lines()
+        .filter(|l| l.starts_with("{\"batch\""))
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(rows.len(), 4, "{out}");
+    let call: Vec<u64> = rows
+        .iter()
+        .map(|r| r["call_bytes"].as_u64().unwrap())
+        .collect();
+    assert!(call.windows(2).all(|w| w[0] < w[1]), "{call:?}");
+    for r in &rows {
+        assert!(r["weights_bytes"].as_u64().unwrap() > 0);
+        assert_eq!(
+            r["total_bytes"].as_u64().unwrap(),
+            r["weights_bytes"].as_u64().unwrap() + r["call_bytes"].as_u64().unwrap()
+        );
+    }
+}

@@ -548,3 +548,23 @@ fn cli_benches_a_dd_model() {
         "{e}"
     );
 }
+
+#[test]
+fn info_memory_reports_dd_call_buffers() {
+    let model = scratch("dd-info-memory").join("tiny_dd.safetensors");
+    run_ok(
+        scoreflow()
+            .args(["convert", "dd"])
+            .arg(dd_dir("tiny"))
+            .arg("-o")
+            .arg(&model),
+    );
+    let out = run_ok(scoreflow().arg("info").arg(&model).arg("--memory"));
+    let rows: Vec<serde_json::Value> = out
+        .lines()
+        .filter(|l| l.starts_with("{\"batch\""))
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(rows.len(), 4, "{out}");
+    assert!(rows[3]["call_bytes"].as_u64() > rows[0]["call_bytes"].as_u64());
+}

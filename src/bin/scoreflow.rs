@@ -435,17 +435,21 @@ fn info(path: &Path, memory: bool) -> Result<()> {
     println!("{}", serde_json::to_string_pretty(&info).unwrap());
     if memory {
         let arch = m.architecture.as_str();
-        if arch == scoreflow::dd::ARCHITECTURE || scoreflow::cd::ARCHITECTURES.contains(&arch) {
-            return Err(scoreflow::Error::option(
-                "memory",
-                format!("is available for BESO models only; this is a {arch} model"),
-            ));
-        }
         let gpu = Gpu::new()?;
-        let model = Model::from_file(gpu, &file)?;
+        // Each model type reports its own call buffers.
+        let report: Box<dyn Fn(usize) -> Result<serde_json::Value>> =
+            if arch == scoreflow::dd::ARCHITECTURE {
+                let dd = scoreflow::dd::DecisionDiffuser::from_file(gpu, &file)?;
+                Box::new(move |b| dd.memory_report(b))
+            } else if scoreflow::cd::ARCHITECTURES.contains(&arch) {
+                let cd = scoreflow::cd::CleanDiffuser::from_file(gpu, &file)?;
+                Box::new(move |b| cd.memory_report(b))
+            } else {
+                let model = Model::from_file(gpu, &file)?;
+                Box::new(move |b| model.memory_report(b))
+            };
         for batch in [1usize, 64, 1024, 4096] {
-            let report = model.memory_report(batch)?;
-            println!("{}", serde_json::to_string(&report).unwrap());
+            println!("{}", serde_json::to_string(&report(batch)?).unwrap());
         }
     }
     Ok(())

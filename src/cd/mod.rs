@@ -605,6 +605,8 @@ pub struct CleanDiffuser {
     /// Time every dispatch of later calls (`CdOutput::profile`).
     profiling: std::sync::atomic::AtomicBool,
     plans: crate::gpu::PlanCache<PlanKey, Plan>,
+    /// Bytes of the buffers created at load (weights and tables).
+    weight_bytes: u64,
 }
 
 /// `rows` rows of `width` values at the padded stride `pad4(width)`: the
@@ -640,6 +642,7 @@ impl CleanDiffuser {
             reason,
         };
         gpu.check_alive("loading a model")?;
+        let bytes_before = gpu.created.bytes();
         if !ARCHITECTURES.contains(&file.meta.architecture.as_str()) {
             return Err(bad(format!(
                 "architecture {:?} is not a CleanDiffuser policy ({})",
@@ -679,6 +682,7 @@ impl CleanDiffuser {
             Some(c) => Some(InvDyn::load(&gpu, file, c.clone())?),
             None => None,
         };
+        let weight_bytes = gpu.created.bytes().saturating_sub(bytes_before);
         Ok(CleanDiffuser {
             profiling: Default::default(),
             invdyn,
@@ -693,7 +697,50 @@ impl CleanDiffuser {
             default_solver,
             temb,
             plans: Default::default(),
+            weight_bytes,
         })
+    }
+
+    /// GPU memory a sample call of `n` samples allocates (the file's solver
+    /// and steps, both CFG halves, GPU noise), measured by building that
+    /// call's buffers once; they are dropped again.
+    pub fn memory_report(&self, n: usize) -> Result<serde_json::Value> {
+        if n == 0 {
+            return Err(Error::input("n", "is 0: expected at least one sample"));
+        }
+        let per = self.cfg.backbone.per();
+        crate::engine::check_result_size(n, per)?;
+        let d = &self.meta.diffusion;
+        let (_, prog) = self.program(
+            self.default_solver,
+            d.steps,
+            StepSchedule::parse(&d.schedule)?,
+            self.cfg.temperature,
+            0,
+            None,
+        )?;
+        let key = PlanKey {
+            n,
+            passes: 2,
+            noise_slots: 1,
+            evals: if self.net.buffers_per_eval() {
+                prog.evaluations()
+            } else {
+                0
+            },
+        };
+        let before = self.gpu.created.bytes();
+        let plan = self.build_plan(key)?;
+        let call = self.gpu.created.bytes().saturating_sub(before);
+        drop(plan);
+        Ok(serde_json::json!({
+            "batch": n,
+            "chunks": 1,
+            "weights_bytes": self.weight_bytes,
+            "call_bytes": call,
+            "total_bytes": self.weight_bytes + call,
+            "max_binding_bytes": self.gpu.max_binding(),
+        }))
     }
 
     /// Drops the buffers and bind groups built for earlier call shapes
@@ -729,54 +776,57 @@ impl CleanDiffuser {
     }
 
     fn plan(&self, key: PlanKey) -> Result<Arc<Mutex<Plan>>> {
-        self.plans.get_or_build(key, || {
-            let gpu = &self.gpu;
-            let per = self.cfg.backbone.per();
-            let inv_len = self
-                .invdyn
-                .as_ref()
-                .map_or(0, |i| key.n * dit1d::pad4(2 * i.cfg.o_dim));
-            let layout = Layout::new(key.n * per, per, key.noise_slots, inv_len);
-            let rows = key.n * key.passes;
-            let net_bytes = self.net.largest_buffer(rows, key.evals);
-            let biggest = (layout.total as u64 * 4).max(net_bytes);
-            if biggest > gpu.max_binding() {
-                return Err(Error::TooLarge(format!(
+        self.plans.get_or_build(key, || self.build_plan(key))
+    }
+
+    /// The buffers and bind groups of one call shape.
+    fn build_plan(&self, key: PlanKey) -> Result<Plan> {
+        let gpu = &self.gpu;
+        let per = self.cfg.backbone.per();
+        let inv_len = self
+            .invdyn
+            .as_ref()
+            .map_or(0, |i| key.n * dit1d::pad4(2 * i.cfg.o_dim));
+        let layout = Layout::new(key.n * per, per, key.noise_slots, inv_len);
+        let rows = key.n * key.passes;
+        let net_bytes = self.net.largest_buffer(rows, key.evals);
+        let biggest = (layout.total as u64 * 4).max(net_bytes);
+        if biggest > gpu.max_binding() {
+            return Err(Error::TooLarge(format!(
                 "{} samples need a {biggest}-byte buffer; this device binds at most {} bytes ({})",
                 key.n,
                 gpu.max_binding(),
                 gpu.adapter.name
             )));
-            }
-            let bufs = self.net.buffers(gpu, rows, key.evals);
-            let state = gpu.storage("cd sampler state", layout.total as u64 * 4);
-            let inv_bufs = self
-                .invdyn
-                .iter()
-                .flat_map(|i| i.layers.iter().map(|l| l.n))
-                .map(|width| {
-                    gpu.storage(
-                        "cd inverse dynamics",
-                        (key.n * dit1d::pad4(width) * 4) as u64,
-                    )
-                })
-                .collect();
-            let mut plan = Plan {
-                layout,
-                rows,
-                bufs,
-                inv_bufs,
-                inv_bg: 0,
-                state,
-                recorder: Recorder::new(gpu.clone(), 64),
-                bind_groups: Vec::new(),
-                net_bg: 0,
-                step_bg: 0,
-                rng_bg: 0,
-            };
-            self.rebind(&mut plan);
-            Ok(plan)
-        })
+        }
+        let bufs = self.net.buffers(gpu, rows, key.evals);
+        let state = gpu.storage("cd sampler state", layout.total as u64 * 4);
+        let inv_bufs = self
+            .invdyn
+            .iter()
+            .flat_map(|i| i.layers.iter().map(|l| l.n))
+            .map(|width| {
+                gpu.storage(
+                    "cd inverse dynamics",
+                    (key.n * dit1d::pad4(width) * 4) as u64,
+                )
+            })
+            .collect();
+        let mut plan = Plan {
+            layout,
+            rows,
+            bufs,
+            inv_bufs,
+            inv_bg: 0,
+            state,
+            recorder: Recorder::new(gpu.clone(), 64),
+            bind_groups: Vec::new(),
+            net_bg: 0,
+            step_bg: 0,
+            rng_bg: 0,
+        };
+        self.rebind(&mut plan);
+        Ok(plan)
     }
 
     fn rebind(&self, plan: &mut Plan) {

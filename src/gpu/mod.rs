@@ -132,9 +132,16 @@ pub struct Gpu {
 pub struct Counters {
     pub buffers: std::sync::atomic::AtomicU64,
     pub bind_groups: std::sync::atomic::AtomicU64,
+    /// Bytes of every buffer created, for the memory reports.
+    pub buffer_bytes: std::sync::atomic::AtomicU64,
 }
 
 impl Counters {
+    /// Bytes of every buffer created so far.
+    pub fn bytes(&self) -> u64 {
+        self.buffer_bytes.load(std::sync::atomic::Ordering::Relaxed)
+    }
+
     pub fn snapshot(&self) -> (u64, u64) {
         use std::sync::atomic::Ordering::Relaxed;
         (self.buffers.load(Relaxed), self.bind_groups.load(Relaxed))
@@ -279,10 +286,10 @@ impl Gpu {
         }))
     }
 
-    pub fn count_buffer(&self) {
-        self.created
-            .buffers
-            .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    pub fn count_buffer(&self, bytes: u64) {
+        use std::sync::atomic::Ordering::Relaxed;
+        self.created.buffers.fetch_add(1, Relaxed);
+        self.created.buffer_bytes.fetch_add(bytes, Relaxed);
     }
 
     pub fn pipeline(&self, k: Kernel) -> &wgpu::ComputePipeline {
@@ -407,10 +414,11 @@ impl Gpu {
 
     /// A zeroed storage buffer of at least `bytes` bytes.
     pub fn storage(&self, label: &str, bytes: u64) -> wgpu::Buffer {
-        self.count_buffer();
+        let size = bytes.max(16).next_multiple_of(16);
+        self.count_buffer(size);
         self.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some(label),
-            size: bytes.max(16).next_multiple_of(16),
+            size,
             usage: wgpu::BufferUsages::STORAGE
                 | wgpu::BufferUsages::COPY_DST
                 | wgpu::BufferUsages::COPY_SRC,

@@ -95,7 +95,7 @@ impl Recorder {
     }
 
     fn param_buffer(gpu: &Gpu, records: u64) -> wgpu::Buffer {
-        gpu.count_buffer();
+        gpu.count_buffer(records * PARAM_STRIDE);
         gpu.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("params"),
             size: records * PARAM_STRIDE,
@@ -142,7 +142,7 @@ impl Recorder {
         let total: u64 = outputs.iter().map(|o| o.2).sum();
         if self.readback.as_ref().is_none_or(|(_, size)| *size < total) {
             let size = total.max(16).next_multiple_of(16);
-            gpu.count_buffer();
+            gpu.count_buffer(size);
             let buf = gpu.device.create_buffer(&wgpu::BufferDescriptor {
                 label: Some("readback"),
                 size,
