@@ -873,3 +873,16 @@ fn cd_diffuserlite_defaults_are_its_scripts() {
         (3, "quad_continuous", "euler")
     );
 }
+
+#[test]
+fn cd_huge_level_counts_are_named() {
+    let dir = cd_run("huge-t", "idql_small", &["state_dict.safetensors"], |m| {
+        m["diffusion"]["kwargs"]["diffusion_steps"] = json!(1_000_000_000u64)
+    });
+    let e = err_text(convert_cleandiffuser(&dir, &CdOverrides::default()));
+    assert!(
+        e.contains("diffusion_steps 1000000000: expected at most"),
+        "{e}"
+    );
+    assert!(!e.contains("sampling steps"), "{e}");
+}

@@ -63,6 +63,11 @@ pub const ARCHITECTURES: &[&str] = &[
 /// The most sampling steps or Diffusion-X repeats a call may ask for.
 pub const MAX_STEPS: usize = 10_000;
 
+/// The most discrete levels a DiscreteDiffusionSDE may have (its alpha /
+/// sigma and time-embedding tables hold one row per level; upstream's
+/// default is 1000).
+pub const MAX_DIFFUSION_STEPS: usize = 100_000;
+
 /// The diffusion process class.
 #[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq, Eq, Default)]
 pub enum SdeClass {
@@ -83,6 +88,19 @@ pub enum SdeClass {
     /// `beta_schedule`.
     #[serde(rename = "DDPM")]
     Ddpm,
+}
+
+impl SdeClass {
+    /// Upstream's class name.
+    pub fn name(self) -> &'static str {
+        match self {
+            SdeClass::DiscreteDiffusionSDE => "DiscreteDiffusionSDE",
+            SdeClass::ContinuousDiffusionSDE => "ContinuousDiffusionSDE",
+            SdeClass::ContinuousRectifiedFlow => "ContinuousRectifiedFlow",
+            SdeClass::Edm => "EDM",
+            SdeClass::Ddpm => "DDPM",
+        }
+    }
 }
 
 /// Legacy `EDM`'s constructor arguments that inference uses.
@@ -285,6 +303,17 @@ impl CdConfig {
             SdeClass::DiscreteDiffusionSDE | SdeClass::Ddpm if d.diffusion_steps < 2 => bad.push(
                 format!("diffusion_steps {} must be at least 2", d.diffusion_steps),
             ),
+            // Legacy DDPM runs every level; the tables hold one row per level.
+            SdeClass::Ddpm if d.diffusion_steps > MAX_STEPS => bad.push(format!(
+                "diffusion_steps {}: legacy DDPM samples every level, at most {MAX_STEPS}",
+                d.diffusion_steps
+            )),
+            SdeClass::DiscreteDiffusionSDE if d.diffusion_steps > MAX_DIFFUSION_STEPS => {
+                bad.push(format!(
+                    "diffusion_steps {}: expected at most {MAX_DIFFUSION_STEPS}",
+                    d.diffusion_steps
+                ))
+            }
             _ => {}
         }
         if d.class == SdeClass::Edm
@@ -1048,8 +1077,9 @@ impl CleanDiffuser {
             return Err(Error::option(
                 "solver",
                 format!(
-                    "{}: a {class:?} takes {}",
+                    "{}: a {} model takes {}",
                     solver.name(),
+                    class.name(),
                     allowed
                         .iter()
                         .map(|s| s.name())

@@ -885,6 +885,17 @@ pub fn convert_cleandiffuser(
     } else {
         5
     });
+    // The level count first, so a huge one is named as such.
+    if let Err(why) = (CdConfig {
+        invdyn: None,
+        backbone: backbone.clone(),
+        diffusion: diffusion.clone(),
+        temperature,
+    })
+    .validate()
+    {
+        return Err(bad(why));
+    }
     match sde_class {
         SdeClass::DiscreteDiffusionSDE => steps = steps.min(diffusion.diffusion_steps),
         // Legacy DDPM always runs its T levels.
