@@ -49,6 +49,9 @@ pub struct Model {
 #[derive(Clone, Debug)]
 pub struct SampleRequest<'a> {
     /// [B, t, S] with 1 <= t <= T (a shorter history at episode start).
+    /// The history length t is `obs.len() / (batch * S)`, so `batch` must
+    /// be the rows actually passed: B environments, not one environment's
+    /// window split into rows.
     pub obs: &'a [f32],
     /// [B, G, S].
     pub goal: &'a [f32],
