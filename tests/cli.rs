@@ -478,3 +478,48 @@ fn temperature_reaches_cleandiffuser_and_is_refused_elsewhere() {
         "{e}"
     );
 }
+
+#[test]
+fn a_model_without_a_condition_needs_no_condition_tensor() {
+    let dir = scratch("cli-nocond");
+    let model = dir.join("diffuser.safetensors");
+    run_ok(
+        scoreflow()
+            .args(["synth", "diffuser_hopper", "-o"])
+            .arg(&model),
+    );
+    // JannerUNet1d without a condition net: horizon 32, 14 channels.
+    let noise: Vec<f32> = (0..2 * 32 * 14)
+        .map(|i| ((i % 13) as f32 - 6.0) * 0.2)
+        .collect();
+    let (a, b) = (dir.join("a.safetensors"), dir.join("b.safetensors"));
+    write_input(&a, &[("init_noise", vec![2, 32, 14], noise.clone())]);
+    write_input(
+        &b,
+        &[
+            ("condition", vec![2, 0], vec![]),
+            ("init_noise", vec![2, 32, 14], noise),
+        ],
+    );
+    let x0 = |input: &Path, tag: &str| {
+        let out = dir.join(format!("{tag}.safetensors"));
+        run_ok(&mut sample_cmd(
+            &model,
+            input,
+            &out,
+            &["--sampler", "ddim", "--steps", "2"],
+        ));
+        read(&out)["x0"].clone()
+    };
+    let (xa, xb) = (x0(&a, "oa"), x0(&b, "ob"));
+    assert_eq!(xa.shape, vec![2, 32, 14]);
+    assert_eq!(xa.data, xb.data);
+    // Without noise or prior there is no n: the error says what to give.
+    let c = dir.join("c.safetensors");
+    write_input(&c, &[("fix_mask", vec![32, 14], vec![0.0; 32 * 14])]);
+    let out = sample_cmd(&model, &c, &dir.join("oc.safetensors"), &[])
+        .output()
+        .unwrap();
+    let e = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && e.contains("to set n"), "{e}");
+}

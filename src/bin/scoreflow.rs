@@ -692,7 +692,38 @@ fn sample_cd(
         " of a CleanDiffuser model",
     )?;
     // [n, cond], or [n, To, obs] frames (ChiUNet1d, PearceMlp): n leads.
-    let cond = input_tensor(&tensors, input, "condition")?;
+    // The model's config decides whether `condition` is needed: a
+    // backbone with no condition net takes its n from the noise or prior.
+    let cfg: scoreflow::cd::CdConfig =
+        serde_json::from_value(file.meta.config.clone()).map_err(|e| Error::BadMetadata {
+            path: file.path.clone(),
+            reason: format!("config: {e}"),
+        })?;
+    let empty;
+    let cond = match tensors.get("condition") {
+        Some(c) => c,
+        None if cfg.backbone.cond_dim() == 0 => {
+            let n = ["init_noise", "prior"]
+                .iter()
+                .find_map(|k| tensors.get(*k).and_then(|t| t.shape.first().copied()))
+                .ok_or_else(|| {
+                    Error::input(
+                        "condition",
+                        format!(
+                            "missing from {}: this model has no condition, so give `init_noise` \
+                             or `prior` [n, ...sample] to set n (or `condition` [n, 0])",
+                            input.display()
+                        ),
+                    )
+                })?;
+            empty = Tensor {
+                shape: vec![n, 0],
+                data: Vec::new(),
+            };
+            &empty
+        }
+        None => input_tensor(&tensors, input, "condition")?,
+    };
     if cond.shape.len() < 2 {
         return Err(Error::input(
             "condition",
