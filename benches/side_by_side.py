@@ -7,7 +7,8 @@ model sizes, batch sizes and settings, back to back in one run, with ratios.
 scoreflow runs `target/release/scoreflow bench` (build it first with
 `cargo build --release`); PyTorch runs benches/pytorch_baseline.py (eager,
 upstream BESO's two-pass CFG). Prints a markdown table; the raw JSON lines
-go to benches/results/side_by_side.jsonl.
+go to benches/results/side_by_side.jsonl (--results-dir DIR: DIR/side_by_side.jsonl,
+so a scratch run leaves the recorded results alone).
 
 With --rounds N the two sides alternate N times (scoreflow, peer, scoreflow,
 peer, ...). On a shared machine the speed available to a process drifts by
@@ -47,11 +48,13 @@ def main():
     ap.add_argument("--onnx", action="store_true")
     ap.add_argument("--seconds", default="2")
     ap.add_argument("--rounds", type=int, default=1, help="alternate the two sides this many times")
+    ap.add_argument("--results-dir", default=os.path.join(HERE, "results"),
+                    help="where the JSON lines go (default benches/results)")
     a = ap.parse_args()
     if a.rounds < 1:
         ap.error("--rounds must be at least 1")
     rows = []
-    peer_file = lambda model: os.path.join(HERE, "results", f"side_by_side_{a.device}_{model}.peer.jsonl")
+    peer_file = lambda model: os.path.join(a.results_dir, f"side_by_side_{a.device}_{model}.peer.jsonl")
     # Each round appends to the peer files: start them empty.
     for model in a.models.split(","):
         if os.path.exists(peer_file(model)):
@@ -71,8 +74,8 @@ def main():
                 r["round"] = rnd
                 r["load1_round_start"] = before
             rows += ours + peers
-    os.makedirs(os.path.join(HERE, "results"), exist_ok=True)
-    with open(os.path.join(HERE, "results", "side_by_side.jsonl"), "w") as f:
+    os.makedirs(a.results_dir, exist_ok=True)
+    with open(os.path.join(a.results_dir, "side_by_side.jsonl"), "w") as f:
         for r in rows:
             f.write(json.dumps(r) + "\n")
     ours = {}

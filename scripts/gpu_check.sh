@@ -9,7 +9,9 @@
 # the GEMM families checked against f64 and timed, then `scoreflow bench`
 # and PyTorch CUDA side by side (kitchen, DDIM 3, guidance 1 and 1.25).
 # Everything lands in $OUT (at most 8 files come back): log.txt, bench.jsonl,
-# gemm.jsonl, side_by_side.md, side_by_side.jsonl.
+# gemm.jsonl, side_by_side.md, side_by_side.jsonl. The steps' own timeouts
+# add up to more than one device call allows; the order puts the valuable
+# ones first, so a call cut short still returns them.
 # `quick` (also usable here, on lavapipe) shrinks batches and timings.
 set -u
 OUT=${OUT:-/tmp/scoreflow-gpu-out}
@@ -31,20 +33,20 @@ fi
 icd=/usr/local/nvidia/share/vulkan/icd.d/nvidia_icd.json
 [ -e "$icd" ] && [ -z "${VK_DRIVER_FILES:-}" ] && export VK_DRIVER_FILES=$icd
 
-# The kit: binaries into bin/, fixtures where the tests look for them
+# The kit, unpacked outside the carried tree (so .gpu stays one archive):
+# binaries into bin/, fixtures where the tests look for them
 # (CARGO_MANIFEST_DIR/../shared/fixtures, compiled in as /work/main/..).
-kit=.gpu
-if [ ! -d "$kit/bin" ]; then
-    tar -C "$kit" -xJf "$kit/kit.tar.xz" || { echo "no kit: run scripts/gpu_kit.sh first"; exit 1; }
-fi
-echo "kit commit $(cat $kit/commit 2>/dev/null), tree $(git rev-parse HEAD 2>/dev/null)"
+kit=${TMPDIR:-/tmp}/scoreflow-kit
+rm -rf "$kit" && mkdir -p "$kit"
+tar -C "$kit" -xJf .gpu/kit.tar.xz || { echo "no kit: run scripts/gpu_kit.sh first"; exit 1; }
+echo "kit commit $(cat "$kit/commit"), tree $(git rev-parse HEAD 2>/dev/null)"
 mkdir -p target/release
 cp "$kit/bin/scoreflow" target/release/scoreflow
 [ -e /work/main ] || { mkdir -p /work && ln -sfn "$PWD" /work/main; }
 # `..` of a link resolves from its target: find where ../shared lands.
 base=$(cd -P /work/main/.. && pwd)
 if [ ! -e "$base/shared/fixtures" ]; then
-    mkdir -p "$base/shared" && ln -sfn "$PWD/$kit/fixtures" "$base/shared/fixtures"
+    mkdir -p "$base/shared" && ln -sfn "$kit/fixtures" "$base/shared/fixtures"
 fi
 
 stamp adapters
@@ -72,8 +74,12 @@ timeout 200 target/release/scoreflow bench kitchen --batch "$batches" --guidance
 stamp "side by side with PyTorch"
 device=cpu
 python3 -c 'import torch,sys; sys.exit(0 if torch.cuda.is_available() else 1)' 2>/dev/null && device=cuda
+# Into $OUT only: the recorded results under benches/results stay as they are.
 timeout 300 python3 benches/side_by_side.py --models kitchen --device "$device" \
     --batches "$batches" --guidances 1,1.25 --seconds "$secs" --rounds "$([ "$quick" = quick ] && echo 1 || echo 2)" \
-    | tee "$OUT/side_by_side.md"
-cp benches/results/side_by_side.jsonl "$OUT/" 2>/dev/null
+    --results-dir "$OUT/side_by_side" | tee "$OUT/side_by_side.md"
+echo "rc=${PIPESTATUS[0]}"
 stamp done
+# Let tee flush log.txt before $OUT is collected.
+exec >&- 2>&-
+wait

@@ -13,13 +13,16 @@ cd "$(dirname "$0")/.."
 root=$PWD
 stage=$(mktemp -d)
 trap 'rm -rf "$stage"' EXIT
-mkdir -p "$stage/bin" .gpu .gl
+mkdir -p "$stage/bin" .gl
+# .gpu holds the archive alone: it is what travels to the device.
+rm -rf .gpu && mkdir -p .gpu
 
 # Test and bench executables by name (cargo prints their paths as JSON).
 tests="beso_parity cd_parity cd_dit_parity cd_chiunet_parity cd_pearce_parity dd_parity reference engine attention layernorm"
 benches="gemm kernels end_to_end"
 cargo build --release --bin scoreflow
-json=$( (cargo test --release --no-run --message-format=json; cargo bench --no-run --message-format=json) 2>/dev/null)
+# stdout is cargo's JSON; stderr (progress, compile errors) stays visible.
+json=$(cargo test --release --no-run --message-format=json && cargo bench --no-run --message-format=json)
 for name in $tests $benches; do
     exe=$(printf '%s\n' "$json" | python3 -c '
 import json, sys

@@ -849,8 +849,8 @@ fn cd_temperature_from_model_json_and_pipeline_names_checked() {
         ),
         (
             "pipe-bad",
-            Box::new(|m: &mut Value| m["pipeline"] = json!("dp_pusht")),
-            "pipeline = \"dp_pusht\": expected one of",
+            Box::new(|m: &mut Value| m["pipeline"] = json!("pusht")),
+            "pipeline = \"pusht\": expected one of",
         ),
     ] {
         let dir = cd_run(tag, "dp_chiunet_small", files, edit);
@@ -885,4 +885,55 @@ fn cd_huge_level_counts_are_named() {
         "{e}"
     );
     assert!(!e.contains("sampling steps"), "{e}");
+}
+
+#[test]
+fn cd_diffuserlite_folder_with_its_fancy_invdyn_converts_the_planner() {
+    // DiffuserLite saves a FancyMlpInvDynamic (keys model.*) beside the
+    // planner; scoreflow does not run it, so the planner converts alone.
+    let fancy: BTreeMap<String, Tensor> = [(
+        "model.0.weight".to_string(),
+        Tensor {
+            shape: vec![2, 2],
+            data: vec![0.0; 4],
+        },
+    )]
+    .into_iter()
+    .collect();
+    let dir = cd_run(
+        "dlite-fancy",
+        "rf_dit_small",
+        &["diffusion0_ckpt_latest.pt"],
+        |_| {},
+    );
+    std::fs::write(
+        dir.join("invdyn.safetensors"),
+        safetensors_bytes(&fancy, None).unwrap(),
+    )
+    .unwrap();
+    let (meta, _) = convert_cleandiffuser(&dir, &CdOverrides::default()).unwrap();
+    assert!(meta.config["invdyn"].is_null());
+    // Upstream pipeline_names map to their method.
+    let dir = cd_run(
+        "pipe-name",
+        "dp_chiunet_small",
+        &["state_dict.safetensors"],
+        |m| m["pipeline"] = json!("dp_pusht"),
+    );
+    let (meta, _) = convert_cleandiffuser(&dir, &CdOverrides::default()).unwrap();
+    assert_eq!(meta.config["temperature"].as_f64(), Some(1.0));
+    // The continuous classes take no level count.
+    let dir = cd_run(
+        "rf-steps",
+        "rf_dit_small",
+        &["diffusion0_ckpt_latest.pt"],
+        |m| m["diffusion"]["kwargs"]["diffusion_steps"] = json!(1000),
+    );
+    let e = err_text(convert_cleandiffuser(&dir, &CdOverrides::default()));
+    assert!(
+        e.contains(
+            "diffusion.kwargs.diffusion_steps is not an argument of ContinuousRectifiedFlow"
+        ),
+        "{e}"
+    );
 }

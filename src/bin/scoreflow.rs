@@ -449,7 +449,15 @@ fn info(path: &Path, memory: bool) -> Result<()> {
                 Box::new(move |b| model.memory_report(b))
             };
         for batch in [1usize, 64, 1024, 4096] {
-            println!("{}", serde_json::to_string(&report(batch)?).unwrap());
+            // A batch that does not fit is a line of its own, not the end.
+            let line = match report(batch) {
+                Ok(r) => r,
+                Err(e @ scoreflow::Error::TooLarge(_)) => {
+                    serde_json::json!({"batch": batch, "error": e.to_string()})
+                }
+                Err(e) => return Err(e),
+            };
+            println!("{}", serde_json::to_string(&line).unwrap());
         }
     }
     Ok(())
@@ -465,13 +473,6 @@ fn sample(model_path: &Path, input: &Path, output: &Path, args: &SamplingArgs) -
         return sample_cd(&file, input, output, args);
     }
     let arch = file.meta.architecture.as_str();
-    if args.temperature.is_some() {
-        return Err(Error::option(
-            "--temperature",
-            "applies to CleanDiffuser models only: BESO's samplers start from sigma_max \
-             noise (--sigma-max)",
-        ));
-    }
     if !scoreflow::model::ARCHITECTURES.contains(&arch) {
         return Err(Error::UnknownArchitecture {
             found: arch.to_string(),
@@ -483,6 +484,13 @@ fn sample(model_path: &Path, input: &Path, output: &Path, args: &SamplingArgs) -
             .concat()
             .join(", "),
         });
+    }
+    if args.temperature.is_some() {
+        return Err(Error::option(
+            "--temperature",
+            "applies to CleanDiffuser models only: BESO's samplers start from sigma_max \
+             noise (--sigma-max)",
+        ));
     }
     let tensors = read_inputs(input)?;
     only_inputs(&tensors, &["obs", "goal", "x_init", "step_noise"], "")?;

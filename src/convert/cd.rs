@@ -120,7 +120,7 @@ pub fn upstream_kwargs(class: &str) -> Option<&'static [&'static str]> {
         "IdentityCondition" => &["dropout"],
         "MLPCondition" => &["in_dim", "out_dim", "hidden_dims", "act", "dropout"],
         "PearceObsCondition" => &["obs_dim", "emb_dim", "flatten", "dropout"],
-        "DiscreteDiffusionSDE" | "ContinuousDiffusionSDE" => &[
+        "DiscreteDiffusionSDE" => &[
             "nn_diffusion",
             "nn_condition",
             "fix_mask",
@@ -139,6 +139,24 @@ pub fn upstream_kwargs(class: &str) -> Option<&'static [&'static str]> {
             "predict_noise",
             "device",
         ],
+        // The continuous classes have no levels and no discretization.
+        "ContinuousDiffusionSDE" => &[
+            "nn_diffusion",
+            "nn_condition",
+            "fix_mask",
+            "loss_weight",
+            "classifier",
+            "grad_clip_norm",
+            "ema_rate",
+            "optim_params",
+            "epsilon",
+            "noise_schedule",
+            "noise_schedule_params",
+            "x_max",
+            "x_min",
+            "predict_noise",
+            "device",
+        ],
         "ContinuousRectifiedFlow" => &[
             "nn_diffusion",
             "nn_condition",
@@ -148,8 +166,6 @@ pub fn upstream_kwargs(class: &str) -> Option<&'static [&'static str]> {
             "grad_clip_norm",
             "ema_rate",
             "optim_params",
-            "diffusion_steps",
-            "discretization",
             "x_max",
             "x_min",
             "device",
@@ -290,7 +306,25 @@ pub fn convert_cleandiffuser(
     let net_class = str_at("net.class")?.unwrap_or_default();
     let cond = str_at("cond.class")?.unwrap_or_default();
     let diffusion_class = str_at("diffusion.class")?.unwrap_or_default();
-    let pipeline = str_at("pipeline")?;
+    // Upstream's `pipeline_name`s (dp_pusht, dd_d4rl_mujoco, ...) map to
+    // the method they run.
+    let pipeline = str_at("pipeline")?.map(|p| {
+        [
+            ("dd_", "decision_diffuser"),
+            ("dp_", "diffusion_policy"),
+            ("dbc_", "diffusion_bc"),
+            ("diffuserlite_", "diffuserlite"),
+            ("idql_", "idql"),
+            ("dql_", "dql"),
+            ("edp_", "edp"),
+            ("veteran_", "veteran"),
+            ("adaptdiffuser_", "adaptdiffuser"),
+            ("diffuser_", "diffuser"),
+        ]
+        .iter()
+        .find(|(prefix, _)| p.starts_with(prefix))
+        .map_or(p.clone(), |(_, name)| name.to_string())
+    });
     // The pipeline names whose sampling defaults this converter knows; a
     // misspelt one must not silently take another pipeline's.
     const PIPELINES: &[&str] = &[
@@ -307,8 +341,9 @@ pub fn convert_cleandiffuser(
     ];
     if let Some(p) = pipeline.as_deref().filter(|p| !PIPELINES.contains(p)) {
         return Err(bad(format!(
-            "pipeline = {p:?}: expected one of {} (it picks the pipeline's sampling defaults), \
-             or leave it out and give `temperature` (and the solver at sample time)",
+            "pipeline = {p:?}: expected one of {} or an upstream pipeline_name that starts \
+             with one (dp_pusht, dd_d4rl_mujoco, ...; it picks the pipeline's sampling \
+             defaults), or leave it out and give `temperature` (and the solver at sample time)",
             PIPELINES.join(", ")
         )));
     }
@@ -912,7 +947,16 @@ pub fn convert_cleandiffuser(
     let (invdyn, invdyn_path) = match mj.get("invdyn").filter(|v| !v.is_null()) {
         None => {
             // Weights the entry would have read are not dropped silently.
-            if let Some(name) = INVDYN_FILES.iter().find(|n| dir.join(n).is_file()) {
+            // (DiffuserLite saves a FancyMlpInvDynamic, keys `model.*`, which
+            // scoreflow does not run: its planner converts alone.)
+            let mlp_invdyn = |name: &&&str| {
+                let path = dir.join(name);
+                path.is_file()
+                    && read_state_dict(&path)
+                        .map(|t| t.keys().any(|k| k.starts_with("mlp.")))
+                        .unwrap_or(true)
+            };
+            if let Some(name) = INVDYN_FILES.iter().find(mlp_invdyn) {
                 return Err(bad(format!(
                     "this folder has {name} (inverse dynamics) but model.json has no `invdyn` \
                      entry: add {{\"invdyn\": {{\"o_dim\": .., \"a_dim\": .., \"hidden_dim\": \
@@ -923,7 +967,16 @@ pub fn convert_cleandiffuser(
             (None, None)
         }
         Some(v) => {
-            const INVDYN_KEYS: &[&str] = &["o_dim", "a_dim", "hidden_dim", "out_activation"];
+            // MlpInvDynamic's arguments (optim_params and device do not
+            // change inference).
+            const INVDYN_KEYS: &[&str] = &[
+                "o_dim",
+                "a_dim",
+                "hidden_dim",
+                "out_activation",
+                "optim_params",
+                "device",
+            ];
             if let Some(k) =
                 (v.as_object()).and_then(|o| o.keys().find(|k| !INVDYN_KEYS.contains(&k.as_str())))
             {
@@ -968,7 +1021,8 @@ pub fn convert_cleandiffuser(
             dir.display()
         )),
     );
-    if diffuserlite {
+    // Legacy EDM has no step schedule.
+    if diffuserlite && sde_class != SdeClass::Edm {
         meta.diffusion.schedule = "quad_continuous".into();
     }
     let all = read_weights(dir)?;

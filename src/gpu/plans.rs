@@ -10,15 +10,19 @@ use std::sync::{Arc, Mutex};
 
 /// Plans kept by default: more shapes than a control loop or a bench sweep
 /// cycles through.
-pub const DEFAULT_PLANS: usize = 16;
+pub const DEFAULT_PLANS: usize = 32;
 
 pub struct PlanCache<K, P> {
     inner: Mutex<Inner<K, P>>,
 }
 
+/// One shape's plan, built once by the first caller; the cache's lock is
+/// not held while it builds, so calls of other shapes go on meanwhile.
+type Slot<P> = Arc<Mutex<Option<Arc<Mutex<P>>>>>;
+
 struct Inner<K, P> {
-    /// Each plan with the tick of its last use.
-    map: HashMap<K, (Arc<Mutex<P>>, u64)>,
+    /// Each slot with the tick of its last use.
+    map: HashMap<K, (Slot<P>, u64)>,
     tick: u64,
     cap: usize,
 }
@@ -36,21 +40,48 @@ impl<K: Copy + Eq + Hash, P> Default for PlanCache<K, P> {
 }
 
 impl<K: Copy + Eq + Hash, P> PlanCache<K, P> {
-    /// The plan for `key`; on a miss `build` makes it (under the cache's
-    /// lock, so two threads never build the same plan twice).
+    /// The plan for `key`; on a miss `build` makes it. Two callers of one
+    /// new shape build it once (the second waits on that shape's slot);
+    /// callers of other shapes do not wait.
     pub fn get_or_build(&self, key: K, build: impl FnOnce() -> Result<P>) -> Result<Arc<Mutex<P>>> {
-        let mut c = self.inner.lock().unwrap();
-        c.tick += 1;
-        let tick = c.tick;
-        if let Some((plan, used)) = c.map.get_mut(&key) {
-            *used = tick;
+        let slot = {
+            let mut c = self.inner.lock().unwrap();
+            c.tick += 1;
+            let tick = c.tick;
+            match c.map.get_mut(&key) {
+                Some((slot, used)) => {
+                    *used = tick;
+                    slot.clone()
+                }
+                None => {
+                    let keep = c.cap.saturating_sub(1);
+                    c.evict_to(keep);
+                    let slot: Slot<P> = Default::default();
+                    c.map.insert(key, (slot.clone(), tick));
+                    slot
+                }
+            }
+        };
+        let mut s = slot.lock().unwrap();
+        if let Some(plan) = s.as_ref() {
             return Ok(plan.clone());
         }
-        let plan = Arc::new(Mutex::new(build()?));
-        let keep = c.cap.saturating_sub(1);
-        c.evict_to(keep);
-        c.map.insert(key, (plan.clone(), tick));
-        Ok(plan)
+        match build() {
+            Ok(plan) => {
+                let plan = Arc::new(Mutex::new(plan));
+                *s = Some(plan.clone());
+                Ok(plan)
+            }
+            Err(e) => {
+                drop(s);
+                // A failed build leaves no slot behind (the next call retries).
+                let mut c = self.inner.lock().unwrap();
+                if c.map.get(&key).is_some_and(|(v, _)| Arc::ptr_eq(v, &slot)) {
+                    c.map.remove(&key);
+                }
+                Err(e)
+            }
+        }
     }
 
     /// Drops every plan; calls in flight keep theirs until they return.
@@ -58,7 +89,7 @@ impl<K: Copy + Eq + Hash, P> PlanCache<K, P> {
         self.inner.lock().unwrap().map.clear();
     }
 
-    /// Plans held now.
+    /// Shapes held now.
     pub fn len(&self) -> usize {
         self.inner.lock().unwrap().map.len()
     }
@@ -122,5 +153,45 @@ mod tests {
         assert_eq!(built.get(), 4);
         cache.clear();
         assert!(cache.is_empty());
+        // A failed build leaves nothing behind.
+        assert!(cache
+            .get_or_build(9, || Err(crate::Error::TooLarge("test".into())))
+            .is_err());
+        assert!(cache.is_empty());
+    }
+
+    #[test]
+    fn a_slow_build_blocks_only_its_own_shape() {
+        use std::sync::mpsc;
+        let cache: Arc<PlanCache<u32, u32>> = Arc::default();
+        let (started_tx, started_rx) = mpsc::channel();
+        let (release_tx, release_rx) = mpsc::channel::<()>();
+        let slow = {
+            let cache = cache.clone();
+            std::thread::spawn(move || {
+                *cache
+                    .get_or_build(1, || {
+                        started_tx.send(()).unwrap();
+                        release_rx.recv().unwrap();
+                        Ok(10)
+                    })
+                    .unwrap()
+                    .lock()
+                    .unwrap()
+            })
+        };
+        started_rx.recv().unwrap();
+        // Shape 1 is still building: shape 2 is served meanwhile.
+        assert_eq!(
+            *cache.get_or_build(2, || Ok(20)).unwrap().lock().unwrap(),
+            20
+        );
+        release_tx.send(()).unwrap();
+        assert_eq!(slow.join().unwrap(), 10);
+        // Built once: a second caller of shape 1 gets the same plan.
+        assert_eq!(
+            *cache.get_or_build(1, || Ok(99)).unwrap().lock().unwrap(),
+            10
+        );
     }
 }
