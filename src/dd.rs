@@ -263,6 +263,9 @@ impl DecisionDiffuser {
     }
 
     pub fn from_file(gpu: Arc<Gpu>, file: &ModelFile) -> Result<Self> {
+        // GL: one API call at a time (Gpu::serial).
+        let serial_gpu = gpu.clone();
+        let _serial = serial_gpu.serial();
         let bad = |reason: String| Error::BadMetadata {
             path: file.path.clone(),
             reason,
@@ -324,6 +327,8 @@ impl DecisionDiffuser {
     /// noise), measured by building that call's buffers once; they are
     /// dropped again.
     pub fn memory_report(&self, batch: usize) -> Result<serde_json::Value> {
+        // GL: one API call at a time (Gpu::serial).
+        let _serial = self.gpu.serial();
         if batch == 0 {
             return Err(Error::input("batch", "is 0: expected at least one row"));
         }
@@ -352,12 +357,16 @@ impl DecisionDiffuser {
     /// Drops the buffers and bind groups built for earlier call shapes
     /// (the next call of each shape builds them again).
     pub fn clear_plans(&self) {
+        // GL: one API call at a time (Gpu::serial).
+        let _serial = self.gpu.serial();
         self.plans.clear();
     }
 
     /// Keeps the buffers of at most `n` call shapes (default
     /// [`crate::gpu::DEFAULT_PLANS`]), dropping the least recently used.
     pub fn set_plan_capacity(&self, n: usize) {
+        // GL: one API call at a time (Gpu::serial).
+        let _serial = self.gpu.serial();
         self.plans.set_capacity(n);
     }
 
@@ -606,6 +615,8 @@ impl DecisionDiffuser {
     /// One planning run (upstream `conditional_sample` + the evaluation's
     /// inverse dynamics): one submit, one readback, whatever the chunking.
     pub fn sample(&self, r: &DdRequest) -> Result<DdOutput> {
+        // GL: one API call at a time (Gpu::serial).
+        let _serial = self.gpu.serial();
         let c = &self.cfg;
         let (b, h, o) = (r.batch, c.horizon, c.obs_dim);
         let steps = c.n_timesteps;

@@ -138,6 +138,9 @@ impl Model {
     }
 
     pub fn from_file(gpu: Arc<Gpu>, file: &ModelFile) -> Result<Model> {
+        // GL: one API call at a time (Gpu::serial).
+        let serial_gpu = gpu.clone();
+        let _serial = serial_gpu.serial();
         gpu.check_alive("loading a model")?;
         let arch = file.meta.architecture.as_str();
         // DDPM / CleanDiffuser planners have their own sampling loops, not a
@@ -207,12 +210,16 @@ impl Model {
     /// Drops the buffers and bind groups built for earlier call shapes
     /// (the next call of each shape builds them again).
     pub fn clear_plans(&self) {
+        // GL: one API call at a time (Gpu::serial).
+        let _serial = self.gpu.serial();
         self.plans.clear();
     }
 
     /// Keeps the buffers of at most `n` call shapes (default
     /// [`crate::gpu::DEFAULT_PLANS`]), dropping the least recently used.
     pub fn set_plan_capacity(&self, n: usize) {
+        // GL: one API call at a time (Gpu::serial).
+        let _serial = self.gpu.serial();
         self.plans.set_capacity(n);
     }
 
@@ -398,6 +405,8 @@ impl Model {
 
     /// One sampling run for the whole batch: one submit, one readback.
     pub fn sample(&self, r: &SampleRequest) -> Result<SampleOutput> {
+        // GL: one API call at a time (Gpu::serial).
+        let _serial = self.gpu.serial();
         let t = self.check_request(r)?;
         let res = self.resolve(&r.settings)?;
         let c = self.net.dims();

@@ -398,7 +398,8 @@ fn batches_past_one_binding_run_in_chunks_in_one_submit() {
     let largest = tensors.values().map(|t| t.data.len()).max().unwrap() + 1024;
     let per_chunk = largest / one_row;
     assert!(per_chunk >= 1);
-    let small = scoreflow::Gpu::with_options(None, Some(largest as u64 * 4)).unwrap();
+    let small =
+        scoreflow::Gpu::with_options(adapter().as_deref(), Some(largest as u64 * 4)).unwrap();
     let chunked = DecisionDiffuser::from_file(small, &file).unwrap();
     // The case's 3 rows repeated past two chunks.
     let reps = (2 * per_chunk + 1).div_ceil(3);
@@ -451,7 +452,7 @@ fn batches_past_one_binding_run_in_chunks_in_one_submit() {
     assert!(max_abs_diff(&e1.eps_cond, &e2.eps_cond) <= 1e-6);
     assert!(max_abs_diff(&e1.eps_uncond, &e2.eps_uncond) <= 1e-6);
     // A device whose binding cannot hold a weight tensor: a typed error.
-    let cramped = scoreflow::Gpu::with_options(None, Some(4096)).unwrap();
+    let cramped = scoreflow::Gpu::with_options(adapter().as_deref(), Some(4096)).unwrap();
     match DecisionDiffuser::from_file(cramped, &file) {
         Err(Error::TooLarge(msg)) => assert!(msg.contains("in one binding"), "{msg}"),
         Err(e) => panic!("expected TooLarge, got {e}"),

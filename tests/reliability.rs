@@ -99,7 +99,7 @@ fn a_lowered_binding_limit_splits_batches_with_identical_results() {
     let (o, g, st) = request(&case, 16, "euler_ancestral", 3);
     let reference = sample(&load_model("tiny"), &o, &g, 16, &st).unwrap();
     // Room for 8 network rows (4 doubled CFG rows) of activations per chunk.
-    let gpu = Gpu::with_options(None, Some(64 * 1024)).unwrap();
+    let gpu = Gpu::with_options(adapter().as_deref(), Some(64 * 1024)).unwrap();
     let model = Model::from_file(gpu, &fixture_model("tiny")).unwrap();
     let req = SampleRequest {
         obs: &o,
@@ -117,7 +117,7 @@ fn a_lowered_binding_limit_splits_batches_with_identical_results() {
 
 #[test]
 fn a_model_too_large_for_the_device_is_a_clear_error() {
-    let gpu = Gpu::with_options(None, Some(16 * 1024)).unwrap();
+    let gpu = Gpu::with_options(adapter().as_deref(), Some(16 * 1024)).unwrap();
     let e = Model::from_file(gpu, &fixture_model("tiny"))
         .err()
         .expect("too large");
@@ -200,4 +200,35 @@ fn same_seed_same_bits_across_processes() {
         })
         .collect();
     assert_eq!(outs[0], outs[1]);
+}
+
+#[test]
+fn gl_calls_from_two_threads_take_turns() {
+    // wgpu's GL backend panics when a thread waits over 6 s for its context
+    // lock during another thread's submit; Gpu::serial makes API calls take
+    // turns there. This exercises the path (short calls) where GL exists.
+    let Ok(gpu) = Gpu::with_adapter(Some("Gl")) else {
+        eprintln!("no GL adapter: skipped");
+        return;
+    };
+    assert!(gpu.serial().is_some(), "{}", gpu.adapter);
+    let case = cases()
+        .into_iter()
+        .find(|c| c.name == "tiny_ddim_exp3")
+        .unwrap();
+    let model = Model::from_file(gpu.clone(), &fixture_model("tiny")).unwrap();
+    let want = model.sample(&case.request()).unwrap().x0;
+    std::thread::scope(|s| {
+        let a = s.spawn(|| model.sample(&case.request()).unwrap().x0);
+        let b = s.spawn(|| {
+            let m2 = Model::from_file(gpu.clone(), &fixture_model("tiny")).unwrap();
+            m2.sample(&case.request()).unwrap().x0
+        });
+        assert_eq!(a.join().unwrap(), want);
+        assert_eq!(b.join().unwrap(), want);
+    });
+    // Vulkan (or any other backend) does not serialise.
+    if let Ok(vk) = Gpu::with_adapter(Some("Vulkan")) {
+        assert!(vk.serial().is_none());
+    }
 }

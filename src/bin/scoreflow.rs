@@ -1019,6 +1019,13 @@ fn demo(
             "0: expected at least one episode",
         ));
     }
+    // The default (a path inside the checkout) also works from elsewhere.
+    let bundled = Path::new(env!("CARGO_MANIFEST_DIR")).join(model);
+    let model = if model.is_relative() && !model.exists() && bundled.is_file() {
+        bundled.as_path()
+    } else {
+        model
+    };
     let gpu = Gpu::new()?;
     let adapter = gpu.adapter.to_string();
     let m = std::sync::Arc::new(Model::open(gpu, model)?);

@@ -666,6 +666,9 @@ impl CleanDiffuser {
     }
 
     pub fn from_file(gpu: Arc<Gpu>, file: &ModelFile) -> Result<Self> {
+        // GL: one API call at a time (Gpu::serial).
+        let serial_gpu = gpu.clone();
+        let _serial = serial_gpu.serial();
         let bad = |reason: String| Error::BadMetadata {
             path: file.path.clone(),
             reason,
@@ -734,6 +737,8 @@ impl CleanDiffuser {
     /// and steps, both CFG halves, GPU noise), measured by building that
     /// call's buffers once; they are dropped again.
     pub fn memory_report(&self, n: usize) -> Result<serde_json::Value> {
+        // GL: one API call at a time (Gpu::serial).
+        let _serial = self.gpu.serial();
         if n == 0 {
             return Err(Error::input("n", "is 0: expected at least one sample"));
         }
@@ -775,12 +780,16 @@ impl CleanDiffuser {
     /// Drops the buffers and bind groups built for earlier call shapes
     /// (the next call of each shape builds them again).
     pub fn clear_plans(&self) {
+        // GL: one API call at a time (Gpu::serial).
+        let _serial = self.gpu.serial();
         self.plans.clear();
     }
 
     /// Keeps the buffers of at most `n` call shapes (default
     /// [`crate::gpu::DEFAULT_PLANS`]), dropping the least recently used.
     pub fn set_plan_capacity(&self, n: usize) {
+        // GL: one API call at a time (Gpu::serial).
+        let _serial = self.gpu.serial();
         self.plans.set_capacity(n);
     }
 
@@ -959,6 +968,8 @@ impl CleanDiffuser {
     /// the condition [n, cond] before the condition net (None: the null
     /// condition). One submit.
     pub fn predict_at(&self, x: &[f32], t: NetTime, condition: Option<&[f32]>) -> Result<Vec<f32>> {
+        // GL: one API call at a time (Gpu::serial).
+        let _serial = self.gpu.serial();
         let bc = &self.cfg.backbone;
         let per = bc.per();
         let n = x.len() / per.max(1);
@@ -1234,6 +1245,8 @@ impl CleanDiffuser {
 
     /// `Discrete/ContinuousDiffusionSDE.sample`: one submit, one readback.
     pub fn sample(&self, r: &CdRequest) -> Result<CdOutput> {
+        // GL: one API call at a time (Gpu::serial).
+        let _serial = self.gpu.serial();
         let bc = &self.cfg.backbone;
         let (n, per) = (r.n, bc.per());
         let shape = format!(

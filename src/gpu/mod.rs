@@ -126,6 +126,10 @@ pub struct Gpu {
     /// Buffers and bind groups created so far (a repeated call must add none).
     pub created: Counters,
     binding_cap: Option<u64>,
+    /// GL only: one API call at a time. wgpu's GL backend holds its context
+    /// lock through a whole submit, and a second thread that waits for it
+    /// over 6 s panics; this lock makes it wait here instead.
+    gl_serial: Option<std::sync::Mutex<()>>,
 }
 
 #[derive(Default, Debug)]
@@ -182,25 +186,25 @@ impl Gpu {
         let index = match wanted.map(str::trim).filter(|w| !w.is_empty()) {
             None => 0,
             Some(w) => {
-                let by_index = w.parse::<usize>().ok().filter(|&i| i < adapters.len());
                 let lower = w.to_lowercase();
-                by_index
-                    .or_else(|| {
-                        adapters.iter().position(|a| {
-                            let s = summary(0, a);
-                            s.name.to_lowercase().contains(&lower)
-                                || s.backend.to_lowercase() == lower
-                        })
-                    })
-                    .ok_or_else(|| Error::AdapterNotFound {
-                        wanted: w.to_string(),
-                        available: adapters
-                            .iter()
-                            .enumerate()
-                            .map(|(i, a)| summary(i, a).to_string())
-                            .collect::<Vec<_>>()
-                            .join("; "),
-                    })?
+                // A number is an index only: "5" must not match the "15" in
+                // an adapter's name when there are fewer adapters.
+                match w.parse::<usize>() {
+                    Ok(i) => (i < adapters.len()).then_some(i),
+                    Err(_) => adapters.iter().position(|a| {
+                        let s = summary(0, a);
+                        s.name.to_lowercase().contains(&lower) || s.backend.to_lowercase() == lower
+                    }),
+                }
+                .ok_or_else(|| Error::AdapterNotFound {
+                    wanted: w.to_string(),
+                    available: adapters
+                        .iter()
+                        .enumerate()
+                        .map(|(i, a)| summary(i, a).to_string())
+                        .collect::<Vec<_>>()
+                        .join("; "),
+                })?
             }
         };
         let adapter = &adapters[index];
@@ -266,7 +270,9 @@ impl Gpu {
                 reason: e.to_string(),
             });
         }
+        let gl_serial = (info.backend == wgpu::Backend::Gl).then(Default::default);
         Ok(Arc::new(Gpu {
+            gl_serial,
             device,
             queue,
             adapter: summary(index, adapter),
@@ -366,6 +372,15 @@ impl Gpu {
 
     pub fn is_lost(&self) -> bool {
         self.lost.load(std::sync::atomic::Ordering::SeqCst)
+    }
+
+    /// Held by each public call that uses the device (load, sample,
+    /// predict, memory report, plan eviction): `Some` on GL, where calls
+    /// must not overlap (see `gl_serial`), `None` elsewhere.
+    pub fn serial(&self) -> Option<std::sync::MutexGuard<'_, ()>> {
+        self.gl_serial
+            .as_ref()
+            .map(|m| m.lock().unwrap_or_else(|e| e.into_inner()))
     }
 
     /// `Err` once the device is lost: nothing built on it would run.

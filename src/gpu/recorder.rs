@@ -234,7 +234,7 @@ impl Recorder {
             encoder.copy_buffer_to_buffer(buf, *offset, readback, at, *bytes);
             at += bytes;
         }
-        gpu.queue.submit(Some(encoder.finish()));
+        let submitted = gpu.queue.submit(Some(encoder.finish()));
         let slice = readback.slice(0..total.max(4));
         let (tx, rx) = std::sync::mpsc::channel();
         slice.map_async(wgpu::MapMode::Read, move |r| {
@@ -245,7 +245,24 @@ impl Recorder {
                 .slice(0..(timed as u64 + 1) * 8)
                 .map_async(wgpu::MapMode::Read, |_| {});
         }
-        let poll = gpu.device.poll(wgpu::PollType::wait_indefinitely());
+        // Wait in short slices: the GL backend holds its context lock for
+        // the whole of one wait, and another thread that needs the device
+        // (a second model loading, say) panics after 6 s without it.
+        let poll = loop {
+            match gpu.device.poll(wgpu::PollType::Wait {
+                submission_index: Some(submitted.clone()),
+                timeout: Some(std::time::Duration::from_millis(50)),
+            }) {
+                Err(wgpu::PollError::Timeout) if !gpu.is_lost() => continue,
+                Err(e) => {
+                    // The submit did not go through (a destroyed device, say):
+                    // one plain wait lets wgpu notice and report the loss.
+                    let _ = gpu.device.poll(wgpu::PollType::wait_indefinitely());
+                    break Err(e);
+                }
+                ok => break ok,
+            }
+        };
         let oom = pollster::block_on(oom.pop());
         let validation = pollster::block_on(validation.pop());
         if let Some(e) = validation.or(oom) {

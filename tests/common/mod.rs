@@ -57,6 +57,13 @@ pub fn read_floats(path: &Path) -> HashMap<String, Tensor> {
         .collect()
 }
 
+/// The adapter `SCOREFLOW_ADAPTER` names, for tests that build their own
+/// `Gpu` (so they compare against `gpu()` on the same adapter).
+#[allow(dead_code)]
+pub fn adapter() -> Option<String> {
+    std::env::var("SCOREFLOW_ADAPTER").ok()
+}
+
 pub fn gpu() -> Arc<scoreflow::Gpu> {
     static GPU: OnceLock<Arc<scoreflow::Gpu>> = OnceLock::new();
     GPU.get_or_init(|| scoreflow::Gpu::new().expect("a GPU adapter (install mesa-vulkan-drivers)"))
