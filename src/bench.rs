@@ -122,7 +122,8 @@ fn row(
         "adapter": adapter,
         "model": model_name,
         "batch": batch,
-        "guidance": guidance,
+        // The f32's shortest decimal (1.2, not 1.2000000476837158).
+        "guidance": guidance.to_string().parse::<f64>().unwrap_or(guidance as f64),
         "sampler": sampler,
         "steps": steps,
         "median_s": t.median,

@@ -82,8 +82,18 @@ impl DdConfig {
         if self.n_timesteps == 0 {
             bad.push("n_timesteps must be positive".into());
         }
-        if !self.test_ret.is_finite() {
-            bad.push(format!("test_ret {} must be finite", self.test_ret));
+        // The inverse dynamics read the first two states of the plan.
+        if self.horizon < 2 {
+            bad.push(format!(
+                "horizon {}: expected at least 2 (the inverse dynamics take states 0 and 1)",
+                self.horizon
+            ));
+        }
+        if !(self.test_ret.is_finite() && self.test_ret.abs() <= MAX_RETURN) {
+            bad.push(format!(
+                "test_ret {} must be a finite return within +-{MAX_RETURN:e}",
+                self.test_ret
+            ));
         }
         if bad.is_empty() {
             Ok(())
@@ -229,6 +239,9 @@ pub struct DecisionDiffuser {
     /// Bytes of the buffers created at load (weights and tables).
     weight_bytes: u64,
 }
+
+/// The largest |return| a call takes (see `check_common`).
+pub const MAX_RETURN: f32 = 1e6;
 
 /// [B, H, O] -> [B, O, H] (the network's channels-first rows).
 fn to_channels_first(x: &[f32], b: usize, h: usize, o: usize) -> Vec<f32> {
@@ -609,7 +622,17 @@ impl DecisionDiffuser {
                 ),
             ));
         }
-        finite("returns", returns)
+        finite("returns", returns)?;
+        // Upstream's returns are normalised (test_ret 0.9); far beyond that
+        // the returns MLP and GroupNorm lose float32 precision (upstream
+        // itself gives NaN near 1e20), so such a return would be garbage.
+        if let Some(r) = returns.iter().find(|r| r.abs() > MAX_RETURN) {
+            return Err(Error::input(
+                "returns",
+                format!("has {r}: expected a normalised return within +-{MAX_RETURN:e}"),
+            ));
+        }
+        Ok(())
     }
 
     /// One planning run (upstream `conditional_sample` + the evaluation's

@@ -149,7 +149,7 @@ impl ModelFile {
         let meta_json = metadata.get(METADATA_KEY).ok_or_else(|| Error::BadMetadata {
             path: path.clone(),
             reason: format!(
-                "no `{METADATA_KEY}` entry in __metadata__ (is this a raw state_dict? convert it with `scoreflow convert beso`)"
+                "no `{METADATA_KEY}` entry in __metadata__ (is this a raw state_dict? convert its run folder with `scoreflow convert beso`, `dd` or `cleandiffuser`)"
             ),
         })?;
         let meta: ModelMeta = serde_json::from_str(meta_json).map_err(|e| Error::BadMetadata {

@@ -937,3 +937,39 @@ fn cd_diffuserlite_folder_with_its_fancy_invdyn_converts_the_planner() {
         "{e}"
     );
 }
+
+#[test]
+fn dd_short_horizons_and_config_disagreements_are_refused() {
+    let o = DdOverrides::default();
+    // Horizon 1: the inverse dynamics need states 0 and 1.
+    let dir = dd_run(
+        "h1",
+        Some(&json!({"Config": {"horizon": 1}})),
+        no_loss_weights,
+    );
+    let e = err_text(convert_dd(&dir, &o));
+    assert!(e.contains("horizon 1: expected at least 2"), "{e}");
+    // transition_dim is the state width; kernel_size is 5.
+    for (ptr, value, want) in [
+        (
+            "/model_kwargs_eval/transition_dim",
+            json!(9),
+            "transition_dim is 9",
+        ),
+        (
+            "/model_kwargs_eval/kernel_size",
+            json!(3),
+            "kernel_size is 3",
+        ),
+    ] {
+        let mut c = dd_config();
+        c.pointer_mut("/model_kwargs_eval")
+            .unwrap()
+            .as_object_mut()
+            .unwrap()
+            .insert(ptr.rsplit('/').next().unwrap().into(), value);
+        let dir = dd_run("disagree", Some(&c), |_| {});
+        let e = err_text(convert_dd(&dir, &o));
+        assert!(e.contains(want), "{ptr}: {e}");
+    }
+}

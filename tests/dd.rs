@@ -569,3 +569,37 @@ fn info_memory_reports_dd_call_buffers() {
     assert_eq!(rows.len(), 4, "{out}");
     assert!(rows[3]["call_bytes"].as_u64() > rows[0]["call_bytes"].as_u64());
 }
+
+#[test]
+fn returns_far_beyond_normalised_ones_are_refused() {
+    // Near 1e20 the returns MLP and GroupNorm lose float32 precision
+    // (upstream gives NaN): a result there would be garbage.
+    let (meta, tensors) = converted("tiny");
+    let dd = load(&meta, &tensors).unwrap();
+    let o = dd.cfg.obs_dim;
+    let cond = vec![0.1; 2 * o];
+    let ok = [0.9f32, -3.0];
+    let mut req = DdRequest {
+        cond_obs: &cond,
+        returns: &ok,
+        batch: 2,
+        guidance: None,
+        x_noise: None,
+        step_noise: None,
+        seed: 1,
+        return_chain: false,
+    };
+    dd.sample(&req).unwrap();
+    let huge = [0.9f32, 1e22];
+    req.returns = &huge;
+    match dd.sample(&req) {
+        Err(Error::BadInput { name, reason }) => {
+            assert_eq!(name, "returns");
+            assert!(reason.contains("normalised return"), "{reason}");
+        }
+        other => panic!(
+            "expected BadInput, got {:?}",
+            other.map(|o| o.samples.len())
+        ),
+    }
+}

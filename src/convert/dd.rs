@@ -74,6 +74,13 @@ pub fn read_dd_state_dict(path: &Path) -> Result<BTreeMap<String, Tensor>> {
     })?;
     if bytes.starts_with(b"PK") {
         read_torch_zip_entry(path, &bytes, "ema")
+    } else if bytes.starts_with(&[0x80, 0x02, 0x8a, 0x0a]) {
+        // Pickled magic number: the legacy (pre-1.6) torch.save format.
+        Err(fail(
+            path,
+            "this is the legacy (pre-1.6) torch.save format, which is not supported; re-save \
+             it with torch >= 1.6 (`torch.save(torch.load(f), f)`) or export safetensors",
+        ))
     } else {
         read_safetensors_state_dict(path, &bytes)
     }
@@ -270,6 +277,25 @@ pub fn convert_dd(
             "hidden_dim",
             &["diffusion_kwargs_eval.hidden_dim", "Config.hidden_dim"][..],
             inv_hidden,
+        ),
+        // TemporalUnet's channels are the states (actions live in the
+        // inverse dynamics), and its convolutions are 5 wide.
+        (
+            "transition_dim",
+            &[
+                "model_kwargs_eval.transition_dim",
+                "model_kwargs_train.transition_dim",
+            ][..],
+            obs_dim,
+        ),
+        (
+            "kernel_size",
+            &[
+                "model_kwargs_eval.kernel_size",
+                "model_kwargs_train.kernel_size",
+                "Config.kernel_size",
+            ][..],
+            crate::model::temporal_unet::KERNEL,
         ),
         (
             "n_timesteps",
