@@ -973,3 +973,25 @@ fn dd_short_horizons_and_config_disagreements_are_refused() {
         assert!(e.contains(want), "{ptr}: {e}");
     }
 }
+
+#[test]
+fn dd_unknown_constructor_kwargs_are_errors() {
+    let mut c = dd_config();
+    c["diffusion_kwargs_eval"]["predict_epsion"] = json!(false);
+    let dir = dd_run("dd-typo", Some(&c), |_| {});
+    let e = err_text(convert_dd(&dir, &DdOverrides::default()));
+    assert!(
+        e.contains(
+            "`diffusion_kwargs_eval.predict_epsion` is not an argument of upstream's GaussianInvDynDiffusion"
+        ),
+        "{e}"
+    );
+    let mut c = dd_config();
+    c["model_kwargs_train"]["dims"] = json!(16);
+    let dir = dd_run("dd-typo2", Some(&c), |_| {});
+    let e = err_text(convert_dd(&dir, &DdOverrides::default()));
+    assert!(
+        e.contains("`model_kwargs_train.dims` is not an argument of upstream's TemporalUnet"),
+        "{e}"
+    );
+}

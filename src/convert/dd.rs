@@ -221,6 +221,66 @@ pub fn convert_dd(
         ));
     }
 
+    // The kwargs sections hold upstream's constructor arguments
+    // (anuragajay/decision-diffuser, models/temporal.py and diffusion.py):
+    // another key would be upstream's TypeError, so a misspelt switch is
+    // not silently its default.
+    const TEMPORAL_UNET: &[&str] = &[
+        "horizon",
+        "transition_dim",
+        "cond_dim",
+        "dim",
+        "dim_mults",
+        "returns_condition",
+        "condition_dropout",
+        "calc_energy",
+        "kernel_size",
+    ];
+    const INV_DYN_DIFFUSION: &[&str] = &[
+        "horizon",
+        "observation_dim",
+        "action_dim",
+        "n_timesteps",
+        "loss_type",
+        "clip_denoised",
+        "predict_epsilon",
+        "hidden_dim",
+        "action_weight",
+        "loss_discount",
+        "loss_weights",
+        "returns_condition",
+        "condition_guidance_w",
+        "ar_inv",
+        "train_only_inv",
+    ];
+    for (section, class, allowed) in [
+        ("model_kwargs_eval", "TemporalUnet", TEMPORAL_UNET),
+        ("model_kwargs_train", "TemporalUnet", TEMPORAL_UNET),
+        (
+            "diffusion_kwargs_eval",
+            "GaussianInvDynDiffusion",
+            INV_DYN_DIFFUSION,
+        ),
+        (
+            "diffusion_kwargs_train",
+            "GaussianInvDynDiffusion",
+            INV_DYN_DIFFUSION,
+        ),
+    ] {
+        let keys = config
+            .as_ref()
+            .and_then(|c| c.get(section))
+            .and_then(Value::as_object);
+        if let Some(k) = keys.and_then(|o| o.keys().find(|k| !allowed.contains(&k.as_str()))) {
+            return Err(fail(
+                &config_path,
+                format!(
+                    "`{section}.{k}` is not an argument of upstream's {class}: expected one of {}",
+                    allowed.join(", ")
+                ),
+            ));
+        }
+    }
     // Switches of upstream's model and diffusion that change inference: only
     // the released models' settings are implemented, so another is an error
     // rather than a silently different sampler.
@@ -242,8 +302,8 @@ pub fn convert_dd(
                 return Err(fail(
                     &config_path,
                     format!(
-                        "`{key}` is {v}: only {name} = {want} ({what}; upstream's default) \
-                         is supported"
+                        "`{key}` is {v}: only {name} = {want} ({what}; the released \
+                         configs' value) is supported"
                     ),
                 ));
             }
