@@ -423,12 +423,24 @@ fn info(path: &Path, memory: bool) -> Result<()> {
         })
         .map(|(_, t)| t.data.len())
         .sum();
+    // DD and CleanDiffuser processes carry their own schedules: the
+    // k-diffusion sigma fields mean nothing there.
+    let arch = m.architecture.as_str();
+    let diffusion = if arch == scoreflow::dd::ARCHITECTURE {
+        serde_json::json!({"sampler": m.diffusion.sampler, "steps": m.diffusion.steps,
+                           "guidance": m.diffusion.guidance})
+    } else if scoreflow::cd::ARCHITECTURES.contains(&arch) {
+        serde_json::json!({"sampler": m.diffusion.sampler, "schedule": m.diffusion.schedule,
+                           "steps": m.diffusion.steps, "guidance": m.diffusion.guidance})
+    } else {
+        serde_json::to_value(&m.diffusion).unwrap_or_default()
+    };
     let info = serde_json::json!({
         "model": path.display().to_string(),
         "architecture": m.architecture,
         "config": m.config,
         "parameters": params,
-        "diffusion": m.diffusion,
+        "diffusion": diffusion,
         "normalizer": m.normalizer,
         "source": m.source,
     });
