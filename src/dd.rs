@@ -228,6 +228,9 @@ struct Plan {
 
 /// A Decision Diffuser model loaded onto a device.
 pub struct DecisionDiffuser {
+    /// GL: the turn for freeing this model's buffers (see `DropTurn`);
+    /// first and last so every other field drops between them.
+    _turn_take: crate::gpu::DropTurn,
     gpu: Arc<Gpu>,
     pub meta: ModelMeta,
     pub cfg: DdConfig,
@@ -238,6 +241,7 @@ pub struct DecisionDiffuser {
     plans: crate::gpu::PlanCache<PlanKey, Plan>,
     /// Bytes of the buffers created at load (weights and tables).
     weight_bytes: u64,
+    _turn_give: crate::gpu::DropTurn,
 }
 
 /// The largest |return| a call takes (see `check_common`).
@@ -324,6 +328,8 @@ impl DecisionDiffuser {
         let net = TemporalUnet::load(&gpu, file, cfg.unet(), cfg.n_timesteps)?;
         let weight_bytes = gpu.created.bytes().saturating_sub(bytes_before);
         Ok(DecisionDiffuser {
+            _turn_take: crate::gpu::DropTurn::Take(gpu.clone()),
+            _turn_give: crate::gpu::DropTurn::Give(gpu.clone()),
             weight_bytes,
             gemm: GemmCaps::of(&gpu),
             gpu,

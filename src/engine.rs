@@ -34,6 +34,9 @@ pub const MAX_RESULT_VALUES: usize = 1 << 32;
 
 /// A model loaded onto a device: load once, sample many (from many threads).
 pub struct Model {
+    /// GL: the turn for freeing this model's buffers (see `DropTurn`);
+    /// first and last so every other field drops between them.
+    _turn_take: crate::gpu::DropTurn,
     gpu: Arc<Gpu>,
     pub meta: ModelMeta,
     pub net: Box<dyn Network>,
@@ -43,6 +46,7 @@ pub struct Model {
     max_chunk_rows: Option<usize>,
     /// Time every dispatch of later calls (`SampleOutput::profile`).
     profiling: std::sync::atomic::AtomicBool,
+    _turn_give: crate::gpu::DropTurn,
 }
 
 /// Everything a sample call takes. Tensors are row-major f32 in model space.
@@ -184,6 +188,8 @@ impl Model {
             return Err(Error::TooLarge(format!("{total} bytes of weights")));
         }
         Ok(Model {
+            _turn_take: crate::gpu::DropTurn::Take(gpu.clone()),
+            _turn_give: crate::gpu::DropTurn::Give(gpu.clone()),
             gpu,
             meta: file.meta.clone(),
             net,

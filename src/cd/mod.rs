@@ -620,6 +620,9 @@ fn edm_pre(sigma: f32, sigma_data: f64) -> (f32, f32, f32) {
 
 /// A CleanDiffuser policy loaded onto a device.
 pub struct CleanDiffuser {
+    /// GL: the turn for freeing this model's buffers (see `DropTurn`);
+    /// first and last so every other field drops between them.
+    _turn_take: crate::gpu::DropTurn,
     gpu: Arc<Gpu>,
     pub meta: ModelMeta,
     pub cfg: CdConfig,
@@ -636,6 +639,7 @@ pub struct CleanDiffuser {
     plans: crate::gpu::PlanCache<PlanKey, Plan>,
     /// Bytes of the buffers created at load (weights and tables).
     weight_bytes: u64,
+    _turn_give: crate::gpu::DropTurn,
 }
 
 /// `rows` rows of `width` values at the padded stride `pad4(width)`: the
@@ -716,6 +720,8 @@ impl CleanDiffuser {
         };
         let weight_bytes = gpu.created.bytes().saturating_sub(bytes_before);
         Ok(CleanDiffuser {
+            _turn_take: crate::gpu::DropTurn::Take(gpu.clone()),
+            _turn_give: crate::gpu::DropTurn::Give(gpu.clone()),
             profiling: Default::default(),
             invdyn,
             gemm: GemmCaps::of(&gpu),

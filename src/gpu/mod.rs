@@ -129,7 +129,82 @@ pub struct Gpu {
     /// GL only: one API call at a time. wgpu's GL backend holds its context
     /// lock through a whole submit, and a second thread that waits for it
     /// over 6 s panics; this lock makes it wait here instead.
-    gl_serial: Option<std::sync::Mutex<()>>,
+    gl_serial: Option<Serial>,
+}
+
+/// A reentrant turn for one thread at a time (GL only, see `gl_serial`):
+/// the owner and its depth, so a call that drops a model (or a model's
+/// drop inside a call) on the same thread does not deadlock.
+#[derive(Default)]
+struct Serial {
+    owner: std::sync::Mutex<Option<(std::thread::ThreadId, usize)>>,
+    free: std::sync::Condvar,
+}
+
+impl Serial {
+    fn acquire(&self) {
+        let me = std::thread::current().id();
+        let mut o = self.owner.lock().unwrap_or_else(|e| e.into_inner());
+        loop {
+            match o.as_mut() {
+                None => {
+                    *o = Some((me, 1));
+                    return;
+                }
+                Some((t, depth)) if *t == me => {
+                    *depth += 1;
+                    return;
+                }
+                Some(_) => o = self.free.wait(o).unwrap_or_else(|e| e.into_inner()),
+            }
+        }
+    }
+
+    fn release(&self) {
+        let mut o = self.owner.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some((_, depth)) = o.as_mut() {
+            *depth -= 1;
+            if *depth == 0 {
+                *o = None;
+                self.free.notify_one();
+            }
+        }
+    }
+}
+
+/// A held turn (`Gpu::serial`); released when dropped.
+pub struct SerialGuard<'a>(&'a Serial);
+
+impl Drop for SerialGuard<'_> {
+    fn drop(&mut self) {
+        self.0.release();
+    }
+}
+
+/// Brackets a model's field drops on GL: its first field takes the turn
+/// (`DropTurn::Take`) and its last gives it back (`DropTurn::Give`), so
+/// freeing the model's buffers waits for another thread's call instead of
+/// timing out on wgpu's context lock.
+pub enum DropTurn {
+    Take(Arc<Gpu>),
+    Give(Arc<Gpu>),
+}
+
+impl Drop for DropTurn {
+    fn drop(&mut self) {
+        match self {
+            DropTurn::Take(g) => {
+                if let Some(s) = &g.gl_serial {
+                    s.acquire()
+                }
+            }
+            DropTurn::Give(g) => {
+                if let Some(s) = &g.gl_serial {
+                    s.release()
+                }
+            }
+        }
+    }
 }
 
 #[derive(Default, Debug)]
@@ -377,10 +452,11 @@ impl Gpu {
     /// Held by each public call that uses the device (load, sample,
     /// predict, memory report, plan eviction): `Some` on GL, where calls
     /// must not overlap (see `gl_serial`), `None` elsewhere.
-    pub fn serial(&self) -> Option<std::sync::MutexGuard<'_, ()>> {
-        self.gl_serial
-            .as_ref()
-            .map(|m| m.lock().unwrap_or_else(|e| e.into_inner()))
+    pub fn serial(&self) -> Option<SerialGuard<'_>> {
+        self.gl_serial.as_ref().map(|s| {
+            s.acquire();
+            SerialGuard(s)
+        })
     }
 
     /// `Err` once the device is lost: nothing built on it would run.
