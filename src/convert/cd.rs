@@ -34,8 +34,10 @@ pub const INVDYN_FILES: &[&str] = &["invdyn.safetensors", "invdyn_ckpt_latest.pt
 /// Upstream rejects any other keyword (TypeError), so one here must not
 /// silently become its default: a misspelt `n_heads` or `act` would run
 /// another network.
-pub fn upstream_kwargs(class: &str) -> Option<&'static [&'static str]> {
-    Some(match class {
+pub fn upstream_kwargs(class: &str) -> Option<Vec<&'static str>> {
+    // Every diffusion class also takes its base DiffusionModel's arguments.
+    let diffusion = |own: &[&'static str]| Some([DIFFUSION_MODEL_KWARGS, own].concat());
+    let own: &[&'static str] = match class {
         "IDQLMlp" => &[
             "obs_dim",
             "act_dim",
@@ -120,94 +122,68 @@ pub fn upstream_kwargs(class: &str) -> Option<&'static [&'static str]> {
         "IdentityCondition" => &["dropout"],
         "MLPCondition" => &["in_dim", "out_dim", "hidden_dims", "act", "dropout"],
         "PearceObsCondition" => &["obs_dim", "emb_dim", "flatten", "dropout"],
-        "DiscreteDiffusionSDE" => &[
-            "nn_diffusion",
-            "nn_condition",
-            "fix_mask",
-            "loss_weight",
-            "classifier",
-            "grad_clip_norm",
-            "ema_rate",
-            "optim_params",
-            "epsilon",
-            "diffusion_steps",
-            "discretization",
-            "noise_schedule",
-            "noise_schedule_params",
-            "x_max",
-            "x_min",
-            "predict_noise",
-            "device",
-        ],
+        "DiscreteDiffusionSDE" => {
+            return diffusion(&[
+                "epsilon",
+                "diffusion_steps",
+                "discretization",
+                "noise_schedule",
+                "noise_schedule_params",
+                "x_max",
+                "x_min",
+                "predict_noise",
+            ])
+        }
         // The continuous classes have no levels and no discretization.
-        "ContinuousDiffusionSDE" => &[
-            "nn_diffusion",
-            "nn_condition",
-            "fix_mask",
-            "loss_weight",
-            "classifier",
-            "grad_clip_norm",
-            "ema_rate",
-            "optim_params",
-            "epsilon",
-            "noise_schedule",
-            "noise_schedule_params",
-            "x_max",
-            "x_min",
-            "predict_noise",
-            "device",
-        ],
-        "ContinuousRectifiedFlow" => &[
-            "nn_diffusion",
-            "nn_condition",
-            "fix_mask",
-            "loss_weight",
-            "classifier",
-            "grad_clip_norm",
-            "ema_rate",
-            "optim_params",
-            "x_max",
-            "x_min",
-            "device",
-        ],
-        "EDM" => &[
-            "nn_diffusion",
-            "nn_condition",
-            "fix_mask",
-            "loss_weight",
-            "classifier",
-            "grad_clip_norm",
-            "diffusion_steps",
-            "ema_rate",
-            "optim_params",
-            "sigma_data",
-            "sigma_min",
-            "sigma_max",
-            "rho",
-            "P_mean",
-            "P_std",
-            "device",
-        ],
-        "DDPM" => &[
-            "nn_diffusion",
-            "nn_condition",
-            "fix_mask",
-            "loss_weight",
-            "classifier",
-            "grad_clip_norm",
-            "diffusion_steps",
-            "ema_rate",
-            "optim_params",
-            "x_max",
-            "x_min",
-            "predict_noise",
-            "beta_schedule",
-            "beta_schedule_params",
-            "device",
-        ],
+        "ContinuousDiffusionSDE" => {
+            return diffusion(&[
+                "epsilon",
+                "noise_schedule",
+                "noise_schedule_params",
+                "x_max",
+                "x_min",
+                "predict_noise",
+            ])
+        }
+        "ContinuousRectifiedFlow" => return diffusion(&["x_max", "x_min"]),
+        "EDM" => {
+            return diffusion(&[
+                "diffusion_steps",
+                "sigma_data",
+                "sigma_min",
+                "sigma_max",
+                "rho",
+                "P_mean",
+                "P_std",
+            ])
+        }
+        "DDPM" => {
+            return diffusion(&[
+                "diffusion_steps",
+                "x_max",
+                "x_min",
+                "predict_noise",
+                "beta_schedule",
+                "beta_schedule_params",
+            ])
+        }
         _ => return None,
-    })
+    };
+    Some(own.to_vec())
 }
+
+/// `DiffusionModel.__init__`'s arguments, which every diffusion class passes on.
+const DIFFUSION_MODEL_KWARGS: &[&str] = &[
+    "nn_diffusion",
+    "nn_condition",
+    "fix_mask",
+    "loss_weight",
+    "classifier",
+    "grad_clip_norm",
+    "ema_rate",
+    "optim_params",
+    "device",
+];
 
 /// Diffusion settings to take instead of model.json's (a case may sample
 /// the weights through another `DiscreteDiffusionSDE`), and call defaults.
@@ -513,14 +489,14 @@ pub fn convert_cleandiffuser(
                 "DQLMlp" => MlpKind::Dql,
                 _ => MlpKind::DvInv,
             };
-            if let Some(t) = kw("net", "timestep_emb_type") {
-                if !matches!(t.as_str(), Some("positional" | "untrainable_positional")) {
-                    return Err(bad(format!(
-                        "net.kwargs.timestep_emb_type = {t}: only \"positional\" is supported for {net_class}"
-                    )));
-                }
+            // The MLPs tabulate integer steps: positional only (a non-default
+            // type is given, so `kw` has it).
+            if time_embedding()? != TimeEmbedding::Positional {
+                return Err(bad(format!(
+                    "net.kwargs.timestep_emb_type = {}: only \"positional\" is supported for {net_class}",
+                    kw("net", "timestep_emb_type").unwrap_or(&Value::Null)
+                )));
             }
-            time_embedding()?; // its timestep_emb_params
             if !cond.is_empty() && cond != "IdentityCondition" {
                 return Err(bad(format!(
                     "condition class {cond:?} is not supported with {net_class}: expected IdentityCondition"
@@ -920,27 +896,11 @@ pub fn convert_cleandiffuser(
     } else {
         5
     });
-    // The level count first, so a huge one is named as such.
-    if let Err(why) = (CdConfig {
-        invdyn: None,
-        backbone: backbone.clone(),
-        diffusion: diffusion.clone(),
-        temperature,
-    })
-    .validate()
-    {
-        return Err(bad(why));
-    }
     match sde_class {
         SdeClass::DiscreteDiffusionSDE => steps = steps.min(diffusion.diffusion_steps),
         // Legacy DDPM always runs its T levels.
         SdeClass::Ddpm => steps = diffusion.diffusion_steps,
         _ => {}
-    }
-    if steps == 0 || steps > MAX_STEPS {
-        return Err(bad(format!(
-            "sampling steps {steps}: expected 1 to {MAX_STEPS}"
-        )));
     }
     // The Decision Diffuser pipeline's inverse dynamics: model.json's
     // `invdyn` entry needs its weights in the folder.
@@ -1010,6 +970,12 @@ pub fn convert_cleandiffuser(
         temperature,
     };
     cfg.validate().map_err(&bad)?;
+    // After the config's checks, so a huge level count is named as such.
+    if steps == 0 || steps > MAX_STEPS {
+        return Err(bad(format!(
+            "sampling steps {steps}: expected 1 to {MAX_STEPS}"
+        )));
+    }
     let mut meta = cfg.meta(
         &solver,
         steps,
