@@ -358,19 +358,13 @@ impl DecisionDiffuser {
             noise_slots: 1,
             chain: false,
         };
-        let before = self.gpu.created.bytes();
-        let plan = self.build_plan(key)?;
-        let call = self.gpu.created.bytes().saturating_sub(before);
-        let chunks = plan.chunks.len();
-        drop(plan);
-        Ok(serde_json::json!({
-            "batch": batch,
-            "chunks": chunks,
-            "weights_bytes": self.weight_bytes,
-            "call_bytes": call,
-            "total_bytes": self.weight_bytes + call,
-            "max_binding_bytes": self.gpu.max_binding(),
-        }))
+        crate::gpu::call_memory(
+            &self.gpu,
+            batch,
+            self.weight_bytes,
+            || self.build_plan(key),
+            |p| p.chunks.len(),
+        )
     }
 
     /// Drops the buffers and bind groups built for earlier call shapes

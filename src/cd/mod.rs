@@ -769,18 +769,14 @@ impl CleanDiffuser {
                 0
             },
         };
-        let before = self.gpu.created.bytes();
-        let plan = self.build_plan(key)?;
-        let call = self.gpu.created.bytes().saturating_sub(before);
-        drop(plan);
-        Ok(serde_json::json!({
-            "batch": n,
-            "chunks": 1,
-            "weights_bytes": self.weight_bytes,
-            "call_bytes": call,
-            "total_bytes": self.weight_bytes + call,
-            "max_binding_bytes": self.gpu.max_binding(),
-        }))
+        // One chunk: CleanDiffuser calls are not split.
+        crate::gpu::call_memory(
+            &self.gpu,
+            n,
+            self.weight_bytes,
+            || self.build_plan(key),
+            |_| 1,
+        )
     }
 
     /// Drops the buffers and bind groups built for earlier call shapes

@@ -6,7 +6,7 @@ mod plans;
 mod recorder;
 
 pub use kernels::{Kernel, SHADERS};
-pub use plans::{PlanCache, DEFAULT_PLANS};
+pub use plans::{call_memory, PlanCache, DEFAULT_PLANS};
 pub use recorder::{CallStats, Dispatch, Recorder, PARAM_STRIDE};
 
 use crate::error::{Error, Result};

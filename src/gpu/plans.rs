@@ -124,6 +124,29 @@ impl<K: Copy + Eq + Hash, P> Inner<K, P> {
     }
 }
 
+/// The memory report of one call shape (CleanDiffuser, Decision Diffuser):
+/// `build` makes its plan once, whose buffers are counted and dropped again,
+/// beside the model's `weight_bytes`; `chunks` reads the plan's chunk count.
+pub fn call_memory<P>(
+    gpu: &super::Gpu,
+    batch: usize,
+    weight_bytes: u64,
+    build: impl FnOnce() -> Result<P>,
+    chunks: impl FnOnce(&P) -> usize,
+) -> Result<serde_json::Value> {
+    let before = gpu.created.bytes();
+    let plan = build()?;
+    let call = gpu.created.bytes().saturating_sub(before);
+    Ok(serde_json::json!({
+        "batch": batch,
+        "chunks": chunks(&plan),
+        "weights_bytes": weight_bytes,
+        "call_bytes": call,
+        "total_bytes": weight_bytes + call,
+        "max_binding_bytes": gpu.max_binding(),
+    }))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
