@@ -364,13 +364,7 @@ fn critic_loading_names_every_missing_tensor() {
 #[test]
 fn cli_benches_a_cleandiffuser_model() {
     let model = scratch("cd-bench").join("idql.safetensors");
-    run_ok(
-        scoreflow()
-            .args(["convert", "cleandiffuser"])
-            .arg(idql_dir())
-            .arg("-o")
-            .arg(&model),
-    );
+    convert_cli("cleandiffuser", &idql_dir(), &model);
     let rows = bench_rows(
         &model,
         &[
@@ -412,21 +406,14 @@ fn cli_benches_a_cleandiffuser_model() {
         (&rows[0]["sampler"], &rows[0]["steps"]),
         (&"ddim".into(), &3.into())
     );
-    let out = scoreflow()
-        .arg("bench")
-        .arg(&model)
-        .args([
-            "--sampler",
-            "euler_ancestral",
-            "--min-iters",
-            "1",
-            "--seconds",
-            "0",
-        ])
-        .output()
-        .unwrap();
-    assert!(!out.status.success());
-    let e = String::from_utf8_lossy(&out.stderr);
+    let e = run_err(scoreflow().arg("bench").arg(&model).args([
+        "--sampler",
+        "euler_ancestral",
+        "--min-iters",
+        "1",
+        "--seconds",
+        "0",
+    ]));
     assert!(e.contains("euler_ancestral"), "{e}");
 }
 
@@ -490,20 +477,9 @@ fn a_cleandiffuser_file_given_to_model_points_to_cleandiffuser() {
 #[test]
 fn info_memory_reports_cleandiffuser_call_buffers() {
     let model = scratch("cd-info-memory").join("idql.safetensors");
-    run_ok(
-        scoreflow()
-            .args(["convert", "cleandiffuser"])
-            .arg(idql_dir())
-            .arg("-o")
-            .arg(&model),
-    );
-    let out = run_ok(scoreflow().arg("info").arg(&model).arg("--memory"));
-    let rows: Vec<serde_json::Value> = out
-        .lines()
-        .filter(|l| l.starts_with("{\"batch\""))
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect();
-    assert_eq!(rows.len(), 4, "{out}");
+    convert_cli("cleandiffuser", &idql_dir(), &model);
+    let rows = memory_rows(&model);
+    assert_eq!(rows.len(), 4, "{rows:?}");
     let call: Vec<u64> = rows
         .iter()
         .map(|r| r["call_bytes"].as_u64().unwrap())

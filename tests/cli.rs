@@ -6,12 +6,6 @@ use common::*;
 use std::path::Path;
 use std::process::Command;
 
-fn run_err(cmd: &mut Command) -> String {
-    let out = cmd.output().unwrap();
-    assert!(!out.status.success(), "{cmd:?} should have failed");
-    String::from_utf8(out.stderr).unwrap()
-}
-
 /// `scoreflow sample MODEL --input IN --output OUT EXTRA...`.
 fn sample_cmd(model: &Path, input: &Path, output: &Path, extra: &[&str]) -> Command {
     let mut c = scoreflow();
@@ -420,12 +414,10 @@ fn cli_injects_noise_into_a_model_without_observations() {
 fn temperature_reaches_cleandiffuser_and_is_refused_elsewhere() {
     let dir = scratch("cli-temp");
     let model = dir.join("idql.safetensors");
-    run_ok(
-        scoreflow()
-            .args(["convert", "cleandiffuser"])
-            .arg(fixtures().join("cleandiffuser/idql_small"))
-            .arg("-o")
-            .arg(&model),
+    convert_cli(
+        "cleandiffuser",
+        &fixtures().join("cleandiffuser/idql_small"),
+        &model,
     );
     // idql_small: obs 4 -> act 2 (README); deterministic DDIM from injected noise.
     let (n, obs, act) = (3, 4, 2);
@@ -461,18 +453,12 @@ fn temperature_reaches_cleandiffuser_and_is_refused_elsewhere() {
     assert_ne!(x0(&["--temperature", "1.0"], "t1"), default);
     // BESO has no temperature.
     let beso = convert(&dir, "tiny");
-    let e = String::from_utf8_lossy(
-        &sample_cmd(
-            &beso,
-            &input,
-            &dir.join("b.safetensors"),
-            &["--temperature", "1"],
-        )
-        .output()
-        .unwrap()
-        .stderr,
-    )
-    .to_string();
+    let e = run_err(&mut sample_cmd(
+        &beso,
+        &input,
+        &dir.join("b.safetensors"),
+        &["--temperature", "1"],
+    ));
     assert!(
         e.contains("--temperature") && e.contains("CleanDiffuser models only"),
         "{e}"
@@ -517,9 +503,11 @@ fn a_model_without_a_condition_needs_no_condition_tensor() {
     // Without noise or prior there is no n: the error says what to give.
     let c = dir.join("c.safetensors");
     write_input(&c, &[("fix_mask", vec![32, 14], vec![0.0; 32 * 14])]);
-    let out = sample_cmd(&model, &c, &dir.join("oc.safetensors"), &[])
-        .output()
-        .unwrap();
-    let e = String::from_utf8_lossy(&out.stderr);
-    assert!(!out.status.success() && e.contains("to set n"), "{e}");
+    let e = run_err(&mut sample_cmd(
+        &model,
+        &c,
+        &dir.join("oc.safetensors"),
+        &[],
+    ));
+    assert!(e.contains("to set n"), "{e}");
 }

@@ -318,13 +318,7 @@ fn gpu_noise_is_reproducible_per_seed_and_per_row() {
 fn cli_converts_and_samples_a_dd_model() {
     let dir = scratch("dd-cli");
     let model = dir.join("tiny_dd.safetensors");
-    run_ok(
-        scoreflow()
-            .args(["convert", "dd"])
-            .arg(dd_dir("tiny"))
-            .arg("-o")
-            .arg(&model),
-    );
+    convert_cli("dd", &dd_dir("tiny"), &model);
     let info = scoreflow().arg("info").arg(&model).output().unwrap();
     let info = String::from_utf8(info.stdout).unwrap();
     let info: serde_json::Value = serde_json::from_str(&info).unwrap();
@@ -365,17 +359,15 @@ fn cli_converts_and_samples_a_dd_model() {
     let err = max_abs_diff(&got["actions"].data, &expected["action"].data);
     assert!(err < 1e-5, "actions {err:e}");
 
-    let bad = scoreflow()
-        .arg("sample")
-        .arg(&model)
-        .args(["--steps", "3", "--input"])
-        .arg(&in_path)
-        .arg("--output")
-        .arg(&out_path)
-        .output()
-        .unwrap();
-    assert!(!bad.status.success());
-    let msg = String::from_utf8_lossy(&bad.stderr);
+    let msg = run_err(
+        scoreflow()
+            .arg("sample")
+            .arg(&model)
+            .args(["--steps", "3", "--input"])
+            .arg(&in_path)
+            .arg("--output")
+            .arg(&out_path),
+    );
     assert!(
         msg.contains("steps") && msg.contains("Decision Diffuser"),
         "{msg}"
@@ -499,13 +491,7 @@ fn subgroup_kernels_match_the_portable_ones() {
 #[test]
 fn cli_benches_a_dd_model() {
     let model = scratch("dd-bench").join("tiny_dd.safetensors");
-    run_ok(
-        scoreflow()
-            .args(["convert", "dd"])
-            .arg(dd_dir("tiny"))
-            .arg("-o")
-            .arg(&model),
-    );
+    convert_cli("dd", &dd_dir("tiny"), &model);
     let rows = bench_rows(
         &model,
         &[
@@ -536,14 +522,14 @@ fn cli_benches_a_dd_model() {
         assert!(r["dispatches_per_eval"].as_f64().unwrap() > 0.0);
     }
     // The planner's chain is fixed: a sampler or step count is refused.
-    let out = scoreflow()
-        .arg("bench")
-        .arg(&model)
-        .args(["--steps", "3", "--min-iters", "1", "--seconds", "0"])
-        .output()
-        .unwrap();
-    assert!(!out.status.success());
-    let e = String::from_utf8_lossy(&out.stderr);
+    let e = run_err(scoreflow().arg("bench").arg(&model).args([
+        "--steps",
+        "3",
+        "--min-iters",
+        "1",
+        "--seconds",
+        "0",
+    ]));
     assert!(
         e.contains("--steps") && e.contains("Decision Diffuser"),
         "{e}"
@@ -553,20 +539,9 @@ fn cli_benches_a_dd_model() {
 #[test]
 fn info_memory_reports_dd_call_buffers() {
     let model = scratch("dd-info-memory").join("tiny_dd.safetensors");
-    run_ok(
-        scoreflow()
-            .args(["convert", "dd"])
-            .arg(dd_dir("tiny"))
-            .arg("-o")
-            .arg(&model),
-    );
-    let out = run_ok(scoreflow().arg("info").arg(&model).arg("--memory"));
-    let rows: Vec<serde_json::Value> = out
-        .lines()
-        .filter(|l| l.starts_with("{\"batch\""))
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect();
-    assert_eq!(rows.len(), 4, "{out}");
+    convert_cli("dd", &dd_dir("tiny"), &model);
+    let rows = memory_rows(&model);
+    assert_eq!(rows.len(), 4, "{rows:?}");
     assert!(rows[3]["call_bytes"].as_u64() > rows[0]["call_bytes"].as_u64());
 }
 

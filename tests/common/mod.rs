@@ -59,7 +59,6 @@ pub fn read_floats(path: &Path) -> HashMap<String, Tensor> {
 
 /// The adapter `SCOREFLOW_ADAPTER` names, for tests that build their own
 /// `Gpu` (so they compare against `gpu()` on the same adapter).
-#[allow(dead_code)]
 pub fn adapter() -> Option<String> {
     std::env::var("SCOREFLOW_ADAPTER").ok()
 }
@@ -203,6 +202,33 @@ pub fn run_ok(cmd: &mut std::process::Command) -> String {
         String::from_utf8_lossy(&out.stderr)
     );
     String::from_utf8(out.stdout).unwrap()
+}
+
+/// Runs `cmd`, failing the test unless it fails; returns its stderr.
+pub fn run_err(cmd: &mut std::process::Command) -> String {
+    let out = cmd.output().unwrap();
+    assert!(!out.status.success(), "{cmd:?} succeeded");
+    String::from_utf8_lossy(&out.stderr).into_owned()
+}
+
+/// `scoreflow convert KIND SRC -o OUT`, which must succeed.
+pub fn convert_cli(kind: &str, src: &Path, out: &Path) {
+    run_ok(
+        scoreflow()
+            .args(["convert", kind])
+            .arg(src)
+            .arg("-o")
+            .arg(out),
+    );
+}
+
+/// The per-batch JSON lines of `scoreflow info MODEL --memory`.
+pub fn memory_rows(model: &Path) -> Vec<serde_json::Value> {
+    run_ok(scoreflow().arg("info").arg(model).arg("--memory"))
+        .lines()
+        .filter(|l| l.starts_with("{\"batch\""))
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
 }
 
 /// The JSON objects `scoreflow bench MODEL ARGS` prints, one per line.
