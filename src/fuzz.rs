@@ -69,6 +69,7 @@ pub fn cd_models(gpu: &Arc<Gpu>) -> Vec<crate::cd::CleanDiffuser> {
             x_min: (i == 0).then(|| vec![-1.0; 8]),
             x_max: (i == 0).then(|| vec![1.0; 8]),
             edm: None,
+            fix_mask: None,
         },
         temperature: 1.0,
     };
@@ -91,6 +92,7 @@ pub fn cd_models(gpu: &Arc<Gpu>) -> Vec<crate::cd::CleanDiffuser> {
             x_min: Some(vec![-1.0; 3]),
             x_max: Some(vec![1.0; 3]),
             edm: None,
+            fix_mask: None,
         },
         temperature: 1.0,
     };
@@ -119,6 +121,7 @@ pub fn cd_models(gpu: &Arc<Gpu>) -> Vec<crate::cd::CleanDiffuser> {
             x_min: None,
             x_max: None,
             edm: None,
+            fix_mask: None,
         },
         temperature: 0.5,
     };
@@ -143,6 +146,7 @@ pub fn cd_models(gpu: &Arc<Gpu>) -> Vec<crate::cd::CleanDiffuser> {
             x_min: None,
             x_max: None,
             edm: Some(EdmConfig::default()),
+            fix_mask: None,
         },
         temperature: 1.0,
     };
@@ -194,6 +198,7 @@ pub fn cd_models(gpu: &Arc<Gpu>) -> Vec<crate::cd::CleanDiffuser> {
                     x_min: (i == 4).then(|| vec![-1.0; 3 * (3 + i)]),
                     x_max: (i == 4).then(|| vec![1.0; 3 * (3 + i)]),
                     edm: (class == SdeClass::Edm).then(EdmConfig::default),
+                    fix_mask: None,
                 },
                 temperature: 0.5,
             };

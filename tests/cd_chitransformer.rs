@@ -39,6 +39,7 @@ fn folder(
             x_min: None,
             x_max: None,
             edm: None,
+            fix_mask: None,
         },
         temperature: 1.0,
     };

@@ -152,3 +152,130 @@ fn mismatched_solvers_and_inputs_are_typed_errors() {
         assert_eq!((b.stats.submits, b.stats.readbacks), (1, 1));
     }
 }
+
+/// A copy of a fixture folder with its model.json edited by `edit`.
+fn edited_folder(
+    name: &str,
+    tag: &str,
+    edit: impl Fn(&mut serde_json::Value),
+) -> std::path::PathBuf {
+    let src = fixtures().join("cleandiffuser").join(name);
+    let dir = scratch(&format!("cd-dit-{name}-{tag}"));
+    for f in ["model.json", "state_dict.safetensors", "invdyn.safetensors"] {
+        std::fs::copy(src.join(f), dir.join(f)).unwrap();
+    }
+    let path = dir.join("model.json");
+    let mut mj: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    edit(&mut mj);
+    std::fs::write(&path, mj.to_string()).unwrap();
+    dir
+}
+
+#[test]
+fn model_json_fix_mask_is_every_calls_default() {
+    // dd_small's model.json: `fix_mask` {"shape": [8, 5], "rows": [0]}, the
+    // pipeline's history inpainting, which upstream builds into the model.
+    // Its own device: `mismatched_solvers_and_inputs_are_typed_errors`
+    // counts the shared one's allocations.
+    let gpu = scoreflow::Gpu::new().unwrap();
+    let with_mask = CleanDiffuser::open(gpu.clone(), converted("dd_small")).unwrap();
+    let without = edited_folder("dd_small", "nomask", |mj| {
+        mj.as_object_mut().unwrap().remove("fix_mask");
+    });
+    let out = without.join("m.safetensors");
+    convert_cli("cleandiffuser", &without, &out);
+    let without = CleanDiffuser::open(gpu.clone(), &out).unwrap();
+    // The same mask as upstream's constructor argument (nested lists).
+    let kwarg = edited_folder("dd_small", "kwarg", |mj| {
+        mj.as_object_mut().unwrap().remove("fix_mask");
+        let rows: Vec<Vec<f32>> = (0..8).map(|r| vec![(r == 0) as u8 as f32; 5]).collect();
+        mj["diffusion"]["kwargs"]["fix_mask"] = serde_json::json!(rows);
+    });
+    let out = kwarg.join("m.safetensors");
+    convert_cli("cleandiffuser", &kwarg, &out);
+    let kwarg = CleanDiffuser::open(gpu, &out).unwrap();
+
+    let cond = [0.3f32, 0.9, -0.4];
+    let mut mask = vec![0.0f32; 40];
+    mask[..5].fill(1.0);
+    let zeros = vec![0.0f32; 3 * 40];
+    let prior: Vec<f32> = (0..120).map(|i| (i as f32 * 0.37).sin()).collect();
+    let call = |m: &CleanDiffuser, prior: Option<&[f32]>, fix_mask: Option<&[f32]>| {
+        m.sample(&CdRequest {
+            condition: &cond,
+            n: 3,
+            prior,
+            fix_mask,
+            seed: 7,
+            ..Default::default()
+        })
+    };
+    // Neither given: the model's mask over a zero prior, as upstream's
+    // pipelines call it.
+    let default = call(&with_mask, None, None).unwrap().x0;
+    let explicit = call(&without, Some(&zeros), Some(&mask)).unwrap().x0;
+    assert_eq!(default, explicit);
+    assert_eq!(call(&kwarg, None, None).unwrap().x0, default);
+    for s in 0..3 {
+        assert_eq!(default[s * 40..s * 40 + 5], [0.0; 5]);
+    }
+    // A prior alone takes the model's mask.
+    assert_eq!(
+        call(&with_mask, Some(&prior), None).unwrap().x0,
+        call(&without, Some(&prior), Some(&mask)).unwrap().x0
+    );
+    // The call's mask replaces the model's.
+    let none = vec![0.0f32; 40];
+    assert_eq!(
+        call(&with_mask, Some(&prior), Some(&none)).unwrap().x0,
+        call(&without, None, None).unwrap().x0
+    );
+    // Without a mask of its own, a prior alone is an error, as is a mask alone.
+    assert!(err_text(call(&without, Some(&prior), None)).contains("fix_mask"));
+    assert!(err_text(call(&with_mask, None, Some(&mask))).contains("prior"));
+}
+
+#[test]
+fn bad_model_json_fix_masks_are_named() {
+    for (tag, edit, want) in [
+        (
+            "rows",
+            serde_json::json!({"shape": [8, 5], "rows": [8]}),
+            "fix_mask.rows",
+        ),
+        (
+            "shape",
+            serde_json::json!({"shape": [5, 8], "rows": [0]}),
+            "[8, 5]",
+        ),
+        (
+            "key",
+            serde_json::json!({"shape": [8, 5], "rows": [0], "cols": [1]}),
+            "fix_mask.cols",
+        ),
+    ] {
+        let dir = edited_folder("dd_small", &format!("bad-{tag}"), |mj| {
+            mj["fix_mask"] = edit.clone();
+        });
+        let msg = run_err(
+            scoreflow()
+                .args(["convert", "cleandiffuser"])
+                .arg(&dir)
+                .arg("-o")
+                .arg(dir.join("m.safetensors")),
+        );
+        assert!(msg.contains(want), "{tag}: {msg}");
+    }
+    let dir = edited_folder("dd_small", "bad-both", |mj| {
+        mj["diffusion"]["kwargs"]["fix_mask"] = serde_json::json!(1.0);
+    });
+    let msg = run_err(
+        scoreflow()
+            .args(["convert", "cleandiffuser"])
+            .arg(&dir)
+            .arg("-o")
+            .arg(dir.join("m.safetensors")),
+    );
+    assert!(msg.contains("give one"), "{msg}");
+}

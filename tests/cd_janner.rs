@@ -34,6 +34,7 @@ fn folder(name: &str, edit: impl Fn(&mut serde_json::Value)) -> std::path::PathB
             x_min: None,
             x_max: None,
             edm: None,
+            fix_mask: None,
         },
         temperature: 0.5,
     };

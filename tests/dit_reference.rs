@@ -270,6 +270,16 @@ fn dit1d_matches_an_f64_reference_at_unusual_sizes() {
     check(cfg(16, 2, 40, 2), 2, 5);
     // 7 tokens, head size 5, widths not multiples of 4.
     check(cfg(30, 6, 7, 7), 3, 2);
+    // A fourier embedding 10 wide: 1 frequency, 2 features, as upstream
+    // builds it (width % 8 < 4).
+    check(
+        Dit1dConfig {
+            emb_dim: 10,
+            ..cfg(16, 2, 4, 3)
+        },
+        2,
+        3,
+    );
 }
 
 #[test]

@@ -35,6 +35,7 @@ fn dvinv_mlp_matches_an_f64_reference() {
             x_min: None,
             x_max: None,
             edm: None,
+            fix_mask: None,
         },
         temperature: 0.5,
     };

@@ -145,6 +145,11 @@ pub struct SdeConfig {
     /// The EDM class's parameters (None: the others').
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub edm: Option<EdmConfig>,
+    /// `fix_mask` [...sample], DiffusionModel's argument: every call's mask
+    /// unless the call gives one, with a zero `prior` unless it gives one
+    /// (upstream's pipelines pass zeros).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fix_mask: Option<Vec<f32>>,
 }
 
 /// The backbone, told apart by its `class`.
@@ -362,6 +367,14 @@ impl CdConfig {
                 }
             }
             _ => bad.push("give both x_min and x_max, or neither".into()),
+        }
+        if let Some(m) = &d.fix_mask {
+            if m.len() != per || m.iter().any(|v| !v.is_finite()) {
+                bad.push(format!(
+                    "fix_mask has {} values: expected {per} finite ones (one per sample element)",
+                    m.len()
+                ));
+            }
         }
         if let Some(inv) = &self.invdyn {
             match &self.backbone {
@@ -1293,27 +1306,39 @@ impl CleanDiffuser {
         if let Some(ws) = r.warm_start {
             check_len("warm_start.reference", ws.reference, n * per, &shape)?;
         }
-        match (r.prior, r.fix_mask) {
-            (None, None) => {}
-            (Some(p), Some(m)) => {
-                check_len("prior", p, n * per, &shape)?;
-                check_len(
-                    "fix_mask",
-                    m,
-                    per,
-                    &shape.replacen(&format!("n={n}, "), "", 1),
-                )?;
+        // The model's own fix_mask (model.json) applies when the call gives
+        // neither; a mask the call gives needs its prior.
+        let zero_prior;
+        let (prior, fix_mask) = match (r.prior, r.fix_mask, &self.cfg.diffusion.fix_mask) {
+            (None, None, None) => (None, None),
+            (None, None, Some(m)) => {
+                zero_prior = vec![0.0; n * per];
+                (Some(zero_prior.as_slice()), Some(m.as_slice()))
             }
-            _ => {
+            (Some(p), None, Some(m)) => (Some(p), Some(m.as_slice())),
+            (Some(p), Some(m), _) => (Some(p), Some(m)),
+            (None, Some(_), _) => {
                 return Err(Error::input(
-                    if r.prior.is_some() {
-                        "fix_mask"
-                    } else {
-                        "prior"
-                    },
-                    "give both prior and fix_mask, or neither",
+                    "prior",
+                    "is missing: a call that gives fix_mask gives its prior too",
                 ))
             }
+            (Some(_), None, None) => {
+                return Err(Error::input(
+                    "fix_mask",
+                    "is missing: this model has no fix_mask of its own, so a call that \
+                     gives a prior gives its fix_mask too",
+                ))
+            }
+        };
+        if let (Some(p), Some(m)) = (prior, fix_mask) {
+            check_len("prior", p, n * per, &shape)?;
+            check_len(
+                "fix_mask",
+                m,
+                per,
+                &shape.replacen(&format!("n={n}, "), "", 1),
+            )?;
         }
         let draws = prog.draws();
         match (r.init_noise, r.step_noise) {
@@ -1398,7 +1423,7 @@ impl CleanDiffuser {
             }
             _ => NONE,
         };
-        let prior = match (r.prior, r.fix_mask) {
+        let prior = match (prior, fix_mask) {
             (Some(p), Some(m)) => {
                 write(l.prior, p);
                 write(l.prior + (n * per) as u32, m);

@@ -42,6 +42,7 @@ fn preset(name: &str) -> Option<(CdConfig, &'static str, usize, f32)> {
         x_min: bounds.map(|n| vec![-1.0; n]),
         x_max: bounds.map(|n| vec![1.0; n]),
         edm: None,
+        fix_mask: None,
     };
     match name {
         // dd_d4rl_mujoco.py, hopper: DiT1d(11, 128, 320, 10 heads, depth 2),

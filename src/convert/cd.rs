@@ -758,6 +758,74 @@ pub fn convert_cleandiffuser(
             ))
         }
     };
+    // The mask upstream's pipelines build into the model (Decision
+    // Diffuser's `fix_mask[0] = 1`, the history inpainting):
+    // diffusion.kwargs.fix_mask, or model.json's `fix_mask` {"shape": one
+    // sample's, "rows": indices along its first axis, negative from the end}.
+    let top_mask = match mj.get("fix_mask").filter(|m| !m.is_null()) {
+        None => None,
+        Some(m) => {
+            let sample = backbone.sample_shape();
+            let dims = |v: &Value| -> Option<Vec<usize>> {
+                (v.as_array()?.iter())
+                    .map(|d| d.as_u64().map(|d| d as usize))
+                    .collect()
+            };
+            let want = format!(
+                "[{}]",
+                sample
+                    .iter()
+                    .map(|d| d.to_string())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            );
+            if let Some(k) = m
+                .as_object()
+                .and_then(|o| o.keys().find(|k| !["shape", "rows"].contains(&k.as_str())))
+            {
+                return Err(bad(format!(
+                    "fix_mask.{k}: expected only \"shape\" and \"rows\""
+                )));
+            }
+            let fits = dims(&m["shape"])
+                .is_some_and(|d| d == sample || (d.first() == Some(&1) && d[1..] == sample[..]));
+            if !fits {
+                return Err(bad(format!(
+                    "fix_mask = {m}: expected {{\"shape\": {want} (one sample), \"rows\": \
+                     [row indices]}}"
+                )));
+            }
+            let (h, w) = (sample[0] as i64, (act / sample[0]).max(1));
+            let rows = m["rows"].as_array().ok_or_else(|| {
+                bad(format!(
+                    "fix_mask.rows = {}: expected a list of row indices",
+                    m["rows"]
+                ))
+            })?;
+            let mut mask = vec![0.0f32; act];
+            for r in rows {
+                let i = match r.as_i64() {
+                    Some(i) if (-h..h).contains(&i) => i.rem_euclid(h) as usize,
+                    _ => {
+                        return Err(bad(format!(
+                            "fix_mask.rows has {r}: expected row indices in -{h}..{h} \
+                             (the sample's first axis, {h} rows)"
+                        )))
+                    }
+                };
+                mask[i * w..(i + 1) * w].fill(1.0);
+            }
+            Some(mask)
+        }
+    };
+    let fix_mask = match (bound_kw("fix_mask")?, top_mask) {
+        (Some(_), Some(_)) => {
+            return Err(bad(
+                "both `fix_mask` and diffusion.kwargs.fix_mask are given: give one".into(),
+            ))
+        }
+        (a, b) => a.or(b),
+    };
     let has_bounds = mj.get("bounds").is_some_and(|b| !b.is_null());
     if kw_bounds.is_some() && has_bounds {
         return Err(bad(
@@ -822,6 +890,7 @@ pub fn convert_cleandiffuser(
     };
     let diffusion = SdeConfig {
         edm,
+        fix_mask,
         class: sde_class,
         diffusion_steps: match (sde_class, o.diffusion_steps) {
             (SdeClass::DiscreteDiffusionSDE | SdeClass::Ddpm, Some(t)) => t,

@@ -49,12 +49,15 @@ pub enum TimeEmbedding {
 }
 
 impl TimeEmbedding {
-    /// Why a `width`-wide embedding of this kind cannot be built (fourier's
-    /// freqs are width / 8, positional's halves are width / 2), if it cannot.
+    /// Why a `width`-wide embedding of this kind cannot be built, if it
+    /// cannot: fourier's [cos, sin] of width / 8 freqs feed a Linear of
+    /// width / 4 inputs (so width % 8 < 4, as upstream's shapes require),
+    /// positional's halves are width / 2.
     pub fn check_width(self, name: &str, width: usize) -> Option<String> {
         match self {
-            TimeEmbedding::Fourier if !width.is_multiple_of(8) => Some(format!(
-                "{name} {width} must be a multiple of 8 for the fourier embedding"
+            TimeEmbedding::Fourier if width < 8 || width % 8 >= 4 => Some(format!(
+                "{name} {width}: the fourier embedding needs at least 8 with {name} % 8 < 4 \
+                 (its 2 x ({name} / 8) features feed a Linear of {name} / 4 inputs)"
             )),
             TimeEmbedding::Positional if !width.is_multiple_of(2) => Some(format!(
                 "{name} {width} must be even for the positional embedding"

@@ -45,6 +45,7 @@ pub fn random_model(
             x_min: None,
             x_max: None,
             edm: None,
+            fix_mask: None,
         },
         temperature: 1.0,
     };
