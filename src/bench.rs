@@ -24,6 +24,10 @@ pub fn bench(
     max_iters: usize,
     min_seconds: f64,
 ) -> Result<serde_json::Value> {
+    // The inputs are built here, before the engine's own size check.
+    let c = model.dims();
+    let per_row = (c.obs_seq_len * c.obs_dim.max(c.action_dim)).max(c.goal_seq_len * c.obs_dim);
+    crate::engine::check_result_size(s.batch, per_row)?;
     let (obs, goal) = inputs(model, s.batch);
     let req = request(&obs, &goal, s);
     let (out, times) = time_calls(warmup, min_iters, max_iters, min_seconds, || {
@@ -164,6 +168,7 @@ pub fn profile_cd(
     run: CdRun,
     calls: usize,
 ) -> Result<serde_json::Value> {
+    crate::engine::check_result_size(batch, cd.cfg.backbone.cond_dim())?;
     let condition = cd_condition(cd, batch);
     let req = cd_request(&condition, batch, guidance, run);
     profile_calls(
@@ -261,6 +266,7 @@ pub fn bench_dd(
     min_seconds: f64,
 ) -> Result<serde_json::Value> {
     let o = dd.cfg.obs_dim;
+    crate::engine::check_result_size(batch, o)?;
     let cond: Vec<f32> = (0..batch * o)
         .map(|i| ((i % 97) as f32 / 48.5) - 1.0)
         .collect();
@@ -280,7 +286,7 @@ pub fn bench_dd(
     })?;
     let steps = dd.cfg.n_timesteps;
     let st = out.stats;
-    Ok(row(
+    let mut row = row(
         &dd.gpu().adapter.to_string(),
         model_name,
         (batch, guidance, "ddpm", steps),
@@ -289,7 +295,10 @@ pub fn bench_dd(
         steps * st.chunks.max(1),
         // U-Net levels (dim_mults), the nearest thing to a layer count.
         dd.cfg.dim_mults.len(),
-    ))
+    );
+    // One (doubled-batch) network evaluation per DDPM step.
+    row["evals_per_call"] = steps.into();
+    Ok(row)
 }
 
 /// [`bench`] for a CleanDiffuser model: `batch` samples (states x
@@ -340,13 +349,14 @@ pub fn bench_cd(
     max_iters: usize,
     min_seconds: f64,
 ) -> Result<serde_json::Value> {
+    crate::engine::check_result_size(batch, cd.cfg.backbone.cond_dim())?;
     let condition = cd_condition(cd, batch);
     let req = cd_request(&condition, batch, guidance, run);
     let (out, times) = time_calls(warmup, min_iters, max_iters, min_seconds, || {
         cd.sample(&req)
     })?;
     let st = out.stats;
-    Ok(row(
+    let mut row = row(
         &cd.gpu().adapter.to_string(),
         model_name,
         (
@@ -378,5 +388,7 @@ pub fn bench_cd(
             crate::cd::BackboneConfig::Janner(c) => 4 * c.dim_mult.len(),
             crate::cd::BackboneConfig::ChiT(c) => c.num_layers,
         },
-    ))
+    );
+    row["evals_per_call"] = st.evals.into();
+    Ok(row)
 }

@@ -473,7 +473,14 @@ impl Model {
         let mut plan = plan.lock().unwrap();
         let plan = &mut *plan;
         if program.slots > plan.chunks[0].state_slots {
-            self.grow_state(plan, key, program.slots);
+            let rows = plan.chunks.iter().map(|c| c.rows).max().unwrap_or(0);
+            if self.chunk_rows(key.t, key.passes, program.slots) >= rows {
+                self.grow_state(plan, key, program.slots);
+            } else {
+                // The chunks would outgrow a binding with these slots: the
+                // shape's plan is rebuilt with smaller ones.
+                *plan = self.build_plan(key, program.slots)?;
+            }
         }
 
         // Uploads: queue writes land before the one submit below.
@@ -648,45 +655,49 @@ impl Model {
     }
 
     fn plan(&self, key: PlanKey, slots: u32) -> Result<Arc<Mutex<Plan>>> {
-        self.plans.get_or_build(key, || {
-            let gpu = &self.gpu;
-            let c = self.net.dims();
-            let slots = slots.max(8);
-            let per_chunk = self.chunk_rows(key.t, key.passes, slots);
-            let mut chunks = Vec::new();
-            let mut b0 = 0;
-            while b0 < key.batch {
-                let rows = per_chunk.min(key.batch - b0);
-                chunks.push(Chunk {
-                    b0,
-                    rows,
-                    obs: gpu.storage("obs", (rows * key.t * c.obs_dim * 4) as u64),
-                    goal: gpu.storage("goal", (rows * c.goal_seq_len * c.obs_dim * 4) as u64),
-                    state: gpu.storage(
-                        "state",
-                        slots as u64 * (rows * key.t * c.action_dim * 4) as u64,
-                    ),
-                    state_slots: slots,
-                });
-                b0 += rows;
-            }
-            let act = self
-                .net
-                .activations(gpu, per_chunk.min(key.batch) * key.passes, key.t);
-            let layers_per_eval = 3 + 7 * self.net.layers() as u64;
-            let recorder = Recorder::new(gpu.clone(), layers_per_eval * 4 * chunks.len() as u64);
-            let mut plan = Plan {
-                chunks,
-                act,
-                recorder,
-                bind_groups: Vec::new(),
-                layers: 0,
-                chunk_bgs: Vec::new(),
-                dispatches: Vec::new(),
-            };
-            self.rebind(&mut plan);
-            Ok(plan)
-        })
+        self.plans.get_or_build(key, || self.build_plan(key, slots))
+    }
+
+    /// The buffers and bind groups of one call shape, chunked so that each
+    /// binding, `slots` state slots included, stays within the limit.
+    fn build_plan(&self, key: PlanKey, slots: u32) -> Result<Plan> {
+        let gpu = &self.gpu;
+        let c = self.net.dims();
+        let slots = slots.max(8);
+        let per_chunk = self.chunk_rows(key.t, key.passes, slots);
+        let mut chunks = Vec::new();
+        let mut b0 = 0;
+        while b0 < key.batch {
+            let rows = per_chunk.min(key.batch - b0);
+            chunks.push(Chunk {
+                b0,
+                rows,
+                obs: gpu.storage("obs", (rows * key.t * c.obs_dim * 4) as u64),
+                goal: gpu.storage("goal", (rows * c.goal_seq_len * c.obs_dim * 4) as u64),
+                state: gpu.storage(
+                    "state",
+                    slots as u64 * (rows * key.t * c.action_dim * 4) as u64,
+                ),
+                state_slots: slots,
+            });
+            b0 += rows;
+        }
+        let act = self
+            .net
+            .activations(gpu, per_chunk.min(key.batch) * key.passes, key.t);
+        let layers_per_eval = 3 + 7 * self.net.layers() as u64;
+        let recorder = Recorder::new(gpu.clone(), layers_per_eval * 4 * chunks.len() as u64);
+        let mut plan = Plan {
+            chunks,
+            act,
+            recorder,
+            bind_groups: Vec::new(),
+            layers: 0,
+            chunk_bgs: Vec::new(),
+            dispatches: Vec::new(),
+        };
+        self.rebind(&mut plan);
+        Ok(plan)
     }
 
     fn grow_state(&self, plan: &mut Plan, key: PlanKey, slots: u32) {

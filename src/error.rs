@@ -17,7 +17,7 @@ pub enum Error {
         #[source]
         source: std::io::Error,
     },
-    #[error("refusing to overwrite {path}: {why}; give another --output")]
+    #[error("refusing to overwrite {path}: {why}; give another output path")]
     Overwrite { path: PathBuf, why: String },
     #[error("{path}: not a valid safetensors file: {reason}")]
     BadFile { path: PathBuf, reason: String },
@@ -37,7 +37,7 @@ pub enum Error {
     UnknownSampler { found: String, expected: String },
     #[error("unknown schedule {found:?}: expected one of {expected}")]
     UnknownSchedule { found: String, expected: String },
-    #[error("invalid sampling option `{name}`: {reason}")]
+    #[error("invalid option `{name}`: {reason}")]
     BadOption { name: String, reason: String },
     #[error("checkpoint {path}: {reason}")]
     Checkpoint { path: PathBuf, reason: String },

@@ -511,3 +511,109 @@ fn a_model_without_a_condition_needs_no_condition_tensor() {
     ));
     assert!(e.contains("to set n"), "{e}");
 }
+
+#[test]
+fn cli_protects_files_and_checks_bench_and_demo_options() {
+    let dir = scratch("cli-protect");
+    let tiny = convert(&dir, "tiny");
+    let case = fixtures().join("beso/cases/tiny_ddim_exp3/input.safetensors");
+    let fixture = read(&case);
+    let (obs, goal) = (&fixture["obs"], &fixture["goal"]);
+    let input = dir.join("in.safetensors");
+    write_input(
+        &input,
+        &[
+            ("obs", obs.shape.clone(), obs.data.clone()),
+            ("goal", goal.shape.clone(), goal.data.clone()),
+        ],
+    );
+    let out = dir.join("out.safetensors");
+    // A hard link to an input (or to the model) is that input.
+    #[cfg(unix)]
+    for target in [&input, &tiny] {
+        let link = dir.join("link.safetensors");
+        let _ = std::fs::remove_file(&link);
+        std::fs::hard_link(target, &link).unwrap();
+        let before = std::fs::read(target).unwrap();
+        let e = run_err(&mut sample_cmd(&tiny, &input, &link, &[]));
+        assert!(e.contains("refusing to overwrite"), "{e}");
+        assert_eq!(std::fs::read(target).unwrap(), before);
+    }
+    // synth replaces an earlier model file only.
+    let notes = dir.join("notes.txt");
+    std::fs::write(&notes, "mine").unwrap();
+    let e = run_err(scoreflow().args(["synth", "block_push", "-o"]).arg(&notes));
+    assert!(e.contains("not a scoreflow model file"), "{e}");
+    assert_eq!(std::fs::read_to_string(&notes).unwrap(), "mine");
+    // step_noise of the wrong shape: the message gives the right one
+    // (3 steps x 1 draw of euler_ancestral, B 4, t 3, A 3).
+    let bad = dir.join("bad.safetensors");
+    write_input(
+        &bad,
+        &[
+            ("obs", obs.shape.clone(), obs.data.clone()),
+            ("goal", goal.shape.clone(), goal.data.clone()),
+            ("step_noise", vec![4, 3, 3, 3], vec![0.1; 108]),
+        ],
+    );
+    let e = run_err(&mut sample_cmd(
+        &tiny,
+        &bad,
+        &out,
+        &["--sampler", "euler_ancestral", "--steps", "3"],
+    ));
+    assert!(e.contains("= [3, 4, 3, 3]"), "{e}");
+    // bench: bad counts and sizes are errors, not panics or aborts.
+    for (args, want) in [
+        (vec!["--min-iters", "0"], "--min-iters"),
+        (vec!["--seconds", "nan"], "--seconds"),
+        (vec!["--batch", "1000000000"], "split it into several calls"),
+    ] {
+        let e = run_err(scoreflow().arg("bench").arg(&tiny).args(&args));
+        assert!(e.contains(want), "{args:?}: {e}");
+    }
+    let e = run_err(scoreflow().args(["bench", "no_such_preset"]));
+    assert!(e.contains("kitchen, block_push"), "{e}");
+    // demo: the picture may not replace the model or a file that is not a
+    // picture, its folder must exist, and --temperature is CleanDiffuser's.
+    let demo = |args: &[&str]| {
+        let mut c = scoreflow();
+        c.args(["demo", "--episodes", "1"]).args(args);
+        c
+    };
+    let model = tiny.to_str().unwrap();
+    let e = run_err(&mut demo(&["--model", model, "--svg", model]));
+    assert!(e.contains("refusing to overwrite"), "{e}");
+    let e = run_err(&mut demo(&["--svg", notes.to_str().unwrap()]));
+    assert!(e.contains("not an SVG"), "{e}");
+    assert_eq!(std::fs::read_to_string(&notes).unwrap(), "mine");
+    let e = run_err(&mut demo(&[
+        "--svg",
+        dir.join("no/x.svg").to_str().unwrap(),
+    ]));
+    assert!(e.contains("does not exist"), "{e}");
+    let e = run_err(&mut demo(&["--temperature", "0.5"]));
+    assert!(e.contains("--temperature"), "{e}");
+    // A closed pipe ends the command quietly (it panicked).
+    #[cfg(unix)]
+    {
+        use std::io::Read;
+        let mut child = scoreflow()
+            .arg("samplers")
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        drop(child.stdout.take());
+        let status = child.wait().unwrap();
+        let mut err = String::new();
+        child
+            .stderr
+            .take()
+            .unwrap()
+            .read_to_string(&mut err)
+            .unwrap();
+        assert!(!err.contains("panicked"), "{err}");
+        assert!(status.success(), "{status:?}: {err}");
+    }
+}

@@ -267,3 +267,66 @@ fn the_plan_cache_is_bounded() {
     // A rebuilt plan gives the same bits.
     assert_eq!(call(3), first);
 }
+
+#[test]
+fn more_noise_slots_rechunk_instead_of_outgrowing_a_binding() {
+    // Wide actions and a narrow network: the state (slots x t x A per row)
+    // is what fills a binding.
+    let cfg = scoreflow::model::beso_gpt::BesoGptConfig {
+        obs_dim: 2,
+        action_dim: 64,
+        embed_dim: 16,
+        n_layers: 1,
+        n_heads: 2,
+        obs_seq_len: 8,
+        goal_seq_len: 0,
+        linear_output: true,
+    };
+    let (meta, tensors) = scoreflow::model::beso_gpt::random_model(&cfg, 5);
+    let bytes = scoreflow::weights::model_bytes(&meta, &tensors).unwrap();
+    let file =
+        scoreflow::weights::ModelFile::from_bytes("wide.safetensors".into(), &bytes).unwrap();
+    let batch = 40;
+    // A binding that holds 8 state slots of the whole batch, not 21.
+    let limit = 8 * batch as u64 * 8 * 64 * 4 + 4096;
+    let open = || {
+        let gpu = scoreflow::Gpu::with_options(adapter().as_deref(), Some(limit)).unwrap();
+        Model::from_file(gpu, &file).unwrap()
+    };
+    let obs: Vec<f32> = (0..batch * 8 * 2).map(|i| (i as f32 * 0.1).sin()).collect();
+    let noise: Vec<f32> = (0..20 * batch * 8 * 64)
+        .map(|i| (i as f32 * 0.37).cos())
+        .collect();
+    let plain = scoreflow::SampleRequest {
+        obs: &obs,
+        goal: &[],
+        batch,
+        x_init: None,
+        step_noise: None,
+        settings: scoreflow::Settings {
+            sampler: Some("ddim".into()),
+            steps: Some(3),
+            seed: 1,
+            ..Default::default()
+        },
+    };
+    let noisy = scoreflow::SampleRequest {
+        step_noise: Some(&noise),
+        settings: scoreflow::Settings {
+            sampler: Some("euler_ancestral".into()),
+            steps: Some(20),
+            seed: 1,
+            ..Default::default()
+        },
+        ..plain.clone()
+    };
+    let m = open();
+    let a = m.sample(&plain).unwrap();
+    assert_eq!(a.stats.chunks, 1);
+    // The same shape with 21 noise slots: smaller chunks, not a state
+    // buffer past the binding limit (which broke this shape for good).
+    let b = m.sample(&noisy).unwrap();
+    assert!(b.stats.chunks > 1, "{} chunks", b.stats.chunks);
+    assert_eq!(bits(&b.x0), bits(&open().sample(&noisy).unwrap().x0));
+    assert_eq!(bits(&m.sample(&plain).unwrap().x0), bits(&a.x0));
+}

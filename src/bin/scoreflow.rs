@@ -9,6 +9,18 @@ use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
+/// `println!` that returns a write error instead of panicking: a closed
+/// pipe (`scoreflow info m --memory | head -1`) ends the command quietly.
+macro_rules! say {
+    ($($arg:tt)*) => {{
+        use std::io::Write as _;
+        writeln!(std::io::stdout(), $($arg)*).map_err(|source| Error::Write {
+            path: PathBuf::from("stdout"),
+            source,
+        })?
+    }};
+}
+
 #[derive(Parser)]
 #[command(
     name = "scoreflow",
@@ -30,7 +42,7 @@ struct SamplingArgs {
     /// Noise schedule; default: the model's.
     #[arg(long)]
     schedule: Option<String>,
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     steps: Option<usize>,
     #[arg(long, allow_negative_numbers = true)]
     sigma_min: Option<f32>,
@@ -43,7 +55,7 @@ struct SamplingArgs {
     #[arg(long, allow_negative_numbers = true)]
     guidance: Option<f32>,
     /// Seed of the GPU noise generator (x_init and step noise when not given).
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, default_value_t = 0, allow_negative_numbers = true)]
     seed: u64,
     /// Churn of euler, heun and dpm_2 [default: 0].
     #[arg(long, allow_negative_numbers = true)]
@@ -62,7 +74,7 @@ struct SamplingArgs {
     eta: Option<f32>,
     /// Diffusion-X: extra denoising steps at the last noise level (legacy
     /// DDPM: `sample_x`'s extra_sample_steps at t = 0) [default: 0].
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     extra_steps: Option<usize>,
     /// CleanDiffuser: upstream's `temperature`, the scale of the initial
     /// noise [default: the model file's, from its pipeline or model.json].
@@ -139,7 +151,9 @@ enum Command {
     },
     /// Convert an upstream checkpoint folder into a scoreflow model file.
     Convert {
-        /// Upstream family: beso, dd (Decision Diffuser) or cleandiffuser (IDQL/DQL MLP policies).
+        /// Upstream family: beso, dd (Decision Diffuser) or cleandiffuser (every
+        /// CleanDiffuser network of README.md: MLPs, DiT1d, ChiUNet1d, JannerUNet1d,
+        /// ChiTransformer, PearceMlp).
         kind: String,
         /// The checkpoint folder (beso: model_state_dict.pth + .hydra/config.yaml;
         /// dd: checkpoint/state.pt or state_dict.safetensors, + config.json;
@@ -159,23 +173,23 @@ enum Command {
         /// or a CleanDiffuser one of `synth`).
         model: String,
         /// Comma-separated batch sizes.
-        #[arg(long, default_value = "1,64")]
+        #[arg(long, default_value = "1,64", allow_negative_numbers = true)]
         batch: String,
         /// Comma-separated guidance values.
-        #[arg(long, default_value = "1")]
+        #[arg(long, default_value = "1", allow_negative_numbers = true)]
         guidance: String,
         /// The sampler (BESO default ddim) or CleanDiffuser solver (default:
         /// the model file's).
         #[arg(long)]
         sampler: Option<String>,
         /// Sampling steps (BESO default 3; CleanDiffuser: the model file's).
-        #[arg(long)]
+        #[arg(long, allow_negative_numbers = true)]
         steps: Option<usize>,
-        /// Measured calls: at least this many...
-        #[arg(long, default_value_t = 5)]
+        /// Measured calls: at least this many (1 or more)...
+        #[arg(long, default_value_t = 5, allow_negative_numbers = true)]
         min_iters: usize,
-        /// ...and until this many seconds have passed.
-        #[arg(long, default_value_t = 2.0)]
+        /// ...and until this many seconds have passed (at most 1000 calls).
+        #[arg(long, default_value_t = 2.0, allow_negative_numbers = true)]
         seconds: f64,
         /// Also time each kernel on the device (timestamp queries): adds
         /// `device_ms` and `kernel_ms` (per call, by kernel) to each line.
@@ -187,13 +201,13 @@ enum Command {
     Demo {
         #[arg(long, default_value = "weights/demo.safetensors")]
         model: PathBuf,
-        #[arg(long, default_value_t = 100)]
+        #[arg(long, default_value_t = 100, allow_negative_numbers = true)]
         episodes: usize,
         /// Print one JSON object instead of the summary.
         #[arg(long)]
         json: bool,
         /// Where to write the SVG picture of the trajectories.
-        #[arg(long, default_value = "docs/demo.svg")]
+        #[arg(long, default_value = DEMO_SVG)]
         svg: PathBuf,
         #[command(flatten)]
         sampling: SamplingArgs,
@@ -204,7 +218,7 @@ enum Command {
         preset: String,
         #[arg(short, long)]
         output: PathBuf,
-        #[arg(long, default_value_t = 0)]
+        #[arg(long, default_value_t = 0, allow_negative_numbers = true)]
         seed: u64,
     },
 }
@@ -213,6 +227,10 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
+        // The reader has what it wanted (`| head`).
+        Err(Error::Write { source, .. }) if source.kind() == std::io::ErrorKind::BrokenPipe => {
+            ExitCode::SUCCESS
+        }
         Err(e) => {
             eprintln!("error: {e}");
             ExitCode::FAILURE
@@ -228,7 +246,7 @@ fn run(cli: Cli) -> Result<()> {
                 return Err(Error::NoAdapter("wgpu enumerated none".into()));
             }
             for a in list {
-                println!("{a}");
+                say!("{a}");
             }
             Ok(())
         }
@@ -250,23 +268,10 @@ fn run(cli: Cli) -> Result<()> {
                 .collect();
             refuse_overwrite(&output, &inputs)?;
             // A converter reads several files (state dict, configs, inverse
-            // dynamics): an existing output must be an earlier scoreflow model
-            // file, never one of those.
-            if output.is_file() {
-                let ours = std::fs::read(&output).ok().is_some_and(|b| {
-                    scoreflow::weights::ModelFile::from_bytes(output.clone(), &b).is_ok()
-                });
-                if !ours {
-                    return Err(Error::Overwrite {
-                        path: output.clone(),
-                        why: "it exists and is not a scoreflow model file (a checkpoint or \
-                              config of the run?)"
-                            .into(),
-                    });
-                }
-            }
+            // dynamics): none of those may be replaced.
+            replaces_only_a_model(&output, "a checkpoint or config of the run?")?;
             scoreflow::convert::convert_main(&kind, &checkpoint, &output, normalizer.as_deref())?;
-            println!("wrote {}", output.display());
+            say!("wrote {}", output.display());
             Ok(())
         }
         Command::Bench {
@@ -279,9 +284,30 @@ fn run(cli: Cli) -> Result<()> {
             seconds,
             profile,
         } => {
+            if min_iters == 0 {
+                return Err(Error::option("--min-iters", "0: expected at least 1 call"));
+            }
+            if !(seconds.is_finite() && (0.0..=86400.0).contains(&seconds)) {
+                return Err(Error::option(
+                    "--seconds",
+                    format!("{seconds}: expected 0 to 86400 seconds"),
+                ));
+            }
+            let batches = parse_list::<usize>("--batch", &batch)?;
+            let guidances = parse_list::<f32>("--guidance", &guidance)?;
+            let is_preset = scoreflow::model::beso_gpt::preset(&model).is_some()
+                || scoreflow::cd::presets::PRESETS.contains(&model.as_str());
+            if !is_preset && !Path::new(&model).exists() {
+                return Err(Error::option(
+                    "MODEL",
+                    format!(
+                        "{model:?} is neither a file nor a preset: expected a model file or one \
+                         of kitchen, block_push, {}",
+                        scoreflow::cd::presets::PRESETS.join(", ")
+                    ),
+                ));
+            }
             let gpu = Gpu::new()?;
-            let batches = parse_list::<usize>("batch", &batch)?;
-            let guidances = parse_list::<f32>("guidance", &guidance)?;
             let settings =
                 || (batches.iter()).flat_map(|&b| guidances.iter().map(move |&g| (b, g)));
             // Read once; the architecture picks the model type.
@@ -317,7 +343,7 @@ fn run(cli: Cli) -> Result<()> {
                 for (b, g) in settings() {
                     let row =
                         scoreflow::bench::bench_dd(&dd, &model, b, g, 1, min_iters, 1000, seconds)?;
-                    println!("{row}");
+                    say!("{row}");
                 }
                 return Ok(());
             }
@@ -335,7 +361,7 @@ fn run(cli: Cli) -> Result<()> {
                     if profile {
                         add_profile(&mut row, scoreflow::bench::profile_cd(&cd, b, g, run, 5)?);
                     }
-                    println!("{row}");
+                    say!("{row}");
                 }
                 return Ok(());
             }
@@ -351,7 +377,7 @@ fn run(cli: Cli) -> Result<()> {
                 if profile {
                     add_profile(&mut row, scoreflow::bench::profile(&m, &s, 5)?);
                 }
-                println!("{row}");
+                say!("{row}");
             }
             Ok(())
         }
@@ -379,17 +405,20 @@ fn run(cli: Cli) -> Result<()> {
                     )
                 })?,
             };
+            replaces_only_a_model(&output, "another file of yours?")?;
             scoreflow::weights::write_model(&output, &meta, &tensors)?;
-            println!("wrote {}", output.display());
+            say!("wrote {}", output.display());
             Ok(())
         }
         Command::Samplers => {
-            println!(
+            say!(
                 "{:<20} {:>14} {:>11}  paper",
-                "sampler", "evals/step", "stochastic"
+                "sampler",
+                "evals/step",
+                "stochastic"
             );
             for s in SAMPLERS {
-                println!(
+                say!(
                     "{:<20} {:>14} {:>11}  {}",
                     s.name,
                     s.evals_per_step,
@@ -397,13 +426,22 @@ fn run(cli: Cli) -> Result<()> {
                     s.paper
                 );
             }
-            println!(
+            say!(
                 "schedules: {}",
                 Schedule::ALL
                     .iter()
                     .map(|s| s.name())
                     .collect::<Vec<_>>()
                     .join(", ")
+            );
+            // CleanDiffuser models take their processes' solvers instead.
+            say!(
+                "CleanDiffuser solvers (--sampler): {}",
+                scoreflow::cd::sde::Solver::ALL.map(|s| s.name()).join(", ")
+            );
+            say!(
+                "CleanDiffuser step schedules (--schedule): uniform, quad, cat_cos, quad_cos \
+                 (and their _continuous forms)"
             );
             Ok(())
         }
@@ -444,7 +482,12 @@ fn info(path: &Path, memory: bool) -> Result<()> {
         "normalizer": m.normalizer,
         "source": m.source,
     });
-    println!("{}", serde_json::to_string_pretty(&info).unwrap());
+    // With --memory every line is one JSON object.
+    if memory {
+        say!("{info}");
+    } else {
+        say!("{}", serde_json::to_string_pretty(&info).unwrap());
+    }
     if memory {
         let arch = m.architecture.as_str();
         let gpu = Gpu::new()?;
@@ -469,7 +512,7 @@ fn info(path: &Path, memory: bool) -> Result<()> {
                 }
                 Err(e) => return Err(e),
             };
-            println!("{}", serde_json::to_string(&line).unwrap());
+            say!("{}", serde_json::to_string(&line).unwrap());
         }
     }
     Ok(())
@@ -497,13 +540,7 @@ fn sample(model_path: &Path, input: &Path, output: &Path, args: &SamplingArgs) -
             .join(", "),
         });
     }
-    if args.temperature.is_some() {
-        return Err(Error::option(
-            "--temperature",
-            "applies to CleanDiffuser models only: BESO's samplers start from sigma_max \
-             noise (--sigma-max)",
-        ));
-    }
+    refuse_temperature(args)?;
     let tensors = read_inputs(input)?;
     only_inputs(&tensors, &["obs", "goal", "x_init", "step_noise"], "")?;
     let obs = required(&tensors, input, "obs", "[B, t, S]")?;
@@ -545,27 +582,16 @@ fn sample(model_path: &Path, input: &Path, output: &Path, args: &SamplingArgs) -
     if let Some(x) = tensors.get("x_init") {
         expect_shape("x_init", x, &[batch, t, c.action_dim], "[B, t, A]")?;
     }
-    if let Some(z) = tensors.get("step_noise") {
-        expect_step_noise(z, &[batch, t, c.action_dim], "[steps x draws, B, t, A]")?;
-    }
     let settings = args.settings();
-    let resolved = model.resolve(&settings).map_err(as_flags)?;
-    let mut used = vec!["--sampler", "--schedule", "--steps", "--extra-steps"];
-    used.extend(resolved.sampler.options().iter().map(|&o| flag(o)));
-    if resolved.schedule.uses("sigma") {
-        used.extend(["--sigma-min", "--sigma-max"]);
-    }
-    if resolved.schedule.uses("rho") {
-        used.push("--rho");
-    }
-    // Upstream's samplers ignore the options they do not take; so does the
-    // engine, but says so (a script may pass one settings set to every sampler).
-    for ignored in args.given().into_iter().filter(|f| !used.contains(f)) {
-        eprintln!(
-            "warning: {ignored} is not used by sampler {} with schedule {}; ignored",
-            sampler_name(resolved.sampler),
-            resolved.schedule
-        );
+    let resolved = beso_options(&model, args)?;
+    if let Some(z) = tensors.get("step_noise") {
+        let draws = resolved.steps * resolved.sampler.info().draws_per_step;
+        expect_shape(
+            "step_noise",
+            z,
+            &[draws, batch, t, c.action_dim],
+            "[steps x draws, B, t, A]",
+        )?;
     }
     let req = SampleRequest {
         obs: &obs.data,
@@ -627,7 +653,12 @@ fn sample_dd(
         expect_shape("x_noise", x, &[batch, c.horizon, c.obs_dim], "[B, H, O]")?;
     }
     if let Some(z) = tensors.get("step_noise") {
-        expect_step_noise(z, &[batch, c.horizon, c.obs_dim], "[N, B, H, O]")?;
+        expect_shape(
+            "step_noise",
+            z,
+            &[c.n_timesteps, batch, c.horizon, c.obs_dim],
+            "[N, B, H, O]",
+        )?;
     }
     let returns = match tensors.get("returns") {
         Some(r) => {
@@ -913,28 +944,110 @@ fn expect_shape(name: &str, t: &Tensor, shape: &[usize], names: &str) -> Result<
     Ok(())
 }
 
-/// [`expect_shape`] for `step_noise`: its leading size (draws) is the
-/// sampler's, which the library checks; the rest must be `draw`.
+/// [`expect_shape`] for a CleanDiffuser `step_noise`: its leading size (the
+/// solver's later draws) is checked by the library, so the message shows
+/// only the dimensions checked here.
 fn expect_step_noise(z: &Tensor, draw: &[usize], names: &str) -> Result<()> {
-    let lead = z.shape.first().copied().unwrap_or(0);
-    let want: Vec<usize> = std::iter::once(lead).chain(draw.iter().copied()).collect();
-    expect_shape("step_noise", z, &want, names)
+    if z.shape.len() != draw.len() + 1 || z.shape[1..] != *draw {
+        return Err(Error::input(
+            "step_noise",
+            format!(
+                "has shape {:?}: expected {names} = [draws - 1, {}] (draws - 1: the solver's \
+                 later draws)",
+                z.shape,
+                draw.iter()
+                    .map(|d| d.to_string())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// Whether `a` and `b` are one file: the same path after links, or (Unix)
+/// the same inode, which a hard link shares.
+fn same_file(a: &Path, b: &Path) -> bool {
+    if let (Ok(x), Ok(y)) = (a.canonicalize(), b.canonicalize()) {
+        if x == y {
+            return true;
+        }
+    }
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::MetadataExt;
+        if let (Ok(x), Ok(y)) = (std::fs::metadata(a), std::fs::metadata(b)) {
+            return x.dev() == y.dev() && x.ino() == y.ino();
+        }
+    }
+    false
 }
 
 /// Refuses an output path that is one of the command's input files: the
 /// caller's data is never overwritten.
 fn refuse_overwrite(output: &Path, inputs: &[&Path]) -> Result<()> {
-    let same = |a: &Path, b: &Path| match (a.canonicalize(), b.canonicalize()) {
-        (Ok(a), Ok(b)) => a == b,
-        _ => false,
-    };
-    match inputs.iter().find(|i| same(output, i)) {
+    match inputs.iter().find(|i| same_file(output, i)) {
         Some(i) => Err(Error::Overwrite {
             path: i.to_path_buf(),
             why: "it is an input of this command".into(),
         }),
         None => Ok(()),
     }
+}
+
+/// An existing `output` must be an earlier scoreflow model file (`what`
+/// guesses what else it may be): `-o` never replaces other data.
+fn replaces_only_a_model(output: &Path, what: &str) -> Result<()> {
+    if output.exists() {
+        let ours = std::fs::read(output).ok().is_some_and(|b| {
+            scoreflow::weights::ModelFile::from_bytes(output.to_path_buf(), &b).is_ok()
+        });
+        if !ours {
+            return Err(Error::Overwrite {
+                path: output.to_path_buf(),
+                why: format!("it exists and is not a scoreflow model file ({what})"),
+            });
+        }
+    }
+    Ok(())
+}
+
+/// BESO's samplers start from sigma_max noise: CleanDiffuser's
+/// `--temperature` has no meaning there.
+fn refuse_temperature(args: &SamplingArgs) -> Result<()> {
+    if args.temperature.is_some() {
+        return Err(Error::option(
+            "--temperature",
+            "applies to CleanDiffuser models only: BESO's samplers start from sigma_max \
+             noise (--sigma-max)",
+        ));
+    }
+    Ok(())
+}
+
+/// The BESO model's settings for `args`, checked, with a warning for each
+/// option given that the sampler or schedule does not take: upstream's
+/// samplers ignore those, and so does the engine, but says so (a script may
+/// pass one settings set to every sampler).
+fn beso_options(model: &Model, args: &SamplingArgs) -> Result<scoreflow::engine::Resolved> {
+    refuse_temperature(args)?;
+    let resolved = model.resolve(&args.settings()).map_err(as_flags)?;
+    let mut used = vec!["--sampler", "--schedule", "--steps", "--extra-steps"];
+    used.extend(resolved.sampler.options().iter().map(|&o| flag(o)));
+    if resolved.schedule.uses("sigma") {
+        used.extend(["--sigma-min", "--sigma-max"]);
+    }
+    if resolved.schedule.uses("rho") {
+        used.push("--rho");
+    }
+    for ignored in args.given().into_iter().filter(|f| !used.contains(f)) {
+        eprintln!(
+            "warning: {ignored} is not used by sampler {} with schedule {}; ignored",
+            sampler_name(resolved.sampler),
+            resolved.schedule
+        );
+    }
+    Ok(resolved)
 }
 
 /// The CLI flag of a library option name.
@@ -1018,6 +1131,9 @@ fn parse_list<T: std::str::FromStr>(name: &str, s: &str) -> Result<Vec<T>> {
         .collect()
 }
 
+/// `demo --svg`'s default, inside the checkout.
+const DEMO_SVG: &str = "docs/demo.svg";
+
 fn demo(
     model: &Path,
     episodes: usize,
@@ -1038,43 +1154,80 @@ fn demo(
     } else {
         model
     };
+    refuse_overwrite(svg, &[model])?;
+    // The default's folder is made; one the user names must exist, as for
+    // every other output (checked before the run, not after it).
+    if let Some(dir) = svg.parent().filter(|d| !d.as_os_str().is_empty()) {
+        if svg == Path::new(DEMO_SVG) {
+            std::fs::create_dir_all(dir).map_err(|source| Error::Write {
+                path: dir.to_path_buf(),
+                source,
+            })?;
+        } else if !dir.is_dir() {
+            return Err(Error::option(
+                "--svg",
+                format!(
+                    "{}: its folder {} does not exist",
+                    svg.display(),
+                    dir.display()
+                ),
+            ));
+        }
+    }
+    // An existing file is replaced only if it is a picture (an earlier demo's).
+    if svg.exists() {
+        let picture = std::fs::read(svg).ok().is_some_and(|b| {
+            let head = String::from_utf8_lossy(&b[..b.len().min(256)]).to_string();
+            let head = head.trim_start();
+            head.starts_with("<svg") || head.starts_with("<?xml")
+        });
+        if !picture {
+            return Err(Error::Overwrite {
+                path: svg.to_path_buf(),
+                why: "it exists and is not an SVG picture".into(),
+            });
+        }
+    }
     let gpu = Gpu::new()?;
     let adapter = gpu.adapter.to_string();
     let m = std::sync::Arc::new(Model::open(gpu, model)?);
+    let resolved = beso_options(&m, sampling)?;
     let settings = sampling.settings();
     let progress = !json && std::io::IsTerminal::is_terminal(&std::io::stderr());
     let report = scoreflow::demo::run(m, episodes, settings.clone(), progress)?;
-    if let Some(dir) = svg.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).map_err(|source| Error::Write {
-            path: dir.to_path_buf(),
-            source,
-        })?;
-    }
     std::fs::write(svg, scoreflow::demo::svg(&report)).map_err(|source| Error::Write {
         path: svg.to_path_buf(),
         source,
     })?;
-    let j = report.json(&adapter, &settings);
+    let mut j = report.json(&adapter, &settings);
+    // The settings the policy ran with, the model's defaults filled in.
+    j["sampler"] = sampler_name(resolved.sampler).into();
+    j["schedule"] = resolved.schedule.to_string().into();
+    j["steps"] = resolved.steps.into();
+    // The f32's shortest decimal (1.2, not 1.2000000476837158).
+    j["guidance"] = (resolved.guidance.to_string().parse::<f64>())
+        .unwrap_or(1.0)
+        .into();
     if json {
-        println!("{j}");
+        say!("{j}");
         return Ok(());
     }
     let pct = |k: &str| 100.0 * j["mode_fractions"][k].as_f64().unwrap_or(0.0);
-    println!("adapter          {adapter}");
-    println!("episodes         {}", report.episodes);
-    println!("success rate     {:.1}%", 100.0 * report.success_rate());
-    println!(
+    say!("adapter          {adapter}");
+    say!("episodes         {}", report.episodes);
+    say!("success rate     {:.1}%", 100.0 * report.success_rate());
+    say!(
         "obstacle passed  left {:.1}%, right {:.1}% (never crossed {:.1}%)",
         pct("left"),
         pct("right"),
         pct("none")
     );
-    println!(
+    say!(
         "time per action  {:.3} ms ({} environments per call, {:.1} ms per call)",
         1e3 * report.seconds / report.actions.max(1) as f64,
         report.episodes,
         1e3 * report.seconds / report.policy_calls.max(1) as f64
     );
-    println!("picture          {}", svg.display());
+    say!("picture          {}", svg.display());
     Ok(())
 }
