@@ -394,9 +394,20 @@ impl DecisionDiffuser {
 
     /// `inv_model(obs_comb)`: [B, 2 O] -> [B, A]. Linear, ReLU, Linear,
     /// ReLU, Linear with f64 accumulation, f32 between layers as torch.
-    pub fn inverse_dynamics(&self, obs_comb: &[f32]) -> Vec<f32> {
+    pub fn inverse_dynamics(&self, obs_comb: &[f32]) -> Result<Vec<f32>> {
         let k0 = 2 * self.cfg.obs_dim;
-        obs_comb
+        if obs_comb.is_empty() || !obs_comb.len().is_multiple_of(k0) {
+            return Err(Error::input(
+                "obs_comb",
+                format!(
+                    "has {} values: expected [B, 2 x obs_dim = {k0}] with B >= 1",
+                    obs_comb.len()
+                ),
+            ));
+        }
+        // ReLU's max(0) would turn a NaN into a plausible action.
+        crate::error::finite("obs_comb", obs_comb)?;
+        Ok(obs_comb
             .chunks(k0)
             .flat_map(|row| {
                 let mut x: Vec<f32> = row.to_vec();
@@ -420,7 +431,7 @@ impl DecisionDiffuser {
                 }
                 x
             })
-            .collect()
+            .collect())
     }
 
     /// Arena floats of a chunk of `batch` rows: the network's rows, then x,
@@ -816,7 +827,7 @@ impl DecisionDiffuser {
         let obs_comb: Vec<f32> = (0..b)
             .flat_map(|row| samples[row * per..row * per + 2 * o].to_vec())
             .collect();
-        let actions = self.inverse_dynamics(&obs_comb);
+        let actions = self.inverse_dynamics(&obs_comb)?;
         crate::error::finite_output("actions", &actions)?;
         Ok(DdOutput {
             samples,

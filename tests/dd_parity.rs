@@ -190,7 +190,11 @@ fn inverse_dynamics_matches_upstream() {
         let (h, o) = (dd.cfg.horizon, dd.cfg.obs_dim);
         let comb: Vec<f32> = x.chunks(h * o).flat_map(|r| r[..2 * o].to_vec()).collect();
         case.check("obs_comb", &comb, &mut failures);
-        let err = case.check("action", &dd.inverse_dynamics(&comb), &mut failures);
+        let err = case.check(
+            "action",
+            &dd.inverse_dynamics(&comb).unwrap(),
+            &mut failures,
+        );
         println!("{name:<14} action {err:.3e}");
     }
     assert!(failures.is_empty(), "above tolerance: {failures:#?}");

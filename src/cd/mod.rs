@@ -1015,6 +1015,24 @@ impl CleanDiffuser {
         if self.net.integer_steps_only() && matches!(t, NetTime::Float(_)) {
             return Err(Error::input("t", "the MLP backbones take integer steps"));
         }
+        // The MLPs index a table of T rows with the step; a discrete
+        // process's steps are 0..T for every backbone.
+        let levels = self.cfg.diffusion.diffusion_steps;
+        match t {
+            NetTime::Int(k) if levels > 0 && !(0..levels as i64).contains(&k) => {
+                return Err(Error::input(
+                    "t",
+                    format!("step {k}: expected 0 to {}", levels - 1),
+                ))
+            }
+            NetTime::Int(k) if levels == 0 && k < 0 => {
+                return Err(Error::input("t", format!("step {k}: expected 0 or more")))
+            }
+            NetTime::Float(f) if !f.is_finite() => {
+                return Err(Error::input("t", format!("{f}: expected a finite time")))
+            }
+            _ => {}
+        }
         let plan = self.plan(PlanKey {
             n,
             passes: 1,
@@ -1059,9 +1077,11 @@ impl CleanDiffuser {
             &ds,
             &[(self.net.output(&*plan.bufs), 0, (rows * ldo * 4) as u64)],
         )?;
-        Ok((0..rows)
+        let prediction: Vec<f32> = (0..rows)
             .flat_map(|r| out[r * ldo..r * ldo + seg].to_vec())
-            .collect())
+            .collect();
+        crate::error::finite_output("prediction", &prediction)?;
+        Ok(prediction)
     }
 
     /// The step schedule, coefficients and start of a call.

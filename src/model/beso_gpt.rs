@@ -171,6 +171,20 @@ impl BesoGpt {
                 "obs_dim, action_dim, obs_seq_len and n_layers must be positive".into(),
             ));
         }
+        // Before anything is sized from them (a crafted file's 2^40 layers
+        // would list tensors until memory runs out; 1 + G + 2T could wrap).
+        for (name, v) in [
+            ("obs_dim", cfg.obs_dim),
+            ("action_dim", cfg.action_dim),
+            ("embed_dim", cfg.embed_dim),
+            ("n_layers", cfg.n_layers),
+            ("obs_seq_len", cfg.obs_seq_len),
+            ("goal_seq_len", cfg.goal_seq_len),
+        ] {
+            if v > MAX_DIM {
+                return Err(bad(format!("{name} {v}: expected at most {MAX_DIM}")));
+            }
+        }
         if cfg.block_size() > MAX_TOKENS {
             return Err(bad(format!(
                 "sequences of {} tokens (1 + G + 2T) exceed the attention kernel's {MAX_TOKENS}",
@@ -607,6 +621,10 @@ impl Network for BesoGpt {
 
 /// Width of the hidden layer of the `linear_output = false` action head.
 pub const HEAD_HIDDEN: usize = 100;
+
+/// Largest size of one config field: far past any policy, small enough
+/// that no size computed from them overflows.
+const MAX_DIM: usize = 1 << 16;
 
 /// Longest token sequence the attention kernel holds (its MAX_TOKENS).
 pub const MAX_TOKENS: usize = 128;

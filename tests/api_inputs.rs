@@ -1,0 +1,116 @@
+//! Library calls an app makes with values the CLI never passes: network
+//! times out of range, bare inverse-dynamics rows, crafted configs. Each is
+//! a typed error, never a panic (which also poisoned the shape's plan) or a
+//! plausible-looking result.
+
+mod common;
+use common::*;
+use scoreflow::cd::sde::NetTime;
+use scoreflow::cd::CleanDiffuser;
+use scoreflow::weights::{model_bytes, ModelFile, ModelMeta, Tensor};
+use scoreflow::Error;
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+
+fn file_of(meta: &ModelMeta, tensors: &BTreeMap<String, Tensor>) -> ModelFile {
+    let bytes = model_bytes(meta, tensors).unwrap();
+    ModelFile::from_bytes(PathBuf::from("test.safetensors"), &bytes).unwrap()
+}
+
+fn cd_fixture(name: &str) -> CleanDiffuser {
+    let dir = fixtures().join("cleandiffuser").join(name);
+    let (meta, tensors) =
+        scoreflow::convert::cd::convert_cleandiffuser(&dir, &Default::default()).unwrap();
+    CleanDiffuser::from_file(gpu(), &file_of(&meta, &tensors)).unwrap()
+}
+
+fn bad_input<T>(r: scoreflow::Result<T>, what: &str) -> String {
+    match r {
+        Err(Error::BadInput { name, reason }) if name == what => reason,
+        Err(e) => panic!("expected a bad `{what}`, got {e}"),
+        Ok(_) => panic!("expected a bad `{what}`, got a result"),
+    }
+}
+
+#[test]
+fn network_times_out_of_range_are_bad_inputs() {
+    // IDQL: its MLP reads row k of a T-row time table.
+    let idql = cd_fixture("idql_small");
+    let t = idql.cfg.diffusion.diffusion_steps as i64;
+    let per = idql.cfg.backbone.per();
+    let x = vec![0.1f32; 2 * per];
+    let cond = vec![0.2f32; 2 * idql.cfg.backbone.cond_dim()];
+    for k in [t, -1, i64::MAX] {
+        let why = bad_input(idql.predict_at(&x, NetTime::Int(k), Some(&cond)), "t");
+        assert!(why.contains(&format!("expected 0 to {}", t - 1)), "{why}");
+    }
+    // The shape still works after the refused calls.
+    let ok = idql.predict(&x, 3, Some(&cond)).unwrap();
+    assert!(ok.iter().all(|v| v.is_finite()));
+
+    // DiT on a continuous process: a float time must be finite.
+    let dit = cd_fixture("dd_small");
+    let per = dit.cfg.backbone.per();
+    let x = vec![0.1f32; per];
+    for f in [f32::NAN, f32::INFINITY] {
+        bad_input(dit.predict_at(&x, NetTime::Float(f), None), "t");
+    }
+    // Inputs that overflow the network give NonFinite, not Ok(NaN).
+    let huge = vec![1e30f32; per];
+    match dit.predict_at(&huge, NetTime::Float(0.5), None) {
+        Err(Error::NonFinite { .. }) | Ok(_) => {}
+        Err(e) => panic!("{e}"),
+    }
+    if let Ok(p) = dit.predict_at(&huge, NetTime::Float(0.5), None) {
+        assert!(p.iter().all(|v| v.is_finite()));
+    }
+}
+
+#[test]
+fn inverse_dynamics_checks_its_rows() {
+    let dir = fixtures().join("decision_diffuser").join("tiny");
+    let (meta, tensors) = scoreflow::convert::convert_dd(&dir, &Default::default()).unwrap();
+    let dd = scoreflow::dd::DecisionDiffuser::from_file(gpu(), &file_of(&meta, &tensors)).unwrap();
+    let k = 2 * dd.cfg.obs_dim;
+    for len in [0, k - 3, k + 1] {
+        let why = bad_input(dd.inverse_dynamics(&vec![0.5; len]), "obs_comb");
+        assert!(why.contains(&format!("{k}")), "{why}");
+    }
+    // ReLU would have turned the NaN into an ordinary action.
+    bad_input(dd.inverse_dynamics(&vec![f32::NAN; k]), "obs_comb");
+    assert_eq!(
+        dd.inverse_dynamics(&vec![0.5; 2 * k]).unwrap().len(),
+        2 * dd.cfg.action_dim
+    );
+}
+
+#[test]
+fn crafted_beso_configs_are_refused_before_anything_is_sized() {
+    let cfg = scoreflow::model::beso_gpt::preset("block_push").unwrap();
+    let (meta, tensors) = scoreflow::model::beso_gpt::random_model(
+        &scoreflow::model::beso_gpt::BesoGptConfig {
+            embed_dim: 24,
+            n_layers: 1,
+            n_heads: 2,
+            ..cfg
+        },
+        1,
+    );
+    for (field, value) in [
+        // 2^40 layers: listing their tensors exhausted memory.
+        ("n_layers", serde_json::json!(1u64 << 40)),
+        // 1 + G + 2T wrapped around to a small token count.
+        ("goal_seq_len", serde_json::json!(u64::MAX)),
+        ("obs_seq_len", serde_json::json!(1u64 << 63)),
+    ] {
+        let mut m = meta.clone();
+        m.config[field] = value;
+        match scoreflow::Model::from_file(gpu(), &file_of(&m, &tensors)) {
+            Err(Error::BadMetadata { reason, .. }) => {
+                assert!(reason.contains(field), "{field}: {reason}")
+            }
+            Err(e) => panic!("{field}: {e}"),
+            Ok(_) => panic!("{field}: loaded"),
+        }
+    }
+}
