@@ -84,6 +84,17 @@ fn identity() -> String {
     "identity".to_string()
 }
 
+/// The statistics (short names, without `normalizer.`) a normaliser kind's
+/// scaler needs: none for `identity` or an unknown kind (refused later, by
+/// name, when the normaliser is built).
+pub fn required_stats(kind: &str) -> &'static [&'static str] {
+    match kind {
+        "standard" => &["obs_mean", "obs_std", "action_mean", "action_std"],
+        "minmax" => &["obs_mean", "obs_std", "action_min", "action_max"],
+        _ => &[],
+    }
+}
+
 pub const NORMALIZER_TENSORS: &[&str] = &[
     "normalizer.obs_mean",
     "normalizer.obs_std",
@@ -174,12 +185,25 @@ impl ModelFile {
 
     /// Checks presence and shape of every expected tensor and flags any
     /// tensor nobody expects; all problems are reported together.
+    ///
+    /// An optional `normalizer.*` expectation counts as required when the
+    /// metadata's normaliser kind reads that statistic, so a file missing
+    /// several is told about all of them here rather than one at a time
+    /// when the normaliser is built.
     pub fn check(&self, expected: &[Expected]) -> Result<()> {
         let mut problems = Vec::new();
         let mut known: BTreeMap<&str, ()> = BTreeMap::new();
+        let scaler_needs = |name: &str| {
+            name.strip_prefix("normalizer.")
+                .is_some_and(|n| required_stats(&self.meta.normalizer.kind).contains(&n))
+        };
         for e in expected {
             known.insert(&e.name, ());
             match self.tensors.get(&e.name) {
+                None if scaler_needs(&e.name) => problems.push(format!(
+                    "missing tensor `{}` (expected shape {:?}), required by normalizer kind {:?}",
+                    e.name, e.shape, self.meta.normalizer.kind
+                )),
                 None if e.required => problems.push(format!(
                     "missing tensor `{}` (expected shape {:?})",
                     e.name, e.shape

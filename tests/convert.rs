@@ -263,13 +263,19 @@ fn check_upstream(
     tmp.config(&config);
     let sd = random_state_dict(want, 7);
     write_state_dict(&tmp, &sd);
-    // A scaled config needs its scaler's statistics (convert refuses without).
+    // A scaled config needs its scaler's statistics (convert refuses without),
+    // and only those it reads (minmax has no action mean or std).
     let stats = (kind != "identity").then(|| {
-        let json = serde_json::json!({
+        let mut json = serde_json::json!({
             "obs_mean": vec![0.0; want.obs_dim], "obs_std": vec![1.0; want.obs_dim],
             "action_mean": vec![0.0; want.action_dim], "action_std": vec![1.0; want.action_dim],
             "action_min": vec![-1.0; want.action_dim], "action_max": vec![1.0; want.action_dim],
         });
+        if kind == "minmax" {
+            let o = json.as_object_mut().unwrap();
+            o.remove("action_mean");
+            o.remove("action_std");
+        }
         tmp.write("stats.json", json.to_string().as_bytes())
     });
     let (meta, tensors) = convert_beso(tmp.path(), stats.as_deref()).unwrap();
@@ -471,11 +477,11 @@ fn normalizer_minmax_block_push() {
         ),
         (
             serde_json::json!({"goal_mean": [0.0]}),
-            vec!["unknown statistic `goal_mean`"],
+            vec!["unknown field `goal_mean`"],
         ),
         (
             serde_json::json!({"obs_mean": "x"}),
-            vec!["`obs_mean` is not a list"],
+            vec!["`obs_mean` is a string: expected a list of numbers"],
         ),
         (serde_json::json!([1, 2]), vec!["JSON object"]),
     ];

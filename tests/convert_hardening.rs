@@ -142,6 +142,206 @@ fn beso_sequences_past_the_attention_kernel_are_refused() {
     assert_has(&e, &["inner_model.pos_emb"]);
 }
 
+/// Standard scaler statistics for the tiny fixture (S 6, A 3), which upstream's Scaler
+/// could produce.
+fn good_stats() -> Value {
+    json!({
+        "obs_mean": vec![0.1; 6], "obs_std": [1.0, 2.0, 0.0, 1.0, 1.0, 1.0],
+        "action_mean": vec![0.0; 3], "action_std": vec![1.0; 3],
+        "action_min": [-1.0, -1.0, 0.5], "action_max": [1.0, 1.0, 0.5],
+    })
+}
+
+/// The normaliser-file error for `stats` with the run folder `dir`.
+fn normaliser_err(dir: &Path, stats: &Value) -> (scoreflow::Error, String) {
+    let n = dir.join("stats.json");
+    std::fs::write(&n, stats.to_string()).unwrap();
+    let e = convert_beso(dir, Some(&n)).expect_err("expected an error");
+    let m = e.to_string();
+    // Named as the normaliser file, not as a checkpoint (item of the UA run).
+    assert!(
+        matches!(&e, scoreflow::Error::BadInput { name, .. } if name == "normaliser file"),
+        "{m}"
+    );
+    assert!(m.contains(&n.display().to_string()), "{m}");
+    assert!(!m.contains("checkpoint"), "{m}");
+    (e, m)
+}
+
+#[test]
+fn beso_unscaled_config_refuses_statistics_it_would_not_use() {
+    // scale_data false: upstream's Scaler passes values through and reads only
+    // the clip bounds, so any other statistic was silently dropped.
+    let dir = beso_run("unscaled", |c| c);
+    let (_, m) = normaliser_err(&dir, &json!({ "obs_mean": vec![0.0; 6] }));
+    assert_has(
+        &m,
+        &[
+            "does not scale data",
+            "scale_data: false",
+            "`obs_mean` would not be used",
+            "lacks `action_min`, `action_max`",
+        ],
+    );
+    // All six, as a full Scaler export would give them: the four unused are named.
+    let (_, m) = normaliser_err(&dir, &good_stats());
+    assert_has(
+        &m,
+        &["`action_mean`, `action_std`, `obs_mean`, `obs_std` would not be used"],
+    );
+    // An empty file gives nothing the model would use either.
+    let (_, m) = normaliser_err(&dir, &json!({}));
+    assert_has(
+        &m,
+        &["scale_data: false", "lacks `action_min`, `action_max`"],
+    );
+    // The command line writes nothing.
+    let out = dir.join("m.safetensors");
+    let n = dir.join("stats.json");
+    assert_has(
+        &err_text(convert_main("beso", &dir, &out, Some(&n))),
+        &["scale_data"],
+    );
+    assert!(!out.exists());
+    // The clip bounds alone are what such a file is for.
+    let bounds = json!({ "action_min": vec![-1.0; 3], "action_max": vec![1.0; 3] });
+    std::fs::write(&n, bounds.to_string()).unwrap();
+    let (meta, t) = convert_beso(&dir, Some(&n)).unwrap();
+    assert_eq!(meta.normalizer.kind, "identity");
+    assert!(t.contains_key("normalizer.clip_high"));
+}
+
+#[test]
+fn beso_normaliser_values_upstreams_scaler_cannot_produce_are_refused() {
+    let dir = beso_run("nvalues", scaled(false));
+    // Per-dimension zero std (a constant feature, upstream's + 1e-12) and
+    // min == max under the standard scaler are what real data gives.
+    let n = dir.join("good.json");
+    std::fs::write(&n, good_stats().to_string()).unwrap();
+    let (meta, _) = convert_beso(&dir, Some(&n)).unwrap();
+    assert_eq!(meta.normalizer.kind, "standard");
+
+    let edit = |key: &str, v: Value| {
+        let mut s = good_stats();
+        s[key] = v;
+        s
+    };
+    let cases: Vec<(Value, Vec<&str>)> = vec![
+        (
+            edit("action_min", json!([2.0, -1.0, 3.0])),
+            vec![
+                "`action_min`[0] (2) is above `action_max`[0] (1)",
+                "min <= max",
+                "and at 1 more indices",
+            ],
+        ),
+        (
+            edit("obs_std", json!(vec![0.0; 6])),
+            vec!["`obs_std` is 0 in every dimension"],
+        ),
+        (
+            edit("action_std", json!([1.0, -0.5, 1.0])),
+            vec!["`action_std`[1] is -0.5", "cannot be negative"],
+        ),
+        (
+            edit("extra_field", json!(1)),
+            vec!["unknown field `extra_field`", "obs_mean, obs_std"],
+        ),
+        (
+            edit("obs_std", json!([1.0, 1e300, 1.0, 1.0, 1.0, -1e39])),
+            vec![
+                "`obs_std`[1] is 1e300, outside the f32 range",
+                "and at 1 more indices",
+            ],
+        ),
+        (
+            edit("kind", json!(3)),
+            vec!["`kind` is a number: expected a string"],
+        ),
+    ];
+    for (stats, parts) in cases {
+        let (_, m) = normaliser_err(&dir, &stats);
+        assert_has(&m, &parts);
+        assert!(!m.contains("non-finite"), "{m}");
+    }
+    // Several problems come together, one line each.
+    let mut s = edit("action_min", json!(vec![5.0; 3]));
+    s["obs_std"] = json!(vec![-1.0; 6]);
+    let (_, m) = normaliser_err(&dir, &s);
+    assert_has(&m, &["`obs_std`[0] is -1", "`action_min`[0] (5) is above"]);
+    assert_eq!(m.lines().count(), 3, "{m}");
+    s["typo"] = json!([1.0]);
+    s["obs_mean"] = json!([0.0]);
+    let (_, m) = normaliser_err(&dir, &s);
+    assert_has(&m, &["unknown field `typo`", "`obs_mean` has 1 values"]);
+
+    // The minmax scaler divides by max - min: equal bounds cannot have trained.
+    let dir = beso_run("nvalues-mm", scaled(true));
+    let mut s = good_stats();
+    let o = s.as_object_mut().unwrap();
+    o.remove("action_mean");
+    o.remove("action_std");
+    let (_, m) = normaliser_err(&dir, &s);
+    assert_has(
+        &m,
+        &["`action_min`[2] equals `action_max`[2] (0.5)", "max - min"],
+    );
+    // And it does not read the standard scaler's action statistics.
+    let (_, m) = normaliser_err(&dir, &good_stats());
+    assert_has(
+        &m,
+        &[
+            "`minmax` scaler",
+            "does not read `action_mean`, `action_std`",
+        ],
+    );
+}
+
+#[test]
+fn beso_state_dict_without_the_inner_model_prefix_is_named() {
+    let sd =
+        scoreflow::convert::read_state_dict(&beso_fixture().join("model_state_dict.pth")).unwrap();
+    for (tag, rename, hint) in [
+        ("noprefix", "", "carry no prefix"),
+        ("model", "model.", "start with `model.` instead"),
+        (
+            "wrapped",
+            "module.model.",
+            "start with `module.model.` instead",
+        ),
+    ] {
+        let dir = scratch(&format!("hard-beso-prefix-{tag}"));
+        std::fs::create_dir_all(dir.join(".hydra")).unwrap();
+        copy(
+            &beso_fixture().join(".hydra/config.yaml"),
+            &dir.join(".hydra/config.yaml"),
+        );
+        let renamed: BTreeMap<String, Tensor> = sd
+            .iter()
+            .map(|(k, t)| {
+                let k = k.strip_prefix("inner_model.").unwrap();
+                (format!("{rename}{k}"), t.clone())
+            })
+            .collect();
+        std::fs::write(
+            dir.join("state_dict.safetensors"),
+            safetensors_bytes(&renamed, None).unwrap(),
+        )
+        .unwrap();
+        let e = err_text(convert_beso(&dir, None));
+        assert_has(
+            &e,
+            &[
+                "no tensor name starts with `inner_model.`",
+                &format!("`{rename}action_emb.bias`"),
+                hint,
+                "`inner_model.tok_emb.weight`",
+            ],
+        );
+        assert!(!e.contains("blocks {}"), "{e}");
+    }
+}
+
 // ---------------------------------------------------------------- Decision Diffuser
 
 fn dd_fixture() -> PathBuf {

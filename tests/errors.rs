@@ -97,6 +97,44 @@ fn missing_misshapen_and_unexpected_tensors_are_all_named() {
 }
 
 #[test]
+fn every_missing_normaliser_tensor_is_named_at_once() {
+    // A `standard` model file without its four statistics: all four are
+    // named in one error (they were reported one at a time).
+    let mut f = fixture_model("tiny");
+    f.meta.normalizer.kind = "standard".into();
+    let (e, m) = msg(scoreflow::Model::from_file(gpu(), &f));
+    assert!(matches!(e, Error::Tensors { .. }), "{m}");
+    for (name, len) in [
+        ("obs_mean", 6),
+        ("obs_std", 6),
+        ("action_mean", 3),
+        ("action_std", 3),
+    ] {
+        assert_has(
+            &m,
+            &[&format!(
+                "missing tensor `normalizer.{name}` (expected shape [{len}]), required by \
+                 normalizer kind \"standard\""
+            )],
+        );
+    }
+    // Together with any other problem of the file, in the same error.
+    f.tensors.remove("inner_model.ln_f.bias");
+    f.meta.normalizer.kind = "minmax".into();
+    let (_, m) = msg(scoreflow::Model::from_file(gpu(), &f));
+    assert_has(
+        &m,
+        &[
+            "`inner_model.ln_f.bias`",
+            "`normalizer.action_min`",
+            "`normalizer.action_max`",
+            "`normalizer.obs_std`",
+        ],
+    );
+    assert!(!m.contains("normalizer.action_mean"), "{m}");
+}
+
+#[test]
 fn non_finite_weights_are_rejected() {
     let mut f = fixture_model("tiny");
     f.tensors.get_mut("inner_model.tok_emb.bias").unwrap().data[3] = f32::NAN;

@@ -97,6 +97,9 @@ fn every_schedule_is_finite_decreasing_and_ends_in_zero() {
         .chain([(Schedule::Karras, 5.0), (Schedule::PolyExponential, 1.0)]);
     for (schedule, rho) in runs {
         for n in [1, 2, 3, 10, 100] {
+            if n < schedule.min_steps() {
+                continue;
+            }
             let s = sigmas(schedule, n, 0.005, 1.0, rho).unwrap();
             let label = format!("{schedule} rho={rho} n={n}: {s:?}");
             assert_eq!(s.len(), n + 1, "{label}");
@@ -213,4 +216,65 @@ fn bad_options_are_errors_naming_the_option() {
         assert!(unknown.contains(name), "{unknown}");
     }
     assert!(unknown.contains("\"cosine\""), "{unknown}");
+}
+
+/// Upstream's `get_sigmas_ve(1, ..)` is `[nan, 0]` and `get_iddpm_sigmas(1, ..)` raises
+/// ZeroDivisionError (both divide by n - 1): one step is an error naming the schedule and
+/// its minimum, from the library itself.
+#[test]
+fn ve_and_iddpm_need_two_steps() {
+    for schedule in [Schedule::Ve, Schedule::Iddpm] {
+        assert_eq!(schedule.min_steps(), 2);
+        let e = sigmas(schedule, 1, 0.005, 1.0, 7.0).unwrap_err();
+        let m = e.to_string();
+        assert!(
+            matches!(&e, scoreflow::Error::BadOption { name, .. } if name == "steps"),
+            "{m}"
+        );
+        assert!(
+            m.contains(&format!("the {schedule} schedule needs at least 2 steps"))
+                && m.contains("got 1"),
+            "{m}"
+        );
+        // Two steps are defined upstream: t / (n - 1) and (len - 1) / (n - 1).
+        let s = sigmas(schedule, 2, 0.005, 1.0, 7.0).unwrap();
+        assert_eq!(s.len(), 3, "{schedule}: {s:?}");
+        assert!(
+            s[..2].iter().all(|&v| v > 0.0 && v.is_finite()),
+            "{schedule}: {s:?}"
+        );
+    }
+}
+
+/// Every other schedule is defined at one step upstream: `torch.linspace(a, b, 1)` is `[a]`,
+/// so the one sigma is the first of any longer schedule, bit for bit (sigma_max for
+/// exponential, karras, linear and polyexponential; vp at t = 1); cosine_beta's
+/// `np.linspace(0, 2, 2)` gives the clipped beta 0.999.
+#[test]
+fn one_step_schedules_are_upstreams() {
+    for (smin, smax, rho) in [(0.005, 1.0, 7.0), (0.05, 80.0, 5.0), (0.002, 3.5, 1.0)] {
+        for schedule in Schedule::ALL {
+            if schedule.min_steps() > 1 {
+                continue;
+            }
+            let one = sigmas(schedule, 1, smin, smax, rho).unwrap();
+            let label = format!("{schedule} {smin} {smax} {rho}: {one:?}");
+            assert_eq!(one.len(), 2, "{label}");
+            assert_eq!(one[1], 0.0, "{label}");
+            if schedule == Schedule::CosineBeta {
+                assert_eq!(one[0], 0.999, "{label}");
+            } else {
+                let two = sigmas(schedule, 2, smin, smax, rho).unwrap();
+                assert_eq!(one[0], two[0], "{label} vs {two:?}");
+            }
+        }
+        let exact = |schedule| sigmas(schedule, 1, smin, smax, rho).unwrap()[0];
+        assert_eq!(exact(Schedule::Linear), smax);
+        assert!((exact(Schedule::Exponential) / smax - 1.0).abs() < 1e-6);
+        assert!((exact(Schedule::Karras) / smax - 1.0).abs() < 1e-5);
+        assert!((exact(Schedule::PolyExponential) / smax - 1.0).abs() < 1e-5);
+        // sqrt(exp(19.9 / 2 + 0.1) - 1), whatever the bounds.
+        let vp = ((19.9f64 / 2.0 + 0.1).exp() - 1.0).sqrt() as f32;
+        assert!((exact(Schedule::Vp) / vp - 1.0).abs() < 1e-6);
+    }
 }

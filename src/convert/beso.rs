@@ -10,15 +10,19 @@
 //! `{"obs_mean": [..S], "obs_std": [..S], "action_min": [..A], "action_max": [..A]}`.
 //! Names: `obs_mean`, `obs_std` (S values), `action_mean`, `action_std`,
 //! `action_min`, `action_max` (A values), optionally prefixed `normalizer.`;
-//! safetensors tensors may have any shape with that many elements.
+//! safetensors tensors may have any shape with that many elements. A file
+//! gives exactly what the config's scaler reads (without `scale_data`, only
+//! the clip bounds `action_min`/`action_max`), with values upstream's scaler
+//! could have computed from data (std >= 0 and not all 0, min <= max, and
+//! min < max for the minmax scaler); every problem is reported at once.
 
 use super::hydra::HydraConfig;
 use super::pickle::read_state_dict;
 use crate::error::{Error, Result};
 use crate::model::beso_gpt::{BesoGptConfig, MAX_TOKENS};
 use crate::weights::{
-    read_safetensors, DiffusionDefaults, Expected, ModelFile, ModelMeta, NormalizerMeta, Tensor,
-    FORMAT_VERSION,
+    read_safetensors, required_stats, DiffusionDefaults, Expected, ModelFile, ModelMeta,
+    NormalizerMeta, Tensor, FORMAT_VERSION,
 };
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::path::{Path, PathBuf};
@@ -71,7 +75,7 @@ pub fn convert_beso(
     let (kind, kind_from) = normalizer_kind(&cfg)?;
     if normalizer.is_none() && kind != "identity" {
         // The model file would be refused at load: its scaler needs statistics.
-        let needs = scaler_stats(&kind).join(", ");
+        let needs = required_stats(&kind).join(", ");
         return Err(cfg.error(format!(
             "the config scales data with the `{kind}` scaler ({kind_from}), so the model needs \
              that scaler's statistics ({needs}), which are not in the checkpoint: give them \
@@ -85,6 +89,9 @@ pub fn convert_beso(
         path: ckpt.clone(),
         reason,
     };
+    if let Some(reason) = prefix_problem(&tensors) {
+        return Err(fail(reason));
+    }
     let problems = cross_check(&gpt, &tensors);
     if !problems.is_empty() {
         return Err(fail(format!(
@@ -101,8 +108,8 @@ pub fn convert_beso(
         goal_zero_dims = BLOCK_PUSH_GOAL_ZERO_DIMS.to_vec();
     }
     if let Some(npath) = normalizer {
-        let stats = read_normalizer(npath, &gpt)?;
-        let extra = normalizer_tensors(npath, &kind, &kind_from, &stats)?;
+        let stats = read_normalizer(npath, &gpt, &kind, &kind_from)?;
+        let extra = normalizer_tensors(npath, &kind, &stats)?;
         tensors.extend(extra);
         tensors = check_tensors(
             &ckpt,
@@ -412,6 +419,46 @@ fn normalizer_kind(cfg: &HydraConfig) -> Result<(String, String)> {
     Ok((if minmax { "minmax" } else { "standard" }.into(), from))
 }
 
+/// A state_dict none of whose names starts with `inner_model.` was saved
+/// from another module (the DiffusionGPT itself, or a wrapper): say so, with
+/// a few names and the prefix to rename, rather than "no blocks".
+fn prefix_problem(t: &BTreeMap<String, Tensor>) -> Option<String> {
+    const PREFIX: &str = "inner_model.";
+    if t.keys().any(|k| k.starts_with(PREFIX)) {
+        return None;
+    }
+    if t.is_empty() {
+        return Some("the state_dict holds no tensors".into());
+    }
+    let mut names: Vec<String> = t.keys().take(4).map(|k| format!("`{k}`")).collect();
+    if t.len() > names.len() {
+        names.push("...".into());
+    }
+    let mut reason = format!(
+        "no tensor name starts with `{PREFIX}`, as in upstream's GCDenoiser.state_dict() \
+         (e.g. `{PREFIX}tok_emb.weight`); its {} tensors are named {}",
+        t.len(),
+        names.join(", ")
+    );
+    // Every DiffusionGPT has a token embedding: what precedes it is the prefix used.
+    const PROBE: &str = "tok_emb.weight";
+    if let Some(k) = t.keys().find(|k| k.ends_with(PROBE)) {
+        let found = &k[..k.len() - PROBE.len()];
+        if found.is_empty() {
+            reason.push_str(&format!(
+                "; the names carry no prefix (saved from `inner_model.state_dict()`?): \
+                 prefix each with `{PREFIX}`, or save the GCDenoiser's state_dict"
+            ));
+        } else {
+            reason.push_str(&format!(
+                "; they start with `{found}` instead: rename that prefix to `{PREFIX}` \
+                 (`{found}{PROBE}` -> `{PREFIX}{PROBE}`)"
+            ));
+        }
+    }
+    Some(reason)
+}
+
 /// Checks the dimensions the config names against the tensors, so that a
 /// mismatch reports the config key rather than a cascade of shape errors.
 fn cross_check(gpt: &BesoGptConfig, t: &BTreeMap<String, Tensor>) -> Vec<String> {
@@ -476,7 +523,13 @@ fn cross_check(gpt: &BesoGptConfig, t: &BTreeMap<String, Tensor>) -> Vec<String>
         })
         .collect();
     let count = blocks.iter().next_back().map_or(0, |m| m + 1);
-    if count != gpt.n_layers || blocks.len() != count {
+    if blocks.is_empty() {
+        p.push(format!(
+            "the state_dict has no `inner_model.blocks.N.*` tensors, but config {} is {}",
+            k("n_layers"),
+            gpt.n_layers
+        ));
+    } else if count != gpt.n_layers || blocks.len() != count {
         p.push(format!(
             "the state_dict has blocks {:?} (`inner_model.blocks.N.*`), but config {} is {}",
             blocks,
@@ -583,8 +636,120 @@ fn drop_masks(
     Ok(())
 }
 
-/// Reads normaliser statistics (JSON or safetensors), checked against the dims.
-fn read_normalizer(path: &Path, gpt: &BesoGptConfig) -> Result<BTreeMap<String, Vec<f32>>> {
+/// Errors about the `--normalizer` file: they name it as the normaliser
+/// file (an input the caller gave), not as a checkpoint.
+fn normalizer_error(path: &Path, problems: &[String]) -> Error {
+    let reason = match problems {
+        [one] => format!("{}: {one}", path.display()),
+        many => format!("{}:\n  {}", path.display(), many.join("\n  ")),
+    };
+    Error::BadInput {
+        name: "normaliser file".into(),
+        reason,
+    }
+}
+
+/// How many values a statistic has, or `None` for a name that is not one.
+fn stat_len(short: &str, gpt: &BesoGptConfig) -> Option<usize> {
+    match short {
+        "obs_mean" | "obs_std" => Some(gpt.obs_dim),
+        "action_mean" | "action_std" | "action_min" | "action_max" => Some(gpt.action_dim),
+        _ => None,
+    }
+}
+
+fn unknown_stat(name: &str) -> String {
+    format!(
+        "unknown field `{name}`: expected {} (optionally prefixed `normalizer.`)",
+        NORMALIZER_STATS.join(", ")
+    )
+}
+
+/// A JSON normaliser file's statistics; every problem goes to `problems`.
+fn json_stats(
+    path: &Path,
+    bytes: &[u8],
+    gpt: &BesoGptConfig,
+    problems: &mut Vec<String>,
+) -> Result<Vec<(String, Vec<f32>)>> {
+    let one = |reason: String| normalizer_error(path, &[reason]);
+    let v: serde_json::Value =
+        serde_json::from_slice(bytes).map_err(|e| one(format!("invalid JSON: {e}")))?;
+    let obj = v
+        .as_object()
+        .ok_or_else(|| one("expected a JSON object of name -> list of numbers".into()))?;
+    let mut out = Vec::new();
+    for (name, val) in obj {
+        if name == "kind" {
+            // A scaler name may ride along for readers; the config decides the kind.
+            if !val.is_string() {
+                problems.push(format!(
+                    "`kind` is {}: expected a string (the scaler's name; the config decides \
+                     the kind)",
+                    json_kind(val)
+                ));
+            }
+            continue;
+        }
+        // The name first: an unknown field is named as such whatever it holds.
+        if stat_len(name.strip_prefix("normalizer.").unwrap_or(name), gpt).is_none() {
+            problems.push(unknown_stat(name));
+            continue;
+        }
+        let Some(list) = val.as_array() else {
+            problems.push(format!(
+                "`{name}` is {}: expected a list of numbers",
+                json_kind(val)
+            ));
+            continue;
+        };
+        let nums: Vec<Option<f64>> = list.iter().map(serde_json::Value::as_f64).collect();
+        let not_numbers: Vec<usize> = (0..list.len()).filter(|&i| nums[i].is_none()).collect();
+        // JSON has no NaN or inf: a finite number that rounds to inf in f32
+        // is out of range, not "non-finite".
+        let too_big: Vec<usize> = (0..list.len())
+            .filter(|&i| nums[i].is_some_and(|f| (f as f32).is_infinite()))
+            .collect();
+        let n1 = at_indices(name, &not_numbers, |i| {
+            format!("is {}: expected a number", json_kind(&list[i]))
+        });
+        let n2 = at_indices(name, &too_big, |i| {
+            format!(
+                "is {:e}, outside the f32 range (magnitude at most {:e})",
+                nums[i].unwrap_or_default(),
+                f32::MAX
+            )
+        });
+        if n1.is_none() && n2.is_none() {
+            out.push((
+                name.clone(),
+                nums.iter().map(|f| f.unwrap_or_default() as f32).collect(),
+            ));
+        }
+        problems.extend(n1.into_iter().chain(n2));
+    }
+    Ok(out)
+}
+
+fn json_kind(v: &serde_json::Value) -> &'static str {
+    match v {
+        serde_json::Value::Null => "null",
+        serde_json::Value::Bool(_) => "a boolean",
+        serde_json::Value::Number(_) => "a number",
+        serde_json::Value::String(_) => "a string",
+        serde_json::Value::Array(_) => "a list",
+        serde_json::Value::Object(_) => "an object",
+    }
+}
+
+/// Reads normaliser statistics (JSON or safetensors), checked against the
+/// dims and against what the config's scaler reads; every problem at once.
+fn read_normalizer(
+    path: &Path,
+    gpt: &BesoGptConfig,
+    kind: &str,
+    kind_from: &str,
+) -> Result<BTreeMap<String, Vec<f32>>> {
     let bytes = std::fs::read(path).map_err(|source| Error::Io {
         path: path.to_path_buf(),
         source,
@@ -593,34 +758,14 @@ fn read_normalizer(path: &Path, gpt: &BesoGptConfig) -> Result<BTreeMap<String, 
         .extension()
         .is_some_and(|e| e.eq_ignore_ascii_case("json"))
         || bytes.iter().find(|b| !b.is_ascii_whitespace()) == Some(&b'{');
+    let mut problems = Vec::new();
     let raw: Vec<(String, Vec<f32>)> = if is_json {
-        let v: serde_json::Value = serde_json::from_slice(&bytes)
-            .map_err(|e| checkpoint_error(path, format!("invalid JSON: {e}")))?;
-        let obj = v.as_object().ok_or_else(|| {
-            checkpoint_error(path, "expected a JSON object of name -> list of numbers")
-        })?;
-        let mut out = Vec::new();
-        for (name, val) in obj {
-            // A scaler name may ride along for readers; the config decides the kind.
-            if name == "kind" && val.is_string() {
-                continue;
-            }
-            let list = val.as_array().ok_or_else(|| {
-                checkpoint_error(path, format!("`{name}` is not a list of numbers"))
-            })?;
-            let nums = list
-                .iter()
-                .map(|x| x.as_f64().map(|f| f as f32))
-                .collect::<Option<Vec<f32>>>()
-                .ok_or_else(|| {
-                    checkpoint_error(path, format!("`{name}` holds something other than numbers"))
-                })?;
-            out.push((name.clone(), nums));
-        }
-        out
+        json_stats(path, &bytes, gpt, &mut problems)?
     } else {
         let (t, _) = read_safetensors(path, &bytes)?;
-        t.into_iter().map(|(k, v)| (k, v.data)).collect()
+        let mut v: Vec<_> = t.into_iter().map(|(k, v)| (k, v.data)).collect();
+        v.sort_by(|a, b| a.0.cmp(&b.0));
+        v
     };
     let mut stats = BTreeMap::new();
     for (name, data) in raw {
@@ -628,45 +773,169 @@ fn read_normalizer(path: &Path, gpt: &BesoGptConfig) -> Result<BTreeMap<String, 
             .strip_prefix("normalizer.")
             .unwrap_or(&name)
             .to_string();
-        let want = match short.as_str() {
-            "obs_mean" | "obs_std" => gpt.obs_dim,
-            "action_mean" | "action_std" | "action_min" | "action_max" => gpt.action_dim,
-            _ => {
-                return Err(checkpoint_error(
-                    path,
-                    format!(
-                        "unknown statistic `{name}`; expected {}",
-                        NORMALIZER_STATS.join(", ")
-                    ),
-                ))
-            }
+        let Some(want) = stat_len(&short, gpt) else {
+            problems.push(unknown_stat(&name));
+            continue;
         };
         if data.len() != want {
-            return Err(checkpoint_error(
-                path,
-                format!("`{name}` has {} values; the model needs {want}", data.len()),
+            problems.push(format!(
+                "`{name}` has {} values; the model needs {want}",
+                data.len()
             ));
+            continue;
         }
         if let Some(i) = data.iter().position(|v| !v.is_finite()) {
-            return Err(checkpoint_error(
-                path,
-                format!("`{name}` has a non-finite value at index {i}"),
+            // Only safetensors can get here (f64 beyond f32 range included).
+            problems.push(format!(
+                "`{name}` has {} at index {i}: expected finite f32 values",
+                data[i]
             ));
+            continue;
         }
         if stats.insert(short.clone(), data).is_some() {
-            return Err(checkpoint_error(path, format!("`{short}` is given twice")));
+            problems.push(format!("`{short}` is given twice"));
         }
     }
-    Ok(stats)
+    if problems.is_empty() {
+        problems = check_stats(&stats, kind, kind_from);
+    }
+    if problems.is_empty() {
+        Ok(stats)
+    } else {
+        Err(normalizer_error(path, &problems))
+    }
 }
 
-/// The statistics a normaliser kind needs (none for `identity`).
-fn scaler_stats(kind: &str) -> &'static [&'static str] {
+/// The statistics a normaliser kind reads from a normaliser file. Without
+/// scaling (`identity`) upstream's Scaler still clips actions to the data's
+/// min/max, so those two are what such a file is for.
+fn scaler_reads(kind: &str) -> &'static [&'static str] {
     match kind {
-        "standard" => &["obs_mean", "obs_std", "action_mean", "action_std"],
+        "standard" => NORMALIZER_STATS,
         "minmax" => &["obs_mean", "obs_std", "action_min", "action_max"],
-        _ => &[],
+        _ => &["action_min", "action_max"],
     }
+}
+
+/// `what` at the first of `bad` indices, and how many more there are.
+fn at_indices(name: &str, bad: &[usize], what: impl Fn(usize) -> String) -> Option<String> {
+    let (&first, rest) = bad.split_first()?;
+    let more = match rest.len() {
+        0 => String::new(),
+        n => format!(" (and at {n} more indices)"),
+    };
+    Some(format!("`{name}`[{first}] {}{more}", what(first)))
+}
+
+/// What upstream's scaler could not have produced, or would not read.
+fn check_stats(stats: &BTreeMap<String, Vec<f32>>, kind: &str, kind_from: &str) -> Vec<String> {
+    let mut p = Vec::new();
+    let reads = scaler_reads(kind);
+    let list = |names: &[&str]| {
+        names
+            .iter()
+            .map(|n| format!("`{n}`"))
+            .collect::<Vec<_>>()
+            .join(", ")
+    };
+    let unused: Vec<&str> = stats
+        .keys()
+        .map(String::as_str)
+        .filter(|n| !reads.contains(n))
+        .collect();
+    if kind == "identity" {
+        // Without scaling a normaliser file only gives the clip bounds: one
+        // that gives anything else, or not both bounds, is not doing what
+        // its writer meant.
+        let lacks: Vec<&str> = reads
+            .iter()
+            .copied()
+            .filter(|n| !stats.contains_key(*n))
+            .collect();
+        if !unused.is_empty() || !lacks.is_empty() {
+            let mut m = format!(
+                "the config does not scale data ({kind_from}), so a normaliser file is read \
+                 only for action_min and action_max (upstream's clip bounds)"
+            );
+            if !unused.is_empty() {
+                m.push_str(&format!("; {} would not be used", list(&unused)));
+            }
+            if !lacks.is_empty() {
+                m.push_str(&format!("; this file lacks {}", list(&lacks)));
+            }
+            m.push_str(
+                ": give only those two, drop --normalizer, or convert with a config whose \
+                 `scale_data` is true",
+            );
+            p.push(m);
+        }
+    } else {
+        if !unused.is_empty() {
+            p.push(format!(
+                "the config's `{kind}` scaler ({kind_from}) does not read {} (it reads {}): \
+                 remove them",
+                list(&unused),
+                reads.join(", ")
+            ));
+        }
+        let needs = required_stats(kind);
+        let missing: Vec<&str> = needs
+            .iter()
+            .copied()
+            .filter(|n| !stats.contains_key(*n))
+            .collect();
+        if !missing.is_empty() {
+            p.push(format!(
+                "the config's scaler is `{kind}` ({kind_from}), which needs {}; missing: {}",
+                needs.join(", "),
+                missing.join(", ")
+            ));
+        }
+        if stats.contains_key("action_min") != stats.contains_key("action_max") {
+            p.push("give both action_min and action_max, or neither".into());
+        }
+    }
+    // Upstream's std is numpy's std of the data: never negative. One zero is a
+    // constant feature (hence the scaler's + 1e-12); all zeros is no data.
+    for name in ["obs_std", "action_std"] {
+        let Some(std) = stats.get(name) else { continue };
+        let negative: Vec<usize> = (0..std.len()).filter(|&i| std[i] < 0.0).collect();
+        if let Some(m) = at_indices(name, &negative, |i| {
+            format!("is {}: a standard deviation cannot be negative", std[i])
+        }) {
+            p.push(m);
+        } else if std.iter().all(|&s| s == 0.0) {
+            p.push(format!(
+                "`{name}` is 0 in every dimension: every feature would be constant in the \
+                 data, and upstream's scaler would divide by its 1e-12 guard (is this the \
+                 right file?)"
+            ));
+        }
+    }
+    if let (Some(lo), Some(hi)) = (stats.get("action_min"), stats.get("action_max")) {
+        // The data's min and max: min > max cannot happen (upstream's clamp
+        // would pin every action to one value).
+        let above: Vec<usize> = (0..lo.len()).filter(|&i| lo[i] > hi[i]).collect();
+        p.extend(at_indices("action_min", &above, |i| {
+            format!(
+                "({}) is above `action_max`[{i}] ({}): expected min <= max",
+                lo[i], hi[i]
+            )
+        }));
+        if kind == "minmax" {
+            // MinMaxScaler divides by (max - min) when scaling training
+            // targets: that dimension's targets would have been NaN.
+            let equal: Vec<usize> = (0..lo.len()).filter(|&i| lo[i] == hi[i]).collect();
+            p.extend(at_indices("action_min", &equal, |i| {
+                format!(
+                    "equals `action_max`[{i}] ({}): the minmax scaler divides by max - min, \
+                     so expected min < max",
+                    lo[i]
+                )
+            }));
+        }
+    }
+    p
 }
 
 /// `normalizer.*` tensors: the statistics plus the clamp bounds
@@ -674,32 +943,9 @@ fn scaler_stats(kind: &str) -> &'static [&'static str] {
 fn normalizer_tensors(
     path: &Path,
     kind: &str,
-    kind_from: &str,
     stats: &BTreeMap<String, Vec<f32>>,
 ) -> Result<BTreeMap<String, Tensor>> {
-    let needs = scaler_stats(kind);
-    let missing: Vec<&str> = needs
-        .iter()
-        .copied()
-        .filter(|n| !stats.contains_key(*n))
-        .collect();
-    if !missing.is_empty() {
-        return Err(checkpoint_error(
-            path,
-            format!(
-                "the config's scaler is `{kind}` ({kind_from}), which needs {}; missing: {}",
-                needs.join(", "),
-                missing.join(", ")
-            ),
-        ));
-    }
     let (min, max) = (stats.get("action_min"), stats.get("action_max"));
-    if min.is_some() != max.is_some() {
-        return Err(checkpoint_error(
-            path,
-            "give both action_min and action_max, or neither",
-        ));
-    }
     let f64s = |v: &Vec<f32>| v.iter().map(|&x| x as f64).collect::<Vec<f64>>();
     let bounds: Option<(Vec<f64>, Vec<f64>)> = match (kind, min, max) {
         ("minmax", _, _) => {
@@ -733,6 +979,20 @@ fn normalizer_tensors(
     if let Some((lo, hi)) = bounds {
         for (name, b) in [("clip_low", lo), ("clip_high", hi)] {
             let data: Vec<f32> = b.iter().map(|x| (x * 1.1) as f32).collect();
+            if let Some(i) = data.iter().position(|v| !v.is_finite()) {
+                return Err(normalizer_error(
+                    path,
+                    &[format!(
+                        "the clip bound {name}[{i}] (1.1 x {}, upstream's `clip_action`) \
+                         overflows f32",
+                        if kind == "standard" {
+                            "the standardised action bound"
+                        } else {
+                            "the action bound"
+                        }
+                    )],
+                ));
+            }
             out.insert(
                 format!("normalizer.{name}"),
                 Tensor {

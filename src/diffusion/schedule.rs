@@ -89,6 +89,16 @@ impl Schedule {
         }
     }
 
+    /// The fewest steps the schedule is defined for: `ve` and `iddpm` divide
+    /// by `steps − 1` upstream (`get_sigmas_ve(1, ..)` is `[nan, 0]`,
+    /// `get_iddpm_sigmas(1, ..)` raises ZeroDivisionError), so they need 2.
+    pub fn min_steps(self) -> usize {
+        match self {
+            Schedule::Ve | Schedule::Iddpm => 2,
+            _ => 1,
+        }
+    }
+
     /// Whether [`sigmas`] returns noise levels; false for [`Schedule::CosineBeta`]'s betas.
     pub fn yields_sigmas(self) -> bool {
         self != Schedule::CosineBeta
@@ -153,8 +163,8 @@ pub fn linspace(start: f32, end: f32, n: usize) -> Vec<f32> {
 /// arguments are validated the same way for every schedule.
 ///
 /// `n = 1`: upstream divides by `n − 1` in `ve` (giving NaN) and `iddpm` (raising
-/// `ZeroDivisionError`). Here `ve` returns `[σmax, 0]` (exponent 0) and `iddpm` its largest
-/// sigma in range; every other schedule follows `linspace`'s `[start]`.
+/// `ZeroDivisionError`), so both are an error naming [`Schedule::min_steps`]; every other
+/// schedule follows `linspace`'s `[start]`, as upstream's does.
 pub fn sigmas(
     schedule: Schedule,
     n: usize,
@@ -163,6 +173,16 @@ pub fn sigmas(
     rho: f32,
 ) -> Result<Vec<f32>> {
     validate(n, sigma_min, sigma_max, rho)?;
+    if n < schedule.min_steps() {
+        return Err(Error::option(
+            "steps",
+            format!(
+                "the {} schedule needs at least {} steps (upstream divides by steps - 1), got {n}",
+                schedule.name(),
+                schedule.min_steps()
+            ),
+        ));
+    }
     let (smin, smax, rho) = (
         as_python_float(sigma_min),
         as_python_float(sigma_max),
@@ -206,10 +226,8 @@ pub fn sigmas(
             let scale = (smax * smax) as f32;
             linspace(0.0, (n + 1) as f32, n)
                 .into_iter()
-                .map(|t| {
-                    let exponent = if n == 1 { 0.0 } else { t / (n - 1) as f32 };
-                    (scale * ratio.powf(exponent)).sqrt()
-                })
+                // n >= 2 (min_steps).
+                .map(|t| (scale * ratio.powf(t / (n - 1) as f32)).sqrt())
                 .collect()
         }
         Schedule::Iddpm => iddpm(n, smin, smax)?,
@@ -290,11 +308,8 @@ fn iddpm(n: usize, smin: f64, smax: f64) -> Result<Vec<f32>> {
             format!("no iDDPM sigma lies in [{smin}, {smax}]; widen the range"),
         ));
     }
-    let stride = if n == 1 {
-        0.0
-    } else {
-        (kept.len() - 1) as f64 / (n - 1) as f64
-    };
+    // n >= 2 (min_steps).
+    let stride = (kept.len() - 1) as f64 / (n - 1) as f64;
     // torch.round rounds half to even.
     Ok((0..n)
         .map(|k| kept[(stride * k as f64).round_ties_even() as usize] as f32)
