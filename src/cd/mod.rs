@@ -782,13 +782,15 @@ impl CleanDiffuser {
                 0
             },
         };
-        // One chunk: CleanDiffuser calls are not split.
+        // A call past the binding limit runs in parts of the largest size
+        // that fits, one plan reused.
+        let part = self.part_size(key).max(1).min(n);
         crate::gpu::call_memory(
             &self.gpu,
             n,
             self.weight_bytes,
-            || self.build_plan(key),
-            |_| 1,
+            || self.build_plan(PlanKey { n: part, ..key }),
+            |_| n.div_ceil(part),
         )
     }
 
@@ -832,18 +834,43 @@ impl CleanDiffuser {
         self.plans.get_or_build(key, || self.build_plan(key))
     }
 
-    /// The buffers and bind groups of one call shape.
-    fn build_plan(&self, key: PlanKey) -> Result<Plan> {
-        let gpu = &self.gpu;
+    /// A call shape's state layout and its largest binding in bytes.
+    fn plan_size(&self, key: PlanKey) -> (Layout, u64) {
         let per = self.cfg.backbone.per();
         let inv_len = self
             .invdyn
             .as_ref()
             .map_or(0, |i| key.n * dit1d::pad4(2 * i.cfg.o_dim));
         let layout = Layout::new(key.n * per, per, key.noise_slots, inv_len);
+        let net_bytes = self.net.largest_buffer(key.n * key.passes, key.evals);
+        (layout, (layout.total as u64 * 4).max(net_bytes))
+    }
+
+    /// The most samples of `key`'s shape one plan holds within the
+    /// binding limit (0: not even one).
+    fn part_size(&self, key: PlanKey) -> usize {
+        let fits = |n: usize| self.plan_size(PlanKey { n, ..key }).1 <= self.gpu.max_binding();
+        if fits(key.n) {
+            return key.n;
+        }
+        // Sizes grow with n: the largest n that fits, by bisection.
+        let (mut lo, mut hi) = (0, key.n);
+        while lo + 1 < hi {
+            let mid = lo + (hi - lo) / 2;
+            if fits(mid) {
+                lo = mid;
+            } else {
+                hi = mid;
+            }
+        }
+        lo
+    }
+
+    /// The buffers and bind groups of one call shape.
+    fn build_plan(&self, key: PlanKey) -> Result<Plan> {
+        let gpu = &self.gpu;
+        let (layout, biggest) = self.plan_size(key);
         let rows = key.n * key.passes;
-        let net_bytes = self.net.largest_buffer(rows, key.evals);
-        let biggest = (layout.total as u64 * 4).max(net_bytes);
         if biggest > gpu.max_binding() {
             return Err(Error::TooLarge(format!(
                 "{} samples need a {biggest}-byte buffer; this device binds at most {} bytes ({})",
@@ -1084,6 +1111,65 @@ impl CleanDiffuser {
         Ok(prediction)
     }
 
+    /// A checked call as consecutive calls of at most `part` samples: each
+    /// input's rows are sliced (`step_noise` per draw), the results joined.
+    fn sample_in_parts(&self, r: &CdRequest, part: usize, row0: usize) -> Result<CdOutput> {
+        let n = r.n;
+        let per = self.cfg.backbone.per();
+        // Rows a..b of an [n, width] input.
+        let rows = |v: &[f32], a: usize, b: usize| {
+            let width = v.len() / n;
+            v[a * width..b * width].to_vec()
+        };
+        let mut joined: Option<CdOutput> = None;
+        for a in (0..n).step_by(part) {
+            let b = (a + part).min(n);
+            let condition = rows(r.condition, a, b);
+            let prior = r.prior.map(|p| rows(p, a, b));
+            let init_noise = r.init_noise.map(|x| rows(x, a, b));
+            let step_noise = r.step_noise.map(|z| {
+                let draws = z.len() / (n * per);
+                (0..draws)
+                    .flat_map(|d| z[(d * n + a) * per..(d * n + b) * per].to_vec())
+                    .collect::<Vec<f32>>()
+            });
+            let obs = r.obs.map(|o| rows(o, a, b));
+            let reference = r.warm_start.map(|w| rows(w.reference, a, b));
+            let sub = CdRequest {
+                condition: &condition,
+                n: b - a,
+                prior: prior.as_deref(),
+                init_noise: init_noise.as_deref(),
+                step_noise: step_noise.as_deref(),
+                obs: obs.as_deref(),
+                warm_start: r
+                    .warm_start
+                    .zip(reference.as_deref())
+                    .map(|(w, reference)| WarmStart { reference, ..w }),
+                ..r.clone()
+            };
+            let out = self.sample_rows(&sub, row0 + a)?;
+            match &mut joined {
+                None => joined = Some(out),
+                Some(j) => {
+                    j.x0.extend(out.x0);
+                    if let (Some(ja), Some(oa)) = (&mut j.action, out.action) {
+                        ja.extend(oa);
+                    }
+                    let (js, os) = (&mut j.stats, out.stats);
+                    js.dispatches += os.dispatches;
+                    js.passes += os.passes;
+                    js.submits += os.submits;
+                    js.readbacks += os.readbacks;
+                    js.chunks += os.chunks;
+                    js.network_dispatches += os.network_dispatches;
+                    j.profile.extend(out.profile);
+                }
+            }
+        }
+        Ok(joined.expect("n >= 1 gives a part"))
+    }
+
     /// The step schedule, coefficients and start of a call.
     pub fn program(
         &self,
@@ -1278,8 +1364,16 @@ impl CleanDiffuser {
         Ok((c, p))
     }
 
-    /// `Discrete/ContinuousDiffusionSDE.sample`: one submit, one readback.
+    /// `Discrete/ContinuousDiffusionSDE.sample`: one submit, one readback;
+    /// a call too large for one binding runs as parts of as many samples as
+    /// fit, one submit each, with the rows a single call would give.
     pub fn sample(&self, r: &CdRequest) -> Result<CdOutput> {
+        self.sample_rows(r, 0)
+    }
+
+    /// [`Self::sample`] for samples `row0..row0 + r.n` of a larger call (the
+    /// GPU noise is keyed by the row).
+    fn sample_rows(&self, r: &CdRequest, row0: usize) -> Result<CdOutput> {
         // GL: one API call at a time (Gpu::serial).
         let _serial = self.gpu.serial();
         let bc = &self.cfg.backbone;
@@ -1416,6 +1510,10 @@ impl CleanDiffuser {
                 0
             },
         };
+        let part = self.part_size(key);
+        if part >= 1 && part < n {
+            return self.sample_in_parts(r, part, row0);
+        }
         let plan = self.plan(key)?;
         let mut plan = plan.lock().unwrap();
         let plan = &mut *plan;
@@ -1491,7 +1589,7 @@ impl CleanDiffuser {
                 &[
                     nn,
                     per as u32,
-                    0,
+                    row0 as u32,
                     d,
                     r.seed as u32,
                     (r.seed >> 32) as u32,

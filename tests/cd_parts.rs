@@ -1,0 +1,134 @@
+//! CleanDiffuser calls past the binding limit run in parts: the same
+//! samples as one call, GPU noise included (it is keyed by the row), with
+//! injected noise, inverse dynamics and warm start sliced per part.
+
+mod common;
+use common::*;
+use scoreflow::cd::{CdRequest, CleanDiffuser, WarmStart};
+use scoreflow::weights::{model_bytes, ModelFile};
+
+fn file(name: &str) -> ModelFile {
+    let dir = fixtures().join("cleandiffuser").join(name);
+    let (meta, tensors) =
+        scoreflow::convert::cd::convert_cleandiffuser(&dir, &Default::default()).unwrap();
+    let bytes = model_bytes(&meta, &tensors).unwrap();
+    ModelFile::from_bytes("test.safetensors".into(), &bytes).unwrap()
+}
+
+/// The model on the shared device and on one whose bindings hold about a
+/// fifth of an `n`-sample guided call's buffers.
+fn whole_and_cramped(name: &str, n: usize) -> (CleanDiffuser, CleanDiffuser, u64) {
+    let f = file(name);
+    let whole = CleanDiffuser::from_file(gpu(), &f).unwrap();
+    let probe = scoreflow::Gpu::with_options(adapter().as_deref(), None).unwrap();
+    let cd = CleanDiffuser::from_file(probe, &f).unwrap();
+    let report = cd.memory_report(n).unwrap();
+    let call = report["call_bytes"].as_u64().unwrap();
+    // A limit well below the call's buffers, above the weights' largest.
+    let limit = (call / 5).max(1 << 16);
+    let small = scoreflow::Gpu::with_options(adapter().as_deref(), Some(limit)).unwrap();
+    (whole, CleanDiffuser::from_file(small, &f).unwrap(), limit)
+}
+
+/// Bit for bit: each part runs the same kernels on the same rows.
+fn close(a: &[f32], b: &[f32], what: &str) {
+    assert_eq!(a.len(), b.len(), "{what}");
+    let d = max_abs_diff(a, b);
+    assert!(d == 0.0, "{what}: {d:.2e}");
+}
+
+#[test]
+fn a_guided_planner_call_past_the_limit_runs_in_parts() {
+    let n = 24;
+    let (whole, parts, limit) = whole_and_cramped("dd_small", n);
+    let per = whole.cfg.backbone.per();
+    let cond: Vec<f32> = (0..n).map(|i| (i as f32 * 0.3).sin()).collect();
+    let obs: Vec<f32> = (0..n * 5).map(|i| (i as f32 * 0.7).cos()).collect();
+    let reference: Vec<f32> = (0..n * per).map(|i| (i as f32 * 0.11).sin()).collect();
+    let base = CdRequest {
+        condition: &cond,
+        n,
+        w_cfg: Some(1.5),
+        steps: Some(4),
+        seed: 11,
+        obs: Some(&obs),
+        ..Default::default()
+    };
+    for (what, r) in [
+        ("gpu noise", base.clone()),
+        (
+            "warm start",
+            CdRequest {
+                warm_start: Some(WarmStart {
+                    reference: &reference,
+                    level: 0.5,
+                }),
+                ..base.clone()
+            },
+        ),
+    ] {
+        let a = whole.sample(&r).unwrap();
+        let b = parts.sample(&r).unwrap();
+        assert_eq!(a.stats.submits, 1);
+        assert!(
+            b.stats.submits > 1 && b.stats.chunks == b.stats.submits,
+            "{what}: {} submits under a {limit}-byte limit",
+            b.stats.submits
+        );
+        close(&a.x0, &b.x0, what);
+        close(
+            a.action.as_deref().unwrap(),
+            b.action.as_deref().unwrap(),
+            what,
+        );
+    }
+}
+
+#[test]
+fn injected_noise_is_sliced_per_draw() {
+    let n = 40;
+    let (whole, parts, _) = whole_and_cramped("idql_small", n);
+    let per = whole.cfg.backbone.per();
+    let cond: Vec<f32> = (0..n * whole.cfg.backbone.cond_dim())
+        .map(|i| (i as f32 * 0.13).sin())
+        .collect();
+    let base = CdRequest {
+        condition: &cond,
+        n,
+        w_cfg: Some(2.0),
+        steps: Some(5),
+        solver: Some(scoreflow::cd::sde::Solver::Ddpm),
+        ..Default::default()
+    };
+    // The initial draw, then the solver's later ones.
+    let schedule = scoreflow::cd::sde::StepSchedule::Uniform;
+    let (_, program) = whole
+        .program(scoreflow::cd::sde::Solver::Ddpm, 5, schedule, 1.0, 0, None)
+        .unwrap();
+    let init: Vec<f32> = (0..n * per).map(|i| (i as f32 * 0.37).cos()).collect();
+    let step: Vec<f32> = (0..(program.draws() - 1) * n * per)
+        .map(|i| (i as f32 * 0.21).sin())
+        .collect();
+    assert!(!step.is_empty());
+    let r = CdRequest {
+        init_noise: Some(&init),
+        step_noise: Some(&step),
+        ..base.clone()
+    };
+    let (a, b) = (whole.sample(&r).unwrap(), parts.sample(&r).unwrap());
+    assert!(b.stats.submits > 1, "{} submits", b.stats.submits);
+    close(&a.x0, &b.x0, "injected noise");
+    // GPU noise too, unguided.
+    let r = CdRequest {
+        w_cfg: Some(1.0),
+        ..base.clone()
+    };
+    close(
+        &whole.sample(&r).unwrap().x0,
+        &parts.sample(&r).unwrap().x0,
+        "gpu noise, w 1",
+    );
+    // The memory report counts the parts.
+    let report = parts.memory_report(n).unwrap();
+    assert!(report["chunks"].as_u64().unwrap() > 1, "{report}");
+}
