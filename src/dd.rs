@@ -279,16 +279,13 @@ impl DecisionDiffuser {
         Self::from_file(gpu, &file)
     }
 
-    pub fn from_file(gpu: Arc<Gpu>, file: &ModelFile) -> Result<Self> {
-        // GL: one API call at a time (Gpu::serial).
-        let serial_gpu = gpu.clone();
-        let _serial = serial_gpu.serial();
+    /// Every check loading `file` makes before the device: architecture,
+    /// config, default guidance and tensors.
+    pub fn check_file(file: &ModelFile) -> Result<DdConfig> {
         let bad = |reason: String| Error::BadMetadata {
             path: file.path.clone(),
             reason,
         };
-        gpu.check_alive("loading a model")?;
-        let bytes_before = gpu.created.bytes();
         if file.meta.architecture != ARCHITECTURE {
             return Err(bad(format!(
                 "architecture {:?} is not a Decision Diffuser model ({ARCHITECTURE:?})",
@@ -303,6 +300,16 @@ impl DecisionDiffuser {
             return Err(bad(format!("default guidance {g} must be finite")));
         }
         file.check(&cfg.expected_tensors())?;
+        Ok(cfg)
+    }
+
+    pub fn from_file(gpu: Arc<Gpu>, file: &ModelFile) -> Result<Self> {
+        // GL: one API call at a time (Gpu::serial).
+        let serial_gpu = gpu.clone();
+        let _serial = serial_gpu.serial();
+        gpu.check_alive("loading a model")?;
+        let bytes_before = gpu.created.bytes();
+        let cfg = Self::check_file(file)?;
         let get = |n: &str| -> Result<Vec<f32>> { Ok(file.get(n)?.data.clone()) };
         let sched = Schedule {
             sqrt_recip: get("sqrt_recip_alphas_cumprod")?,

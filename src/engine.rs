@@ -245,89 +245,7 @@ impl Model {
 
     /// Resolves a call's settings against the model's defaults and checks them.
     pub fn resolve(&self, s: &Settings) -> Result<Resolved> {
-        let d = &self.meta.diffusion;
-        // A bad value the call did not give is the model file's default.
-        let from = |given: bool| {
-            if given {
-                ""
-            } else {
-                " (the model file's default)"
-            }
-        };
-        let sampler: Sampler = s.sampler.as_deref().unwrap_or(&d.sampler).parse()?;
-        let schedule: Schedule = s.schedule.as_deref().unwrap_or(&d.schedule).parse()?;
-        let steps = s.steps.unwrap_or(d.steps);
-        if steps == 0 || steps > MAX_STEPS {
-            return Err(Error::option(
-                "steps",
-                format!(
-                    "{steps}{}: expected 1 to {MAX_STEPS}",
-                    from(s.steps.is_some())
-                ),
-            ));
-        }
-        let sigma_min = s.sigma_min.unwrap_or(d.sigma_min);
-        let sigma_max = s.sigma_max.unwrap_or(d.sigma_max);
-        if !(sigma_min > 0.0 && sigma_min.is_finite()) {
-            return Err(Error::option(
-                "sigma_min",
-                format!(
-                    "{sigma_min}{}: expected a positive finite number",
-                    from(s.sigma_min.is_some())
-                ),
-            ));
-        }
-        if !(sigma_max.is_finite() && sigma_min < sigma_max) {
-            return Err(Error::option(
-                "sigma_max",
-                format!(
-                    "{sigma_max}{}: expected a finite number above sigma_min ({sigma_min}{})",
-                    from(s.sigma_max.is_some()),
-                    from(s.sigma_min.is_some())
-                ),
-            ));
-        }
-        let rho = s.rho.unwrap_or(d.rho);
-        let guidance = s.guidance.unwrap_or(d.guidance);
-        if !guidance.is_finite() || guidance.abs() > 1e3 {
-            return Err(Error::option(
-                "guidance",
-                format!(
-                    "{guidance}{}: expected a finite number within +-1000",
-                    from(s.guidance.is_some())
-                ),
-            ));
-        }
-        let o = &s.options;
-        for (name, v) in [
-            ("s_churn", o.s_churn),
-            ("s_noise", o.s_noise),
-            ("eta", o.eta),
-        ] {
-            if !(v.is_finite() && v >= 0.0) {
-                return Err(Error::option(
-                    name,
-                    format!("{v}: expected a finite number >= 0"),
-                ));
-            }
-        }
-        if o.extra_steps > MAX_STEPS {
-            return Err(Error::option(
-                "extra_steps",
-                format!("{}: expected at most {MAX_STEPS}", o.extra_steps),
-            ));
-        }
-        if o.s_tmin.is_nan() || o.s_tmax.is_nan() {
-            return Err(Error::option("s_tmin/s_tmax", "NaN"));
-        }
-        let sigmas = schedule::sigmas(schedule, steps, sigma_min, sigma_max, rho)?;
-        Ok(Resolved {
-            sampler,
-            schedule,
-            steps,
-            sigmas,
-            guidance,
-        })
+        resolve_settings(&self.meta.diffusion, s)
     }
 
     /// Validates the request's tensors; returns the history length t.
@@ -766,4 +684,127 @@ fn rng(
         ],
         n as u64,
     )
+}
+
+/// A call's settings resolved against a model file's defaults `d`, checked.
+pub fn resolve_settings(d: &crate::weights::DiffusionDefaults, s: &Settings) -> Result<Resolved> {
+    // A bad value the call did not give is the model file's default.
+    let from = |given: bool| {
+        if given {
+            ""
+        } else {
+            " (the model file's default)"
+        }
+    };
+    let sampler: Sampler = s.sampler.as_deref().unwrap_or(&d.sampler).parse()?;
+    let schedule: Schedule = s.schedule.as_deref().unwrap_or(&d.schedule).parse()?;
+    let steps = s.steps.unwrap_or(d.steps);
+    if steps == 0 || steps > MAX_STEPS {
+        return Err(Error::option(
+            "steps",
+            format!(
+                "{steps}{}: expected 1 to {MAX_STEPS}",
+                from(s.steps.is_some())
+            ),
+        ));
+    }
+    let sigma_min = s.sigma_min.unwrap_or(d.sigma_min);
+    let sigma_max = s.sigma_max.unwrap_or(d.sigma_max);
+    if !(sigma_min > 0.0 && sigma_min.is_finite()) {
+        return Err(Error::option(
+            "sigma_min",
+            format!(
+                "{sigma_min}{}: expected a positive finite number",
+                from(s.sigma_min.is_some())
+            ),
+        ));
+    }
+    if !(sigma_max.is_finite() && sigma_min < sigma_max) {
+        return Err(Error::option(
+            "sigma_max",
+            format!(
+                "{sigma_max}{}: expected a finite number above sigma_min ({sigma_min}{})",
+                from(s.sigma_max.is_some()),
+                from(s.sigma_min.is_some())
+            ),
+        ));
+    }
+    let rho = s.rho.unwrap_or(d.rho);
+    let guidance = s.guidance.unwrap_or(d.guidance);
+    if !guidance.is_finite() || guidance.abs() > 1e3 {
+        return Err(Error::option(
+            "guidance",
+            format!(
+                "{guidance}{}: expected a finite number within +-1000",
+                from(s.guidance.is_some())
+            ),
+        ));
+    }
+    let o = &s.options;
+    for (name, v) in [
+        ("s_churn", o.s_churn),
+        ("s_noise", o.s_noise),
+        ("eta", o.eta),
+    ] {
+        if !(v.is_finite() && v >= 0.0) {
+            return Err(Error::option(
+                name,
+                format!("{v}: expected a finite number >= 0"),
+            ));
+        }
+    }
+    if o.extra_steps > MAX_STEPS {
+        return Err(Error::option(
+            "extra_steps",
+            format!("{}: expected at most {MAX_STEPS}", o.extra_steps),
+        ));
+    }
+    if o.s_tmin.is_nan() || o.s_tmax.is_nan() {
+        return Err(Error::option("s_tmin/s_tmax", "NaN"));
+    }
+    let sigmas = schedule::sigmas(schedule, steps, sigma_min, sigma_max, rho)?;
+    Ok(Resolved {
+        sampler,
+        schedule,
+        steps,
+        sigmas,
+        guidance,
+    })
+}
+
+/// Every check loading `file` makes that needs no device (its config, call
+/// defaults and tensors), for a file of any architecture; `scoreflow info`
+/// runs it, so a file that would not load or sample is reported there.
+pub fn check_model_file(file: &ModelFile) -> Result<()> {
+    let arch = file.meta.architecture.as_str();
+    if arch == crate::dd::ARCHITECTURE {
+        return crate::dd::DecisionDiffuser::check_file(file).map(|_| ());
+    }
+    if crate::cd::ARCHITECTURES.contains(&arch) {
+        return crate::cd::CleanDiffuser::check_file(file).map(|_| ());
+    }
+    if !model::ARCHITECTURES.contains(&arch) {
+        return Err(Error::UnknownArchitecture {
+            found: arch.to_string(),
+            expected: [
+                model::ARCHITECTURES,
+                &[crate::dd::ARCHITECTURE],
+                crate::cd::ARCHITECTURES,
+            ]
+            .concat()
+            .join(", "),
+        });
+    }
+    let d = &file.meta.diffusion;
+    if !(d.sigma_data > 0.0 && d.sigma_data.is_finite()) {
+        return Err(Error::BadMetadata {
+            path: file.path.clone(),
+            reason: format!("sigma_data must be positive, got {}", d.sigma_data),
+        });
+    }
+    resolve_settings(d, &Settings::default())?;
+    if arch == "beso_gpt" {
+        model::beso_gpt::BesoGptConfig::checked(file)?;
+    }
+    Ok(())
 }

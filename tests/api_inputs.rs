@@ -114,3 +114,51 @@ fn crafted_beso_configs_are_refused_before_anything_is_sized() {
         }
     }
 }
+
+#[test]
+fn files_that_would_not_load_or_sample_fail_the_device_free_check() {
+    use scoreflow::engine::check_model_file;
+    let beso = fixture_model("tiny");
+    check_model_file(&beso).unwrap();
+    let cd_dir = fixtures().join("cleandiffuser").join("dd_small");
+    let (meta, tensors) =
+        scoreflow::convert::cd::convert_cleandiffuser(&cd_dir, &Default::default()).unwrap();
+    check_model_file(&file_of(&meta, &tensors)).unwrap();
+    let dd_dir = fixtures().join("decision_diffuser").join("tiny");
+    let (dd_meta, dd_tensors) =
+        scoreflow::convert::convert_dd(&dd_dir, &Default::default()).unwrap();
+    check_model_file(&file_of(&dd_meta, &dd_tensors)).unwrap();
+
+    let beso_parts = || {
+        let dir = fixtures().join("beso").join("tiny");
+        scoreflow::convert::convert_beso(&dir, None).unwrap()
+    };
+    // A NaN weight, a default of 0 steps, a negative default sigma_min.
+    let (meta, mut tensors) = beso_parts();
+    tensors.values_mut().next().unwrap().data[0] = f32::NAN;
+    assert!(err_text(check_model_file(&file_of(&meta, &tensors))).contains("non-finite"));
+    let (mut meta, tensors) = beso_parts();
+    meta.diffusion.steps = 0;
+    assert!(err_text(check_model_file(&file_of(&meta, &tensors))).contains("steps"));
+    let (mut meta, tensors) = beso_parts();
+    meta.diffusion.sigma_min = -1.0;
+    assert!(err_text(check_model_file(&file_of(&meta, &tensors))).contains("sigma_min"));
+    // CleanDiffuser and DD: a missing tensor.
+    let (meta, mut tensors) =
+        scoreflow::convert::cd::convert_cleandiffuser(&cd_dir, &Default::default()).unwrap();
+    let k = tensors.keys().next().unwrap().clone();
+    tensors.remove(&k);
+    assert!(err_text(check_model_file(&file_of(&meta, &tensors))).contains(&k));
+    let mut dd_tensors = dd_tensors;
+    let k = dd_tensors.keys().last().unwrap().clone();
+    dd_tensors.remove(&k);
+    assert!(err_text(check_model_file(&file_of(&dd_meta, &dd_tensors))).contains(&k));
+    // `scoreflow info` fails on such a file.
+    let dir = scratch("api-inputs-info");
+    let path = dir.join("nan.safetensors");
+    let (meta, mut tensors) = beso_parts();
+    tensors.values_mut().next().unwrap().data[0] = f32::NAN;
+    scoreflow::weights::write_model(&path, &meta, &tensors).unwrap();
+    let e = run_err(scoreflow().arg("info").arg(&path));
+    assert!(e.contains("non-finite"), "{e}");
+}

@@ -169,9 +169,9 @@ fn normaliser_err(dir: &Path, stats: &Value) -> (scoreflow::Error, String) {
 }
 
 #[test]
-fn beso_unscaled_config_refuses_statistics_it_would_not_use() {
+fn beso_unscaled_config_reads_only_the_clip_bounds() {
     // scale_data false: upstream's Scaler passes values through and reads only
-    // the clip bounds, so any other statistic was silently dropped.
+    // the clip bounds; a file without them was silently a no-op.
     let dir = beso_run("unscaled", |c| c);
     let (_, m) = normaliser_err(&dir, &json!({ "obs_mean": vec![0.0; 6] }));
     assert_has(
@@ -179,15 +179,8 @@ fn beso_unscaled_config_refuses_statistics_it_would_not_use() {
         &[
             "does not scale data",
             "scale_data: false",
-            "`obs_mean` would not be used",
             "lacks `action_min`, `action_max`",
         ],
-    );
-    // All six, as a full Scaler export would give them: the four unused are named.
-    let (_, m) = normaliser_err(&dir, &good_stats());
-    assert_has(
-        &m,
-        &["`action_mean`, `action_std`, `obs_mean`, `obs_std` would not be used"],
     );
     // An empty file gives nothing the model would use either.
     let (_, m) = normaliser_err(&dir, &json!({}));
@@ -203,6 +196,13 @@ fn beso_unscaled_config_refuses_statistics_it_would_not_use() {
         &["scale_data"],
     );
     assert!(!out.exists());
+    // All six, as upstream's Scaler object holds them even for kitchen's
+    // unscaled runs: accepted, and only the clip bounds are kept.
+    std::fs::write(&n, good_stats().to_string()).unwrap();
+    let (meta, t) = convert_beso(&dir, Some(&n)).unwrap();
+    assert_eq!(meta.normalizer.kind, "identity");
+    assert!(t.contains_key("normalizer.clip_high"));
+    assert!(!t.contains_key("normalizer.obs_mean"));
     // The clip bounds alone are what such a file is for.
     let bounds = json!({ "action_min": vec![-1.0; 3], "action_max": vec![1.0; 3] });
     std::fs::write(&n, bounds.to_string()).unwrap();
@@ -286,15 +286,15 @@ fn beso_normaliser_values_upstreams_scaler_cannot_produce_are_refused() {
         &m,
         &["`action_min`[2] equals `action_max`[2] (0.5)", "max - min"],
     );
-    // And it does not read the standard scaler's action statistics.
-    let (_, m) = normaliser_err(&dir, &good_stats());
-    assert_has(
-        &m,
-        &[
-            "`minmax` scaler",
-            "does not read `action_mean`, `action_std`",
-        ],
-    );
+    // The standard scaler's action statistics, which it does not read, are
+    // accepted and left out.
+    let mut all = good_stats();
+    all["action_min"] = json!(vec![-2.0; 3]);
+    all["action_max"] = json!(vec![2.0; 3]);
+    let n = dir.join("stats.json");
+    std::fs::write(&n, all.to_string()).unwrap();
+    let (_, t) = convert_beso(&dir, Some(&n)).unwrap();
+    assert!(!t.contains_key("normalizer.action_mean"));
 }
 
 #[test]

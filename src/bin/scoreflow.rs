@@ -450,6 +450,8 @@ fn run(cli: Cli) -> Result<()> {
 
 fn info(path: &Path, memory: bool) -> Result<()> {
     let file = scoreflow::weights::ModelFile::open(path)?;
+    // A file that would not load or sample is reported here, not described.
+    scoreflow::engine::check_model_file(&file)?;
     let m = &file.meta;
     let params: usize = file
         .tensors

@@ -682,16 +682,13 @@ impl CleanDiffuser {
         Self::from_file(gpu, &ModelFile::open(path)?)
     }
 
-    pub fn from_file(gpu: Arc<Gpu>, file: &ModelFile) -> Result<Self> {
-        // GL: one API call at a time (Gpu::serial).
-        let serial_gpu = gpu.clone();
-        let _serial = serial_gpu.serial();
+    /// Every check loading `file` makes before the device: architecture,
+    /// config, call defaults and tensors.
+    pub fn check_file(file: &ModelFile) -> Result<CdConfig> {
         let bad = |reason: String| Error::BadMetadata {
             path: file.path.clone(),
             reason,
         };
-        gpu.check_alive("loading a model")?;
-        let bytes_before = gpu.created.bytes();
         if !ARCHITECTURES.contains(&file.meta.architecture.as_str()) {
             return Err(bad(format!(
                 "architecture {:?} is not a CleanDiffuser policy ({})",
@@ -710,7 +707,7 @@ impl CleanDiffuser {
             )));
         }
         let d = &file.meta.diffusion;
-        let default_solver: Solver = d.sampler.parse()?;
+        d.sampler.parse::<Solver>()?;
         if d.steps == 0 || d.steps > MAX_STEPS || !d.guidance.is_finite() {
             return Err(bad(format!(
                 "default steps {} (1 to {MAX_STEPS}) and guidance {} (finite)",
@@ -718,6 +715,17 @@ impl CleanDiffuser {
             )));
         }
         file.check(&cfg.expected_tensors())?;
+        Ok(cfg)
+    }
+
+    pub fn from_file(gpu: Arc<Gpu>, file: &ModelFile) -> Result<Self> {
+        // GL: one API call at a time (Gpu::serial).
+        let serial_gpu = gpu.clone();
+        let _serial = serial_gpu.serial();
+        gpu.check_alive("loading a model")?;
+        let bytes_before = gpu.created.bytes();
+        let cfg = Self::check_file(file)?;
+        let default_solver: Solver = file.meta.diffusion.sampler.parse()?;
         let schedule: NoiseSchedule = cfg.diffusion.noise_schedule.parse()?;
         let (_, alpha_table, sigma_table) = sde::tables(schedule, cfg.diffusion.diffusion_steps);
         let net = backbone::load(&gpu, file, &cfg.backbone, cfg.diffusion.diffusion_steps)?;

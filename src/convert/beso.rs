@@ -108,7 +108,8 @@ pub fn convert_beso(
         goal_zero_dims = BLOCK_PUSH_GOAL_ZERO_DIMS.to_vec();
     }
     if let Some(npath) = normalizer {
-        let stats = read_normalizer(npath, &gpt, &kind, &kind_from)?;
+        let mut stats = read_normalizer(npath, &gpt, &kind, &kind_from)?;
+        stats.retain(|name, _| scaler_reads(&kind).contains(&name.as_str()));
         let extra = normalizer_tensors(npath, &kind, &stats)?;
         tensors.extend(extra);
         tensors = check_tensors(
@@ -838,46 +839,25 @@ fn check_stats(stats: &BTreeMap<String, Vec<f32>>, kind: &str, kind_from: &str) 
             .collect::<Vec<_>>()
             .join(", ")
     };
-    let unused: Vec<&str> = stats
-        .keys()
-        .map(String::as_str)
-        .filter(|n| !reads.contains(n))
-        .collect();
+    // Upstream's scaler objects hold every statistic whatever the config
+    // (kitchen's runs have scale_data false): the ones this kind does not
+    // read are accepted and left out of the model file.
     if kind == "identity" {
-        // Without scaling a normaliser file only gives the clip bounds: one
-        // that gives anything else, or not both bounds, is not doing what
-        // its writer meant.
+        // Without scaling, the file is read for the clip bounds only.
         let lacks: Vec<&str> = reads
             .iter()
             .copied()
             .filter(|n| !stats.contains_key(*n))
             .collect();
-        if !unused.is_empty() || !lacks.is_empty() {
-            let mut m = format!(
-                "the config does not scale data ({kind_from}), so a normaliser file is read \
-                 only for action_min and action_max (upstream's clip bounds)"
-            );
-            if !unused.is_empty() {
-                m.push_str(&format!("; {} would not be used", list(&unused)));
-            }
-            if !lacks.is_empty() {
-                m.push_str(&format!("; this file lacks {}", list(&lacks)));
-            }
-            m.push_str(
-                ": give only those two, drop --normalizer, or convert with a config whose \
-                 `scale_data` is true",
-            );
-            p.push(m);
-        }
-    } else {
-        if !unused.is_empty() {
+        if !lacks.is_empty() {
             p.push(format!(
-                "the config's `{kind}` scaler ({kind_from}) does not read {} (it reads {}): \
-                 remove them",
-                list(&unused),
-                reads.join(", ")
+                "the config does not scale data ({kind_from}), so a normaliser file is read \
+                 only for action_min and action_max (upstream's clip bounds), and this file \
+                 lacks {}: add them, or drop --normalizer",
+                list(&lacks)
             ));
         }
+    } else {
         let needs = required_stats(kind);
         let missing: Vec<&str> = needs
             .iter()

@@ -29,6 +29,58 @@ fn yes() -> bool {
 }
 
 impl BesoGptConfig {
+    /// `file`'s config, with every check loading makes before the device:
+    /// sizes, heads, tokens and the tensors.
+    pub fn checked(file: &ModelFile) -> Result<BesoGptConfig> {
+        let cfg: BesoGptConfig =
+            serde_json::from_value(file.meta.config.clone()).map_err(|e| Error::BadMetadata {
+                path: file.path.clone(),
+                reason: format!("config of a beso_gpt model: {e}"),
+            })?;
+        let bad = |reason: String| Error::BadMetadata {
+            path: file.path.clone(),
+            reason,
+        };
+        if cfg.embed_dim == 0 || cfg.n_heads == 0 || !cfg.embed_dim.is_multiple_of(cfg.n_heads) {
+            return Err(bad(format!(
+                "embed_dim {} must be a positive multiple of n_heads {}",
+                cfg.embed_dim, cfg.n_heads
+            )));
+        }
+        if cfg.obs_dim == 0 || cfg.action_dim == 0 || cfg.obs_seq_len == 0 || cfg.n_layers == 0 {
+            return Err(bad(
+                "obs_dim, action_dim, obs_seq_len and n_layers must be positive".into(),
+            ));
+        }
+        // Before anything is sized from them (a crafted file's 2^40 layers
+        // would list tensors until memory runs out; 1 + G + 2T could wrap).
+        for (name, v) in [
+            ("obs_dim", cfg.obs_dim),
+            ("action_dim", cfg.action_dim),
+            ("embed_dim", cfg.embed_dim),
+            ("n_layers", cfg.n_layers),
+            ("obs_seq_len", cfg.obs_seq_len),
+            ("goal_seq_len", cfg.goal_seq_len),
+        ] {
+            if v > MAX_DIM {
+                return Err(bad(format!("{name} {v}: expected at most {MAX_DIM}")));
+            }
+        }
+        if cfg.block_size() > MAX_TOKENS {
+            return Err(bad(format!(
+                "sequences of {} tokens (1 + G + 2T) exceed the attention kernel's {MAX_TOKENS}",
+                cfg.block_size()
+            )));
+        }
+        let mut expected = cfg.expected_tensors();
+        expected.extend(crate::convert::beso::normalizer_expected(
+            cfg.obs_dim,
+            cfg.action_dim,
+        ));
+        file.check(&expected)?;
+        Ok(cfg)
+    }
+
     /// Upstream `block_size` = G + 2T + 1, the size of the causal mask buffer.
     pub fn block_size(&self) -> usize {
         self.goal_seq_len + 2 * self.obs_seq_len + 1
@@ -151,52 +203,7 @@ fn f(v: f32) -> u32 {
 
 impl BesoGpt {
     pub fn load(gpu: &Gpu, file: &ModelFile) -> Result<Self> {
-        let cfg: BesoGptConfig =
-            serde_json::from_value(file.meta.config.clone()).map_err(|e| Error::BadMetadata {
-                path: file.path.clone(),
-                reason: format!("config of a beso_gpt model: {e}"),
-            })?;
-        let bad = |reason: String| Error::BadMetadata {
-            path: file.path.clone(),
-            reason,
-        };
-        if cfg.embed_dim == 0 || cfg.n_heads == 0 || !cfg.embed_dim.is_multiple_of(cfg.n_heads) {
-            return Err(bad(format!(
-                "embed_dim {} must be a positive multiple of n_heads {}",
-                cfg.embed_dim, cfg.n_heads
-            )));
-        }
-        if cfg.obs_dim == 0 || cfg.action_dim == 0 || cfg.obs_seq_len == 0 || cfg.n_layers == 0 {
-            return Err(bad(
-                "obs_dim, action_dim, obs_seq_len and n_layers must be positive".into(),
-            ));
-        }
-        // Before anything is sized from them (a crafted file's 2^40 layers
-        // would list tensors until memory runs out; 1 + G + 2T could wrap).
-        for (name, v) in [
-            ("obs_dim", cfg.obs_dim),
-            ("action_dim", cfg.action_dim),
-            ("embed_dim", cfg.embed_dim),
-            ("n_layers", cfg.n_layers),
-            ("obs_seq_len", cfg.obs_seq_len),
-            ("goal_seq_len", cfg.goal_seq_len),
-        ] {
-            if v > MAX_DIM {
-                return Err(bad(format!("{name} {v}: expected at most {MAX_DIM}")));
-            }
-        }
-        if cfg.block_size() > MAX_TOKENS {
-            return Err(bad(format!(
-                "sequences of {} tokens (1 + G + 2T) exceed the attention kernel's {MAX_TOKENS}",
-                cfg.block_size()
-            )));
-        }
-        let mut expected = cfg.expected_tensors();
-        expected.extend(crate::convert::beso::normalizer_expected(
-            cfg.obs_dim,
-            cfg.action_dim,
-        ));
-        file.check(&expected)?;
+        let cfg = BesoGptConfig::checked(file)?;
         let t =
             |name: &str| -> Result<&[f32]> { Ok(&file.get(&format!("inner_model.{name}"))?.data) };
         let (a, d) = (cfg.action_dim, cfg.embed_dim);
