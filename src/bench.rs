@@ -170,7 +170,8 @@ pub fn profile_cd(
 ) -> Result<serde_json::Value> {
     crate::engine::check_result_size(batch, cd.cfg.backbone.cond_dim())?;
     let condition = cd_condition(cd, batch);
-    let req = cd_request(&condition, batch, guidance, run);
+    let prior = cd_prior(cd, batch);
+    let req = cd_request(&condition, prior.as_deref(), batch, guidance, run);
     profile_calls(
         cd.gpu().timestamps,
         calls,
@@ -321,20 +322,28 @@ pub struct CdRun {
 
 /// `run`'s solver and steps (else the file's), the file's temperature, at
 /// `guidance`, GPU noise.
-fn cd_request(
-    condition: &[f32],
+fn cd_request<'a>(
+    condition: &'a [f32],
+    prior: Option<&'a [f32]>,
     batch: usize,
     guidance: f32,
     run: CdRun,
-) -> crate::cd::CdRequest<'_> {
+) -> crate::cd::CdRequest<'a> {
     crate::cd::CdRequest {
         condition,
+        prior,
         n: batch,
         w_cfg: Some(guidance),
         solver: run.solver,
         steps: run.steps,
         ..Default::default()
     }
+}
+
+/// A zero prior for a model whose fix_mask needs one (its values do not
+/// change the timing).
+fn cd_prior(cd: &crate::cd::CleanDiffuser, batch: usize) -> Option<Vec<f32>> {
+    (cd.cfg.diffusion.fix_mask.as_ref()).map(|_| vec![0.0; batch * cd.cfg.backbone.per()])
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -351,7 +360,8 @@ pub fn bench_cd(
 ) -> Result<serde_json::Value> {
     crate::engine::check_result_size(batch, cd.cfg.backbone.cond_dim())?;
     let condition = cd_condition(cd, batch);
-    let req = cd_request(&condition, batch, guidance, run);
+    let prior = cd_prior(cd, batch);
+    let req = cd_request(&condition, prior.as_deref(), batch, guidance, run);
     let (out, times) = time_calls(warmup, min_iters, max_iters, min_seconds, || {
         cd.sample(&req)
     })?;

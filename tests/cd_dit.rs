@@ -116,9 +116,14 @@ fn mismatched_solvers_and_inputs_are_typed_errors() {
         }
         other => panic!("{:?}", other.map(|o| o.x0.len())),
     }
+    // Both models' folders give a fix_mask, so every call gives a prior.
+    let why = err_text(dd.sample(&ok));
+    assert!(why.contains("prior") && why.contains("fix_mask"), "{why}");
+    let (dd_prior, rf_prior) = (vec![0.0f32; 2 * 40], vec![0.0f32; 2 * 25]);
     // obs is for a model with inverse dynamics, and must be [n, o_dim].
     match rf.sample(&CdRequest {
         obs: Some(&[0.0; 10]),
+        prior: Some(&rf_prior),
         ..ok.clone()
     }) {
         Err(Error::BadInput { name, .. }) => assert_eq!(name, "obs"),
@@ -126,17 +131,19 @@ fn mismatched_solvers_and_inputs_are_typed_errors() {
     }
     match dd.sample(&CdRequest {
         obs: Some(&[0.0; 9]),
+        prior: Some(&dd_prior),
         ..ok.clone()
     }) {
         Err(Error::BadInput { name, .. }) => assert_eq!(name, "obs"),
         other => panic!("{:?}", other.map(|o| o.x0.len())),
     }
     // Both processes sample, with a seed, and repeat without allocating.
-    for m in [&dd, &rf] {
+    for (m, prior) in [(&dd, &dd_prior), (&rf, &rf_prior)] {
         let r = CdRequest {
             w_cfg: Some(1.5),
             steps: Some(3),
             seed: 9,
+            prior: Some(prior),
             ..ok.clone()
         };
         let a = m.sample(&r).unwrap();
@@ -173,7 +180,7 @@ fn edited_folder(
 }
 
 #[test]
-fn model_json_fix_mask_is_every_calls_default() {
+fn model_json_fix_mask_applies_to_every_call() {
     // dd_small's model.json: `fix_mask` {"shape": [8, 5], "rows": [0]}, the
     // pipeline's history inpainting, which upstream builds into the model.
     // Its own device: `mismatched_solvers_and_inputs_are_typed_errors`
@@ -211,12 +218,20 @@ fn model_json_fix_mask_is_every_calls_default() {
             ..Default::default()
         })
     };
-    // Neither given: the model's mask over a zero prior, as upstream's
-    // pipelines call it.
-    let default = call(&with_mask, None, None).unwrap().x0;
-    let explicit = call(&without, Some(&zeros), Some(&mask)).unwrap().x0;
-    assert_eq!(default, explicit);
-    assert_eq!(call(&kwarg, None, None).unwrap().x0, default);
+    // Neither given: upstream's sample(prior, ...) always takes a prior, so
+    // a call on a model with a mask must give one.
+    let why = err_text(call(&with_mask, None, None));
+    assert!(
+        why.contains("prior") && why.contains("5 of each sample's 40"),
+        "{why}"
+    );
+    // The mask from model.json's {shape, rows} and from the kwarg agree.
+    let default = call(&with_mask, Some(&zeros), None).unwrap().x0;
+    assert_eq!(call(&kwarg, Some(&zeros), None).unwrap().x0, default);
+    assert_eq!(
+        default,
+        call(&without, Some(&zeros), Some(&mask)).unwrap().x0
+    );
     for s in 0..3 {
         assert_eq!(default[s * 40..s * 40 + 5], [0.0; 5]);
     }
@@ -225,7 +240,7 @@ fn model_json_fix_mask_is_every_calls_default() {
         call(&with_mask, Some(&prior), None).unwrap().x0,
         call(&without, Some(&prior), Some(&mask)).unwrap().x0
     );
-    // The call's mask replaces the model's.
+    // The call's mask replaces the model's: zeros sample unmasked.
     let none = vec![0.0f32; 40];
     assert_eq!(
         call(&with_mask, Some(&prior), Some(&none)).unwrap().x0,

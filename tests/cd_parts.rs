@@ -45,8 +45,11 @@ fn a_guided_planner_call_past_the_limit_runs_in_parts() {
     let cond: Vec<f32> = (0..n).map(|i| (i as f32 * 0.3).sin()).collect();
     let obs: Vec<f32> = (0..n * 5).map(|i| (i as f32 * 0.7).cos()).collect();
     let reference: Vec<f32> = (0..n * per).map(|i| (i as f32 * 0.11).sin()).collect();
+    // Row 0 of each plan is the current state (the folder's fix_mask).
+    let prior: Vec<f32> = (0..n * per).map(|i| (i as f32 * 0.05).cos()).collect();
     let base = CdRequest {
         condition: &cond,
+        prior: Some(&prior),
         n,
         w_cfg: Some(1.5),
         steps: Some(4),

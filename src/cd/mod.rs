@@ -146,8 +146,7 @@ pub struct SdeConfig {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub edm: Option<EdmConfig>,
     /// `fix_mask` [...sample], DiffusionModel's argument: every call's mask
-    /// unless the call gives one, with a zero `prior` unless it gives one
-    /// (upstream's pipelines pass zeros).
+    /// unless the call gives one (a call on such a model gives its `prior`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub fix_mask: Option<Vec<f32>>,
 }
@@ -1428,14 +1427,22 @@ impl CleanDiffuser {
         if let Some(ws) = r.warm_start {
             check_len("warm_start.reference", ws.reference, n * per, &shape)?;
         }
-        // The model's own fix_mask (model.json) applies when the call gives
-        // neither; a mask the call gives needs its prior.
-        let zero_prior;
+        // The model's own fix_mask (model.json) applies unless the call
+        // gives one; a mask needs its prior, as upstream's `sample(prior,
+        // ...)` always takes one.
         let (prior, fix_mask) = match (r.prior, r.fix_mask, &self.cfg.diffusion.fix_mask) {
             (None, None, None) => (None, None),
             (None, None, Some(m)) => {
-                zero_prior = vec![0.0; n * per];
-                (Some(zero_prior.as_slice()), Some(m.as_slice()))
+                return Err(Error::input(
+                    "prior",
+                    format!(
+                        "is missing: this model's fix_mask (from its model.json) keeps {} of \
+                         each sample's {per} values at the prior, so give prior {shape} (a \
+                         Decision Diffuser planner's row 0 is the current observation; with \
+                         it, a fix_mask of zeros samples unmasked)",
+                        m.iter().filter(|&&v| v != 0.0).count()
+                    ),
+                ))
             }
             (Some(p), None, Some(m)) => (Some(p), Some(m.as_slice())),
             (Some(p), Some(m), _) => (Some(p), Some(m)),
