@@ -183,6 +183,10 @@ pub struct Policy {
     pub settings: crate::engine::Settings,
     envs: Vec<History>,
     noise: NoiseStream,
+    /// Sample calls made so far. Each call keys its GPU step noise by its
+    /// own seed, so the stochastic samplers draw fresh noise every tick, as
+    /// upstream's `randn_like` inside the sampler loop does.
+    calls: u64,
 }
 
 #[derive(Clone, Default)]
@@ -213,6 +217,7 @@ impl Policy {
             settings,
             envs: vec![History::default(); n_envs],
             noise,
+            calls: 0,
         })
     }
 
@@ -287,7 +292,20 @@ impl Policy {
             if h.obs.len() == c.obs_seq_len {
                 h.obs.pop_front();
             }
-            h.obs.push_back(norm.scale_obs(&obs[e * s..(e + 1) * s]));
+            let scaled = norm.scale_obs(&obs[e * s..(e + 1) * s]);
+            // A finite value the scaler overflows is named as the caller gave it.
+            if let Some(i) = scaled.iter().position(|x| !x.is_finite()) {
+                return Err(Error::input(
+                    "obs",
+                    format!(
+                        "value at flat index {} ({}) overflows float32 once the normaliser \
+                         scales it",
+                        e * s + i,
+                        obs[e * s + i]
+                    ),
+                ));
+            }
+            h.obs.push_back(scaled);
         }
         let scaled_goal = norm.scale_goal(goal);
         let sigma_max = self
@@ -296,6 +314,7 @@ impl Policy {
             .unwrap_or(self.model.meta.diffusion.sigma_max);
         let mut out = vec![0.0; n * a];
         // Environments with the same history length share one sample call.
+        let mut calls = self.calls;
         let mut lengths: Vec<usize> = envs.iter().map(|h| h.obs.len()).collect();
         lengths.sort_unstable();
         lengths.dedup();
@@ -318,8 +337,12 @@ impl Policy {
                 batch: members.len(),
                 x_init: Some(&x),
                 step_noise: None,
-                settings: self.settings.clone(),
+                settings: crate::engine::Settings {
+                    seed: call_seed(self.settings.seed, calls),
+                    ..self.settings.clone()
+                },
             })?;
+            calls += 1;
             for (k, &e) in members.iter().enumerate() {
                 let at = (k * t + t - 1) * a;
                 let mut act = res.x0[at..at + a].to_vec();
@@ -335,8 +358,18 @@ impl Policy {
             }
         }
         self.envs = envs;
+        self.calls = calls;
         Ok(out)
     }
+}
+
+/// The GPU-noise seed of a policy's `call`-th sample call (SplitMix64 of
+/// the two): distinct per call, reproducible from the policy's seed.
+fn call_seed(seed: u64, call: u64) -> u64 {
+    let mut z = seed ^ call.wrapping_mul(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
 }
 
 /// Host-side standard normals for the policy's fresh action noise

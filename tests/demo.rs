@@ -116,3 +116,37 @@ fn a_failed_step_leaves_the_policy_unchanged() {
     assert!(p1.reset(1).is_err());
     p1.reset(0).unwrap();
 }
+
+#[test]
+fn stochastic_samplers_draw_fresh_step_noise_every_tick() {
+    let model = demo_model();
+    let ancestral = Settings {
+        sampler: Some("euler_ancestral".into()),
+        steps: Some(3),
+        seed: 5,
+        ..ddim3()
+    };
+    let (s, a) = (4, 2);
+    let (obs, goal, x_new) = (vec![0.2; s], vec![0.3; s], vec![0.1; a]);
+    // The same window and x_new twice (reset between): the step noise of
+    // the second tick is not the first's.
+    let mut p = Policy::new(model.clone(), 1, ancestral.clone()).unwrap();
+    let first = p.act_with_noise(&obs, &goal, &x_new).unwrap();
+    p.reset(0).unwrap();
+    let second = p.act_with_noise(&obs, &goal, &x_new).unwrap();
+    assert_ne!(first, second);
+    // ...and a policy with the same seed replays both.
+    let mut q = Policy::new(model.clone(), 1, ancestral).unwrap();
+    assert_eq!(q.act_with_noise(&obs, &goal, &x_new).unwrap(), first);
+    q.reset(0).unwrap();
+    assert_eq!(q.act_with_noise(&obs, &goal, &x_new).unwrap(), second);
+    // A finite observation the normaliser overflows is named as given.
+    let mut r = Policy::new(model.clone(), 1, ddim3()).unwrap();
+    let mut huge = obs.clone();
+    huge[3] = -3.4e38;
+    let why = err_text(r.act_with_noise(&huge, &goal, &x_new));
+    assert!(
+        why.contains("index 3") && why.contains("overflows"),
+        "{why}"
+    );
+}

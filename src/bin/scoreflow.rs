@@ -272,6 +272,14 @@ fn run(cli: Cli) -> Result<()> {
             replaces_only_a_model(&output, "a checkpoint or config of the run?")?;
             scoreflow::convert::convert_main(&kind, &checkpoint, &output, normalizer.as_deref())?;
             say!("wrote {}", output.display());
+            if kind == "beso" && normalizer.is_none() {
+                // (A config that scales data needs the file and failed above.)
+                eprintln!(
+                    "warning: no --normalizer: the model's actions are not clipped, where \
+                     upstream's Scaler clips them to the data's action_min/max x 1.1; give \
+                     those two with --normalizer to match it"
+                );
+            }
             Ok(())
         }
         Command::Bench {

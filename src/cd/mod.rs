@@ -790,13 +790,20 @@ impl CleanDiffuser {
             },
         };
         // A call past the binding limit runs in parts of the largest size
-        // that fits, one plan reused.
+        // that fits, and a last, smaller part: a plan of each.
         let part = self.part_size(key).max(1).min(n);
+        let last = n % part;
         crate::gpu::call_memory(
             &self.gpu,
             n,
             self.weight_bytes,
-            || self.build_plan(PlanKey { n: part, ..key }),
+            || {
+                let whole = self.build_plan(PlanKey { n: part, ..key })?;
+                let rest = (last > 0)
+                    .then(|| self.build_plan(PlanKey { n: last, ..key }))
+                    .transpose()?;
+                Ok((whole, rest))
+            },
             |_| n.div_ceil(part),
         )
     }
@@ -850,7 +857,16 @@ impl CleanDiffuser {
             .map_or(0, |i| key.n * dit1d::pad4(2 * i.cfg.o_dim));
         let layout = Layout::new(key.n * per, per, key.noise_slots, inv_len);
         let net_bytes = self.net.largest_buffer(key.n * key.passes, key.evals);
-        (layout, (layout.total as u64 * 4).max(net_bytes))
+        // The inverse dynamics' widest layer is bound whole too.
+        let inv_bytes = (self.invdyn.iter())
+            .flat_map(|i| i.layers.iter().map(|l| l.n))
+            .map(|width| (key.n * dit1d::pad4(width) * 4) as u64)
+            .max()
+            .unwrap_or(0);
+        (
+            layout,
+            (layout.total as u64 * 4).max(net_bytes).max(inv_bytes),
+        )
     }
 
     /// The most samples of `key`'s shape one plan holds within the
