@@ -282,6 +282,19 @@ fn bad_model_json_fix_masks_are_named() {
         );
         assert!(msg.contains(want), "{tag}: {msg}");
     }
+    // A transposed kwarg mask (40 values, the wrong shape).
+    let dir = edited_folder("dd_small", "bad-transposed", |mj| {
+        mj.as_object_mut().unwrap().remove("fix_mask");
+        mj["diffusion"]["kwargs"]["fix_mask"] = serde_json::json!(vec![vec![0.0; 8]; 5]);
+    });
+    let msg = run_err(
+        scoreflow()
+            .args(["convert", "cleandiffuser"])
+            .arg(&dir)
+            .arg("-o")
+            .arg(dir.join("m.safetensors")),
+    );
+    assert!(msg.contains("shape [5, 8]"), "{msg}");
     let dir = edited_folder("dd_small", "bad-both", |mj| {
         mj["diffusion"]["kwargs"]["fix_mask"] = serde_json::json!(1.0);
     });

@@ -594,26 +594,55 @@ fn cli_protects_files_and_checks_bench_and_demo_options() {
     assert!(e.contains("does not exist"), "{e}");
     let e = run_err(&mut demo(&["--temperature", "0.5"]));
     assert!(e.contains("--temperature"), "{e}");
-    // A closed pipe ends the command quietly (it panicked).
+    // A closed pipe ends the command quietly (it panicked): the read end is
+    // closed before the command starts, so its first write fails.
     #[cfg(unix)]
     {
-        use std::io::Read;
-        let mut child = scoreflow()
-            .arg("samplers")
-            .stdout(std::process::Stdio::piped())
-            .stderr(std::process::Stdio::piped())
-            .spawn()
-            .unwrap();
-        drop(child.stdout.take());
-        let status = child.wait().unwrap();
-        let mut err = String::new();
-        child
-            .stderr
-            .take()
-            .unwrap()
-            .read_to_string(&mut err)
-            .unwrap();
+        let (reader, writer) = std::io::pipe().unwrap();
+        drop(reader);
+        let o = scoreflow().arg("samplers").stdout(writer).output().unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
         assert!(!err.contains("panicked"), "{err}");
-        assert!(status.success(), "{status:?}: {err}");
+        assert!(o.status.success(), "{:?}: {err}", o.status);
+    }
+}
+
+#[test]
+fn sample_replaces_only_an_earlier_output() {
+    let dir = scratch("cli-output-policy");
+    let tiny = convert(&dir, "tiny");
+    let fixture = read(&fixtures().join("beso/cases/tiny_ddim_exp3/input.safetensors"));
+    let input = dir.join("in.safetensors");
+    write_input(
+        &input,
+        &[
+            (
+                "obs",
+                fixture["obs"].shape.clone(),
+                fixture["obs"].data.clone(),
+            ),
+            (
+                "goal",
+                fixture["goal"].shape.clone(),
+                fixture["goal"].data.clone(),
+            ),
+        ],
+    );
+    let out = dir.join("out.safetensors");
+    run_ok(&mut sample_cmd(&tiny, &input, &out, &[]));
+    // A second run replaces its own earlier output...
+    run_ok(&mut sample_cmd(&tiny, &input, &out, &["--seed", "3"]));
+    // ...but not a note, another model or another run's inputs.
+    let other_input = dir.join("in2.safetensors");
+    std::fs::copy(&input, &other_input).unwrap();
+    let note = dir.join("notes.txt");
+    std::fs::write(&note, "mine").unwrap();
+    let other_model = dir.join("other.safetensors");
+    std::fs::copy(&tiny, &other_model).unwrap();
+    for victim in [&note, &other_model, &other_input] {
+        let before = std::fs::read(victim).unwrap();
+        let e = run_err(&mut sample_cmd(&tiny, &input, victim, &[]));
+        assert!(e.contains("not an earlier sample output"), "{e}");
+        assert_eq!(std::fs::read(victim).unwrap(), before);
     }
 }

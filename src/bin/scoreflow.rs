@@ -530,6 +530,7 @@ fn info(path: &Path, memory: bool) -> Result<()> {
 
 fn sample(model_path: &Path, input: &Path, output: &Path, args: &SamplingArgs) -> Result<()> {
     refuse_overwrite(output, &[input, model_path])?;
+    replaces_only_a_result(output)?;
     let file = scoreflow::weights::ModelFile::open(model_path)?;
     if file.meta.architecture == scoreflow::dd::ARCHITECTURE {
         return sample_dd(&file, input, output, args);
@@ -1058,6 +1059,34 @@ fn beso_options(model: &Model, args: &SamplingArgs) -> Result<scoreflow::engine:
         );
     }
     Ok(resolved)
+}
+
+/// The tensors a `sample` output holds (BESO, Decision Diffuser, CleanDiffuser).
+const OUTPUT_TENSORS: &[&str] = &["x0", "actions", "samples", "action"];
+
+/// An existing `--output` must be an earlier `sample` output (a safetensors
+/// file of result tensors only): never a model, an input set or other data.
+fn replaces_only_a_result(output: &Path) -> Result<()> {
+    if !output.exists() {
+        return Ok(());
+    }
+    let ours = std::fs::read(output).ok().is_some_and(|b| {
+        read_safetensors(output, &b).is_ok_and(|(tensors, meta)| {
+            !meta.contains_key("scoreflow")
+                && !tensors.is_empty()
+                && tensors.keys().all(|k| OUTPUT_TENSORS.contains(&k.as_str()))
+        })
+    });
+    if ours {
+        return Ok(());
+    }
+    Err(Error::Overwrite {
+        path: output.to_path_buf(),
+        why: format!(
+            "it exists and is not an earlier sample output (a safetensors file holding only {})",
+            OUTPUT_TENSORS.join(", ")
+        ),
+    })
 }
 
 /// The CLI flag of a library option name.

@@ -818,6 +818,25 @@ pub fn convert_cleandiffuser(
             Some(mask)
         }
     };
+    // Nested lists must be shaped like one sample (or [1, ...sample]), not
+    // merely hold as many values: a transposed mask would pin the wrong ones.
+    if let Some(v) = kw("diffusion", "fix_mask").filter(|v| v.is_array()) {
+        let mut dims = Vec::new();
+        let mut at = v;
+        while let Some(a) = at.as_array() {
+            dims.push(a.len());
+            match a.first() {
+                Some(first) => at = first,
+                None => break,
+            }
+        }
+        let sample = backbone.sample_shape();
+        if dims != sample && !(dims.first() == Some(&1) && dims[1..] == sample[..]) {
+            return Err(bad(format!(
+                "diffusion.kwargs.fix_mask has shape {dims:?}: expected {sample:?} (one sample)"
+            )));
+        }
+    }
     let fix_mask = match (bound_kw("fix_mask")?, top_mask) {
         (Some(_), Some(_)) => {
             return Err(bad(
