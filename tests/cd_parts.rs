@@ -131,7 +131,62 @@ fn injected_noise_is_sliced_per_draw() {
         &parts.sample(&r).unwrap().x0,
         "gpu noise, w 1",
     );
-    // The memory report counts the parts.
+    // The memory report counts the parts and the bytes a split call with
+    // the file's defaults allocates (its part's plan and the last part's).
     let report = parts.memory_report(n).unwrap();
-    assert!(report["chunks"].as_u64().unwrap() > 1, "{report}");
+    let chunks = report["chunks"].as_u64().unwrap() as usize;
+    assert!(chunks > 1, "{report}");
+    parts.clear_plans();
+    let before = parts.gpu().created.bytes();
+    let call = parts
+        .sample(&CdRequest {
+            condition: &cond,
+            n,
+            w_cfg: Some(2.0),
+            ..Default::default()
+        })
+        .unwrap();
+    assert_eq!(call.stats.submits, chunks);
+    // (The run adds its small readback buffers, which the report leaves out.)
+    let (real, reported) = (
+        parts.gpu().created.bytes() - before,
+        report["call_bytes"].as_u64().unwrap(),
+    );
+    assert!(
+        (reported..reported + 4096).contains(&real),
+        "{real} bytes allocated: {report}"
+    );
+}
+
+#[test]
+fn a_device_too_small_for_one_sample_says_so() {
+    // 5000 stochastic steps: one sample's noise slots and per-evaluation
+    // time rows outgrow a 512 KiB binding that still holds the weights.
+    let f = file("dd_small");
+    let gpu = scoreflow::Gpu::with_options(adapter().as_deref(), Some(512 << 10)).unwrap();
+    let m = CleanDiffuser::from_file(gpu, &f).unwrap();
+    let (prior, cond) = (vec![0.0f32; 4 * 40], [0.1f32; 4]);
+    let r = CdRequest {
+        condition: &cond,
+        prior: Some(&prior),
+        n: 4,
+        solver: Some(scoreflow::cd::sde::Solver::SdeDpmpp2M),
+        steps: Some(5000),
+        ..Default::default()
+    };
+    // The message is about one sample, not the call's four.
+    match m.sample(&r) {
+        Err(scoreflow::Error::TooLarge(why)) => {
+            assert!(why.contains("not even one sample fits"), "{why}")
+        }
+        other => panic!("{:?}", other.map(|o| o.stats.submits)),
+    }
+    // A few steps fit.
+    let few = CdRequest {
+        steps: Some(5),
+        ..r.clone()
+    };
+    assert!(m
+        .sample(&few)
+        .is_ok_and(|o| o.x0.iter().all(|v| v.is_finite())));
 }

@@ -1542,7 +1542,16 @@ impl CleanDiffuser {
             },
         };
         let part = self.part_size(key);
-        if part >= 1 && part < n {
+        if part == 0 {
+            let (_, one) = self.plan_size(PlanKey { n: 1, ..key });
+            return Err(Error::TooLarge(format!(
+                "not even one sample fits: one needs a {one}-byte buffer; this device binds \
+                 at most {} bytes ({})",
+                self.gpu.max_binding(),
+                self.gpu.adapter.name
+            )));
+        }
+        if part < n {
             return self.sample_in_parts(r, part, row0);
         }
         let plan = self.plan(key)?;
