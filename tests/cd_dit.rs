@@ -11,8 +11,10 @@ use scoreflow::weights::Tensor;
 use scoreflow::Error;
 use std::collections::BTreeMap;
 
-fn converted(name: &str) -> std::path::PathBuf {
-    let dir = scratch(&format!("cd-dit-{name}"));
+/// `name` converted into a scratch folder of its own per `user` (tests
+/// run in parallel, and a scratch folder is emptied when made).
+fn converted(name: &str, user: &str) -> std::path::PathBuf {
+    let dir = scratch(&format!("cd-dit-{name}-{user}"));
     let out = dir.join("model.safetensors");
     run_ok(
         scoreflow()
@@ -26,7 +28,7 @@ fn converted(name: &str) -> std::path::PathBuf {
 
 #[test]
 fn cli_samples_a_decision_diffuser_dit_with_inpainting() {
-    let model = converted("dd_small");
+    let model = converted("dd_small", "cli");
     let dir = model.parent().unwrap().to_path_buf();
     let case = fixtures().join("cleandiffuser/cases/dd_small_ddim20_w1.2");
     let input = read(&case.join("input.safetensors"));
@@ -71,8 +73,8 @@ fn cli_samples_a_decision_diffuser_dit_with_inpainting() {
 
 #[test]
 fn mismatched_solvers_and_inputs_are_typed_errors() {
-    let dd = CleanDiffuser::open(gpu(), converted("dd_small")).unwrap();
-    let rf = CleanDiffuser::open(gpu(), converted("rf_dit_small")).unwrap();
+    let dd = CleanDiffuser::open(gpu(), converted("dd_small", "errors")).unwrap();
+    let rf = CleanDiffuser::open(gpu(), converted("rf_dit_small", "errors")).unwrap();
     let cond = [0.8f32; 2];
     let ok = CdRequest {
         condition: &cond,
@@ -186,7 +188,7 @@ fn model_json_fix_mask_applies_to_every_call() {
     // Its own device: `mismatched_solvers_and_inputs_are_typed_errors`
     // counts the shared one's allocations.
     let gpu = scoreflow::Gpu::new().unwrap();
-    let with_mask = CleanDiffuser::open(gpu.clone(), converted("dd_small")).unwrap();
+    let with_mask = CleanDiffuser::open(gpu.clone(), converted("dd_small", "mask")).unwrap();
     let without = edited_folder("dd_small", "nomask", |mj| {
         mj.as_object_mut().unwrap().remove("fix_mask");
     });
