@@ -143,6 +143,17 @@ fn files_that_would_not_load_or_sample_fail_the_device_free_check() {
     let (mut meta, tensors) = beso_parts();
     meta.diffusion.sigma_min = -1.0;
     assert!(err_text(check_model_file(&file_of(&meta, &tensors))).contains("sigma_min"));
+    // CleanDiffuser defaults a call would refuse: guidance past +-1000, an
+    // unknown step schedule.
+    for edit in [
+        |m: &mut ModelMeta| m.diffusion.guidance = 2000.0,
+        |m: &mut ModelMeta| m.diffusion.schedule = "bogus".into(),
+    ] {
+        let (mut meta, tensors) =
+            scoreflow::convert::cd::convert_cleandiffuser(&cd_dir, &Default::default()).unwrap();
+        edit(&mut meta);
+        assert!(check_model_file(&file_of(&meta, &tensors)).is_err());
+    }
     // CleanDiffuser and DD: a missing tensor.
     let (meta, mut tensors) =
         scoreflow::convert::cd::convert_cleandiffuser(&cd_dir, &Default::default()).unwrap();

@@ -572,6 +572,14 @@ fn cli_protects_files_and_checks_bench_and_demo_options() {
         let e = run_err(scoreflow().arg("bench").arg(&tiny).args(&args));
         assert!(e.contains(want), "{args:?}: {e}");
     }
+    // A bad value is named by the flag that set it.
+    let e = run_err(
+        scoreflow()
+            .arg("bench")
+            .arg(&tiny)
+            .args(["--guidance", "nan"]),
+    );
+    assert!(e.contains("`--guidance`"), "{e}");
     let e = run_err(scoreflow().args(["bench", "no_such_preset"]));
     assert!(e.contains("kitchen, block_push"), "{e}");
     // demo: the picture may not replace the model or a file that is not a
@@ -586,6 +594,21 @@ fn cli_protects_files_and_checks_bench_and_demo_options() {
     assert!(e.contains("refusing to overwrite"), "{e}");
     let e = run_err(&mut demo(&["--svg", notes.to_str().unwrap()]));
     assert!(e.contains("not an SVG"), "{e}");
+    // Any XML file is not a picture: its first element must be <svg.
+    let pom = dir.join("pom.xml");
+    let xml = "<?xml version=\"1.0\"?>\n<!-- a build file -->\n<project></project>\n";
+    std::fs::write(&pom, xml).unwrap();
+    let e = run_err(&mut demo(&["--svg", pom.to_str().unwrap()]));
+    assert!(e.contains("not an SVG"), "{e}");
+    assert_eq!(std::fs::read_to_string(&pom).unwrap(), xml);
+    // An earlier picture (BOM, declaration, comment first) is replaced.
+    let old_svg = dir.join("old.svg");
+    std::fs::write(
+        &old_svg,
+        "\u{feff}<?xml version=\"1.0\"?><!-- x --><svg></svg>",
+    )
+    .unwrap();
+    run_ok(&mut demo(&["--svg", old_svg.to_str().unwrap()]));
     assert_eq!(std::fs::read_to_string(&notes).unwrap(), "mine");
     let e = run_err(&mut demo(&[
         "--svg",
@@ -639,7 +662,10 @@ fn sample_replaces_only_an_earlier_output() {
     std::fs::write(&note, "mine").unwrap();
     let other_model = dir.join("other.safetensors");
     std::fs::copy(&tiny, &other_model).unwrap();
-    for victim in [&note, &other_model, &other_input] {
+    // A user's file whose tensors happen to have our output names.
+    let recorded = dir.join("recorded.safetensors");
+    write_input(&recorded, &[("actions", vec![3, 2], vec![1.0; 6])]);
+    for victim in [&note, &other_model, &other_input, &recorded] {
         let before = std::fs::read(victim).unwrap();
         let e = run_err(&mut sample_cmd(&tiny, &input, victim, &[]));
         assert!(e.contains("not an earlier sample output"), "{e}");

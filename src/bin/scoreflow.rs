@@ -292,102 +292,106 @@ fn run(cli: Cli) -> Result<()> {
             seconds,
             profile,
         } => {
-            if min_iters == 0 {
-                return Err(Error::option("--min-iters", "0: expected at least 1 call"));
-            }
-            if !(seconds.is_finite() && (0.0..=86400.0).contains(&seconds)) {
-                return Err(Error::option(
-                    "--seconds",
-                    format!("{seconds}: expected 0 to 86400 seconds"),
-                ));
-            }
-            let batches = parse_list::<usize>("--batch", &batch)?;
-            let guidances = parse_list::<f32>("--guidance", &guidance)?;
-            let is_preset = scoreflow::model::beso_gpt::preset(&model).is_some()
-                || scoreflow::cd::presets::PRESETS.contains(&model.as_str());
-            if !is_preset && !Path::new(&model).exists() {
-                return Err(Error::option(
-                    "MODEL",
-                    format!(
-                        "{model:?} is neither a file nor a preset: expected a model file or one \
-                         of kitchen, block_push, {}",
-                        scoreflow::cd::presets::PRESETS.join(", ")
-                    ),
-                ));
-            }
-            let gpu = Gpu::new()?;
-            let settings =
-                || (batches.iter()).flat_map(|&b| guidances.iter().map(move |&g| (b, g)));
-            // Read once; the architecture picks the model type.
-            // A preset name gives random weights at its size (as `synth`).
-            let preset = match scoreflow::model::beso_gpt::preset(&model) {
-                Some(cfg) => Some(scoreflow::model::beso_gpt::random_model(&cfg, 0)),
-                None => scoreflow::cd::presets::random_model(&model, 0),
-            };
-            let file = match preset {
-                Some((meta, tensors)) => {
-                    let bytes = scoreflow::weights::model_bytes(&meta, &tensors)?;
-                    scoreflow::weights::ModelFile::from_bytes(PathBuf::from(&model), &bytes)?
+            // The library's option names, as the flags that set them.
+            (|| -> Result<()> {
+                if min_iters == 0 {
+                    return Err(Error::option("--min-iters", "0: expected at least 1 call"));
                 }
-                None => scoreflow::weights::ModelFile::open(&model)?,
-            };
-            let arch = file.meta.architecture.as_str();
-            if arch == scoreflow::dd::ARCHITECTURE {
-                // Upstream's planner always runs its N-step DDPM chain.
-                if let Some(name) = [
-                    ("--sampler", sampler.is_some()),
-                    ("--steps", steps.is_some()),
-                ]
-                .into_iter()
-                .find_map(|(n, given)| given.then_some(n))
-                {
-                    return Err(scoreflow::Error::option(
-                        name,
-                        "is not used by a Decision Diffuser model, which always runs its \
-                         N-step DDPM chain: leave it out",
+                if !(seconds.is_finite() && (0.0..=86400.0).contains(&seconds)) {
+                    return Err(Error::option(
+                        "--seconds",
+                        format!("{seconds}: expected 0 to 86400 seconds"),
                     ));
                 }
-                let dd = scoreflow::dd::DecisionDiffuser::from_file(gpu, &file)?;
-                for (b, g) in settings() {
-                    let row =
-                        scoreflow::bench::bench_dd(&dd, &model, b, g, 1, min_iters, 1000, seconds)?;
-                    say!("{row}");
+                let batches = parse_list::<usize>("--batch", &batch)?;
+                let guidances = parse_list::<f32>("--guidance", &guidance)?;
+                let is_preset = scoreflow::model::beso_gpt::preset(&model).is_some()
+                    || scoreflow::cd::presets::PRESETS.contains(&model.as_str());
+                if !is_preset && !Path::new(&model).exists() {
+                    return Err(Error::option(
+                        "MODEL",
+                        format!(
+                            "{model:?} is neither a file nor a preset: expected a model file or one \
+                             of kitchen, block_push, {}",
+                            scoreflow::cd::presets::PRESETS.join(", ")
+                        ),
+                    ));
                 }
-                return Ok(());
-            }
-            if scoreflow::cd::ARCHITECTURES.contains(&arch) {
-                let cd = scoreflow::cd::CleanDiffuser::from_file(gpu, &file)?;
-                let solver = sampler
-                    .as_deref()
-                    .map(str::parse::<scoreflow::cd::sde::Solver>)
-                    .transpose()?;
-                let run = scoreflow::bench::CdRun { solver, steps };
+                let gpu = Gpu::new()?;
+                let settings =
+                    || (batches.iter()).flat_map(|&b| guidances.iter().map(move |&g| (b, g)));
+                // Read once; the architecture picks the model type.
+                // A preset name gives random weights at its size (as `synth`).
+                let preset = match scoreflow::model::beso_gpt::preset(&model) {
+                    Some(cfg) => Some(scoreflow::model::beso_gpt::random_model(&cfg, 0)),
+                    None => scoreflow::cd::presets::random_model(&model, 0),
+                };
+                let file = match preset {
+                    Some((meta, tensors)) => {
+                        let bytes = scoreflow::weights::model_bytes(&meta, &tensors)?;
+                        scoreflow::weights::ModelFile::from_bytes(PathBuf::from(&model), &bytes)?
+                    }
+                    None => scoreflow::weights::ModelFile::open(&model)?,
+                };
+                let arch = file.meta.architecture.as_str();
+                if arch == scoreflow::dd::ARCHITECTURE {
+                    // Upstream's planner always runs its N-step DDPM chain.
+                    if let Some(name) = [
+                        ("--sampler", sampler.is_some()),
+                        ("--steps", steps.is_some()),
+                    ]
+                    .into_iter()
+                    .find_map(|(n, given)| given.then_some(n))
+                    {
+                        return Err(scoreflow::Error::option(
+                            name,
+                            "is not used by a Decision Diffuser model, which always runs its \
+                             N-step DDPM chain: leave it out",
+                        ));
+                    }
+                    let dd = scoreflow::dd::DecisionDiffuser::from_file(gpu, &file)?;
+                    for (b, g) in settings() {
+                        let row =
+                            scoreflow::bench::bench_dd(&dd, &model, b, g, 1, min_iters, 1000, seconds)?;
+                        say!("{row}");
+                    }
+                    return Ok(());
+                }
+                if scoreflow::cd::ARCHITECTURES.contains(&arch) {
+                    let cd = scoreflow::cd::CleanDiffuser::from_file(gpu, &file)?;
+                    let solver = sampler
+                        .as_deref()
+                        .map(str::parse::<scoreflow::cd::sde::Solver>)
+                        .transpose()?;
+                    let run = scoreflow::bench::CdRun { solver, steps };
+                    for (b, g) in settings() {
+                        let mut row = scoreflow::bench::bench_cd(
+                            &cd, &model, b, g, run, 1, min_iters, 1000, seconds,
+                        )?;
+                        if profile {
+                            add_profile(&mut row, scoreflow::bench::profile_cd(&cd, b, g, run, 5)?);
+                        }
+                        say!("{row}");
+                    }
+                    return Ok(());
+                }
+                let m = Model::from_file(gpu, &file)?;
                 for (b, g) in settings() {
-                    let mut row = scoreflow::bench::bench_cd(
-                        &cd, &model, b, g, run, 1, min_iters, 1000, seconds,
-                    )?;
+                    let s = scoreflow::bench::BenchSetting {
+                        batch: b,
+                        guidance: g,
+                        sampler: sampler.clone().unwrap_or_else(|| "ddim".into()),
+                        steps: steps.unwrap_or(3),
+                    };
+                    let mut row = scoreflow::bench::bench(&m, &model, &s, 2, min_iters, 1000, seconds)?;
                     if profile {
-                        add_profile(&mut row, scoreflow::bench::profile_cd(&cd, b, g, run, 5)?);
+                        add_profile(&mut row, scoreflow::bench::profile(&m, &s, 5)?);
                     }
                     say!("{row}");
                 }
-                return Ok(());
-            }
-            let m = Model::from_file(gpu, &file)?;
-            for (b, g) in settings() {
-                let s = scoreflow::bench::BenchSetting {
-                    batch: b,
-                    guidance: g,
-                    sampler: sampler.clone().unwrap_or_else(|| "ddim".into()),
-                    steps: steps.unwrap_or(3),
-                };
-                let mut row = scoreflow::bench::bench(&m, &model, &s, 2, min_iters, 1000, seconds)?;
-                if profile {
-                    add_profile(&mut row, scoreflow::bench::profile(&m, &s, 5)?);
-                }
-                say!("{row}");
-            }
-            Ok(())
+                Ok(())
+            })()
+            .map_err(as_flags)
         }
         Command::Demo {
             model,
@@ -1061,31 +1065,27 @@ fn beso_options(model: &Model, args: &SamplingArgs) -> Result<scoreflow::engine:
     Ok(resolved)
 }
 
-/// The tensors a `sample` output holds (BESO, Decision Diffuser, CleanDiffuser).
-const OUTPUT_TENSORS: &[&str] = &["x0", "actions", "samples", "action"];
+/// The `__metadata__` key every `sample` output carries.
+const OUTPUT_MARK: &str = "scoreflow_output";
 
-/// An existing `--output` must be an earlier `sample` output (a safetensors
-/// file of result tensors only): never a model, an input set or other data.
+/// An existing `--output` must be an earlier `sample` output (marked so in
+/// its metadata): never a model, an input set or other data, even one whose
+/// tensors have our names.
 fn replaces_only_a_result(output: &Path) -> Result<()> {
     if !output.exists() {
         return Ok(());
     }
     let ours = std::fs::read(output).ok().is_some_and(|b| {
-        read_safetensors(output, &b).is_ok_and(|(tensors, meta)| {
-            !meta.contains_key("scoreflow")
-                && !tensors.is_empty()
-                && tensors.keys().all(|k| OUTPUT_TENSORS.contains(&k.as_str()))
-        })
+        read_safetensors(output, &b).is_ok_and(|(_, meta)| meta.contains_key(OUTPUT_MARK))
     });
     if ours {
         return Ok(());
     }
     Err(Error::Overwrite {
         path: output.to_path_buf(),
-        why: format!(
-            "it exists and is not an earlier sample output (a safetensors file holding only {})",
-            OUTPUT_TENSORS.join(", ")
-        ),
+        why: "it exists and is not an earlier sample output (those carry a \
+              `scoreflow_output` metadata entry)"
+            .into(),
     })
 }
 
@@ -1150,7 +1150,9 @@ fn refuse_options(args: &SamplingArgs, used: &[&str], why: &str) -> Result<()> {
 }
 
 fn write_outputs(output: &Path, result: &BTreeMap<String, Tensor>) -> Result<()> {
-    let bytes = safetensors_bytes(result, None)?;
+    // The marker that lets a later run replace this file (and no other).
+    let meta = HashMap::from([(OUTPUT_MARK.to_string(), "sample".to_string())]);
+    let bytes = safetensors_bytes(result, Some(meta))?;
     std::fs::write(output, bytes).map_err(|source| Error::Write {
         path: output.to_path_buf(),
         source,
@@ -1168,6 +1170,29 @@ fn parse_list<T: std::str::FromStr>(name: &str, s: &str) -> Result<Vec<T>> {
             })
         })
         .collect()
+}
+
+/// Whether `bytes` is an SVG picture: its first element, after an optional
+/// BOM, XML declaration, comments and doctype, is `<svg` (any XML file
+/// would pass a look at its first line).
+fn is_svg(bytes: &[u8]) -> bool {
+    let text = String::from_utf8_lossy(&bytes[..bytes.len().min(4096)]);
+    let mut rest = text.trim_start_matches('\u{feff}').trim_start();
+    loop {
+        let end = if rest.starts_with("<?") {
+            rest.find("?>").map(|i| i + 2)
+        } else if rest.starts_with("<!--") {
+            rest.find("-->").map(|i| i + 3)
+        } else if rest.starts_with("<!") {
+            rest.find('>').map(|i| i + 1)
+        } else {
+            return rest.starts_with("<svg");
+        };
+        match end {
+            Some(i) => rest = rest[i..].trim_start(),
+            None => return false,
+        }
+    }
 }
 
 /// `demo --svg`'s default, inside the checkout.
@@ -1215,11 +1240,7 @@ fn demo(
     }
     // An existing file is replaced only if it is a picture (an earlier demo's).
     if svg.exists() {
-        let picture = std::fs::read(svg).ok().is_some_and(|b| {
-            let head = String::from_utf8_lossy(&b[..b.len().min(256)]).to_string();
-            let head = head.trim_start();
-            head.starts_with("<svg") || head.starts_with("<?xml")
-        });
+        let picture = std::fs::read(svg).ok().is_some_and(|b| is_svg(&b));
         if !picture {
             return Err(Error::Overwrite {
                 path: svg.to_path_buf(),

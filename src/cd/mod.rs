@@ -707,12 +707,15 @@ impl CleanDiffuser {
         }
         let d = &file.meta.diffusion;
         d.sampler.parse::<Solver>()?;
-        if d.steps == 0 || d.steps > MAX_STEPS || !d.guidance.is_finite() {
+        // The defaults are checked as a call's values are.
+        if d.steps == 0 || d.steps > MAX_STEPS || !d.guidance.is_finite() || d.guidance.abs() > 1e3
+        {
             return Err(bad(format!(
-                "default steps {} (1 to {MAX_STEPS}) and guidance {} (finite)",
+                "default steps {} (1 to {MAX_STEPS}) and guidance {} (finite, within +-1000)",
                 d.steps, d.guidance
             )));
         }
+        StepSchedule::parse(&d.schedule).map_err(|e| bad(format!("default schedule: {e}")))?;
         file.check(&cfg.expected_tensors())?;
         Ok(cfg)
     }
@@ -1425,7 +1428,14 @@ impl CleanDiffuser {
         if !w.is_finite() || w.abs() > 1e3 {
             return Err(Error::option(
                 "w_cfg",
-                format!("{w}: expected a finite number within +-1000"),
+                format!(
+                    "{w}{}: expected a finite number within +-1000",
+                    if r.w_cfg.is_none() {
+                        " (the model file's default)"
+                    } else {
+                        ""
+                    }
+                ),
             ));
         }
         let step_schedule = match r.step_schedule {
