@@ -295,9 +295,12 @@ impl DecisionDiffuser {
         let cfg: DdConfig = serde_json::from_value(file.meta.config.clone())
             .map_err(|e| bad(format!("config of a {ARCHITECTURE} model: {e}")))?;
         cfg.validate().map_err(bad)?;
+        // Checked as a call's guidance is.
         let g = file.meta.diffusion.guidance;
-        if !g.is_finite() {
-            return Err(bad(format!("default guidance {g} must be finite")));
+        if !g.is_finite() || g.abs() > 1e3 {
+            return Err(bad(format!(
+                "default guidance {g}: expected a finite number within +-1000"
+            )));
         }
         file.check(&cfg.expected_tensors())?;
         Ok(cfg)
@@ -702,9 +705,14 @@ impl DecisionDiffuser {
         }
         let w = r.guidance.unwrap_or(self.meta.diffusion.guidance);
         if !w.is_finite() || w.abs() > 1e3 {
+            let default = if r.guidance.is_none() {
+                " (the model file's default)"
+            } else {
+                ""
+            };
             return Err(Error::option(
                 "guidance",
-                format!("{w}: expected a finite number within +-1000"),
+                format!("{w}{default}: expected a finite number within +-1000"),
             ));
         }
         // w = 1 is the conditional pass alone, w = 0 the unconditional one

@@ -803,8 +803,12 @@ pub fn check_model_file(file: &ModelFile) -> Result<()> {
         });
     }
     resolve_settings(d, &Settings::default())?;
-    if arch == "beso_gpt" {
-        model::beso_gpt::BesoGptConfig::checked(file)?;
-    }
+    let (obs_dim, action_dim) = if arch == "beso_gpt" {
+        let c = model::beso_gpt::BesoGptConfig::checked(file)?;
+        (c.obs_dim, c.action_dim)
+    } else {
+        (0, model::gmm::GmmConfig::checked(file)?.action_dim)
+    };
+    Normalizer::from_file(file, obs_dim, action_dim)?;
     Ok(())
 }

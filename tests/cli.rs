@@ -580,6 +580,23 @@ fn cli_protects_files_and_checks_bench_and_demo_options() {
             .args(["--guidance", "nan"]),
     );
     assert!(e.contains("`--guidance`"), "{e}");
+    // ...and only by a flag bench has: a bad default sigma_min is the
+    // option's own name (bench has no --sigma-min).
+    let (mut meta, tensors) =
+        scoreflow::convert::convert_beso(&fixtures().join("beso/tiny"), None).unwrap();
+    meta.diffusion.sigma_min = -1.0;
+    let bad_default = dir.join("bad_default.safetensors");
+    scoreflow::weights::write_model(&bad_default, &meta, &tensors).unwrap();
+    let e = run_err(
+        scoreflow()
+            .arg("bench")
+            .arg(&bad_default)
+            .args(["--seconds", "0"]),
+    );
+    assert!(
+        e.contains("`sigma_min`") && !e.contains("--sigma-min"),
+        "{e}"
+    );
     let e = run_err(scoreflow().args(["bench", "no_such_preset"]));
     assert!(e.contains("kitchen, block_push"), "{e}");
     // demo: the picture may not replace the model or a file that is not a
@@ -601,6 +618,14 @@ fn cli_protects_files_and_checks_bench_and_demo_options() {
     let e = run_err(&mut demo(&["--svg", pom.to_str().unwrap()]));
     assert!(e.contains("not an SVG"), "{e}");
     assert_eq!(std::fs::read_to_string(&pom).unwrap(), xml);
+    // An SVG with a doctype whose internal subset holds '>'s is a picture.
+    let dtd_svg = dir.join("dtd.svg");
+    std::fs::write(
+        &dtd_svg,
+        "<?xml version=\"1.0\"?>\n<!DOCTYPE svg [ <!ENTITY e \"x\"> ]>\n<svg></svg>",
+    )
+    .unwrap();
+    run_ok(&mut demo(&["--svg", dtd_svg.to_str().unwrap()]));
     // An earlier picture (BOM, declaration, comment first) is replaced.
     let old_svg = dir.join("old.svg");
     std::fs::write(
@@ -655,6 +680,9 @@ fn sample_replaces_only_an_earlier_output() {
     run_ok(&mut sample_cmd(&tiny, &input, &out, &[]));
     // A second run replaces its own earlier output...
     run_ok(&mut sample_cmd(&tiny, &input, &out, &["--seed", "3"]));
+    // A device holds nothing to lose.
+    #[cfg(unix)]
+    run_ok(&mut sample_cmd(&tiny, &input, Path::new("/dev/null"), &[]));
     // ...but not a note, another model or another run's inputs.
     let other_input = dir.join("in2.safetensors");
     std::fs::copy(&input, &other_input).unwrap();

@@ -391,7 +391,7 @@ fn run(cli: Cli) -> Result<()> {
                 }
                 Ok(())
             })()
-            .map_err(as_flags)
+            .map_err(as_bench_flags)
         }
         Command::Demo {
             model,
@@ -1072,7 +1072,8 @@ const OUTPUT_MARK: &str = "scoreflow_output";
 /// its metadata): never a model, an input set or other data, even one whose
 /// tensors have our names.
 fn replaces_only_a_result(output: &Path) -> Result<()> {
-    if !output.exists() {
+    // Devices and pipes (/dev/null, a FIFO) hold no data to lose.
+    if !std::fs::metadata(output).is_ok_and(|m| m.is_file()) {
         return Ok(());
     }
     let ours = std::fs::read(output).ok().is_some_and(|b| {
@@ -1107,6 +1108,18 @@ fn flag(option: &str) -> &'static str {
         "eta" => "--eta",
         "extra_steps" | "diffusion_x" => "--extra-steps",
         _ => "",
+    }
+}
+
+/// [`as_flags`] for `bench`, which has only these three of the flags.
+fn as_bench_flags(e: Error) -> Error {
+    match e {
+        Error::BadOption { ref name, .. }
+            if ["--sampler", "--steps", "--guidance"].contains(&flag(name)) =>
+        {
+            as_flags(e)
+        }
+        e => e,
     }
 }
 
@@ -1184,7 +1197,14 @@ fn is_svg(bytes: &[u8]) -> bool {
         } else if rest.starts_with("<!--") {
             rest.find("-->").map(|i| i + 3)
         } else if rest.starts_with("<!") {
-            rest.find('>').map(|i| i + 1)
+            // A doctype's internal subset [...] holds '>'s of its own.
+            let open = rest
+                .find('[')
+                .filter(|&i| rest.find('>').is_none_or(|j| i < j));
+            match open {
+                Some(i) => rest[i..].find("]>").map(|j| i + j + 2),
+                None => rest.find('>').map(|i| i + 1),
+            }
         } else {
             return rest.starts_with("<svg");
         };

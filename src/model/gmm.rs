@@ -43,8 +43,9 @@ impl GmmConfig {
     }
 }
 
-impl Gmm {
-    pub fn load(gpu: &Gpu, file: &ModelFile) -> Result<Self> {
+impl GmmConfig {
+    /// `file`'s config with every check loading makes before the device.
+    pub fn checked(file: &ModelFile) -> Result<GmmConfig> {
         let bad = |reason: String| Error::BadMetadata {
             path: file.path.clone(),
             reason,
@@ -65,6 +66,15 @@ impl Gmm {
                 problems: vec!["gmm.weights and gmm.stds must be positive".into()],
             });
         }
+        Ok(cfg)
+    }
+}
+
+impl Gmm {
+    pub fn load(gpu: &Gpu, file: &ModelFile) -> Result<Self> {
+        let cfg = GmmConfig::checked(file)?;
+        let w = &file.get("gmm.weights")?.data;
+        let s = &file.get("gmm.stds")?.data;
         let mix = [w.as_slice(), &file.get("gmm.means")?.data, s].concat();
         Ok(Gmm {
             bytes: mix.len() as u64 * 4,
