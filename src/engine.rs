@@ -162,24 +162,7 @@ impl Model {
                 reason: format!("{arch} is {what}"),
             });
         }
-        let d = &file.meta.diffusion;
-        let bad = |reason: String| Error::BadMetadata {
-            path: file.path.clone(),
-            reason,
-        };
-        if !(d.sigma_data > 0.0 && d.sigma_data.is_finite()) {
-            return Err(bad(format!(
-                "sigma_data must be positive, got {}",
-                d.sigma_data
-            )));
-        }
-        // Defaults must themselves be valid settings.
-        d.sampler
-            .parse::<Sampler>()
-            .map_err(|e| bad(format!("default sampler: {e}")))?;
-        d.schedule
-            .parse::<Schedule>()
-            .map_err(|e| bad(format!("default schedule: {e}")))?;
+        check_defaults(file)?;
         let net = model::load(&gpu, file)?;
         let dims = net.dims();
         let normalizer = Normalizer::from_file(file, dims.obs_dim, dims.action_dim)?;
@@ -772,6 +755,45 @@ pub fn resolve_settings(d: &crate::weights::DiffusionDefaults, s: &Settings) -> 
     })
 }
 
+/// What loading a BESO-family file checks of its sampling defaults: a
+/// positive sigma_data and a sampler and schedule that exist (the rest is
+/// checked per call, against the call's own settings).
+fn check_defaults(file: &ModelFile) -> Result<()> {
+    let d = &file.meta.diffusion;
+    let bad = |reason: String| Error::BadMetadata {
+        path: file.path.clone(),
+        reason,
+    };
+    if !(d.sigma_data > 0.0 && d.sigma_data.is_finite()) {
+        return Err(bad(format!(
+            "sigma_data must be positive, got {}",
+            d.sigma_data
+        )));
+    }
+    d.sampler
+        .parse::<Sampler>()
+        .map_err(|e| bad(format!("default sampler: {e}")))?;
+    d.schedule
+        .parse::<Schedule>()
+        .map_err(|e| bad(format!("default schedule: {e}")))?;
+    Ok(())
+}
+
+/// The error for a model file of architecture `found`, naming every one
+/// the engine runs (BESO's, Decision Diffuser's and CleanDiffuser's).
+pub fn unknown_architecture(found: &str) -> Error {
+    Error::UnknownArchitecture {
+        found: found.to_string(),
+        expected: [
+            model::ARCHITECTURES,
+            &[crate::dd::ARCHITECTURE],
+            crate::cd::ARCHITECTURES,
+        ]
+        .concat()
+        .join(", "),
+    }
+}
+
 /// Every check loading `file` makes that needs no device (its config, call
 /// defaults and tensors), for a file of any architecture; `scoreflow info`
 /// runs it, so a file that would not load or sample is reported there.
@@ -784,25 +806,10 @@ pub fn check_model_file(file: &ModelFile) -> Result<()> {
         return crate::cd::CleanDiffuser::check_file(file).map(|_| ());
     }
     if !model::ARCHITECTURES.contains(&arch) {
-        return Err(Error::UnknownArchitecture {
-            found: arch.to_string(),
-            expected: [
-                model::ARCHITECTURES,
-                &[crate::dd::ARCHITECTURE],
-                crate::cd::ARCHITECTURES,
-            ]
-            .concat()
-            .join(", "),
-        });
+        return Err(unknown_architecture(arch));
     }
-    let d = &file.meta.diffusion;
-    if !(d.sigma_data > 0.0 && d.sigma_data.is_finite()) {
-        return Err(Error::BadMetadata {
-            path: file.path.clone(),
-            reason: format!("sigma_data must be positive, got {}", d.sigma_data),
-        });
-    }
-    resolve_settings(d, &Settings::default())?;
+    check_defaults(file)?;
+    resolve_settings(&file.meta.diffusion, &Settings::default())?;
     let (obs_dim, action_dim) = if arch == "beso_gpt" {
         let c = model::beso_gpt::BesoGptConfig::checked(file)?;
         (c.obs_dim, c.action_dim)

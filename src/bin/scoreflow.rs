@@ -544,16 +544,7 @@ fn sample(model_path: &Path, input: &Path, output: &Path, args: &SamplingArgs) -
     }
     let arch = file.meta.architecture.as_str();
     if !scoreflow::model::ARCHITECTURES.contains(&arch) {
-        return Err(Error::UnknownArchitecture {
-            found: arch.to_string(),
-            expected: [
-                scoreflow::model::ARCHITECTURES,
-                &[scoreflow::dd::ARCHITECTURE],
-                scoreflow::cd::ARCHITECTURES,
-            ]
-            .concat()
-            .join(", "),
-        });
+        return Err(scoreflow::engine::unknown_architecture(arch));
     }
     refuse_temperature(args)?;
     let tensors = read_inputs(input)?;
@@ -757,18 +748,15 @@ fn sample_cd(
         ],
         " of a CleanDiffuser model",
     )?;
+    let gpu = Gpu::new()?;
+    let cd = scoreflow::cd::CleanDiffuser::from_file(gpu, file)?;
     // [n, cond], or [n, To, obs] frames (ChiUNet1d, PearceMlp): n leads.
     // The model's config decides whether `condition` is needed: a
     // backbone with no condition net takes its n from the noise or prior.
-    let cfg: scoreflow::cd::CdConfig =
-        serde_json::from_value(file.meta.config.clone()).map_err(|e| Error::BadMetadata {
-            path: file.path.clone(),
-            reason: format!("config: {e}"),
-        })?;
     let empty;
     let cond = match tensors.get("condition") {
         Some(c) => c,
-        None if cfg.backbone.cond_dim() == 0 => {
+        None if cd.cfg.backbone.cond_dim() == 0 => {
             let n = ["init_noise", "prior"]
                 .iter()
                 .find_map(|k| tensors.get(*k).and_then(|t| t.shape.first().copied()))
@@ -809,8 +797,6 @@ fn sample_cd(
         .as_deref()
         .map(scoreflow::cd::sde::StepSchedule::parse)
         .transpose()?;
-    let gpu = Gpu::new()?;
-    let cd = scoreflow::cd::CleanDiffuser::from_file(gpu, file)?;
     // Upstream's legacy DDPM runs all T levels whatever the step count, and
     // its legacy EDM has no step schedule or Diffusion-X.
     let legacy = match cd.cfg.diffusion.class {
@@ -1010,21 +996,26 @@ fn refuse_overwrite(output: &Path, inputs: &[&Path]) -> Result<()> {
     }
 }
 
+/// An existing `output` is replaced only if `ours` finds its bytes an
+/// earlier output of this kind; else the error says it `is_not` one.
+fn replaces_only(output: &Path, ours: impl Fn(&[u8]) -> bool, is_not: &str) -> Result<()> {
+    if output.exists() && !std::fs::read(output).is_ok_and(|b| ours(&b)) {
+        return Err(Error::Overwrite {
+            path: output.to_path_buf(),
+            why: format!("it exists and is not {is_not}"),
+        });
+    }
+    Ok(())
+}
+
 /// An existing `output` must be an earlier scoreflow model file (`what`
 /// guesses what else it may be): `-o` never replaces other data.
 fn replaces_only_a_model(output: &Path, what: &str) -> Result<()> {
-    if output.exists() {
-        let ours = std::fs::read(output).ok().is_some_and(|b| {
-            scoreflow::weights::ModelFile::from_bytes(output.to_path_buf(), &b).is_ok()
-        });
-        if !ours {
-            return Err(Error::Overwrite {
-                path: output.to_path_buf(),
-                why: format!("it exists and is not a scoreflow model file ({what})"),
-            });
-        }
-    }
-    Ok(())
+    replaces_only(
+        output,
+        |b| scoreflow::weights::ModelFile::from_bytes(output.to_path_buf(), b).is_ok(),
+        &format!("a scoreflow model file ({what})"),
+    )
 }
 
 /// BESO's samplers start from sigma_max noise: CleanDiffuser's
@@ -1076,18 +1067,11 @@ fn replaces_only_a_result(output: &Path) -> Result<()> {
     if !std::fs::metadata(output).is_ok_and(|m| m.is_file()) {
         return Ok(());
     }
-    let ours = std::fs::read(output).ok().is_some_and(|b| {
-        read_safetensors(output, &b).is_ok_and(|(_, meta)| meta.contains_key(OUTPUT_MARK))
-    });
-    if ours {
-        return Ok(());
-    }
-    Err(Error::Overwrite {
-        path: output.to_path_buf(),
-        why: "it exists and is not an earlier sample output (those carry a \
-              `scoreflow_output` metadata entry)"
-            .into(),
-    })
+    replaces_only(
+        output,
+        |b| read_safetensors(output, b).is_ok_and(|(_, meta)| meta.contains_key(OUTPUT_MARK)),
+        "an earlier sample output (those carry a `scoreflow_output` metadata entry)",
+    )
 }
 
 /// The CLI flag of a library option name.
@@ -1259,15 +1243,7 @@ fn demo(
         }
     }
     // An existing file is replaced only if it is a picture (an earlier demo's).
-    if svg.exists() {
-        let picture = std::fs::read(svg).ok().is_some_and(|b| is_svg(&b));
-        if !picture {
-            return Err(Error::Overwrite {
-                path: svg.to_path_buf(),
-                why: "it exists and is not an SVG picture".into(),
-            });
-        }
-    }
+    replaces_only(svg, is_svg, "an SVG picture")?;
     let gpu = Gpu::new()?;
     let adapter = gpu.adapter.to_string();
     let m = std::sync::Arc::new(Model::open(gpu, model)?);
