@@ -255,6 +255,16 @@ fn model_json_fix_mask_applies_to_every_call() {
 
 #[test]
 fn bad_model_json_fix_masks_are_named() {
+    // The converter's message for the edited folder `dir`.
+    let convert_fails = |dir: &std::path::Path| {
+        run_err(
+            scoreflow()
+                .args(["convert", "cleandiffuser"])
+                .arg(dir)
+                .arg("-o")
+                .arg(dir.join("m.safetensors")),
+        )
+    };
     for (tag, edit, want) in [
         (
             "rows",
@@ -275,13 +285,7 @@ fn bad_model_json_fix_masks_are_named() {
         let dir = edited_folder("dd_small", &format!("bad-{tag}"), |mj| {
             mj["fix_mask"] = edit.clone();
         });
-        let msg = run_err(
-            scoreflow()
-                .args(["convert", "cleandiffuser"])
-                .arg(&dir)
-                .arg("-o")
-                .arg(dir.join("m.safetensors")),
-        );
+        let msg = convert_fails(&dir);
         assert!(msg.contains(want), "{tag}: {msg}");
     }
     // A transposed kwarg mask (40 values, the wrong shape).
@@ -289,23 +293,11 @@ fn bad_model_json_fix_masks_are_named() {
         mj.as_object_mut().unwrap().remove("fix_mask");
         mj["diffusion"]["kwargs"]["fix_mask"] = serde_json::json!(vec![vec![0.0; 8]; 5]);
     });
-    let msg = run_err(
-        scoreflow()
-            .args(["convert", "cleandiffuser"])
-            .arg(&dir)
-            .arg("-o")
-            .arg(dir.join("m.safetensors")),
-    );
+    let msg = convert_fails(&dir);
     assert!(msg.contains("shape [5, 8]"), "{msg}");
     let dir = edited_folder("dd_small", "bad-both", |mj| {
         mj["diffusion"]["kwargs"]["fix_mask"] = serde_json::json!(1.0);
     });
-    let msg = run_err(
-        scoreflow()
-            .args(["convert", "cleandiffuser"])
-            .arg(&dir)
-            .arg("-o")
-            .arg(dir.join("m.safetensors")),
-    );
+    let msg = convert_fails(&dir);
     assert!(msg.contains("give one"), "{msg}");
 }
