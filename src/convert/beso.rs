@@ -11,10 +11,12 @@
 //! Names: `obs_mean`, `obs_std` (S values), `action_mean`, `action_std`,
 //! `action_min`, `action_max` (A values), optionally prefixed `normalizer.`;
 //! safetensors tensors may have any shape with that many elements. A file
-//! gives exactly what the config's scaler reads (without `scale_data`, only
-//! the clip bounds `action_min`/`action_max`), with values upstream's scaler
-//! could have computed from data (std >= 0 and not all 0, min <= max, and
-//! min < max for the minmax scaler); every problem is reported at once.
+//! gives what the config's scaler reads (without `scale_data`, the clip
+//! bounds `action_min`/`action_max`); the statistics it does not read are
+//! accepted and dropped, as upstream's Scaler always holds all six. Values
+//! must be ones upstream's scaler could have computed from data (std >= 0
+//! and not all 0, min <= max, and min < max for the minmax scaler); every
+//! problem is reported at once.
 
 use super::hydra::HydraConfig;
 use super::pickle::read_state_dict;
@@ -828,7 +830,7 @@ fn at_indices(name: &str, bad: &[usize], what: impl Fn(usize) -> String) -> Opti
     Some(format!("`{name}`[{first}] {}{more}", what(first)))
 }
 
-/// What upstream's scaler could not have produced, or would not read.
+/// What upstream's scaler could not have produced, or needs and lacks.
 fn check_stats(stats: &BTreeMap<String, Vec<f32>>, kind: &str, kind_from: &str) -> Vec<String> {
     let mut p = Vec::new();
     let reads = scaler_reads(kind);
