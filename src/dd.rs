@@ -57,6 +57,9 @@ pub struct DdConfig {
     /// The returns value upstream's evaluation conditions on (`test_ret`).
     #[serde(default = "default_returns")]
     pub test_ret: f32,
+    /// TemporalUnet's `kernel_size` (files from before it was read: 5).
+    #[serde(default = "crate::model::temporal_unet::default_kernel")]
+    pub kernel_size: usize,
 }
 
 fn default_returns() -> f32 {
@@ -70,6 +73,7 @@ impl DdConfig {
             horizon: self.horizon,
             dim: self.dim,
             dim_mults: self.dim_mults.clone(),
+            kernel_size: self.kernel_size,
         }
     }
 

@@ -182,6 +182,7 @@ fn bad_configs_are_typed_errors() {
         horizon: 8,
         dim: 12,
         dim_mults: vec![1, 2],
+        kernel_size: 5,
     };
     assert!(cfg.validate().unwrap_err().contains("8 GroupNorm groups"));
     // A horizon in config.json that disagrees with the loss weights.
@@ -577,4 +578,171 @@ fn returns_far_beyond_normalised_ones_are_refused() {
             other.map(|o| o.samples.len())
         ),
     }
+}
+
+/// `kernel_size` 3 and 7 (upstream's TemporalUnet argument, final_conv's
+/// Conv1dBlock included): Conv1d(k, padding k // 2) equals Conv1d(k + 2,
+/// padding k // 2 + 1) with a zero tap at each end, so a kernel-3 model's
+/// noise prediction must equal that of its taps zero-padded into the
+/// kernel-5 model (checked against upstream in dd_parity), and the kernel-5
+/// model's that of its taps padded into a kernel-7 one.
+#[test]
+fn kernel_sizes_3_and_7_match_the_zero_padded_kernel_5_model() {
+    let (meta5, t5) = converted("tiny");
+    let cfg5: scoreflow::dd::DdConfig = serde_json::from_value(meta5.config.clone()).unwrap();
+    assert_eq!(cfg5.kernel_size, 5);
+    // Every Conv1dBlock's conv: [co, ci, k] tensors named `*.block.0.weight`.
+    let is_block_conv =
+        |name: &str, t: &Tensor| name.ends_with(".block.0.weight") && t.shape.len() == 3;
+    let retap =
+        |tensors: &BTreeMap<String, Tensor>, k_to: usize, map: &dyn Fn(&[f32]) -> Vec<f32>| {
+            let mut out = tensors.clone();
+            for (name, t) in out.iter_mut().filter(|(n, t)| is_block_conv(n, t)) {
+                let k = t.shape[2];
+                t.data = t.data.chunks(k).flat_map(map).collect();
+                t.shape[2] = k_to;
+                assert_eq!(t.data.len(), t.shape.iter().product::<usize>(), "{name}");
+            }
+            out
+        };
+    let with_kernel = |k: usize| {
+        let mut m = meta5.clone();
+        m.config["kernel_size"] = k.into();
+        m
+    };
+    let pad = |taps: &[f32]| {
+        let mut v = vec![0.0];
+        v.extend_from_slice(taps);
+        v.push(0.0);
+        v
+    };
+    // The kernel-3 model takes the middle taps of the kernel-5 weights.
+    let t3 = retap(&t5, 3, &|taps: &[f32]| taps[1..4].to_vec());
+    let t5_from_3 = retap(&t3, 5, &pad);
+    let t7 = retap(&t5, 7, &pad);
+
+    let (b, h, o) = (3, cfg5.horizon, cfg5.obs_dim);
+    // A fixed spread of values in [-1.5, 1.5).
+    let x: Vec<f32> = (0..b * h * o)
+        .map(|i| ((i * 37 + 11) % 101) as f32 / 101.0 * 3.0 - 1.5)
+        .collect();
+    let t = [0, 7, cfg5.n_timesteps - 1];
+    let returns = [0.9, -0.3, 2.0];
+    let eps = |meta: &ModelMeta, tensors: &BTreeMap<String, Tensor>| {
+        let m = load(meta, tensors).unwrap();
+        let e = m.eps(&x, &t, &returns).unwrap();
+        (e.eps_cond, e.eps_uncond)
+    };
+    for (what, (a, b)) in [
+        (
+            "kernel 3 against kernel 5 padded",
+            (eps(&with_kernel(3), &t3), eps(&meta5, &t5_from_3)),
+        ),
+        (
+            "kernel 7 padded against kernel 5",
+            (eps(&with_kernel(7), &t7), eps(&meta5, &t5)),
+        ),
+    ] {
+        for (half, (p, q)) in [("cond", (&a.0, &b.0)), ("uncond", (&a.1, &b.1))] {
+            let err = max_abs_diff(p, q);
+            assert!(err < 1e-5, "{what}, {half}: max |diff| {err}");
+            // The padded taps change nothing only if the ends are really zero:
+            // a model with its taps dropped differs.
+            assert!(
+                p.iter().any(|v| v.abs() > 1e-3),
+                "{what}: eps all near zero"
+            );
+        }
+    }
+    // The kernel-3 model is a different network from the kernel-5 one.
+    let (e3, _) = eps(&with_kernel(3), &t3);
+    let (e5, _) = eps(&meta5, &t5);
+    assert!(max_abs_diff(&e3, &e5) > 1e-3);
+}
+
+/// convert reads `kernel_size` from the tensors, refuses config.json
+/// sections that disagree (rather than picking one), and refuses a guidance
+/// the loader would refuse, naming its key.
+#[test]
+fn convert_reads_the_kernel_size_and_refuses_contradictions() {
+    let (_, t5) = converted("tiny");
+    let mut t3 = t5.clone();
+    for (_, t) in t3
+        .iter_mut()
+        .filter(|(n, t)| n.ends_with(".block.0.weight") && t.shape.len() == 3)
+    {
+        t.data = t
+            .data
+            .chunks(5)
+            .flat_map(|taps| taps[1..4].to_vec())
+            .collect();
+        t.shape[2] = 3;
+    }
+    let dir = scratch("dd-kernel3");
+    std::fs::write(
+        dir.join("state_dict.safetensors"),
+        scoreflow::weights::safetensors_bytes(&t3, None).unwrap(),
+    )
+    .unwrap();
+    let convert = |config: &str| {
+        std::fs::write(dir.join("config.json"), config).unwrap();
+        scoreflow::convert::convert_dd(&dir, &Default::default())
+    };
+    let reason = |r: scoreflow::Result<(ModelMeta, BTreeMap<String, Tensor>)>| match r {
+        Err(Error::Checkpoint { reason, .. }) => reason,
+        Err(e) => panic!("expected a checkpoint error, got {e}"),
+        Ok(_) => panic!("converted"),
+    };
+    let (meta, _) = convert(r#"{"Config": {"kernel_size": 3}}"#).unwrap();
+    let cfg: scoreflow::dd::DdConfig = serde_json::from_value(meta.config).unwrap();
+    assert_eq!((cfg.kernel_size, cfg.horizon), (3, 12));
+    let r = reason(convert(r#"{"Config": {"kernel_size": 5}}"#));
+    assert!(
+        r.contains("kernel_size is 5 in config.json but 3 in the tensors"),
+        "{r}"
+    );
+    let r = reason(convert(
+        r#"{"model_kwargs_eval": {"horizon": 12}, "diffusion_kwargs_eval": {"horizon": 24}}"#,
+    ));
+    assert_has(
+        &r,
+        &[
+            "`model_kwargs_eval.horizon` is 12 but `diffusion_kwargs_eval.horizon` is 24",
+            "agree",
+        ],
+    );
+    let r = reason(convert(
+        r#"{"diffusion_kwargs_eval": {"condition_guidance_w": 3.0}, "Config": {"condition_guidance_w": 1.2}}"#,
+    ));
+    assert!(r.contains("condition_guidance_w` is 3.0 but"), "{r}");
+    let r = reason(convert(r#"{"Config": {"condition_guidance_w": 1001}}"#));
+    assert_has(
+        &r,
+        &["guidance 1001", "`Config.condition_guidance_w`", "+-1000"],
+    );
+    // A training-section guidance is read when no other is given.
+    let (meta, _) =
+        convert(r#"{"diffusion_kwargs_train": {"condition_guidance_w": 1.7}}"#).unwrap();
+    assert_eq!(meta.diffusion.guidance, 1.7);
+    // Upstream's final_conv takes dim channels.
+    let cfg = scoreflow::model::temporal_unet::TemporalUnetConfig {
+        obs_dim: 3,
+        horizon: 8,
+        dim: 8,
+        dim_mults: vec![2, 1],
+        kernel_size: 5,
+    };
+    assert!(cfg
+        .validate()
+        .unwrap_err()
+        .contains("the first multiplier must be 1"));
+    let cfg = scoreflow::model::temporal_unet::TemporalUnetConfig {
+        dim_mults: vec![1, 2],
+        kernel_size: 4,
+        ..cfg
+    };
+    assert!(cfg
+        .validate()
+        .unwrap_err()
+        .contains("kernel_size 4: expected an odd size"));
 }

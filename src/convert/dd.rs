@@ -5,7 +5,7 @@
 //! `Trainer.save()` writes: `{'step', 'model', 'ema'}`; evaluation uses
 //! `'ema'`, and so does this), or a flat `state_dict.safetensors` of
 //! `ckpt['ema']`, or either file itself. The network shape is inferred from
-//! the tensor shapes. The horizon, guidance w and test return are not in the
+//! the tensor shapes (`kernel_size` too). The horizon, guidance w and test return are not in the
 //! checkpoint (docs/decision-diffuser.md §5): they come from an optional
 //! `config.json` beside it (the fixtures' format: `model_kwargs_eval`,
 //! `diffusion_kwargs_eval`, `Config`), else the horizon from the training
@@ -87,20 +87,43 @@ pub fn read_dd_state_dict(path: &Path) -> Result<BTreeMap<String, Tensor>> {
 }
 
 /// First of `keys` (paths like `a.b`) present (and not null) in `v`, with
-/// the key it was found under.
-fn lookup<'v, 'k>(v: &'v Value, keys: &[&'k str]) -> Option<(&'k str, &'v Value)> {
-    keys.iter().find_map(|k| {
+/// the key it was found under. Every other present key must hold the same
+/// value: which section wins is not upstream's to say, so two that
+/// disagree are an error naming both.
+fn lookup<'v, 'k>(
+    v: &'v Value,
+    path: &Path,
+    keys: &[&'k str],
+) -> Result<Option<(&'k str, &'v Value)>> {
+    let mut present = keys.iter().filter_map(|k| {
         k.split('.')
             .try_fold(v, |v, part| v.get(part))
             .filter(|x| !x.is_null())
             .map(|x| (*k, x))
-    })
+    });
+    let Some(first) = present.next() else {
+        return Ok(None);
+    };
+    let same = |a: &Value, b: &Value| match (a.as_f64(), b.as_f64()) {
+        (Some(x), Some(y)) => x == y,
+        _ => a == b,
+    };
+    if let Some((k, x)) = present.find(|(_, x)| !same(first.1, x)) {
+        return Err(fail(
+            path,
+            format!(
+                "`{}` is {} but `{k}` is {x}: expected them to agree",
+                first.0, first.1
+            ),
+        ));
+    }
+    Ok(Some(first))
 }
 
 /// config.json's value for the first of `keys` present, as a non-negative
 /// integer; a present value of another type is an error naming it.
 fn config_usize(config: Option<&Value>, path: &Path, keys: &[&str]) -> Result<Option<usize>> {
-    match config.and_then(|c| lookup(c, keys)) {
+    match config.map(|c| lookup(c, path, keys)).transpose()?.flatten() {
         None => Ok(None),
         Some((k, v)) => v.as_u64().map(|x| Some(x as usize)).ok_or_else(|| {
             fail(
@@ -113,7 +136,7 @@ fn config_usize(config: Option<&Value>, path: &Path, keys: &[&str]) -> Result<Op
 
 /// Like [`config_usize`], for a number.
 fn config_f32(config: Option<&Value>, path: &Path, keys: &[&str]) -> Result<Option<f32>> {
-    match config.and_then(|c| lookup(c, keys)) {
+    match config.map(|c| lookup(c, path, keys)).transpose()?.flatten() {
         None => Ok(None),
         Some((k, v)) => v
             .as_f64()
@@ -128,7 +151,7 @@ fn config_bool(
     path: &Path,
     keys: &[&str],
 ) -> Result<Option<(String, bool)>> {
-    match config.and_then(|c| lookup(c, keys)) {
+    match config.map(|c| lookup(c, path, keys)).transpose()?.flatten() {
         None => Ok(None),
         Some((k, v)) => v
             .as_bool()
@@ -190,6 +213,12 @@ pub fn convert_dd(
     let betas = shape("betas")?;
     dim_of("betas", &betas, 1)?;
     let n_timesteps = betas[0];
+    let first_conv = "model.downs.0.0.blocks.0.block.0.weight";
+    let kernel_size = match tensors.get(first_conv).map(|t| t.shape.as_slice()) {
+        Some(&[_, _, k]) => k,
+        // Named by the shape check below.
+        _ => crate::model::temporal_unet::KERNEL,
+    };
     let mut dim_mults = Vec::new();
     while let Some(t) = tensors.get(&format!(
         "model.downs.{}.0.blocks.0.block.0.weight",
@@ -339,7 +368,7 @@ pub fn convert_dd(
             inv_hidden,
         ),
         // TemporalUnet's channels are the states (actions live in the
-        // inverse dynamics), and its convolutions are 5 wide.
+        // inverse dynamics).
         (
             "transition_dim",
             &[
@@ -355,7 +384,7 @@ pub fn convert_dd(
                 "model_kwargs_train.kernel_size",
                 "Config.kernel_size",
             ][..],
-            crate::model::temporal_unet::KERNEL,
+            kernel_size,
         ),
         (
             "n_timesteps",
@@ -374,9 +403,15 @@ pub fn convert_dd(
             }
         }
     }
-    if let Some((key, m)) = config
-        .as_ref()
-        .and_then(|c| lookup(c, &["model_kwargs_eval.dim_mults", "Config.dim_mults"]))
+    let dim_mults_keys = [
+        "model_kwargs_eval.dim_mults",
+        "model_kwargs_train.dim_mults",
+        "Config.dim_mults",
+    ];
+    if let Some((key, m)) = (config.as_ref())
+        .map(|c| lookup(c, &config_path, &dim_mults_keys))
+        .transpose()?
+        .flatten()
     {
         let listed: Vec<usize> = m
             .as_array()
@@ -403,6 +438,8 @@ pub fn convert_dd(
     const HORIZON_KEYS: &[&str] = &[
         "model_kwargs_eval.horizon",
         "diffusion_kwargs_eval.horizon",
+        "model_kwargs_train.horizon",
+        "diffusion_kwargs_train.horizon",
         "Config.horizon",
     ];
     let cfg_h = cfg_usize(HORIZON_KEYS)?;
@@ -447,11 +484,13 @@ pub fn convert_dd(
         ));
     }
     // Typed even when overridden: a malformed config.json is reported.
-    let cfg_guidance = cfg_f32(&[
+    const GUIDANCE_KEYS: &[&str] = &[
         "diffusion_kwargs_eval.condition_guidance_w",
+        "diffusion_kwargs_train.condition_guidance_w",
         "condition_guidance_w",
         "Config.condition_guidance_w",
-    ])?;
+    ];
+    let cfg_guidance = cfg_f32(GUIDANCE_KEYS)?;
     let cfg_test_ret = cfg_f32(&["test_ret", "Config.test_ret"])?;
     let guidance = overrides
         .guidance
@@ -470,10 +509,23 @@ pub fn convert_dd(
         inv_hidden,
         n_timesteps,
         test_ret,
+        kernel_size,
     };
     cfg.validate().map_err(|e| fail(&ckpt, e))?;
-    if !guidance.is_finite() {
-        return Err(fail(&ckpt, format!("guidance {guidance} must be finite")));
+    // As the loader and every call check it, named by where it came from.
+    if !(guidance.is_finite() && guidance.abs() <= 1e3) {
+        let source = if overrides.guidance.is_some() {
+            "the guidance override".to_string()
+        } else {
+            let key = (config.as_ref())
+                .and_then(|c| lookup(c, &config_path, GUIDANCE_KEYS).ok().flatten())
+                .map_or("condition_guidance_w", |(k, _)| k);
+            format!("`{key}` in {}", config_path.display())
+        };
+        return Err(fail(
+            &ckpt,
+            format!("guidance {guidance} ({source}): expected a finite number within +-1000"),
+        ));
     }
     // The training-only mask buffer of a different horizon would be flagged;
     // every other tensor must be what the architecture expects.

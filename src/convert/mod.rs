@@ -60,5 +60,17 @@ pub fn convert_main(
             })
         }
     };
-    crate::weights::write_model(output, &meta, &tensors)
+    // What `info` and the loaders check, so no file is written that they
+    // would then refuse.
+    let file = crate::weights::ModelFile {
+        path: output.to_path_buf(),
+        meta,
+        tensors: tensors.into_iter().collect(),
+    };
+    crate::engine::check_model_file(&file).map_err(|e| Error::Checkpoint {
+        path: dir.to_path_buf(),
+        reason: format!("the converted model would not load: {e}"),
+    })?;
+    let tensors = file.tensors.into_iter().collect();
+    crate::weights::write_model(output, &file.meta, &tensors)
 }

@@ -4,7 +4,7 @@
 //! one doubled batch.
 //!
 //! The convolutional trunk is [`crate::model::unet1d`] (Janner naming, 8
-//! GroupNorm groups, kernel 5, the blocks' `Linear(Mish(e))` time biases
+//! GroupNorm groups, the blocks' `Linear(Mish(e))` time biases
 //! added after the first GroupNorm). The sinusoid and the time and returns
 //! MLPs run on the host in f64 (they depend only on t and on the returns
 //! value): the time MLP is tabulated for every t at load.
@@ -17,7 +17,7 @@ use crate::{Error, Result};
 use serde::{Deserialize, Serialize};
 
 /// The network's shape: what `TemporalUnet(horizon, transition_dim,
-/// dim, dim_mults)` was built with (returns_condition on, kernel size 5,
+/// dim, dim_mults, kernel_size)` was built with (returns_condition on,
 /// GroupNorm with 8 groups, Mish: upstream's fixed choices).
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
@@ -28,11 +28,18 @@ pub struct TemporalUnetConfig {
     pub horizon: usize,
     pub dim: usize,
     pub dim_mults: Vec<usize>,
+    /// Width of every `Conv1dBlock`, final_conv's included (upstream default 5).
+    #[serde(default = "default_kernel")]
+    pub kernel_size: usize,
+}
+
+pub fn default_kernel() -> usize {
+    KERNEL
 }
 
 /// GroupNorm groups in every `Conv1dBlock` (upstream `n_groups=8`).
 pub const GROUPS: usize = 8;
-/// Kernel size of every `Conv1dBlock` (upstream `kernel_size=5`).
+/// Upstream's default `kernel_size`.
 pub const KERNEL: usize = 5;
 
 impl TemporalUnetConfig {
@@ -75,6 +82,22 @@ impl TemporalUnetConfig {
                 self.dim
             ));
         }
+        // final_conv is Conv1dBlock(dim, dim): the last up block (or, with one
+        // level, the mid blocks) must give dim channels.
+        if self.dim_mults.first().is_some_and(|&m| m != 1) {
+            bad.push(format!(
+                "dim_mults {:?}: the first multiplier must be 1 (upstream's final_conv takes \
+                 dim channels)",
+                self.dim_mults
+            ));
+        }
+        let k = self.kernel_size;
+        if k.is_multiple_of(2) || k > super::unet1d::MAX_KERNEL {
+            bad.push(format!(
+                "kernel_size {k}: expected an odd size up to {} (padding k // 2 keeps the length)",
+                super::unet1d::MAX_KERNEL
+            ));
+        }
         for w in self.widths().iter().skip(1) {
             if w % GROUPS != 0 {
                 bad.push(format!(
@@ -108,8 +131,8 @@ impl TemporalUnetConfig {
             naming: Naming::Janner,
             widths: self.widths(),
             horizon: self.horizon,
-            kernel: KERNEL,
-            final_kernel: KERNEL,
+            kernel: self.kernel_size,
+            final_kernel: self.kernel_size,
             cond_in: 2 * self.dim,
             gather: Some((self.dim, self.dim)),
             film: false,
