@@ -647,7 +647,15 @@ impl DecisionDiffuser {
                 ),
             ));
         }
-        finite("returns", returns)?;
+        if let Some(i) = returns.iter().position(|r| !r.is_finite()) {
+            return Err(Error::input(
+                "returns",
+                format!(
+                    "value at flat index {i} is {}: expected finite numbers",
+                    returns[i]
+                ),
+            ));
+        }
         // Upstream's returns are normalised (test_ret 0.9); far beyond that
         // the returns MLP and GroupNorm lose float32 precision (upstream
         // itself gives NaN near 1e20), so such a return would be garbage.

@@ -93,15 +93,21 @@ pub fn finite_output(what: &str, v: &[f32]) -> Result<()> {
     }
 }
 
-/// `Ok` when every value of input `name` is finite, else an error naming
-/// the first that is not.
+/// Largest magnitude an input value may have. Inputs are model-space
+/// (normalised) values and noise; near 1e19 float32 squares overflow inside
+/// the networks' norms, and the output stops depending on the input.
+pub const MAX_INPUT: f32 = 1e8;
+
+/// `Ok` when every value of input `name` is finite and within
+/// [`MAX_INPUT`], else an error naming the first that is not.
 pub fn finite(name: &str, v: &[f32]) -> Result<()> {
-    match v.iter().position(|x| !x.is_finite()) {
+    match v.iter().position(|x| !x.is_finite() || x.abs() > MAX_INPUT) {
         None => Ok(()),
         Some(i) => Err(Error::input(
             name,
             format!(
-                "value at flat index {i} is {}: expected finite numbers",
+                "value at flat index {i} is {}: expected finite numbers within +-{MAX_INPUT:e} \
+                 (model-space values; far larger ones overflow float32 inside the network)",
                 v[i]
             ),
         )),

@@ -209,6 +209,15 @@ impl Policy {
                 "is 0: expected at least one environment",
             ));
         }
+        // The policy keeps an observation history per environment; a model
+        // that takes no observations has nothing to keep (sample it directly).
+        if model.dims().obs_dim == 0 {
+            return Err(Error::input(
+                "model",
+                "takes no observations (obs_dim 0): a Policy conditions on each environment's \
+                 observation history; sample an unconditional model with Model::sample",
+            ));
+        }
         // Bad settings fail here, not at the first step.
         model.resolve(&settings)?;
         let noise = NoiseStream::new(settings.seed);

@@ -229,6 +229,15 @@ impl ModelFile {
             ));
         }
         for (name, t) in &self.tensors {
+            // A file's tensors always agree; one built in memory may not.
+            let count = t.shape.iter().try_fold(1usize, |a, &d| a.checked_mul(d));
+            if count != Some(t.data.len()) {
+                problems.push(format!(
+                    "tensor `{name}` has shape {:?} but {} values",
+                    t.shape,
+                    t.data.len()
+                ));
+            }
             if let Some(i) = t.data.iter().position(|v| !v.is_finite()) {
                 problems.push(format!(
                     "tensor `{name}` has a non-finite value at flat index {i}"
@@ -372,16 +381,21 @@ pub fn safetensors_bytes(
             )
         })
         .collect();
-    let views: Vec<(String, safetensors::tensor::TensorView)> = raw
+    let views = raw
         .iter()
         .map(|(k, b, s)| {
-            (
-                k.clone(),
-                safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), b)
-                    .expect("shape matches data"),
-            )
+            safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), b)
+                .map(|v| (k.clone(), v))
+                .map_err(|_| Error::BadFile {
+                    path: PathBuf::from("<memory>"),
+                    reason: format!(
+                        "tensor `{k}` has shape {s:?} but {} values: expected the product \
+                         of its shape",
+                        b.len() / 4
+                    ),
+                })
         })
-        .collect();
+        .collect::<Result<Vec<_>>>()?;
     safetensors::serialize(views, metadata).map_err(|e| Error::BadFile {
         path: PathBuf::from("<memory>"),
         reason: e.to_string(),

@@ -55,14 +55,128 @@ fn network_times_out_of_range_are_bad_inputs() {
     for f in [f32::NAN, f32::INFINITY] {
         bad_input(dit.predict_at(&x, NetTime::Float(f), None), "t");
     }
-    // Inputs that overflow the network give NonFinite, not Ok(NaN).
+    // Inputs that would overflow float32 inside the network are refused,
+    // not answered with an output that no longer depends on them.
     let huge = vec![1e30f32; per];
-    match dit.predict_at(&huge, NetTime::Float(0.5), None) {
-        Err(Error::NonFinite { .. }) | Ok(_) => {}
-        Err(e) => panic!("{e}"),
+    let why = bad_input(dit.predict_at(&huge, NetTime::Float(0.5), None), "x");
+    assert!(why.contains("within +-1e8"), "{why}");
+    let p = dit.predict_at(&vec![1e7f32; per], NetTime::Float(0.5), None);
+    assert!(p.unwrap().iter().all(|v| v.is_finite()));
+}
+
+/// Finite values past float32's reach inside the network (obs 1e20 and
+/// -1e20 gave the same action), and a CleanDiffuser condition of 1e30, are
+/// bad inputs naming the input.
+#[test]
+fn inputs_beyond_the_networks_float32_range_are_refused() {
+    let m = scoreflow::Model::from_file(gpu(), &fixture_model("tiny")).unwrap();
+    let c = m.dims();
+    let goal = vec![0.2f32; c.goal_seq_len * c.obs_dim];
+    let run = |v: f32, goal_v: f32| {
+        let mut obs = vec![0.1f32; c.obs_seq_len * c.obs_dim];
+        obs[1] = v;
+        let goal: Vec<f32> = goal.iter().map(|_| goal_v).collect();
+        m.sample(&scoreflow::SampleRequest {
+            obs: &obs,
+            goal: &goal,
+            batch: 1,
+            x_init: None,
+            step_noise: None,
+            settings: scoreflow::Settings {
+                seed: 1,
+                ..Default::default()
+            },
+        })
+    };
+    for v in [1e20f32, -1e20, 3e38] {
+        let why = bad_input(run(v, 0.2), "obs");
+        assert!(
+            why.contains("flat index 1") && why.contains("within +-1e8"),
+            "{why}"
+        );
     }
-    if let Ok(p) = dit.predict_at(&huge, NetTime::Float(0.5), None) {
-        assert!(p.iter().all(|v| v.is_finite()));
+    bad_input(run(0.1, 1e9), "goal");
+    // Large but representable values still sample.
+    assert!(run(1e4, 0.2).unwrap().x0.iter().all(|v| v.is_finite()));
+
+    let idql = cd_fixture("idql_small");
+    let cond_dim = idql.cfg.backbone.cond_dim();
+    let cond = vec![1e30f32; 2 * cond_dim];
+    let r = scoreflow::cd::CdRequest {
+        condition: &cond,
+        n: 2,
+        ..scoreflow::cd::CdRequest::default()
+    };
+    bad_input(idql.sample(&r), "condition");
+}
+
+/// A tensor built in memory whose shape disagrees with its values is an
+/// error from the writers and the checks, not a panic.
+#[test]
+fn tensors_whose_shape_disagrees_with_their_values_are_errors() {
+    let mut t = BTreeMap::new();
+    t.insert(
+        "w".to_string(),
+        Tensor {
+            shape: vec![2, 3],
+            data: vec![0.0; 5],
+        },
+    );
+    match scoreflow::weights::safetensors_bytes(&t, None) {
+        Err(e) => assert_has(&e.to_string(), &["`w`", "[2, 3]", "5 values"]),
+        Ok(_) => panic!("wrote a tensor of 5 values as [2, 3]"),
+    }
+    let d = scoreflow::weights::DiffusionDefaults {
+        sigma_data: 1.0,
+        sigma_min: 0.01,
+        sigma_max: 10.0,
+        rho: 7.0,
+        sampler: "heun".into(),
+        schedule: "karras".into(),
+        steps: 10,
+        guidance: 1.0,
+    };
+    // Two components of [t = 2, A = 3]: means need 12 values.
+    let (meta, tensors) =
+        scoreflow::model::gmm::model(&[0.5, 0.5], &[1.0; 11], &[0.3, 0.3], 2, 3, d);
+    assert!(model_bytes(&meta, &tensors).is_err());
+    let file = ModelFile {
+        path: PathBuf::from("in memory"),
+        meta,
+        tensors: tensors.into_iter().collect(),
+    };
+    let why = err_text(scoreflow::engine::check_model_file(&file));
+    assert!(
+        why.contains("`gmm.means` has shape [2, 6] but 11 values"),
+        "{why}"
+    );
+}
+
+/// A Policy keeps observation histories: an unconditional model is refused
+/// at construction, naming why, rather than failing every act on an input
+/// the caller never passed.
+#[test]
+fn a_policy_refuses_a_model_without_observations() {
+    let d = scoreflow::weights::DiffusionDefaults {
+        sigma_data: 1.0,
+        sigma_min: 0.01,
+        sigma_max: 10.0,
+        rho: 7.0,
+        sampler: "heun".into(),
+        schedule: "karras".into(),
+        steps: 10,
+        guidance: 1.0,
+    };
+    let (meta, tensors) =
+        scoreflow::model::gmm::model(&[0.5, 0.5], &[1.0; 12], &[0.3, 0.3], 2, 3, d);
+    let m = scoreflow::Model::from_file(gpu(), &file_of(&meta, &tensors)).unwrap();
+    match scoreflow::Policy::new(std::sync::Arc::new(m), 2, Default::default()) {
+        Err(Error::BadInput { name, reason }) => {
+            assert_eq!(name, "model");
+            assert!(reason.contains("takes no observations"), "{reason}");
+        }
+        Err(e) => panic!("{e}"),
+        Ok(_) => panic!("a Policy over an unconditional model"),
     }
 }
 

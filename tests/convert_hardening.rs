@@ -408,8 +408,16 @@ fn dd_missing_horizon_says_what_to_do() {
 
     // A config.json without any horizon key.
     let mut c = dd_config();
-    for k in ["model_kwargs_eval", "diffusion_kwargs_eval", "Config"] {
-        c[k].as_object_mut().unwrap().remove("horizon");
+    for k in [
+        "model_kwargs_eval",
+        "diffusion_kwargs_eval",
+        "model_kwargs_train",
+        "diffusion_kwargs_train",
+        "Config",
+    ] {
+        if let Some(section) = c.get_mut(k).and_then(|v| v.as_object_mut()) {
+            section.remove("horizon");
+        }
     }
     let dir = dd_run("cfgnohorizon", Some(&c), no_loss_weights);
     let e = err_text(convert_dd(&dir, &o));

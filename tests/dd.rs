@@ -698,7 +698,7 @@ fn convert_reads_the_kernel_size_and_refuses_contradictions() {
     assert_eq!((cfg.kernel_size, cfg.horizon), (3, 12));
     let r = reason(convert(r#"{"Config": {"kernel_size": 5}}"#));
     assert!(
-        r.contains("kernel_size is 5 in config.json but 3 in the tensors"),
+        r.contains("kernel_size is 5 in config.json (`Config.kernel_size`) but 3 in the tensors"),
         "{r}"
     );
     let r = reason(convert(

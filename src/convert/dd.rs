@@ -86,33 +86,50 @@ pub fn read_dd_state_dict(path: &Path) -> Result<BTreeMap<String, Tensor>> {
     }
 }
 
-/// First of `keys` (paths like `a.b`) present (and not null) in `v`, with
-/// the key it was found under. Every other present key must hold the same
-/// value: which section wins is not upstream's to say, so two that
-/// disagree are an error naming both.
-fn lookup<'v, 'k>(
-    v: &'v Value,
+/// Every one of `keys` (paths like `a.b`) present (and not null) in
+/// config.json, in order, each parsed by `parse`; a present value of
+/// another type is an error naming its key and `expected`.
+fn typed<'k, T>(
+    config: Option<&Value>,
     path: &Path,
     keys: &[&'k str],
-) -> Result<Option<(&'k str, &'v Value)>> {
-    let mut present = keys.iter().filter_map(|k| {
+    parse: impl Fn(&Value) -> Option<T>,
+    expected: &str,
+) -> Result<Vec<(&'k str, T)>> {
+    let Some(config) = config else {
+        return Ok(Vec::new());
+    };
+    let present = keys.iter().filter_map(|k| {
         k.split('.')
-            .try_fold(v, |v, part| v.get(part))
+            .try_fold(config, |v, part| v.get(part))
             .filter(|x| !x.is_null())
             .map(|x| (*k, x))
     });
-    let Some(first) = present.next() else {
+    present
+        .map(|(k, v)| {
+            parse(v)
+                .map(|t| (k, t))
+                .ok_or_else(|| fail(path, format!("`{k}` is {v}: expected {expected}")))
+        })
+        .collect()
+}
+
+/// The first of `values` (a setting as [`typed`] found it); every other
+/// must agree: which section wins is not upstream's to say, so two that
+/// differ are an error naming both.
+fn agreed<'k, T: PartialEq + std::fmt::Debug>(
+    path: &Path,
+    values: Vec<(&'k str, T)>,
+) -> Result<Option<(&'k str, T)>> {
+    let mut values = values.into_iter();
+    let Some(first) = values.next() else {
         return Ok(None);
     };
-    let same = |a: &Value, b: &Value| match (a.as_f64(), b.as_f64()) {
-        (Some(x), Some(y)) => x == y,
-        _ => a == b,
-    };
-    if let Some((k, x)) = present.find(|(_, x)| !same(first.1, x)) {
+    if let Some((k, v)) = values.find(|(_, v)| *v != first.1) {
         return Err(fail(
             path,
             format!(
-                "`{}` is {} but `{k}` is {x}: expected them to agree",
+                "`{}` is {:?} but `{k}` is {v:?}: expected them to agree",
                 first.0, first.1
             ),
         ));
@@ -120,44 +137,33 @@ fn lookup<'v, 'k>(
     Ok(Some(first))
 }
 
-/// config.json's value for the first of `keys` present, as a non-negative
-/// integer; a present value of another type is an error naming it.
+fn as_usize(v: &Value) -> Option<usize> {
+    v.as_u64().map(|x| x as usize)
+}
+
+const AS_USIZE: &str = "a non-negative integer";
+
+/// config.json's value of a setting given under any of `keys`, as a
+/// non-negative integer.
 fn config_usize(config: Option<&Value>, path: &Path, keys: &[&str]) -> Result<Option<usize>> {
-    match config.map(|c| lookup(c, path, keys)).transpose()?.flatten() {
-        None => Ok(None),
-        Some((k, v)) => v.as_u64().map(|x| Some(x as usize)).ok_or_else(|| {
-            fail(
-                path,
-                format!("`{k}` is {v}: expected a non-negative integer"),
-            )
-        }),
-    }
+    let values = typed(config, path, keys, as_usize, AS_USIZE)?;
+    Ok(agreed(path, values)?.map(|(_, v)| v))
 }
 
-/// Like [`config_usize`], for a number.
-fn config_f32(config: Option<&Value>, path: &Path, keys: &[&str]) -> Result<Option<f32>> {
-    match config.map(|c| lookup(c, path, keys)).transpose()?.flatten() {
-        None => Ok(None),
-        Some((k, v)) => v
-            .as_f64()
-            .map(|x| Some(x as f32))
-            .ok_or_else(|| fail(path, format!("`{k}` is {v}: expected a number"))),
-    }
-}
-
-/// Like [`config_usize`], for true or false.
-fn config_bool(
+/// Like [`config_usize`], for a number, with the key it was found under.
+fn config_f32<'k>(
     config: Option<&Value>,
     path: &Path,
-    keys: &[&str],
-) -> Result<Option<(String, bool)>> {
-    match config.map(|c| lookup(c, path, keys)).transpose()?.flatten() {
-        None => Ok(None),
-        Some((k, v)) => v
-            .as_bool()
-            .map(|b| Some((k.to_string(), b)))
-            .ok_or_else(|| fail(path, format!("`{k}` is {v}: expected true or false"))),
-    }
+    keys: &[&'k str],
+) -> Result<Option<(&'k str, f32)>> {
+    let values = typed(
+        config,
+        path,
+        keys,
+        |v| v.as_f64().map(|x| x as f32),
+        "a number",
+    )?;
+    agreed(path, values)
 }
 
 /// Converts a Decision Diffuser checkpoint into model metadata and tensors.
@@ -326,8 +332,16 @@ pub fn convert_dd(
             .map(|section| format!("{section}.{name}"))
             .collect();
         let keys: Vec<&str> = keys.iter().map(String::as_str).collect();
-        if let Some((key, v)) = config_bool(config.as_ref(), &config_path, &keys)? {
-            if v != want {
+        // Each key the config gives: a wrong value anywhere is named as such.
+        let values = typed(
+            config.as_ref(),
+            &config_path,
+            &keys,
+            Value::as_bool,
+            "true or false",
+        )?;
+        if let Some((key, v)) = values.into_iter().find(|&(_, v)| v != want) {
+            {
                 return Err(fail(
                     &config_path,
                     format!(
@@ -339,7 +353,6 @@ pub fn convert_dd(
         }
     }
     let cfg_usize = |keys: &[&str]| config_usize(config.as_ref(), &config_path, keys);
-    let cfg_f32 = |keys: &[&str]| config_f32(config.as_ref(), &config_path, keys);
     // Whatever config.json says must agree with the tensors.
     let mut problems = Vec::new();
     for (what, keys, inferred) in [
@@ -395,10 +408,11 @@ pub fn convert_dd(
             n_timesteps,
         ),
     ] {
-        if let Some(v) = cfg_usize(keys)? {
+        // Each key the config gives, so every wrong one is named.
+        for (key, v) in typed(config.as_ref(), &config_path, keys, as_usize, AS_USIZE)? {
             if v != inferred {
                 problems.push(format!(
-                    "{what} is {v} in config.json but {inferred} in the tensors"
+                    "{what} is {v} in config.json (`{key}`) but {inferred} in the tensors"
                 ));
             }
         }
@@ -408,27 +422,21 @@ pub fn convert_dd(
         "model_kwargs_train.dim_mults",
         "Config.dim_mults",
     ];
-    if let Some((key, m)) = (config.as_ref())
-        .map(|c| lookup(c, &config_path, &dim_mults_keys))
-        .transpose()?
-        .flatten()
-    {
-        let listed: Vec<usize> = m
-            .as_array()
-            .and_then(|a| {
-                a.iter()
-                    .map(|v| v.as_u64().map(|x| x as usize))
-                    .collect::<Option<Vec<_>>>()
-            })
-            .ok_or_else(|| {
-                fail(
-                    &config_path,
-                    format!("`{key}` is {m}: expected a list of non-negative integers"),
-                )
-            })?;
+    let as_list = |v: &Value| {
+        (v.as_array()?.iter())
+            .map(as_usize)
+            .collect::<Option<Vec<usize>>>()
+    };
+    for (key, listed) in typed(
+        config.as_ref(),
+        &config_path,
+        &dim_mults_keys,
+        as_list,
+        "a list of non-negative integers",
+    )? {
         if listed != dim_mults {
             problems.push(format!(
-                "dim_mults is {m} in config.json but {dim_mults:?} in the tensors"
+                "dim_mults is {listed:?} in config.json (`{key}`) but {dim_mults:?} in the tensors"
             ));
         }
     }
@@ -490,15 +498,17 @@ pub fn convert_dd(
         "condition_guidance_w",
         "Config.condition_guidance_w",
     ];
-    let cfg_guidance = cfg_f32(GUIDANCE_KEYS)?;
-    let cfg_test_ret = cfg_f32(&["test_ret", "Config.test_ret"])?;
-    let guidance = overrides
-        .guidance
-        .or(cfg_guidance)
+    let cfg_guidance = config_f32(config.as_ref(), &config_path, GUIDANCE_KEYS)?;
+    let cfg_test_ret = config_f32(
+        config.as_ref(),
+        &config_path,
+        &["test_ret", "Config.test_ret"],
+    )?;
+    let guidance = (overrides.guidance)
+        .or(cfg_guidance.map(|(_, w)| w))
         .unwrap_or(DEFAULT_GUIDANCE);
-    let test_ret = overrides
-        .test_ret
-        .or(cfg_test_ret)
+    let test_ret = (overrides.test_ret)
+        .or(cfg_test_ret.map(|(_, r)| r))
         .unwrap_or(DEFAULT_TEST_RET);
     let cfg = DdConfig {
         obs_dim,
@@ -517,9 +527,7 @@ pub fn convert_dd(
         let source = if overrides.guidance.is_some() {
             "the guidance override".to_string()
         } else {
-            let key = (config.as_ref())
-                .and_then(|c| lookup(c, &config_path, GUIDANCE_KEYS).ok().flatten())
-                .map_or("condition_guidance_w", |(k, _)| k);
+            let key = cfg_guidance.map_or("condition_guidance_w", |(k, _)| k);
             format!("`{key}` in {}", config_path.display())
         };
         return Err(fail(

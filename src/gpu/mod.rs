@@ -130,6 +130,11 @@ pub struct Gpu {
     /// lock through a whole submit, and a second thread that waits for it
     /// over 6 s panics; this lock makes it wait here instead.
     gl_serial: Option<Serial>,
+    /// One queue submit or device poll at a time: wgpu-core 30 asserts in
+    /// `Device::maintain` when another thread triages submissions between
+    /// its fence read and its queue-empty check (gfx-rs/wgpu#9958, fixed
+    /// after 30), which a timed-out wait beside a second sampling thread hit.
+    maintain: std::sync::Mutex<()>,
 }
 
 /// A reentrant turn for one thread at a time (GL only, see `gl_serial`):
@@ -348,6 +353,7 @@ impl Gpu {
         let gl_serial = (info.backend == wgpu::Backend::Gl).then(Default::default);
         Ok(Arc::new(Gpu {
             gl_serial,
+            maintain: Default::default(),
             device,
             queue,
             adapter: summary(index, adapter),
@@ -447,6 +453,21 @@ impl Gpu {
 
     pub fn is_lost(&self) -> bool {
         self.lost.load(std::sync::atomic::Ordering::SeqCst)
+    }
+
+    /// `queue.submit`, never beside another thread's submit or poll (see `maintain`).
+    pub fn submit(&self, commands: wgpu::CommandBuffer) -> wgpu::SubmissionIndex {
+        let _turn = self.maintain.lock().unwrap_or_else(|e| e.into_inner());
+        self.queue.submit(Some(commands))
+    }
+
+    /// `device.poll`, never beside another thread's submit or poll (see `maintain`).
+    pub fn poll(
+        &self,
+        kind: wgpu::PollType,
+    ) -> std::result::Result<wgpu::PollStatus, wgpu::PollError> {
+        let _turn = self.maintain.lock().unwrap_or_else(|e| e.into_inner());
+        self.device.poll(kind)
     }
 
     /// Held by each public call that uses the device (load, sample,

@@ -234,7 +234,7 @@ impl Recorder {
             encoder.copy_buffer_to_buffer(buf, *offset, readback, at, *bytes);
             at += bytes;
         }
-        let submitted = gpu.queue.submit(Some(encoder.finish()));
+        let submitted = gpu.submit(encoder.finish());
         let slice = readback.slice(0..total.max(4));
         let (tx, rx) = std::sync::mpsc::channel();
         slice.map_async(wgpu::MapMode::Read, move |r| {
@@ -249,7 +249,7 @@ impl Recorder {
         // the whole of one wait, and another thread that needs the device
         // (a second model loading, say) panics after 6 s without it.
         let poll = loop {
-            match gpu.device.poll(wgpu::PollType::Wait {
+            match gpu.poll(wgpu::PollType::Wait {
                 submission_index: Some(submitted.clone()),
                 timeout: Some(std::time::Duration::from_millis(50)),
             }) {
@@ -257,7 +257,7 @@ impl Recorder {
                 Err(e) => {
                     // The submit did not go through (a destroyed device, say):
                     // one plain wait lets wgpu notice and report the loss.
-                    let _ = gpu.device.poll(wgpu::PollType::wait_indefinitely());
+                    let _ = gpu.poll(wgpu::PollType::wait_indefinitely());
                     break Err(e);
                 }
                 ok => break ok,
