@@ -489,7 +489,19 @@ impl DecisionDiffuser {
         let per_chunk = self.chunk_rows(&key)?;
         let mut chunks = Vec::new();
         let mut b0 = 0;
+        let before = gpu.created.bytes();
         while b0 < key.batch {
+            // Every chunk holds buffers of its own: once the first is built,
+            // all of them (and the result, read back and copied) must fit.
+            if chunks.len() == 1 {
+                let per = gpu.created.bytes().saturating_sub(before);
+                let n_chunks = key.batch.div_ceil(per_chunk) as u64;
+                let result = (key.batch * c.horizon * (c.obs_dim + c.action_dim) * 4) as u64;
+                gpu.check_fits(
+                    &format!("a call of batch {}", key.batch),
+                    per * n_chunks + 2 * result,
+                )?;
+            }
             let b = per_chunk.min(key.batch - b0);
             let n = b * c.obs_dim * c.horizon;
             let x_off = self.net.arena_floats(b * key.passes);

@@ -52,6 +52,16 @@ pub fn run(
     settings: Settings,
     progress: bool,
 ) -> Result<DemoReport> {
+    // Checked before the environments are allocated (Policy::new checks too).
+    if episodes == 0 || episodes > crate::policy::MAX_ENVS {
+        return Err(crate::Error::input(
+            "episodes",
+            format!(
+                "is {episodes}: expected 1 to {} (one batch row each)",
+                crate::policy::MAX_ENVS
+            ),
+        ));
+    }
     let mut jitter = NoiseStream::new(settings.seed.wrapping_add(1));
     let mut envs: Vec<PointMass> = (0..episodes)
         .map(|i| {

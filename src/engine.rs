@@ -566,6 +566,17 @@ impl Model {
         let c = self.net.dims();
         let slots = slots.max(8);
         let per_chunk = self.chunk_rows(key.t, key.passes, slots);
+        // The state slots, inputs, one chunk's activations, and the result
+        // twice (readback buffer and host copy).
+        let result = (key.batch * key.t * c.action_dim * 4) as u64;
+        let inputs = (key.batch * (key.t + c.goal_seq_len) * c.obs_dim * 4) as u64;
+        let act = self
+            .net
+            .activation_bytes(per_chunk.min(key.batch) * key.passes, key.t);
+        gpu.check_fits(
+            &format!("a call of batch {}", key.batch),
+            slots as u64 * result + inputs + act + 2 * result,
+        )?;
         let mut chunks = Vec::new();
         let mut b0 = 0;
         while b0 < key.batch {

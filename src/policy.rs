@@ -14,6 +14,10 @@ pub enum Scale {
     MinMax { min: Vec<f32>, max: Vec<f32> },
 }
 
+/// Most environments one [`Policy`] steps (one batch row each): beyond it
+/// the per-environment histories alone would take gigabytes.
+pub const MAX_ENVS: usize = 1 << 20;
+
 #[derive(Clone, Debug)]
 pub struct Normalizer {
     /// Observation statistics (inputs are `(x - mean) / (std + 1e-12)`), if scaled.
@@ -88,6 +92,51 @@ impl Normalizer {
                 })
             }
         };
+        // What convert refuses in a normaliser file, so a file edited (or
+        // written by another tool) afterwards cannot scale by them either.
+        let mut bad = Vec::new();
+        let mut stds: Vec<(&str, &Vec<f32>)> = Vec::new();
+        if let Some((_, std)) = &obs {
+            stds.push(("obs_std", std));
+        }
+        if let Scale::Standard { std, .. } = &action {
+            stds.push(("action_std", std));
+        }
+        for (name, std) in stds {
+            if let Some(i) = std.iter().position(|&s| s < 0.0) {
+                bad.push(format!(
+                    "`normalizer.{name}`[{i}] is {}: a standard deviation cannot be negative",
+                    std[i]
+                ));
+            } else if std.iter().all(|&s| s == 0.0) {
+                bad.push(format!(
+                    "`normalizer.{name}` is 0 in every dimension: no data has that spread"
+                ));
+            }
+        }
+        let ordered = |lo_name: &str, lo: &[f32], hi_name: &str, hi: &[f32], strict: bool| {
+            let i = (0..lo.len()).find(|&i| lo[i] > hi[i] || (strict && lo[i] == hi[i]))?;
+            Some(format!(
+                "`normalizer.{lo_name}`[{i}] ({}) is not below `normalizer.{hi_name}`[{i}] ({}): \
+                 expected min {} max",
+                lo[i],
+                hi[i],
+                if strict { "<" } else { "<=" }
+            ))
+        };
+        if let Scale::MinMax { min, max } = &action {
+            // MinMaxScaler divides by max - min.
+            bad.extend(ordered("action_min", min, "action_max", max, true));
+        }
+        if let Some((lo, hi)) = &clip {
+            bad.extend(ordered("clip_low", lo, "clip_high", hi, false));
+        }
+        if !bad.is_empty() {
+            return Err(Error::Tensors {
+                path: file.path.clone(),
+                problems: bad,
+            });
+        }
         if let Some(&d) = file
             .meta
             .normalizer
@@ -203,10 +252,10 @@ impl Policy {
         n_envs: usize,
         settings: crate::engine::Settings,
     ) -> Result<Self> {
-        if n_envs == 0 {
+        if n_envs == 0 || n_envs > MAX_ENVS {
             return Err(Error::input(
                 "n_envs",
-                "is 0: expected at least one environment",
+                format!("is {n_envs}: expected 1 to {MAX_ENVS} environments"),
             ));
         }
         // The policy keeps an observation history per environment; a model

@@ -144,13 +144,36 @@ pub struct ModelFile {
     pub tensors: HashMap<String, Tensor>,
 }
 
+/// The bytes of a regular file. A device or FIFO (/dev/zero, a pipe) is
+/// refused before reading: it has no end to read to.
+pub fn read_file(path: &Path) -> Result<Vec<u8>> {
+    let io = |source| Error::Io {
+        path: path.to_path_buf(),
+        source,
+    };
+    let meta = std::fs::metadata(path).map_err(io)?;
+    if !meta.is_file() {
+        return Err(io(std::io::Error::other(if meta.is_dir() {
+            "it is a folder; expected a file"
+        } else {
+            "it is not a regular file (a device or a pipe); expected a file"
+        })));
+    }
+    std::fs::read(path).map_err(io)
+}
+
+/// [`read_file`] as UTF-8 text.
+pub fn read_text(path: &Path) -> Result<String> {
+    String::from_utf8(read_file(path)?).map_err(|e| Error::BadFile {
+        path: path.to_path_buf(),
+        reason: format!("is not UTF-8 text: {e}"),
+    })
+}
+
 impl ModelFile {
     pub fn open(path: impl AsRef<Path>) -> Result<Self> {
         let path = path.as_ref().to_path_buf();
-        let bytes = std::fs::read(&path).map_err(|source| Error::Io {
-            path: path.clone(),
-            source,
-        })?;
+        let bytes = read_file(&path)?;
         Self::from_bytes(path, &bytes)
     }
 

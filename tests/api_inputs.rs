@@ -311,3 +311,123 @@ fn files_that_would_not_load_or_sample_fail_the_device_free_check() {
     let e = run_err(scoreflow().arg("info").arg(&path));
     assert!(e.contains("non-finite"), "{e}");
 }
+
+/// A config whose interpolations double a string 40 times is an error on
+/// the keys that pass the bound, not an allocation until the process aborts;
+/// its other keys still resolve.
+#[test]
+fn hydra_string_bombs_are_bounded() {
+    let mut text = String::from("model:\n  device: cpu\nx0: \"");
+    text.push_str(&"a".repeat(100));
+    text.push_str("\"\n");
+    for i in 0..40 {
+        text.push_str(&format!("x{}: \"${{x{i}}}${{x{i}}}\"\n", i + 1));
+    }
+    let cfg =
+        scoreflow::convert::HydraConfig::parse(std::path::Path::new("config.yaml"), &text).unwrap();
+    assert_eq!(
+        cfg.get("model.device").and_then(|v| v.as_str()),
+        Some("cpu")
+    );
+    assert_eq!(
+        cfg.get("x3").and_then(|v| v.as_str()).map(str::len),
+        Some(800)
+    );
+    let e = err_text(cfg.lookup("x40"));
+    assert!(e.contains("passes 1048576 bytes"), "{e}");
+}
+
+/// Normaliser statistics convert refuses are refused at load too (a file
+/// edited afterwards sampled actions outside its own bounds).
+#[test]
+fn impossible_normaliser_statistics_in_a_model_file_are_refused() {
+    // The bundled demo model carries standard-scaler statistics and clip bounds.
+    let file = ModelFile::open(
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("weights/demo.safetensors"),
+    )
+    .unwrap();
+    let with = |name: &str, f: &dyn Fn(&mut Vec<f32>)| {
+        let mut file = ModelFile {
+            path: file.path.clone(),
+            meta: file.meta.clone(),
+            tensors: file.tensors.clone(),
+        };
+        let t = file
+            .tensors
+            .get_mut(name)
+            .unwrap_or_else(|| panic!("{name}"));
+        f(&mut t.data);
+        let c = scoreflow::model::beso_gpt::BesoGptConfig::checked(&file).unwrap();
+        err_text(scoreflow::policy::Normalizer::from_file(
+            &file,
+            c.obs_dim,
+            c.action_dim,
+        ))
+    };
+    assert!(
+        file.tensors.contains_key("normalizer.obs_std"),
+        "tiny has a normaliser"
+    );
+    let e = with("normalizer.obs_std", &|v| v[0] = -1.0);
+    assert!(
+        e.contains("`normalizer.obs_std`[0] is -1: a standard deviation cannot be negative"),
+        "{e}"
+    );
+    let e = with("normalizer.obs_std", &|v| {
+        v.iter_mut().for_each(|x| *x = 0.0)
+    });
+    assert!(e.contains("0 in every dimension"), "{e}");
+    if file.tensors.contains_key("normalizer.clip_low") {
+        let e = with("normalizer.clip_low", &|v| v[0] = 1e6);
+        assert!(
+            e.contains("`normalizer.clip_low`[0] (1000000) is not below"),
+            "{e}"
+        );
+    }
+    // The untouched file loads.
+    let c = scoreflow::model::beso_gpt::BesoGptConfig::checked(&file).unwrap();
+    scoreflow::policy::Normalizer::from_file(&file, c.obs_dim, c.action_dim).unwrap();
+}
+
+/// On a CPU adapter the device memory is the host's: a call past what is
+/// available is TooLarge up front.
+#[test]
+fn calls_past_the_hosts_memory_are_too_large() {
+    let g = gpu();
+    match g.memory_budget() {
+        Some(budget) => {
+            assert!(budget > 0);
+            match g.check_fits("a call of batch 7", budget + 1) {
+                Err(Error::TooLarge(why)) => assert_has(&why, &["a call of batch 7", "GiB"]),
+                other => panic!("{:?}", other.err()),
+            }
+            g.check_fits("a call", budget / 2).unwrap();
+        }
+        // A GPU reports no budget; its allocations fail with an error instead.
+        None => assert!(!g.is_cpu),
+    }
+}
+
+/// CleanDiffuser: init_noise without the step_noise the solver needs names
+/// the missing input, as the reverse case does.
+#[test]
+fn init_noise_without_step_noise_names_the_missing_input() {
+    let idql = cd_fixture("idql_small");
+    let n = 3;
+    let per = idql.cfg.backbone.per();
+    let cond = vec![0.1f32; n * idql.cfg.backbone.cond_dim()];
+    let x = vec![0.0f32; n * per];
+    let r = scoreflow::cd::CdRequest {
+        condition: &cond,
+        n,
+        solver: Some(scoreflow::cd::sde::Solver::Ddpm),
+        steps: Some(4),
+        init_noise: Some(&x),
+        ..Default::default()
+    };
+    let why = bad_input(idql.sample(&r), "step_noise");
+    assert_has(
+        &why,
+        &["missing", "draws 3 more", "give step_noise with init_noise"],
+    );
+}

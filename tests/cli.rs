@@ -700,3 +700,57 @@ fn sample_replaces_only_an_earlier_output() {
         assert_eq!(std::fs::read(victim).unwrap(), before);
     }
 }
+
+/// Inputs with no end (/dev/zero) are refused before reading, and an
+/// existing output is judged by its first bytes: a 4 GiB file of the
+/// user's is refused at once (it was read whole, and /dev/full grew the
+/// process until memory ran out); devices are fine as outputs.
+#[test]
+fn endless_inputs_and_huge_outputs_are_judged_without_reading_them() {
+    let dir = scratch("cli-endless");
+    let model = convert(&dir, "tiny");
+    for args in [
+        vec!["info", "/dev/zero"],
+        vec![
+            "sample",
+            model.to_str().unwrap(),
+            "--input",
+            "/dev/zero",
+            "--output",
+            "/dev/null",
+        ],
+    ] {
+        let e = run_err(scoreflow().args(&args));
+        assert!(
+            e.contains("cannot read /dev/zero: it is not a regular file"),
+            "{args:?}: {e}"
+        );
+    }
+    let e = run_err(scoreflow().arg("info").arg(&dir));
+    assert!(e.contains("it is a folder"), "{e}");
+
+    let big = dir.join("big.bin");
+    let f = std::fs::File::create(&big).unwrap();
+    f.set_len(4 << 30).unwrap();
+    drop(f);
+    let started = std::time::Instant::now();
+    let e = run_err(scoreflow().args(["synth", "kitchen", "-o"]).arg(&big));
+    assert!(
+        e.contains("refusing to overwrite") && e.contains("not a scoreflow model file"),
+        "{e}"
+    );
+    let e = run_err(&mut sample_cmd(&model, &model, &big, &[]));
+    assert!(e.contains("refusing to overwrite"), "{e}");
+    assert!(
+        started.elapsed().as_secs() < 20,
+        "took {:?}",
+        started.elapsed()
+    );
+    assert_eq!(std::fs::metadata(&big).unwrap().len(), 4 << 30);
+    std::fs::remove_file(&big).unwrap();
+    // A model written to a device, as a sample output may be.
+    run_ok(scoreflow().args(["synth", "block_push", "-o", "/dev/null"]));
+    // One batch row per episode: a count past Policy's bound is an error, not an abort.
+    let e = run_err(scoreflow().args(["demo", "--episodes", "100000000"]));
+    assert!(e.contains("expected 1 to 1048576 episodes"), "{e}");
+}

@@ -885,10 +885,7 @@ fn sample_cd(
 
 /// The tensors of a `sample` input file.
 fn read_inputs(input: &Path) -> Result<HashMap<String, Tensor>> {
-    let bytes = std::fs::read(input).map_err(|source| Error::Io {
-        path: input.to_path_buf(),
-        source,
-    })?;
+    let bytes = scoreflow::weights::read_file(input)?;
     Ok(read_safetensors(input, &bytes)?.0)
 }
 
@@ -996,10 +993,15 @@ fn refuse_overwrite(output: &Path, inputs: &[&Path]) -> Result<()> {
     }
 }
 
-/// An existing `output` is replaced only if `ours` finds its bytes an
-/// earlier output of this kind; else the error says it `is_not` one.
-fn replaces_only(output: &Path, ours: impl Fn(&[u8]) -> bool, is_not: &str) -> Result<()> {
-    if output.exists() && !std::fs::read(output).is_ok_and(|b| ours(&b)) {
+/// An existing regular file `output` is replaced only if `ours` finds it
+/// an earlier output of this kind (reading only its start: a file of any
+/// size is judged at once); else the error says it `is_not` one. Devices
+/// and pipes (/dev/null, a FIFO) hold no data to lose.
+fn replaces_only(output: &Path, ours: impl Fn(&Path) -> bool, is_not: &str) -> Result<()> {
+    let Ok(meta) = std::fs::metadata(output) else {
+        return Ok(());
+    };
+    if (meta.is_dir() || meta.is_file()) && !(meta.is_file() && ours(output)) {
         return Err(Error::Overwrite {
             path: output.to_path_buf(),
             why: format!("it exists and is not {is_not}"),
@@ -1008,12 +1010,47 @@ fn replaces_only(output: &Path, ours: impl Fn(&[u8]) -> bool, is_not: &str) -> R
     Ok(())
 }
 
+/// The first `n` bytes of a file (fewer if it is shorter).
+fn head(path: &Path, n: u64) -> Option<Vec<u8>> {
+    use std::io::Read as _;
+    let mut bytes = Vec::new();
+    std::fs::File::open(path)
+        .ok()?
+        .take(n)
+        .read_to_end(&mut bytes)
+        .ok()?;
+    Some(bytes)
+}
+
+/// The `__metadata__` of a safetensors file, from its header alone.
+fn safetensors_metadata(path: &Path) -> Option<serde_json::Map<String, serde_json::Value>> {
+    let len = u64::from_le_bytes(head(path, 8)?.try_into().ok()?);
+    // The safetensors crate's own header cap.
+    if len > 100_000_000 {
+        return None;
+    }
+    let bytes = head(path, 8 + len)?;
+    let header: serde_json::Value = serde_json::from_slice(bytes.get(8..)?).ok()?;
+    header.get("__metadata__")?.as_object().cloned()
+}
+
 /// An existing `output` must be an earlier scoreflow model file (`what`
 /// guesses what else it may be): `-o` never replaces other data.
 fn replaces_only_a_model(output: &Path, what: &str) -> Result<()> {
+    let is_model = |p: &Path| {
+        safetensors_metadata(p)
+            .and_then(|m| {
+                m.get(scoreflow::weights::METADATA_KEY)?
+                    .as_str()
+                    .map(String::from)
+            })
+            .is_some_and(|json| {
+                serde_json::from_str::<scoreflow::weights::ModelMeta>(&json).is_ok()
+            })
+    };
     replaces_only(
         output,
-        |b| scoreflow::weights::ModelFile::from_bytes(output.to_path_buf(), b).is_ok(),
+        is_model,
         &format!("a scoreflow model file ({what})"),
     )
 }
@@ -1063,13 +1100,9 @@ const OUTPUT_MARK: &str = "scoreflow_output";
 /// its metadata): never a model, an input set or other data, even one whose
 /// tensors have our names.
 fn replaces_only_a_result(output: &Path) -> Result<()> {
-    // Devices and pipes (/dev/null, a FIFO) hold no data to lose.
-    if !std::fs::metadata(output).is_ok_and(|m| m.is_file()) {
-        return Ok(());
-    }
     replaces_only(
         output,
-        |b| read_safetensors(output, b).is_ok_and(|(_, meta)| meta.contains_key(OUTPUT_MARK)),
+        |p| safetensors_metadata(p).is_some_and(|meta| meta.contains_key(OUTPUT_MARK)),
         "an earlier sample output (those carry a `scoreflow_output` metadata entry)",
     )
 }
@@ -1209,10 +1242,11 @@ fn demo(
     svg: &Path,
     sampling: &SamplingArgs,
 ) -> Result<()> {
-    if episodes == 0 {
+    let most = scoreflow::policy::MAX_ENVS;
+    if episodes == 0 || episodes > most {
         return Err(Error::option(
             "episodes",
-            "0: expected at least one episode",
+            format!("{episodes}: expected 1 to {most} episodes (one batch row each)"),
         ));
     }
     // The default (a path inside the checkout) also works from elsewhere.
@@ -1243,7 +1277,11 @@ fn demo(
         }
     }
     // An existing file is replaced only if it is a picture (an earlier demo's).
-    replaces_only(svg, is_svg, "an SVG picture")?;
+    replaces_only(
+        svg,
+        |p| head(p, 4096).is_some_and(|b| is_svg(&b)),
+        "an SVG picture",
+    )?;
     let gpu = Gpu::new()?;
     let adapter = gpu.adapter.to_string();
     let m = std::sync::Arc::new(Model::open(gpu, model)?);

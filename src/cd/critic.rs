@@ -112,10 +112,7 @@ impl Critic {
         act_dim: usize,
     ) -> Result<Self> {
         let path = path.as_ref();
-        let bytes = std::fs::read(path).map_err(|source| Error::Io {
-            path: path.to_path_buf(),
-            source,
-        })?;
+        let bytes = crate::weights::read_file(path)?;
         let (t, _) = read_safetensors(path, &bytes)?;
         let mut problems = Vec::new();
         let mut mlp = |prefix: &str, input: usize| -> Mlp {

@@ -1501,6 +1501,17 @@ impl CleanDiffuser {
             (Some(x), z) => {
                 check_len("init_noise", x, n * per, &shape)?;
                 let rows = draws - 1;
+                if z.is_none() && rows > 0 {
+                    return Err(Error::input(
+                        "step_noise",
+                        format!(
+                            "missing: this solver draws {rows} more time(s) after init_noise \
+                             (expected [{rows}, {}); give step_noise with init_noise, or \
+                             neither (then both are drawn from the seed)",
+                            &shape[1..]
+                        ),
+                    ));
+                }
                 let z = z.unwrap_or(&[]);
                 check_len(
                     "step_noise",

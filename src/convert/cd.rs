@@ -219,10 +219,7 @@ fn read_weights(dir: &Path) -> Result<BTreeMap<String, Tensor>> {
     ] {
         let path = dir.join(name);
         if path.is_file() {
-            let bytes = std::fs::read(&path).map_err(|source| Error::Io {
-                path: path.clone(),
-                source,
-            })?;
+            let bytes = crate::weights::read_file(&path)?;
             return if bytes.starts_with(b"PK") {
                 read_torch_zip_entry(&path, &bytes, "model_ema")
             } else {
@@ -243,10 +240,7 @@ pub fn convert_cleandiffuser(
     o: &CdOverrides,
 ) -> Result<(ModelMeta, BTreeMap<String, Tensor>)> {
     let json_path = dir.join("model.json");
-    let text = std::fs::read_to_string(&json_path).map_err(|source| Error::Io {
-        path: json_path.clone(),
-        source,
-    })?;
+    let text = crate::weights::read_text(&json_path)?;
     let mj: Value = serde_json::from_str(&text)
         .map_err(|e| fail(&json_path, format!("not valid JSON: {e}")))?;
     let bad = |reason: String| fail(&json_path, reason);

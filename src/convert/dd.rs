@@ -68,10 +68,7 @@ fn find_checkpoint(path: &Path) -> Result<(PathBuf, PathBuf)> {
 
 /// Reads `ckpt['ema']` of a torch checkpoint, or a flat safetensors state_dict.
 pub fn read_dd_state_dict(path: &Path) -> Result<BTreeMap<String, Tensor>> {
-    let bytes = std::fs::read(path).map_err(|source| Error::Io {
-        path: path.to_path_buf(),
-        source,
-    })?;
+    let bytes = crate::weights::read_file(path)?;
     if bytes.starts_with(b"PK") {
         read_torch_zip_entry(path, &bytes, "ema")
     } else if bytes.starts_with(&[0x80, 0x02, 0x8a, 0x0a]) {
@@ -174,10 +171,7 @@ pub fn convert_dd(
     let (ckpt, dir) = find_checkpoint(path)?;
     let config_path = dir.join("config.json");
     let config: Option<Value> = if config_path.is_file() {
-        let text = std::fs::read_to_string(&config_path).map_err(|source| Error::Io {
-            path: config_path.clone(),
-            source,
-        })?;
+        let text = crate::weights::read_text(&config_path)?;
         Some(
             serde_json::from_str(&text)
                 .map_err(|e| fail(&config_path, format!("not valid JSON: {e}")))?,

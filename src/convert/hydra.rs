@@ -19,6 +19,9 @@ use std::path::{Path, PathBuf};
 /// Deepest chain of interpolations (and `${` nesting) followed; real
 /// configs use a handful, and this keeps recursion off the stack limit.
 const MAX_DEPTH: usize = 64;
+/// Longest string an interpolation may build: doubling `${a}${a}` chains
+/// would otherwise grow until memory runs out (a config's values are short).
+const MAX_STRING: usize = 1 << 20;
 
 /// A loaded and resolved Hydra config.
 #[derive(Debug, Clone)]
@@ -33,10 +36,7 @@ pub struct HydraConfig {
 impl HydraConfig {
     /// Reads and resolves a config file.
     pub fn load(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).map_err(|source| Error::Io {
-            path: path.to_path_buf(),
-            source,
-        })?;
+        let text = crate::weights::read_text(path)?;
         Self::parse(path, &text)
     }
 
@@ -477,6 +477,15 @@ impl<'v> Resolver<'v> {
                 Piece::Interp(inner) => {
                     let v = self.interpolate(path, inner)?;
                     match scalar_text(&v) {
+                        Some(t) if out.len() + t.len() > MAX_STRING => {
+                            return Err(Fail::new(
+                                path,
+                                format!(
+                                    "the interpolated string passes {MAX_STRING} bytes: \
+                                     expected a config value, not a string bomb"
+                                ),
+                            ))
+                        }
                         Some(t) => out.push_str(&t),
                         None => {
                             return Err(Fail::new(

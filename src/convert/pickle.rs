@@ -32,10 +32,7 @@ const MAX_DIMS: usize = 64;
 /// Reads a state_dict from a torch zip checkpoint (`.pth`, `.pt`, `.bin`) or a
 /// safetensors file, chosen by the file's first bytes, as f32 tensors.
 pub fn read_state_dict(path: &Path) -> Result<BTreeMap<String, Tensor>> {
-    let bytes = std::fs::read(path).map_err(|source| Error::Io {
-        path: path.to_path_buf(),
-        source,
-    })?;
+    let bytes = crate::weights::read_file(path)?;
     let is_safetensors = path
         .extension()
         .is_some_and(|e| e.eq_ignore_ascii_case("safetensors"));

@@ -455,6 +455,42 @@ impl Gpu {
         self.lost.load(std::sync::atomic::Ordering::SeqCst)
     }
 
+    /// Bytes of memory the device can still give buffers, where known: a
+    /// CPU adapter's memory is the host's (`MemAvailable`); a GPU's is not
+    /// reported through wgpu (an allocation past it fails with an error).
+    pub fn memory_budget(&self) -> Option<u64> {
+        if !self.is_cpu {
+            return None;
+        }
+        let info = std::fs::read_to_string("/proc/meminfo").ok()?;
+        let kib: u64 = info
+            .lines()
+            .find_map(|l| l.strip_prefix("MemAvailable:"))?
+            .trim()
+            .trim_end_matches("kB")
+            .trim()
+            .parse()
+            .ok()?;
+        Some(kib * 1024)
+    }
+
+    /// `TooLarge` when `bytes` (of `what`) pass [`Gpu::memory_budget`]:
+    /// refused up front rather than allocated until the process aborts.
+    pub fn check_fits(&self, what: &str, bytes: u64) -> Result<()> {
+        match self.memory_budget() {
+            Some(budget) if bytes > budget => {
+                let gib = |b: u64| b as f64 / (1u64 << 30) as f64;
+                Err(Error::TooLarge(format!(
+                    "{what} needs about {:.1} GiB, and this adapter's memory (the host's) has \
+                     {:.1} GiB available; split it into smaller calls",
+                    gib(bytes),
+                    gib(budget)
+                )))
+            }
+            _ => Ok(()),
+        }
+    }
+
     /// `queue.submit`, never beside another thread's submit or poll (see `maintain`).
     pub fn submit(&self, commands: wgpu::CommandBuffer) -> wgpu::SubmissionIndex {
         let _turn = self.maintain.lock().unwrap_or_else(|e| e.into_inner());
