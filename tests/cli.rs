@@ -754,3 +754,96 @@ fn endless_inputs_and_huge_outputs_are_judged_without_reading_them() {
     let e = run_err(scoreflow().args(["demo", "--episodes", "100000000"]));
     assert!(e.contains("expected 1 to 1048576 episodes"), "{e}");
 }
+
+/// Warm start from the command line: `warm_start_reference` with
+/// `--warm-start-level` gives what the library's `CdRequest::warm_start`
+/// gives for the same seed; either alone is an error naming the other, and
+/// other models refuse the flag.
+#[test]
+fn warm_start_reaches_cleandiffuser_from_the_cli() {
+    let dir = scratch("cli-warm");
+    let model = dir.join("idql.safetensors");
+    convert_cli(
+        "cleandiffuser",
+        &fixtures().join("cleandiffuser/idql_small"),
+        &model,
+    );
+    let (n, obs, act) = (3, 4, 2);
+    let condition: Vec<f32> = (0..n * obs).map(|i| i as f32 * 0.1).collect();
+    let reference: Vec<f32> = (0..n * act).map(|i| 0.5 - i as f32 * 0.15).collect();
+    let input = dir.join("in.safetensors");
+    write_input(
+        &input,
+        &[
+            ("condition", vec![n, obs], condition.clone()),
+            ("warm_start_reference", vec![n, act], reference.clone()),
+        ],
+    );
+    let out = dir.join("out.safetensors");
+    let args = ["--sampler", "ddim", "--steps", "5", "--seed", "11"];
+    run_ok(&mut sample_cmd(
+        &model,
+        &input,
+        &out,
+        &[&args[..], &["--warm-start-level", "0.4"]].concat(),
+    ));
+    let cli = read(&out)["x0"].data.clone();
+
+    let cd = scoreflow::cd::CleanDiffuser::open(gpu(), &model).unwrap();
+    let request = |level: f64| scoreflow::cd::CdRequest {
+        condition: &condition,
+        n,
+        solver: Some(scoreflow::cd::sde::Solver::Ddim),
+        steps: Some(5),
+        seed: 11,
+        warm_start: Some(scoreflow::cd::WarmStart {
+            reference: &reference,
+            level,
+        }),
+        ..Default::default()
+    };
+    assert_eq!(cli, cd.sample(&request(0.4)).unwrap().x0);
+    // The level matters (so the equality above is not the no-warm-start result).
+    assert_ne!(cli, cd.sample(&request(0.9)).unwrap().x0);
+
+    let e = run_err(&mut sample_cmd(
+        &model,
+        &input,
+        &dir.join("a.safetensors"),
+        &args,
+    ));
+    assert!(
+        e.contains("--warm-start-level") && e.contains("missing"),
+        "{e}"
+    );
+    let plain = dir.join("plain.safetensors");
+    write_input(&plain, &[("condition", vec![n, obs], condition.clone())]);
+    let e = run_err(&mut sample_cmd(
+        &model,
+        &plain,
+        &dir.join("b.safetensors"),
+        &[&args[..], &["--warm-start-level", "0.4"]].concat(),
+    ));
+    assert!(
+        e.contains("warm_start_reference") && e.contains("missing"),
+        "{e}"
+    );
+    let e = run_err(&mut sample_cmd(
+        &model,
+        &input,
+        &dir.join("c.safetensors"),
+        &[&args[..], &["--warm-start-level", "0"]].concat(),
+    ));
+    assert!(e.contains("--warm-start-level"), "{e}");
+    let beso = convert(&dir, "tiny");
+    let e = run_err(&mut sample_cmd(
+        &beso,
+        &plain,
+        &dir.join("d.safetensors"),
+        &["--warm-start-level", "0.4"],
+    ));
+    assert!(
+        e.contains("--warm-start-level") && e.contains("CleanDiffuser models only"),
+        "{e}"
+    );
+}

@@ -80,6 +80,11 @@ struct SamplingArgs {
     /// noise [default: the model file's, from its pipeline or model.json].
     #[arg(long, allow_negative_numbers = true)]
     temperature: Option<f32>,
+    /// CleanDiffuser warm start: upstream's `warm_start_forward_level`, in
+    /// (0, 1], how far the input's `warm_start_reference` (an earlier plan)
+    /// is noised before it is denoised again.
+    #[arg(long, allow_negative_numbers = true)]
+    warm_start_level: Option<f64>,
 }
 
 impl SamplingArgs {
@@ -121,6 +126,7 @@ impl SamplingArgs {
             ("--eta", self.eta.is_some()),
             ("--extra-steps", self.extra_steps.is_some()),
             ("--temperature", self.temperature.is_some()),
+            ("--warm-start-level", self.warm_start_level.is_some()),
         ]
         .into_iter()
         .filter_map(|(flag, given)| given.then_some(flag))
@@ -730,10 +736,12 @@ fn sample_cd(
             "--schedule",
             "--extra-steps",
             "--temperature",
+            "--warm-start-level",
         ],
         "does not apply to a CleanDiffuser model (a DiffusionSDE over its own \
          alpha/sigma schedule); --sampler, --steps, --schedule (sample_step_schedule), \
-         --extra-steps (Diffusion-X), --temperature, --guidance and --seed do",
+         --extra-steps (Diffusion-X), --temperature, --warm-start-level, --guidance and \
+         --seed do",
     )?;
     let tensors = read_inputs(input)?;
     only_inputs(
@@ -745,6 +753,7 @@ fn sample_cd(
             "init_noise",
             "step_noise",
             "obs",
+            "warm_start_reference",
         ],
         " of a CleanDiffuser model",
     )?;
@@ -827,11 +836,37 @@ fn sample_cd(
     }
     let sample: Vec<usize> = backbone.sample_shape();
     let per_row: Vec<usize> = std::iter::once(n).chain(sample.iter().copied()).collect();
-    for name in ["prior", "init_noise"] {
+    for name in ["prior", "init_noise", "warm_start_reference"] {
         if let Some(t) = tensors.get(name) {
             expect_shape(name, t, &per_row, "[n, ...sample]")?;
         }
     }
+    // Upstream's sample(warm_start_reference=..., warm_start_forward_level=...):
+    // both or neither.
+    let warm_start = match (tensors.get("warm_start_reference"), args.warm_start_level) {
+        (Some(t), Some(level)) => Some(scoreflow::cd::WarmStart {
+            reference: &t.data,
+            level,
+        }),
+        (None, None) => None,
+        (Some(_), None) => {
+            return Err(Error::option(
+                "--warm-start-level",
+                "missing: the input has a warm_start_reference; give the level (0, 1] it is \
+                 noised to",
+            ))
+        }
+        (None, Some(_)) => {
+            return Err(Error::input(
+                "warm_start_reference",
+                format!(
+                    "missing from {}: --warm-start-level needs the earlier plan [n, ...sample] \
+                     to start from",
+                    input.display()
+                ),
+            ))
+        }
+    };
     if let Some(t) = tensors.get("fix_mask") {
         expect_shape("fix_mask", t, &sample, "[...sample]")?;
     }
@@ -858,6 +893,7 @@ fn sample_cd(
             // Diffusion-X; legacy DDPM's sample_x extra_sample_steps.
             diffusion_x: args.extra_steps.unwrap_or(0),
             temperature: args.temperature,
+            warm_start,
             ..Default::default()
         })
         .map_err(as_flags)?;
@@ -1065,6 +1101,12 @@ fn refuse_temperature(args: &SamplingArgs) -> Result<()> {
              noise (--sigma-max)",
         ));
     }
+    if args.warm_start_level.is_some() {
+        return Err(Error::option(
+            "--warm-start-level",
+            "applies to CleanDiffuser models only (upstream's warm_start_forward_level)",
+        ));
+    }
     Ok(())
 }
 
@@ -1124,6 +1166,7 @@ fn flag(option: &str) -> &'static str {
         "s_noise" => "--s-noise",
         "eta" => "--eta",
         "extra_steps" | "diffusion_x" => "--extra-steps",
+        "warm_start_forward_level" | "warm_start" => "--warm-start-level",
         _ => "",
     }
 }
