@@ -894,7 +894,6 @@ fn sample_cd(
             diffusion_x: args.extra_steps.unwrap_or(0),
             temperature: args.temperature,
             warm_start,
-            ..Default::default()
         })
         .map_err(as_flags)?;
     let mut result = BTreeMap::new();
