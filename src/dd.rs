@@ -58,7 +58,11 @@ pub struct DdConfig {
     #[serde(default = "default_returns")]
     pub test_ret: f32,
     /// TemporalUnet's `kernel_size` (files from before it was read: 5).
-    #[serde(default = "crate::model::temporal_unet::default_kernel")]
+    /// Written only when not 5, so such files still load in older builds.
+    #[serde(
+        default = "crate::model::temporal_unet::default_kernel",
+        skip_serializing_if = "crate::model::temporal_unet::is_default_kernel"
+    )]
     pub kernel_size: usize,
 }
 
@@ -301,7 +305,7 @@ impl DecisionDiffuser {
         cfg.validate().map_err(bad)?;
         // Checked as a call's guidance is.
         let g = file.meta.diffusion.guidance;
-        if !g.is_finite() || g.abs() > 1e3 {
+        if !g.is_finite() || g.abs() > crate::engine::MAX_GUIDANCE {
             return Err(bad(format!(
                 "default guidance {g}: expected a finite number within +-1000"
             )));
@@ -490,18 +494,8 @@ impl DecisionDiffuser {
         let mut chunks = Vec::new();
         let mut b0 = 0;
         let before = gpu.created.bytes();
+        let n_chunks = key.batch.div_ceil(per_chunk);
         while b0 < key.batch {
-            // Every chunk holds buffers of its own: once the first is built,
-            // all of them (and the result, read back and copied) must fit.
-            if chunks.len() == 1 {
-                let per = gpu.created.bytes().saturating_sub(before);
-                let n_chunks = key.batch.div_ceil(per_chunk) as u64;
-                let result = (key.batch * c.horizon * (c.obs_dim + c.action_dim) * 4) as u64;
-                gpu.check_fits(
-                    &format!("a call of batch {}", key.batch),
-                    per * n_chunks + 2 * result,
-                )?;
-            }
             let b = per_chunk.min(key.batch - b0);
             let n = b * c.obs_dim * c.horizon;
             let x_off = self.net.arena_floats(b * key.passes);
@@ -524,6 +518,18 @@ impl DecisionDiffuser {
                 chain_off: chain_off as u32,
             });
             b0 += b;
+            // Every chunk holds buffers of its own: once the first is built
+            // (counted on the device's tally, so another thread's buffers
+            // meanwhile count too: an estimate), all of them and the result
+            // (read back and copied) must fit.
+            if chunks.len() == 1 {
+                let per = gpu.created.bytes().saturating_sub(before);
+                let result = (key.batch * c.horizon * (c.obs_dim + c.action_dim) * 4) as u64;
+                gpu.check_fits(
+                    &format!("a call of batch {}", key.batch),
+                    per * n_chunks as u64 + 2 * result,
+                )?;
+            }
         }
         let per_chain = c.n_timesteps * (self.net.dispatches_per_eval() + 2) + 2;
         let recorder = Recorder::new(gpu.clone(), (per_chain * chunks.len()) as u64);
@@ -728,7 +734,7 @@ impl DecisionDiffuser {
             ));
         }
         let w = r.guidance.unwrap_or(self.meta.diffusion.guidance);
-        if !w.is_finite() || w.abs() > 1e3 {
+        if !w.is_finite() || w.abs() > crate::engine::MAX_GUIDANCE {
             let default = if r.guidance.is_none() {
                 " (the model file's default)"
             } else {

@@ -28,6 +28,13 @@ pub fn check_result_size(rows: usize, per_row: usize) -> Result<()> {
     }
 }
 
+/// Largest classifier-free guidance weight, either sign (every engine's).
+pub const MAX_GUIDANCE: f32 = 1e3;
+
+/// Largest `sigma_max`: its noise (several sigma) stays within the inputs'
+/// +-1e8 model-space range.
+pub const MAX_SIGMA: f32 = 1e6;
+
 /// The most values one call's result may hold (2^32: 16 GiB of x0); a
 /// larger batch is refused rather than allocated until memory runs out.
 pub const MAX_RESULT_VALUES: usize = 1 << 32;
@@ -376,6 +383,7 @@ impl Model {
         if program.slots > plan.chunks[0].state_slots {
             let rows = plan.chunks.iter().map(|c| c.rows).max().unwrap_or(0);
             if self.chunk_rows(key.t, key.passes, program.slots) >= rows {
+                self.check_fits(key, program.slots)?;
                 self.grow_state(plan, key, program.slots);
             } else {
                 // The chunks would outgrow a binding with these slots: the
@@ -566,17 +574,7 @@ impl Model {
         let c = self.net.dims();
         let slots = slots.max(8);
         let per_chunk = self.chunk_rows(key.t, key.passes, slots);
-        // The state slots, inputs, one chunk's activations, and the result
-        // twice (readback buffer and host copy).
-        let result = (key.batch * key.t * c.action_dim * 4) as u64;
-        let inputs = (key.batch * (key.t + c.goal_seq_len) * c.obs_dim * 4) as u64;
-        let act = self
-            .net
-            .activation_bytes(per_chunk.min(key.batch) * key.passes, key.t);
-        gpu.check_fits(
-            &format!("a call of batch {}", key.batch),
-            slots as u64 * result + inputs + act + 2 * result,
-        )?;
+        self.check_fits(key, slots)?;
         let mut chunks = Vec::new();
         let mut b0 = 0;
         while b0 < key.batch {
@@ -610,6 +608,21 @@ impl Model {
         };
         self.rebind(&mut plan);
         Ok(plan)
+    }
+
+    /// [`Gpu::check_fits`] for a plan of `key` with `slots` state slots:
+    /// the slots, inputs, one chunk's activations, and the result twice
+    /// (readback buffer and host copy).
+    fn check_fits(&self, key: PlanKey, slots: u32) -> Result<()> {
+        let c = self.net.dims();
+        let per_chunk = self.chunk_rows(key.t, key.passes, slots);
+        let result = (key.batch * key.t * c.action_dim * 4) as u64;
+        let inputs = (key.batch * (key.t + c.goal_seq_len) * c.obs_dim * 4) as u64;
+        let act = (self.net).activation_bytes(per_chunk.min(key.batch) * key.passes, key.t);
+        self.gpu.check_fits(
+            &format!("a call of batch {}", key.batch),
+            slots.max(8) as u64 * result + inputs + act + 2 * result,
+        )
     }
 
     fn grow_state(&self, plan: &mut Plan, key: PlanKey, slots: u32) {
@@ -723,9 +736,20 @@ pub fn resolve_settings(d: &crate::weights::DiffusionDefaults, s: &Settings) -> 
             ),
         ));
     }
+    // x starts at sigma_max noise: past this it would leave the model-space
+    // range inputs are held to (crate::error::MAX_INPUT), drawn or given.
+    if sigma_max > MAX_SIGMA {
+        return Err(Error::option(
+            "sigma_max",
+            format!(
+                "{sigma_max}{}: expected at most {MAX_SIGMA:e}",
+                from(s.sigma_max.is_some())
+            ),
+        ));
+    }
     let rho = s.rho.unwrap_or(d.rho);
     let guidance = s.guidance.unwrap_or(d.guidance);
-    if !guidance.is_finite() || guidance.abs() > 1e3 {
+    if !guidance.is_finite() || guidance.abs() > MAX_GUIDANCE {
         return Err(Error::option(
             "guidance",
             format!(

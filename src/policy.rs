@@ -14,6 +14,43 @@ pub enum Scale {
     MinMax { min: Vec<f32>, max: Vec<f32> },
 }
 
+/// `Err` naming the caller's value (at flat index `at + i` of input `name`)
+/// when scaling took it past the engine's model-space bound: a dimension
+/// whose std is (near) 0 multiplies any departure from its mean by 1e12.
+fn past_model_space(
+    name: &str,
+    given: &[f32],
+    scaled: &[f32],
+    at: usize,
+    norm: &Normalizer,
+) -> Result<()> {
+    let bound = crate::error::MAX_INPUT;
+    let Some(i) = scaled
+        .iter()
+        .position(|x| !x.is_finite() || x.abs() > bound)
+    else {
+        return Ok(());
+    };
+    let std = norm.obs.as_ref().map(|(_, std)| {
+        format!(
+            " (normalizer.obs_std[{}] = {})",
+            i % std.len(),
+            std[i % std.len()]
+        )
+    });
+    Err(Error::input(
+        name,
+        format!(
+            "value at flat index {} ({}) becomes {} once the normaliser scales it{}: expected \
+             values whose model-space form is within +-{bound:e}",
+            at + i,
+            given[i],
+            scaled[i],
+            std.unwrap_or_default()
+        ),
+    ))
+}
+
 /// Most environments one [`Policy`] steps (one batch row each): beyond it
 /// the per-environment histories alone would take gigabytes.
 pub const MAX_ENVS: usize = 1 << 20;
@@ -351,21 +388,11 @@ impl Policy {
                 h.obs.pop_front();
             }
             let scaled = norm.scale_obs(&obs[e * s..(e + 1) * s]);
-            // A finite value the scaler overflows is named as the caller gave it.
-            if let Some(i) = scaled.iter().position(|x| !x.is_finite()) {
-                return Err(Error::input(
-                    "obs",
-                    format!(
-                        "value at flat index {} ({}) overflows float32 once the normaliser \
-                         scales it",
-                        e * s + i,
-                        obs[e * s + i]
-                    ),
-                ));
-            }
+            past_model_space("obs", &obs[e * s..(e + 1) * s], &scaled, e * s, norm)?;
             h.obs.push_back(scaled);
         }
         let scaled_goal = norm.scale_goal(goal);
+        past_model_space("goal", goal, &scaled_goal, 0, norm)?;
         let sigma_max = self
             .settings
             .sigma_max

@@ -144,20 +144,25 @@ pub struct ModelFile {
     pub tensors: HashMap<String, Tensor>,
 }
 
-/// The bytes of a regular file. A device or FIFO (/dev/zero, a pipe) is
-/// refused before reading: it has no end to read to.
+/// The bytes of a file or pipe (`<(gen)` ends when its writer does). A
+/// device is refused before reading: /dev/zero has no end to read to.
 pub fn read_file(path: &Path) -> Result<Vec<u8>> {
     let io = |source| Error::Io {
         path: path.to_path_buf(),
         source,
     };
     let meta = std::fs::metadata(path).map_err(io)?;
-    if !meta.is_file() {
-        return Err(io(std::io::Error::other(if meta.is_dir() {
-            "it is a folder; expected a file"
-        } else {
-            "it is not a regular file (a device or a pipe); expected a file"
-        })));
+    if meta.is_dir() {
+        return Err(io(std::io::Error::other("it is a folder; expected a file")));
+    }
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::FileTypeExt;
+        if !(meta.is_file() || meta.file_type().is_fifo()) {
+            return Err(io(std::io::Error::other(
+                "it is a device, not a file or pipe; expected a file",
+            )));
+        }
     }
     std::fs::read(path).map_err(io)
 }

@@ -335,6 +335,18 @@ fn hydra_string_bombs_are_bounded() {
     );
     let e = err_text(cfg.lookup("x40"));
     assert!(e.contains("passes 1048576 bytes"), "{e}");
+    // One 800 KB value copied into 100 keys passes the 64 MiB total.
+    for i in 0..100 {
+        text.push_str(&format!("y{i}: \"${{x13}}\"\n"));
+    }
+    let cfg =
+        scoreflow::convert::HydraConfig::parse(std::path::Path::new("config.yaml"), &text).unwrap();
+    assert_eq!(
+        cfg.get("y0").and_then(|v| v.as_str()).map(str::len),
+        Some(819_200)
+    );
+    let e = err_text(cfg.lookup("y99"));
+    assert!(e.contains("more than 67108864 bytes"), "{e}");
 }
 
 /// Normaliser statistics convert refuses are refused at load too (a file
@@ -366,7 +378,7 @@ fn impossible_normaliser_statistics_in_a_model_file_are_refused() {
     };
     assert!(
         file.tensors.contains_key("normalizer.obs_std"),
-        "tiny has a normaliser"
+        "the demo model has a normaliser"
     );
     let e = with("normalizer.obs_std", &|v| v[0] = -1.0);
     assert!(
@@ -430,4 +442,58 @@ fn init_noise_without_step_noise_names_the_missing_input() {
         &why,
         &["missing", "draws 3 more", "give step_noise with init_noise"],
     );
+}
+
+/// A normaliser dimension with std 0 (a constant feature, which convert
+/// accepts) turns any departure from its mean into ~1e12 model-space units:
+/// the Policy names the caller's value and the std, not a model-space index.
+#[test]
+fn a_policy_names_observations_its_normaliser_blows_up() {
+    let mut file = ModelFile::open(
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("weights/demo.safetensors"),
+    )
+    .unwrap();
+    file.tensors.get_mut("normalizer.obs_std").unwrap().data[1] = 0.0;
+    let model = std::sync::Arc::new(scoreflow::Model::from_file(gpu(), &file).unwrap());
+    let c = model.dims();
+    let mean = file.tensors["normalizer.obs_mean"].data.clone();
+    let mut p = scoreflow::Policy::new(model, 2, Default::default()).unwrap();
+    // At the mean the constant feature scales to 0 and the policy acts.
+    let at_mean: Vec<f32> = (0..2).flat_map(|_| mean.clone()).collect();
+    let goal: Vec<f32> = (0..2 * c.goal_seq_len).flat_map(|_| mean.clone()).collect();
+    p.act(&at_mean, &goal).unwrap();
+    let mut off = at_mean.clone();
+    off[c.obs_dim + 1] += 0.5;
+    let why = bad_input(p.act(&off, &goal), "obs");
+    assert_has(
+        &why,
+        &[
+            &format!("flat index {}", c.obs_dim + 1),
+            "normalizer.obs_std[1] = 0",
+            "+-1e8",
+        ],
+    );
+}
+
+/// sigma_max past 1e6 would start x outside the inputs' model-space range:
+/// the setting is named, whether the noise is drawn or given.
+#[test]
+fn sigma_max_is_bounded() {
+    let m = scoreflow::Model::from_file(gpu(), &fixture_model("tiny")).unwrap();
+    let s = scoreflow::Settings {
+        sigma_max: Some(2e6),
+        ..Default::default()
+    };
+    match m.resolve(&s) {
+        Err(Error::BadOption { name, reason }) => {
+            assert_eq!(name, "sigma_max");
+            assert!(reason.contains("at most 1e6"), "{reason}");
+        }
+        other => panic!("{:?}", other.err()),
+    }
+    let s = scoreflow::Settings {
+        sigma_max: Some(1e6),
+        ..Default::default()
+    };
+    m.resolve(&s).unwrap();
 }

@@ -722,7 +722,7 @@ fn endless_inputs_and_huge_outputs_are_judged_without_reading_them() {
     ] {
         let e = run_err(scoreflow().args(&args));
         assert!(
-            e.contains("cannot read /dev/zero: it is not a regular file"),
+            e.contains("cannot read /dev/zero: it is a device"),
             "{args:?}: {e}"
         );
     }
@@ -750,6 +750,27 @@ fn endless_inputs_and_huge_outputs_are_judged_without_reading_them() {
     std::fs::remove_file(&big).unwrap();
     // A model written to a device, as a sample output may be.
     run_ok(scoreflow().args(["synth", "block_push", "-o", "/dev/null"]));
+    // A pipe ends when its writer does: `--input <(gen)` works.
+    let input = dir.join("in.safetensors");
+    write_input(
+        &input,
+        &[
+            ("obs", vec![2, 3, 6], vec![0.1; 36]),
+            ("goal", vec![2, 1, 6], vec![0.2; 12]),
+        ],
+    );
+    let fifo = dir.join("in.fifo");
+    let made = Command::new("mkfifo").arg(&fifo).status();
+    if made.is_ok_and(|s| s.success()) {
+        let (from, to) = (input.clone(), fifo.clone());
+        let writer = std::thread::spawn(move || std::fs::write(to, std::fs::read(from).unwrap()));
+        let out = dir.join("piped.safetensors");
+        run_ok(&mut sample_cmd(&model, &fifo, &out, &["--seed", "3"]));
+        writer.join().unwrap().unwrap();
+        let direct = dir.join("direct.safetensors");
+        run_ok(&mut sample_cmd(&model, &input, &direct, &["--seed", "3"]));
+        assert_eq!(read(&out)["actions"].data, read(&direct)["actions"].data);
+    }
     // One batch row per episode: a count past Policy's bound is an error, not an abort.
     let e = run_err(scoreflow().args(["demo", "--episodes", "100000000"]));
     assert!(e.contains("expected 1 to 1048576 episodes"), "{e}");

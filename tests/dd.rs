@@ -696,6 +696,13 @@ fn convert_reads_the_kernel_size_and_refuses_contradictions() {
     let (meta, _) = convert(r#"{"Config": {"kernel_size": 3}}"#).unwrap();
     let cfg: scoreflow::dd::DdConfig = serde_json::from_value(meta.config).unwrap();
     assert_eq!((cfg.kernel_size, cfg.horizon), (3, 12));
+    // Upstream's default 5 is not written: such files load in older builds.
+    let (meta5, _) = converted("tiny");
+    assert!(
+        meta5.config.get("kernel_size").is_none(),
+        "{}",
+        meta5.config
+    );
     let r = reason(convert(r#"{"Config": {"kernel_size": 5}}"#));
     assert!(
         r.contains("kernel_size is 5 in config.json (`Config.kernel_size`) but 3 in the tensors"),
@@ -711,10 +718,12 @@ fn convert_reads_the_kernel_size_and_refuses_contradictions() {
             "agree",
         ],
     );
-    let r = reason(convert(
+    // Sampling settings: evaluation's section wins over Config and training.
+    let (meta, _) = convert(
         r#"{"diffusion_kwargs_eval": {"condition_guidance_w": 3.0}, "Config": {"condition_guidance_w": 1.2}}"#,
-    ));
-    assert!(r.contains("condition_guidance_w` is 3.0 but"), "{r}");
+    )
+    .unwrap();
+    assert_eq!(meta.diffusion.guidance, 3.0);
     let r = reason(convert(r#"{"Config": {"condition_guidance_w": 1001}}"#));
     assert_has(
         &r,

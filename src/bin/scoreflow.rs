@@ -1030,13 +1030,22 @@ fn refuse_overwrite(output: &Path, inputs: &[&Path]) -> Result<()> {
 
 /// An existing regular file `output` is replaced only if `ours` finds it
 /// an earlier output of this kind (reading only its start: a file of any
-/// size is judged at once); else the error says it `is_not` one. Devices
-/// and pipes (/dev/null, a FIFO) hold no data to lose.
+/// size is judged at once); else the error says it `is_not` one.
+/// Character devices and pipes (/dev/null, a FIFO) hold no data to lose; a
+/// block device (a disk) does, and is refused like any other data.
 fn replaces_only(output: &Path, ours: impl Fn(&Path) -> bool, is_not: &str) -> Result<()> {
     let Ok(meta) = std::fs::metadata(output) else {
         return Ok(());
     };
-    if (meta.is_dir() || meta.is_file()) && !(meta.is_file() && ours(output)) {
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::FileTypeExt;
+        let t = meta.file_type();
+        if t.is_char_device() || t.is_fifo() {
+            return Ok(());
+        }
+    }
+    if !(meta.is_file() && ours(output)) {
         return Err(Error::Overwrite {
             path: output.to_path_buf(),
             why: format!("it exists and is not {is_not}"),

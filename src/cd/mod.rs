@@ -708,7 +708,10 @@ impl CleanDiffuser {
         let d = &file.meta.diffusion;
         d.sampler.parse::<Solver>()?;
         // The defaults are checked as a call's values are.
-        if d.steps == 0 || d.steps > MAX_STEPS || !d.guidance.is_finite() || d.guidance.abs() > 1e3
+        if d.steps == 0
+            || d.steps > MAX_STEPS
+            || !d.guidance.is_finite()
+            || d.guidance.abs() > crate::engine::MAX_GUIDANCE
         {
             return Err(bad(format!(
                 "default steps {} (1 to {MAX_STEPS}) and guidance {} (finite, within +-1000)",
@@ -1425,7 +1428,7 @@ impl CleanDiffuser {
         let d = &self.meta.diffusion;
         let solver = r.solver.unwrap_or(self.default_solver);
         let w = r.w_cfg.unwrap_or(d.guidance);
-        if !w.is_finite() || w.abs() > 1e3 {
+        if !w.is_finite() || w.abs() > crate::engine::MAX_GUIDANCE {
             return Err(Error::option(
                 "w_cfg",
                 format!(

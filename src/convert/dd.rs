@@ -147,7 +147,10 @@ fn config_usize(config: Option<&Value>, path: &Path, keys: &[&str]) -> Result<Op
     Ok(agreed(path, values)?.map(|(_, v)| v))
 }
 
-/// Like [`config_usize`], for a number, with the key it was found under.
+/// config.json's number for a sampling setting (guidance, test return),
+/// with its key: the first of `keys` present wins. Evaluating at another w
+/// or return than training used is normal, so the sections need not agree;
+/// every present value must still be a number.
 fn config_f32<'k>(
     config: Option<&Value>,
     path: &Path,
@@ -160,7 +163,7 @@ fn config_f32<'k>(
         |v| v.as_f64().map(|x| x as f32),
         "a number",
     )?;
-    agreed(path, values)
+    Ok(values.into_iter().next())
 }
 
 /// Converts a Decision Diffuser checkpoint into model metadata and tensors.
@@ -350,7 +353,15 @@ pub fn convert_dd(
     // Whatever config.json says must agree with the tensors.
     let mut problems = Vec::new();
     for (what, keys, inferred) in [
-        ("dim", &["model_kwargs_eval.dim", "Config.dim"][..], dim),
+        (
+            "dim",
+            &[
+                "model_kwargs_eval.dim",
+                "model_kwargs_train.dim",
+                "Config.dim",
+            ][..],
+            dim,
+        ),
         (
             "observation_dim",
             &[
@@ -397,6 +408,7 @@ pub fn convert_dd(
             "n_timesteps",
             &[
                 "diffusion_kwargs_eval.n_timesteps",
+                "diffusion_kwargs_train.n_timesteps",
                 "Config.n_diffusion_steps",
             ][..],
             n_timesteps,
@@ -444,7 +456,11 @@ pub fn convert_dd(
         "diffusion_kwargs_train.horizon",
         "Config.horizon",
     ];
-    let cfg_h = cfg_usize(HORIZON_KEYS)?;
+    // An override replaces config.json's horizon, disagreeing sections and all.
+    let cfg_h = match overrides.horizon {
+        Some(_) => None,
+        None => cfg_usize(HORIZON_KEYS)?,
+    };
     let horizon = match (overrides.horizon, cfg_h, loss_h) {
         (Some(h), _, _) | (None, Some(h), _) | (None, None, Some(h)) => h,
         (None, None, None) => {
@@ -486,11 +502,12 @@ pub fn convert_dd(
         ));
     }
     // Typed even when overridden: a malformed config.json is reported.
+    // Evaluation's sections first, training's last.
     const GUIDANCE_KEYS: &[&str] = &[
         "diffusion_kwargs_eval.condition_guidance_w",
-        "diffusion_kwargs_train.condition_guidance_w",
         "condition_guidance_w",
         "Config.condition_guidance_w",
+        "diffusion_kwargs_train.condition_guidance_w",
     ];
     let cfg_guidance = config_f32(config.as_ref(), &config_path, GUIDANCE_KEYS)?;
     let cfg_test_ret = config_f32(
@@ -517,7 +534,7 @@ pub fn convert_dd(
     };
     cfg.validate().map_err(|e| fail(&ckpt, e))?;
     // As the loader and every call check it, named by where it came from.
-    if !(guidance.is_finite() && guidance.abs() <= 1e3) {
+    if !(guidance.is_finite() && guidance.abs() <= crate::engine::MAX_GUIDANCE) {
         let source = if overrides.guidance.is_some() {
             "the guidance override".to_string()
         } else {

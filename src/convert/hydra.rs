@@ -22,6 +22,9 @@ const MAX_DEPTH: usize = 64;
 /// Longest string an interpolation may build: doubling `${a}${a}` chains
 /// would otherwise grow until memory runs out (a config's values are short).
 const MAX_STRING: usize = 1 << 20;
+/// Bytes of text all interpolations together may build: one long value
+/// referenced from many keys is copied into each.
+const MAX_TOTAL: usize = 64 << 20;
 
 /// A loaded and resolved Hydra config.
 #[derive(Debug, Clone)]
@@ -57,6 +60,7 @@ impl HydraConfig {
             root: &raw,
             cache: HashMap::new(),
             active: Vec::new(),
+            built: 0,
         };
         let mut errors = BTreeMap::new();
         let resolved = r.lenient(&mut Vec::new(), &raw, &mut errors);
@@ -361,6 +365,8 @@ struct Resolver<'v> {
     cache: HashMap<Vec<String>, std::result::Result<Value, Fail>>,
     /// Paths being resolved right now, outermost first (cycle detection).
     active: Vec<Vec<String>>,
+    /// Text interpolations have built so far (bounded by MAX_TOTAL).
+    built: usize,
 }
 
 impl<'v> Resolver<'v> {
@@ -467,6 +473,24 @@ impl<'v> Resolver<'v> {
     }
 
     fn evaluate(&mut self, path: &[String], pieces: &[Piece]) -> std::result::Result<Value, Fail> {
+        let v = self.build(path, pieces)?;
+        if let Value::String(t) = &v {
+            self.built += t.len();
+            if self.built > MAX_TOTAL {
+                return Err(Fail::new(
+                    path,
+                    format!(
+                        "interpolations build more than {MAX_TOTAL} bytes of text: expected \
+                         a config, not a string bomb"
+                    ),
+                ));
+            }
+        }
+        Ok(v)
+    }
+
+    /// The value of one interpolated string.
+    fn build(&mut self, path: &[String], pieces: &[Piece]) -> std::result::Result<Value, Fail> {
         if let [Piece::Interp(inner)] = pieces {
             return self.interpolate(path, inner);
         }

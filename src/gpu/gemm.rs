@@ -755,10 +755,10 @@ mod tests {
             pass.dispatch_workgroups(gx, gy, 1);
         }
         enc.copy_buffer_to_buffer(&yb, 0, &read, 0, yb.size());
-        gpu.submit(enc.finish());
+        gpu.queue.submit(Some(enc.finish()));
         read.slice(..)
             .map_async(wgpu::MapMode::Read, |r| r.unwrap());
-        gpu.poll(wgpu::PollType::wait_indefinitely()).unwrap();
+        dev.poll(wgpu::PollType::wait_indefinitely()).unwrap();
         let out = bytemuck::pod_collect_to_vec(&read.slice(..).get_mapped_range().unwrap());
         out
     }

@@ -130,11 +130,6 @@ pub struct Gpu {
     /// lock through a whole submit, and a second thread that waits for it
     /// over 6 s panics; this lock makes it wait here instead.
     gl_serial: Option<Serial>,
-    /// One queue submit or device poll at a time: wgpu-core 30 asserts in
-    /// `Device::maintain` when another thread triages submissions between
-    /// its fence read and its queue-empty check (gfx-rs/wgpu#9958, fixed
-    /// after 30), which a timed-out wait beside a second sampling thread hit.
-    maintain: std::sync::Mutex<()>,
 }
 
 /// A reentrant turn for one thread at a time (GL only, see `gl_serial`):
@@ -353,7 +348,6 @@ impl Gpu {
         let gl_serial = (info.backend == wgpu::Backend::Gl).then(Default::default);
         Ok(Arc::new(Gpu {
             gl_serial,
-            maintain: Default::default(),
             device,
             queue,
             adapter: summary(index, adapter),
@@ -456,7 +450,8 @@ impl Gpu {
     }
 
     /// Bytes of memory the device can still give buffers, where known: a
-    /// CPU adapter's memory is the host's (`MemAvailable`); a GPU's is not
+    /// CPU adapter's memory is the host's (`MemAvailable`, or the cgroup v2
+    /// limit less its use where that is less); a GPU's is not
     /// reported through wgpu (an allocation past it fails with an error).
     pub fn memory_budget(&self) -> Option<u64> {
         if !self.is_cpu {
@@ -471,7 +466,17 @@ impl Gpu {
             .trim()
             .parse()
             .ok()?;
-        Some(kib * 1024)
+        // In a container the cgroup's limit may be far below the host's.
+        let cgroup = |name: &str| -> Option<u64> {
+            std::fs::read_to_string(format!("/sys/fs/cgroup/{name}"))
+                .ok()?
+                .trim()
+                .parse()
+                .ok()
+        };
+        let left = cgroup("memory.max")
+            .map(|max| max.saturating_sub(cgroup("memory.current").unwrap_or(0)));
+        Some(left.map_or(kib * 1024, |l| l.min(kib * 1024)))
     }
 
     /// `TooLarge` when `bytes` (of `what`) pass [`Gpu::memory_budget`]:
@@ -491,19 +496,9 @@ impl Gpu {
         }
     }
 
-    /// `queue.submit`, never beside another thread's submit or poll (see `maintain`).
-    pub fn submit(&self, commands: wgpu::CommandBuffer) -> wgpu::SubmissionIndex {
-        let _turn = self.maintain.lock().unwrap_or_else(|e| e.into_inner());
-        self.queue.submit(Some(commands))
-    }
-
-    /// `device.poll`, never beside another thread's submit or poll (see `maintain`).
-    pub fn poll(
-        &self,
-        kind: wgpu::PollType,
-    ) -> std::result::Result<wgpu::PollStatus, wgpu::PollError> {
-        let _turn = self.maintain.lock().unwrap_or_else(|e| e.into_inner());
-        self.device.poll(kind)
+    /// The GL backend (one call at a time: see `gl_serial`).
+    pub fn is_gl(&self) -> bool {
+        self.gl_serial.is_some()
     }
 
     /// Held by each public call that uses the device (load, sample,

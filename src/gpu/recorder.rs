@@ -234,7 +234,7 @@ impl Recorder {
             encoder.copy_buffer_to_buffer(buf, *offset, readback, at, *bytes);
             at += bytes;
         }
-        let submitted = gpu.submit(encoder.finish());
+        let submitted = gpu.queue.submit(Some(encoder.finish()));
         let slice = readback.slice(0..total.max(4));
         let (tx, rx) = std::sync::mpsc::channel();
         slice.map_async(wgpu::MapMode::Read, move |r| {
@@ -245,19 +245,23 @@ impl Recorder {
                 .slice(0..(timed as u64 + 1) * 8)
                 .map_async(wgpu::MapMode::Read, |_| {});
         }
-        // Wait in short slices: the GL backend holds its context lock for
-        // the whole of one wait, and another thread that needs the device
-        // (a second model loading, say) panics after 6 s without it.
+        // GL: wait in short slices (its context lock is held through one
+        // wait, and another thread that needs the device panics after 6 s
+        // without it; calls there are serialised anyway). Elsewhere one wait
+        // to completion: a wait that times out trips wgpu-core 30's
+        // queue-empty assert in Device::maintain when another thread
+        // triages meanwhile (gfx-rs/wgpu#9958, fixed after 30).
+        let wait_slice = gpu.is_gl().then(|| std::time::Duration::from_millis(50));
         let poll = loop {
-            match gpu.poll(wgpu::PollType::Wait {
+            match gpu.device.poll(wgpu::PollType::Wait {
                 submission_index: Some(submitted.clone()),
-                timeout: Some(std::time::Duration::from_millis(50)),
+                timeout: wait_slice,
             }) {
                 Err(wgpu::PollError::Timeout) if !gpu.is_lost() => continue,
                 Err(e) => {
                     // The submit did not go through (a destroyed device, say):
                     // one plain wait lets wgpu notice and report the loss.
-                    let _ = gpu.poll(wgpu::PollType::wait_indefinitely());
+                    let _ = gpu.device.poll(wgpu::PollType::wait_indefinitely());
                     break Err(e);
                 }
                 ok => break ok,

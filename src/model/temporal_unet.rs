@@ -37,6 +37,10 @@ pub fn default_kernel() -> usize {
     KERNEL
 }
 
+pub fn is_default_kernel(k: &usize) -> bool {
+    *k == KERNEL
+}
+
 /// GroupNorm groups in every `Conv1dBlock` (upstream `n_groups=8`).
 pub const GROUPS: usize = 8;
 /// Upstream's default `kernel_size`.
