@@ -109,6 +109,9 @@ pub struct Resolved {
     pub schedule: Schedule,
     pub steps: usize,
     pub sigmas: Vec<f32>,
+    /// The scale of the drawn start (upstream `randn * sigma_max`), which
+    /// is sigmas[0] only for the schedules that start at sigma_max.
+    pub sigma_max: f32,
     pub guidance: f32,
 }
 
@@ -427,7 +430,7 @@ impl Model {
         // Dispatches, chunk after chunk.
         let fused = program.fused();
         plan.dispatches.clear();
-        let sigma_max = res.sigmas[0];
+        let sigma_max = res.sigma_max;
         for (ci, ch) in plan.chunks.iter().enumerate() {
             let [net_bg, state_bg, rng_bg] = plan.chunk_bgs[ci];
             let n = (ch.rows * n_row) as u32;
@@ -506,7 +509,24 @@ impl Model {
         let x0 = plan
             .recorder
             .run(&plan.bind_groups, &plan.dispatches, &outputs)?;
-        crate::error::finite_output("x0", &x0)?;
+        crate::error::finite_output("x0", &x0).map_err(|e| {
+            // A schedule that repeats a level makes the multistep samplers'
+            // step ratio 0/0 (upstream gives NaN too): say so.
+            let repeated = (res.sigmas.windows(2)).find(|w| w[0] == w[1] && w[0] > 0.0);
+            match repeated {
+                Some(w) => Error::option(
+                    "schedule",
+                    format!(
+                        "the {:?} schedule repeats sigma {} ({:?}), and {:?} divides by the \
+                         step between levels, giving NaN as upstream does: widen \
+                         sigma_min..sigma_max, take fewer steps, or use a one-step sampler \
+                         (euler, heun, ddim)",
+                        res.schedule, w[0], res.sigmas, res.sampler
+                    ),
+                ),
+                None => e,
+            }
+        })?;
         let profile = (plan.dispatches.iter())
             .zip(&plan.recorder.profile)
             .map(|(d, s)| (d.kernel, d.variant, *s))
@@ -786,6 +806,7 @@ pub fn resolve_settings(d: &crate::weights::DiffusionDefaults, s: &Settings) -> 
         schedule,
         steps,
         sigmas,
+        sigma_max,
         guidance,
     })
 }

@@ -146,7 +146,7 @@ fn stochastic_samplers_draw_fresh_step_noise_every_tick() {
     huge[3] = -3.4e38;
     let why = err_text(r.act_with_noise(&huge, &goal, &x_new));
     assert!(
-        why.contains("index 3") && why.contains("overflows"),
+        why.contains("index 3") && why.contains("once the normaliser scales it"),
         "{why}"
     );
 }

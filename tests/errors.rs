@@ -321,7 +321,13 @@ fn schedules_that_underflow_or_overflow_are_refused() {
         };
         let (e, m) = msg(model.sample(&r));
         assert!(matches!(e, Error::BadOption { .. }), "{schedule}: {m}");
-        assert_has(&m, &[schedule, "expected every sigma positive"]);
+        if sigma_max > 1e6 {
+            // Refused before any schedule is built: the start would leave
+            // the model-space range.
+            assert_has(&m, &["sigma_max", "at most 1e6"]);
+        } else {
+            assert_has(&m, &[schedule, "expected every sigma positive"]);
+        }
     }
 }
 

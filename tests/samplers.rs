@@ -103,3 +103,60 @@ fn churn_draws_noise() {
     assert_ne!(plain.x0, churned.x0);
     assert!(churned.x0.iter().all(|v| v.is_finite()));
 }
+
+/// With eta > 1 an ancestral step can reach sigma_down = 0 with sigma_up > 0:
+/// upstream's dpm_2_ancestral (and euler_ancestral) then take a plain Euler
+/// step and add no noise, so that step's noise row must change nothing.
+#[test]
+fn ancestral_steps_to_sigma_down_zero_add_no_noise() {
+    use scoreflow::diffusion::coeffs::get_ancestral_step;
+    let model = load_model("tiny");
+    let c = case();
+    let mut req = c.request();
+    req.settings.steps = Some(2);
+    req.settings.schedule = Some("karras".into());
+    req.settings.options.eta = 1.7;
+    let sigmas = model.resolve(&req.settings).unwrap().sigmas;
+    let (i, _) = (sigmas.windows(2).enumerate())
+        .find(|(_, w)| get_ancestral_step(w[0], w[1], 1.7).0 == 0.0 && w[1] > 0.0)
+        .expect("a step with sigma_down 0 and sigma_up > 0");
+    let per = c.input["x_init"].data.len();
+    for sampler in ["dpm_2_ancestral", "euler_ancestral"] {
+        req.settings.sampler = Some(sampler.into());
+        let run = |row_i: f32| {
+            let mut z = vec![0.3f32; 2 * per];
+            z[i * per..(i + 1) * per]
+                .iter_mut()
+                .for_each(|v| *v = row_i);
+            model
+                .sample(&SampleRequest {
+                    step_noise: Some(&z),
+                    ..req.clone()
+                })
+                .unwrap()
+                .x0
+        };
+        assert_eq!(run(0.3), run(-2.0), "{sampler}: step {i}'s noise was added");
+    }
+}
+
+/// The drawn start is randn * sigma_max (upstream's x_new), not sigmas[0]:
+/// the two differ for schedules that ignore sigma_max, such as vp, where
+/// sigma_max then still scales the start.
+#[test]
+fn the_drawn_start_is_scaled_by_sigma_max_whatever_the_schedule() {
+    let model = load_model("tiny");
+    let c = case();
+    let mut req = c.request();
+    req.x_init = None;
+    req.settings.sampler = Some("ddim".into());
+    req.settings.schedule = Some("vp".into());
+    let vp_sigmas = model.resolve(&req.settings).unwrap().sigmas;
+    let at = |sigma_max: f32| {
+        let mut r = req.clone();
+        r.settings.sigma_max = Some(sigma_max);
+        model.sample(&r).unwrap().x0
+    };
+    assert!(vp_sigmas[0] > 100.0, "vp starts at {}", vp_sigmas[0]);
+    assert_ne!(at(1.0), at(5.0));
+}

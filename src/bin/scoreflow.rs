@@ -1127,8 +1127,10 @@ fn beso_options(model: &Model, args: &SamplingArgs) -> Result<scoreflow::engine:
     let resolved = model.resolve(&args.settings()).map_err(as_flags)?;
     let mut used = vec!["--sampler", "--schedule", "--steps", "--extra-steps"];
     used.extend(resolved.sampler.options().iter().map(|&o| flag(o)));
+    // sigma_max also scales the drawn start, whatever the schedule.
+    used.push("--sigma-max");
     if resolved.schedule.uses("sigma") {
-        used.extend(["--sigma-min", "--sigma-max"]);
+        used.push("--sigma-min");
     }
     if resolved.schedule.uses("rho") {
         used.push("--rho");

@@ -306,10 +306,12 @@ pub fn sample_dpm_2_ancestral(p: &mut Program, sigmas: &[f32], o: &SamplerOption
             p.denoise(x_2, sigma_mid, denoised);
             to_d(p, d, x_2, sigma_mid, denoised);
             p.combine(X, &[(1.0, X), (dt_2, d)]);
-        }
-        if sigma_up != 0.0 {
-            let noise = p.noise(i);
-            p.combine(X, &[(1.0, X), (o.s_noise * sigma_up, noise)]);
+            // Upstream adds noise in this branch only: with eta > 1,
+            // sigma_down = 0 has sigma_up > 0 and still no noise.
+            if sigma_up != 0.0 {
+                let noise = p.noise(i);
+                p.combine(X, &[(1.0, X), (o.s_noise * sigma_up, noise)]);
+            }
         }
     }
 }
