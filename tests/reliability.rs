@@ -232,3 +232,31 @@ fn gl_calls_from_two_threads_take_turns() {
         assert!(vk.serial().is_none());
     }
 }
+
+/// Calls long enough that a timed wait would time out, on several threads
+/// at once, bitwise equal to one call alone. wgpu-core 30 asserts in
+/// Device::maintain when another thread triages submissions beside a
+/// timed-out wait (gfx-rs/wgpu#9958; seen once in the full suite), so waits
+/// off GL run to completion; the race is narrow, and this guard did not
+/// reproduce it on demand even with 1 ms waits.
+#[test]
+fn long_calls_on_several_threads_wait_without_tripping_wgpu() {
+    let case = cases()
+        .into_iter()
+        .find(|c| c.name == "tiny_ddim_exp3")
+        .unwrap();
+    let model = Arc::new(load_model("tiny"));
+    let (o, g, mut st) = request(&case, 8, "heun", 5);
+    st.steps = Some(80);
+    let expected = bits(&sample(&model, &o, &g, 8, &st).unwrap());
+    std::thread::scope(|scope| {
+        for _ in 0..4 {
+            let (model, o, g, st, expected) = (&model, &o, &g, &st, &expected);
+            scope.spawn(move || {
+                for _ in 0..4 {
+                    assert_eq!(&bits(&sample(model, o, g, 8, st).unwrap()), expected);
+                }
+            });
+        }
+    });
+}
