@@ -868,3 +868,44 @@ fn warm_start_reaches_cleandiffuser_from_the_cli() {
         "{e}"
     );
 }
+
+/// step_noise given to a sampler that draws none (ddim, or euler without
+/// churn) is checked and then said to be ignored; a stochastic one uses it.
+#[test]
+fn step_noise_a_sampler_does_not_use_is_warned_about() {
+    let dir = scratch("cli-unused-noise");
+    let model = convert(&dir, "tiny");
+    let input = dir.join("in.safetensors");
+    write_input(
+        &input,
+        &[
+            ("obs", vec![2, 3, 6], vec![0.1; 36]),
+            ("goal", vec![2, 1, 6], vec![0.2; 12]),
+            ("step_noise", vec![3, 2, 3, 3], vec![0.5; 54]),
+        ],
+    );
+    let stderr = |extra: &[&str], tag: &str| {
+        let out = sample_cmd(
+            &model,
+            &input,
+            &dir.join(format!("{tag}.safetensors")),
+            extra,
+        )
+        .output()
+        .unwrap();
+        assert!(out.status.success(), "{tag}");
+        String::from_utf8_lossy(&out.stderr).into_owned()
+    };
+    let steps = ["--steps", "3"];
+    let e = stderr(&[&steps[..], &["--sampler", "ddim"]].concat(), "ddim");
+    assert!(e.contains("step_noise is not used by sampler ddim"), "{e}");
+    let e = stderr(&[&steps[..], &["--sampler", "euler"]].concat(), "euler");
+    assert!(e.contains("sampler euler without --s-churn"), "{e}");
+    for extra in [
+        &["--sampler", "euler", "--s-churn", "0.5"][..],
+        &["--sampler", "euler_ancestral"],
+    ] {
+        let e = stderr(&[&steps[..], extra].concat(), extra[1]);
+        assert!(!e.contains("step_noise"), "{extra:?}: {e}");
+    }
+}

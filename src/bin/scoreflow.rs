@@ -597,13 +597,24 @@ fn sample(model_path: &Path, input: &Path, output: &Path, args: &SamplingArgs) -
     let settings = args.settings();
     let resolved = beso_options(&model, args)?;
     if let Some(z) = tensors.get("step_noise") {
-        let draws = resolved.steps * resolved.sampler.info().draws_per_step;
+        let info = resolved.sampler.info();
+        let draws = resolved.steps * info.draws_per_step;
         expect_shape(
             "step_noise",
             z,
             &[draws, batch, t, c.action_dim],
             "[steps x draws, B, t, A]",
         )?;
+        // Checked all the same: one layout for every sampler.
+        use scoreflow::diffusion::samplers::Sampler;
+        let churns = matches!(info.sampler, Sampler::Euler | Sampler::Heun | Sampler::Dpm2);
+        if !info.stochastic && !(churns && settings.options.s_churn > 0.0) {
+            eprintln!(
+                "warning: step_noise is not used by sampler {}{}; ignored",
+                info.name,
+                if churns { " without --s-churn" } else { "" }
+            );
+        }
     }
     let req = SampleRequest {
         obs: &obs.data,
