@@ -608,7 +608,8 @@ fn sample(model_path: &Path, input: &Path, output: &Path, args: &SamplingArgs) -
         // Checked all the same: one layout for every sampler.
         use scoreflow::diffusion::samplers::Sampler;
         let churns = matches!(info.sampler, Sampler::Euler | Sampler::Heun | Sampler::Dpm2);
-        if !info.stochastic && !(churns && settings.options.s_churn > 0.0) {
+        let uses_noise = info.stochastic || (churns && settings.options.s_churn > 0.0);
+        if !uses_noise {
             eprintln!(
                 "warning: step_noise is not used by sampler {}{}; ignored",
                 info.name,
