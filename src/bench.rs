@@ -28,7 +28,7 @@ pub fn bench(
     let c = model.dims();
     let per_row = (c.obs_seq_len * c.obs_dim.max(c.action_dim)).max(c.goal_seq_len * c.obs_dim);
     crate::engine::check_result_size(s.batch, per_row)?;
-    let (obs, goal) = inputs(model, s.batch);
+    let (obs, goal) = inputs(model, s.batch)?;
     let req = request(&obs, &goal, s);
     let (out, times) = time_calls(warmup, min_iters, max_iters, min_seconds, || {
         model.sample(&req)
@@ -150,7 +150,7 @@ fn row(
 /// one warm-up), the per-call sum of each kernel's dispatches, median over
 /// calls, in milliseconds; null where the adapter has no timestamps.
 pub fn profile(model: &Model, s: &BenchSetting, calls: usize) -> Result<serde_json::Value> {
-    let (obs, goal) = inputs(model, s.batch);
+    let (obs, goal) = inputs(model, s.batch)?;
     let req = request(&obs, &goal, s);
     profile_calls(
         model.gpu().timestamps,
@@ -169,6 +169,7 @@ pub fn profile_cd(
     calls: usize,
 ) -> Result<serde_json::Value> {
     crate::engine::check_result_size(batch, cd.cfg.backbone.cond_dim())?;
+    cd_host_fits(cd, batch)?;
     let condition = cd_condition(cd, batch);
     let prior = cd_prior(cd, batch);
     let req = cd_request(&condition, prior.as_deref(), batch, guidance, run);
@@ -223,16 +224,22 @@ fn profile_calls(
 }
 
 /// Deterministic observation and goal inputs in [-1, 1) for `batch` rows.
-fn inputs(model: &Model, batch: usize) -> (Vec<f32>, Vec<f32>) {
+/// (Checked first against the host's memory, with the result they bring.)
+fn inputs(model: &Model, batch: usize) -> Result<(Vec<f32>, Vec<f32>)> {
     let c = model.dims();
     let t = c.obs_seq_len;
+    let row_values = (t + c.goal_seq_len) * c.obs_dim + t * c.action_dim;
+    crate::gpu::check_host_fits(
+        &format!("a bench call of batch {batch}"),
+        (batch as u64) * (row_values * 4) as u64,
+    )?;
     let obs: Vec<f32> = (0..batch * t * c.obs_dim)
         .map(|i| ((i % 97) as f32 / 48.5) - 1.0)
         .collect();
     let goal: Vec<f32> = (0..batch * c.goal_seq_len * c.obs_dim)
         .map(|i| ((i % 89) as f32 / 44.5) - 1.0)
         .collect();
-    (obs, goal)
+    Ok((obs, goal))
 }
 
 fn request<'a>(obs: &'a [f32], goal: &'a [f32], s: &BenchSetting) -> SampleRequest<'a> {
@@ -268,6 +275,11 @@ pub fn bench_dd(
 ) -> Result<serde_json::Value> {
     let o = dd.cfg.obs_dim;
     crate::engine::check_result_size(batch, o)?;
+    let (h, a) = (dd.cfg.horizon, dd.cfg.action_dim);
+    crate::gpu::check_host_fits(
+        &format!("a bench call of batch {batch}"),
+        (batch * (o + 1 + h * o + a) * 4) as u64,
+    )?;
     let cond: Vec<f32> = (0..batch * o)
         .map(|i| ((i % 97) as f32 / 48.5) - 1.0)
         .collect();
@@ -305,6 +317,17 @@ pub fn bench_dd(
 /// [`bench`] for a CleanDiffuser model: `batch` samples (states x
 /// candidates) through the file's default solver and steps at guidance
 /// `w_cfg` per call, with the same fields (`guidance` is w_cfg).
+/// [`crate::gpu::check_host_fits`] for a CleanDiffuser bench call's
+/// condition, prior and result.
+fn cd_host_fits(cd: &crate::cd::CleanDiffuser, batch: usize) -> Result<()> {
+    let (cond, per) = (cd.cfg.backbone.cond_dim(), cd.cfg.backbone.per());
+    let prior = cd.cfg.diffusion.fix_mask.is_some() as usize;
+    crate::gpu::check_host_fits(
+        &format!("a bench call of batch {batch}"),
+        (batch as u64) * ((cond + (1 + prior) * per) * 4) as u64,
+    )
+}
+
 /// A deterministic condition input for `batch` samples.
 fn cd_condition(cd: &crate::cd::CleanDiffuser, batch: usize) -> Vec<f32> {
     let o = cd.cfg.backbone.cond_dim();
@@ -359,6 +382,7 @@ pub fn bench_cd(
     min_seconds: f64,
 ) -> Result<serde_json::Value> {
     crate::engine::check_result_size(batch, cd.cfg.backbone.cond_dim())?;
+    cd_host_fits(cd, batch)?;
     let condition = cd_condition(cd, batch);
     let prior = cd_prior(cd, batch);
     let req = cd_request(&condition, prior.as_deref(), batch, guidance, run);

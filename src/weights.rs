@@ -164,7 +164,24 @@ pub fn read_file(path: &Path) -> Result<Vec<u8>> {
             )));
         }
     }
-    std::fs::read(path).map_err(io)
+    if meta.is_file() {
+        return std::fs::read(path).map_err(io);
+    }
+    // A pipe has no size to check: read at most half the host's free
+    // memory (`<(yes)` would otherwise fill it).
+    use std::io::Read as _;
+    let cap = crate::gpu::host_memory_available().map_or(u64::MAX, |m| m / 2);
+    let mut bytes = Vec::new();
+    (std::fs::File::open(path).map_err(io)?)
+        .take(cap.saturating_add(1))
+        .read_to_end(&mut bytes)
+        .map_err(io)?;
+    if bytes.len() as u64 > cap {
+        return Err(io(std::io::Error::other(format!(
+            "the pipe gave more than {cap} bytes (half the free memory) without ending"
+        ))));
+    }
+    Ok(bytes)
 }
 
 /// [`read_file`] as UTF-8 text.

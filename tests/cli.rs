@@ -909,3 +909,72 @@ fn step_noise_a_sampler_does_not_use_is_warned_about() {
         assert!(!e.contains("step_noise"), "{extra:?}: {e}");
     }
 }
+
+/// bench sizes its host inputs before building them (a huge batch aborted
+/// in the allocation), and a pipe of garbage is refused as such.
+#[test]
+fn endless_pipes_and_huge_bench_batches_are_refused() {
+    let Some(free) = scoreflow::gpu::host_memory_available() else {
+        return; // not Linux: no figure to check against
+    };
+    let dir = scratch("cli-endless-pipe");
+    let model = convert(&dir, "tiny");
+    // bench: a batch whose inputs alone pass the free memory (tiny: 24 + 9
+    // values a row) is TooLarge before anything is allocated.
+    let batch = (free / (33 * 4) + 1).to_string();
+    let e =
+        run_err(
+            scoreflow()
+                .arg("bench")
+                .arg(&model)
+                .args(["--batch", &batch, "--seconds", "0"]),
+        );
+    assert!(e.contains("too large") && e.contains("host memory"), "{e}");
+    // Feeding a FIFO past half the free memory would take minutes here, so
+    // the cap is not exercised; a short pipe of garbage is read and refused.
+    let fifo = dir.join("zeros.fifo");
+    if Command::new("mkfifo")
+        .arg(&fifo)
+        .status()
+        .is_ok_and(|s| s.success())
+    {
+        let to = fifo.clone();
+        let writer = std::thread::spawn(move || std::fs::write(to, vec![0u8; 1 << 20]));
+        let e = run_err(scoreflow().arg("info").arg(&fifo));
+        writer.join().unwrap().unwrap();
+        assert!(e.contains("safetensors") || e.contains("header"), "{e}");
+    }
+}
+
+/// A legacy EDM model has no warm start: its reference input is refused by
+/// name at once (it used to ask for the level, which was then refused).
+#[test]
+fn a_legacy_model_refuses_a_warm_start_reference_by_name() {
+    let dir = scratch("cli-warm-legacy");
+    let model = dir.join("edm.safetensors");
+    convert_cli(
+        "cleandiffuser",
+        &fixtures().join("cleandiffuser/edm_dit_small"),
+        &model,
+    );
+    // edm_dit_small: obs 4 x obs_steps 2 -> horizon 6 x act 3.
+    let n = 2;
+    let input = dir.join("in.safetensors");
+    write_input(
+        &input,
+        &[
+            ("condition", vec![n, 8], vec![0.1; n * 8]),
+            ("warm_start_reference", vec![n, 6, 3], vec![0.2; n * 18]),
+        ],
+    );
+    let e = run_err(&mut sample_cmd(
+        &model,
+        &input,
+        &dir.join("o.safetensors"),
+        &[],
+    ));
+    assert!(
+        e.contains("warm_start_reference") && e.contains("legacy EDM model has no warm start"),
+        "{e}"
+    );
+}

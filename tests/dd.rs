@@ -729,6 +729,14 @@ fn convert_reads_the_kernel_size_and_refuses_contradictions() {
         &r,
         &["guidance 1001", "`Config.condition_guidance_w`", "+-1000"],
     );
+    // Training sections' shapes are checked against the tensors too.
+    let r = reason(convert(
+        r#"{"diffusion_kwargs_train": {"observation_dim": 7}}"#,
+    ));
+    assert!(
+        r.contains("(`diffusion_kwargs_train.observation_dim`)"),
+        "{r}"
+    );
     // A training-section guidance is read when no other is given.
     let (meta, _) =
         convert(r#"{"diffusion_kwargs_train": {"condition_guidance_w": 1.7}}"#).unwrap();

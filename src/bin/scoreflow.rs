@@ -854,7 +854,13 @@ fn sample_cd(
         }
     }
     // Upstream's sample(warm_start_reference=..., warm_start_forward_level=...):
-    // both or neither.
+    // both or neither, and not on the legacy pipelines.
+    if let (Some((class, _)), Some(_)) = (legacy, tensors.get("warm_start_reference")) {
+        return Err(Error::input(
+            "warm_start_reference",
+            format!("a legacy {class} model has no warm start; drop this input"),
+        ));
+    }
     let warm_start = match (tensors.get("warm_start_reference"), args.warm_start_level) {
         (Some(t), Some(level)) => Some(scoreflow::cd::WarmStart {
             reference: &t.data,

@@ -1454,7 +1454,7 @@ impl CleanDiffuser {
             r.warm_start.map(|ws| ws.level),
         )?;
         if let Some(ws) = r.warm_start {
-            check_len("warm_start.reference", ws.reference, n * per, &shape)?;
+            check_len("warm_start_reference", ws.reference, n * per, &shape)?;
         }
         // The model's own fix_mask (model.json) applies unless the call
         // gives one; a mask needs its prior, as upstream's `sample(prior,

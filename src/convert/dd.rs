@@ -366,6 +366,7 @@ pub fn convert_dd(
             "observation_dim",
             &[
                 "diffusion_kwargs_eval.observation_dim",
+                "diffusion_kwargs_train.observation_dim",
                 "observation_dim",
                 "Config.observation_dim",
             ][..],
@@ -375,6 +376,7 @@ pub fn convert_dd(
             "action_dim",
             &[
                 "diffusion_kwargs_eval.action_dim",
+                "diffusion_kwargs_train.action_dim",
                 "action_dim",
                 "Config.action_dim",
             ][..],
@@ -382,7 +384,11 @@ pub fn convert_dd(
         ),
         (
             "hidden_dim",
-            &["diffusion_kwargs_eval.hidden_dim", "Config.hidden_dim"][..],
+            &[
+                "diffusion_kwargs_eval.hidden_dim",
+                "diffusion_kwargs_train.hidden_dim",
+                "Config.hidden_dim",
+            ][..],
             inv_hidden,
         ),
         // TemporalUnet's channels are the states (actions live in the

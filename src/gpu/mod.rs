@@ -132,6 +132,48 @@ pub struct Gpu {
     gl_serial: Option<Serial>,
 }
 
+/// Bytes of host memory still available (Linux `MemAvailable`, or the
+/// cgroup v2 limit less its use where that is less); `None` elsewhere.
+pub fn host_memory_available() -> Option<u64> {
+    let info = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let kib: u64 = info
+        .lines()
+        .find_map(|l| l.strip_prefix("MemAvailable:"))?
+        .trim()
+        .trim_end_matches("kB")
+        .trim()
+        .parse()
+        .ok()?;
+    // In a container the cgroup's limit may be far below the host's.
+    let cgroup = |name: &str| -> Option<u64> {
+        std::fs::read_to_string(format!("/sys/fs/cgroup/{name}"))
+            .ok()?
+            .trim()
+            .parse()
+            .ok()
+    };
+    let left =
+        cgroup("memory.max").map(|max| max.saturating_sub(cgroup("memory.current").unwrap_or(0)));
+    Some(left.map_or(kib * 1024, |l| l.min(kib * 1024)))
+}
+
+/// `TooLarge` when `bytes` of host memory (for `what`) pass
+/// [`host_memory_available`]: refused before the allocation aborts.
+pub fn check_host_fits(what: &str, bytes: u64) -> Result<()> {
+    match host_memory_available() {
+        Some(left) if bytes > left => {
+            let gib = |b: u64| b as f64 / (1u64 << 30) as f64;
+            Err(Error::TooLarge(format!(
+                "{what} needs about {:.1} GiB of host memory, and {:.1} GiB is available; \
+                 split it into smaller calls",
+                gib(bytes),
+                gib(left)
+            )))
+        }
+        _ => Ok(()),
+    }
+}
+
 /// A reentrant turn for one thread at a time (GL only, see `gl_serial`):
 /// the owner and its depth, so a call that drops a model (or a model's
 /// drop inside a call) on the same thread does not deadlock.
@@ -450,33 +492,11 @@ impl Gpu {
     }
 
     /// Bytes of memory the device can still give buffers, where known: a
-    /// CPU adapter's memory is the host's (`MemAvailable`, or the cgroup v2
-    /// limit less its use where that is less); a GPU's is not
-    /// reported through wgpu (an allocation past it fails with an error).
+    /// CPU adapter's memory is the host's ([`host_memory_available`]); a
+    /// GPU's is not reported through wgpu (an allocation past it fails with
+    /// an error).
     pub fn memory_budget(&self) -> Option<u64> {
-        if !self.is_cpu {
-            return None;
-        }
-        let info = std::fs::read_to_string("/proc/meminfo").ok()?;
-        let kib: u64 = info
-            .lines()
-            .find_map(|l| l.strip_prefix("MemAvailable:"))?
-            .trim()
-            .trim_end_matches("kB")
-            .trim()
-            .parse()
-            .ok()?;
-        // In a container the cgroup's limit may be far below the host's.
-        let cgroup = |name: &str| -> Option<u64> {
-            std::fs::read_to_string(format!("/sys/fs/cgroup/{name}"))
-                .ok()?
-                .trim()
-                .parse()
-                .ok()
-        };
-        let left = cgroup("memory.max")
-            .map(|max| max.saturating_sub(cgroup("memory.current").unwrap_or(0)));
-        Some(left.map_or(kib * 1024, |l| l.min(kib * 1024)))
+        self.is_cpu.then(host_memory_available).flatten()
     }
 
     /// `TooLarge` when `bytes` (of `what`) pass [`Gpu::memory_budget`]:
