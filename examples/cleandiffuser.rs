@@ -9,9 +9,10 @@ use scoreflow::cd::{CdRequest, CleanDiffuser};
 use scoreflow::Gpu;
 
 fn main() -> scoreflow::Result<()> {
-    let path = std::env::args()
-        .nth(1)
-        .expect("usage: cleandiffuser MODEL.safetensors (e.g. from `scoreflow synth`)");
+    let Some(path) = std::env::args().nth(1) else {
+        eprintln!("usage: cleandiffuser MODEL.safetensors (e.g. from `scoreflow synth dp_pusht_transformer -o M`)");
+        std::process::exit(2);
+    };
     let model = CleanDiffuser::open(Gpu::new()?, &path)?;
     let bc = &model.cfg.backbone;
     let n = 4;

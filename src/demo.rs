@@ -15,9 +15,14 @@ pub struct DemoReport {
     pub left: usize,
     pub right: usize,
     pub none: usize,
+    /// Calls and actions timed in `seconds`: those after the first
+    /// `warmup_calls`, whose history lengths are new (each builds its
+    /// shape's buffers and, on a cold shader cache, compiles kernels).
     pub policy_calls: usize,
     pub actions: usize,
     pub seconds: f64,
+    pub warmup_calls: usize,
+    pub warmup_seconds: f64,
     pub trajectories: Vec<Trajectory>,
 }
 
@@ -35,6 +40,8 @@ impl DemoReport {
             "seconds_per_action": self.seconds / self.actions.max(1) as f64,
             "seconds_per_call": self.seconds / self.policy_calls.max(1) as f64,
             "policy_calls": self.policy_calls,
+            "warmup_calls": self.warmup_calls,
+            "warmup_seconds": self.warmup_seconds,
             "adapter": adapter,
             "sampler": settings.sampler,
             "steps": settings.steps,
@@ -80,7 +87,10 @@ pub fn run(
         );
         b
     });
-    let (mut seconds, mut calls) = (0.0, 0);
+    // Every environment starts together, so the first obs_seq_len ticks
+    // each see a new history length.
+    let warmup = policy.model().dims().obs_seq_len;
+    let (mut seconds, mut calls, mut warmup_seconds) = (0.0, 0, 0.0);
     for step in 0..sim::MAX_STEPS {
         if envs.iter().all(|e| e.done()) {
             break;
@@ -88,8 +98,12 @@ pub fn run(
         let obs: Vec<f32> = envs.iter().flat_map(|e| e.obs()).collect();
         let t0 = Instant::now();
         let actions = policy.act(&obs, &goal)?;
-        seconds += t0.elapsed().as_secs_f64();
-        calls += 1;
+        if step < warmup {
+            warmup_seconds += t0.elapsed().as_secs_f64();
+        } else {
+            seconds += t0.elapsed().as_secs_f64();
+            calls += 1;
+        }
         for (i, env) in envs.iter_mut().enumerate() {
             if !env.done() {
                 env.step([actions[2 * i], actions[2 * i + 1]]);
@@ -115,6 +129,8 @@ pub fn run(
         policy_calls: calls,
         actions: calls * episodes,
         seconds,
+        warmup_calls: warmup,
+        warmup_seconds,
         trajectories: envs
             .iter()
             .zip(paths)

@@ -316,6 +316,10 @@ impl Policy {
         })
     }
 
+    pub fn model(&self) -> &std::sync::Arc<crate::engine::Model> {
+        &self.model
+    }
+
     pub fn n_envs(&self) -> usize {
         self.envs.len()
     }

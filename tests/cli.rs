@@ -921,7 +921,9 @@ fn endless_pipes_and_huge_bench_batches_are_refused() {
     let model = convert(&dir, "tiny");
     // bench: a batch whose inputs alone pass the free memory (tiny: 24 + 9
     // values a row) is TooLarge before anything is allocated.
-    let batch = (free / (33 * 4) + 1).to_string();
+    // Up to twice the free memory (other tests free and take memory
+    // meanwhile), within the 2^32-value result bound (18 values a row).
+    let batch = (2 * free / (33 * 4)).min((1 << 32) / 18).to_string();
     let e =
         run_err(
             scoreflow()
@@ -929,7 +931,9 @@ fn endless_pipes_and_huge_bench_batches_are_refused() {
                 .arg(&model)
                 .args(["--batch", &batch, "--seconds", "0"]),
         );
-    assert!(e.contains("too large") && e.contains("host memory"), "{e}");
+    // Refused with a size, not an abort: by the host check before the inputs
+    // are built, or on a machine with over 31 GB free by the engine's.
+    assert!(e.contains("too large") && e.contains("needs about"), "{e}");
     // Feeding a FIFO past half the free memory would take minutes here, so
     // the cap is not exercised; a short pipe of garbage is read and refused.
     let fifo = dir.join("zeros.fifo");

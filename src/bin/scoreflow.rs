@@ -1393,6 +1393,12 @@ fn demo(
         report.episodes,
         1e3 * report.seconds / report.policy_calls.max(1) as f64
     );
+    say!(
+        "first {} calls    {:.1} s (not timed above: each new history length builds its \
+         buffers, and a cold shader cache compiles the kernels)",
+        report.warmup_calls,
+        report.warmup_seconds
+    );
     say!("picture          {}", svg.display());
     Ok(())
 }

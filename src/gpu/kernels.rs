@@ -303,14 +303,8 @@ impl Kernel {
         }
     }
 
-    pub(super) fn build(
-        self,
-        device: &wgpu::Device,
-    ) -> (wgpu::ComputePipeline, wgpu::BindGroupLayout) {
-        let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
-            label: Some(self.name()),
-            source: wgpu::ShaderSource::Wgsl(self.source().into()),
-        });
+    /// The family's bind group layout (cheap: no shader is compiled).
+    pub(super) fn layout(self, device: &wgpu::Device) -> wgpu::BindGroupLayout {
         let mut entries = vec![wgpu::BindGroupLayoutEntry {
             binding: 0,
             visibility: wgpu::ShaderStages::COMPUTE,
@@ -333,24 +327,35 @@ impl Kernel {
                 count: None,
             });
         }
-        let layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+        device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
             label: Some(self.name()),
             entries: &entries,
+        })
+    }
+
+    /// The family's own pipeline (lavapipe's JIT takes 0.05-0.5 s each).
+    pub(super) fn compile(
+        self,
+        device: &wgpu::Device,
+        layout: &wgpu::BindGroupLayout,
+    ) -> wgpu::ComputePipeline {
+        let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
+            label: Some(self.name()),
+            source: wgpu::ShaderSource::Wgsl(self.source().into()),
         });
         let pipeline_layout = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
             label: Some(self.name()),
-            bind_group_layouts: &[Some(&layout)],
+            bind_group_layouts: &[Some(layout)],
             immediate_size: 0,
         });
-        let pipeline = device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+        device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
             label: Some(self.name()),
             layout: Some(&pipeline_layout),
             module: &module,
             entry_point: Some("main"),
             compilation_options: Default::default(),
             cache: None,
-        });
-        (pipeline, layout)
+        })
     }
 }
 

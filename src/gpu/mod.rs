@@ -113,13 +113,22 @@ pub struct Gpu {
     pub subgroups: Option<(u32, u32)>,
     /// Timestamps can be written between dispatches (profiling).
     pub timestamps: bool,
-    pipelines: Vec<(wgpu::ComputePipeline, wgpu::BindGroupLayout)>,
+    /// Every kernel family's pipeline, compiled on first use (a BESO
+    /// policy needs a handful of the families; compiling all of them
+    /// made a cold first run minutes long on lavapipe), and its layout.
+    pipelines: Vec<(
+        std::sync::OnceLock<wgpu::ComputePipeline>,
+        wgpu::BindGroupLayout,
+    )>,
     /// The linear family's pipelines by key, each compiled on first use: on
     /// lavapipe the Sg8 tiles take 0.05-0.5 s each, and a batch-1 policy
     /// needs one or two of them.
     linear: Vec<(u32, std::sync::OnceLock<wgpu::ComputePipeline>)>,
     /// The kernel variants this adapter qualifies for (kernels::VARIANTS).
-    variants: Vec<((Kernel, u32), wgpu::ComputePipeline)>,
+    variants: Vec<(
+        &'static kernels::Variant,
+        std::sync::OnceLock<wgpu::ComputePipeline>,
+    )>,
     /// What the GEMM variant choice depends on (see gemm.rs).
     pub gemm: gemm::GemmCaps,
     lost: Arc<std::sync::atomic::AtomicBool>,
@@ -131,6 +140,10 @@ pub struct Gpu {
     /// over 6 s panics; this lock makes it wait here instead.
     gl_serial: Option<Serial>,
 }
+
+/// A pipeline compiled on first use, and how to compile it.
+type Lazy = std::sync::OnceLock<wgpu::ComputePipeline>;
+type Compile<'a> = Box<dyn Fn() -> wgpu::ComputePipeline + 'a>;
 
 /// Bytes of host memory still available (Linux `MemAvailable`, or the
 /// cgroup v2 limit less its use where that is less); `None` elsewhere.
@@ -359,7 +372,9 @@ impl Gpu {
             eprintln!("scoreflow: uncaptured wgpu error: {e}");
         }));
         let scope = device.push_error_scope(wgpu::ErrorFilter::Validation);
-        let pipelines: Vec<_> = Kernel::ALL.iter().map(|k| k.build(&device)).collect();
+        let pipelines: Vec<_> = (Kernel::ALL.iter())
+            .map(|k| (std::sync::OnceLock::new(), k.layout(&device)))
+            .collect();
         let gemm = gemm::GemmCaps::from_adapter(&info, features, &limits);
         let family = gemm.family();
         let mut shared: Vec<u32> = (family.keys().iter())
@@ -375,11 +390,7 @@ impl Gpu {
         let variants = kernels::VARIANTS
             .iter()
             .filter(|v| v.fits(subgroups) && std::env::var_os("SCOREFLOW_NO_VARIANTS").is_none())
-            .map(|v| {
-                let layout = &pipelines[v.kernel as usize].1;
-                let p = gemm::build(&device, layout, v.file, v.source, &[]);
-                ((v.kernel, v.variant), p)
-            })
+            .map(|v| (v, std::sync::OnceLock::new()))
             .collect();
         if let Some(e) = pollster::block_on(scope.pop()) {
             return Err(Error::Gpu {
@@ -416,13 +427,54 @@ impl Gpu {
     }
 
     pub fn pipeline(&self, k: Kernel) -> &wgpu::ComputePipeline {
-        &self.pipelines[k as usize].0
+        let (slot, layout) = &self.pipelines[k as usize];
+        slot.get_or_init(|| k.compile(&self.device, layout))
     }
 
-    /// Compiles the linear pipelines `dispatches` use that are not built
-    /// yet, each under its own error scopes, so a failure is an error that
-    /// names the tile (and is not cached: a later call tries again).
+    /// The slot of a non-linear pipeline, and how to compile it.
+    fn lazy_pipeline(&self, k: Kernel, variant: u32) -> Option<(&Lazy, Compile<'_>)> {
+        let layout = self.layout(k);
+        if variant == 0 {
+            let slot = &self.pipelines[k as usize].0;
+            return Some((slot, Box::new(move || k.compile(&self.device, layout))));
+        }
+        let (v, slot) = self
+            .variants
+            .iter()
+            .find(|(v, _)| (v.kernel, v.variant) == (k, variant))?;
+        Some((
+            slot,
+            Box::new(move || gemm::build(&self.device, layout, v.file, v.source, &[])),
+        ))
+    }
+
+    /// Compiles the pipelines `dispatches` use that are not built yet, each
+    /// under its own error scopes, so a failure is an error that names the
+    /// kernel (and is not cached: a later call tries again).
     pub fn prepare(&self, dispatches: &[Dispatch]) -> Result<()> {
+        for d in dispatches.iter().filter(|d| d.kernel != Kernel::Linear) {
+            let Some((slot, compile)) = self.lazy_pipeline(d.kernel, d.variant) else {
+                return Err(Error::Gpu {
+                    during: "pipeline choice".into(),
+                    reason: format!("{:?} variant {} was not offered", d.kernel, d.variant),
+                });
+            };
+            if slot.get().is_some() {
+                continue;
+            }
+            let validation = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
+            let internal = self.device.push_error_scope(wgpu::ErrorFilter::Internal);
+            let pipeline = compile();
+            let internal = pollster::block_on(internal.pop());
+            let validation = pollster::block_on(validation.pop());
+            if let Some(e) = validation.or(internal) {
+                return Err(Error::Gpu {
+                    during: format!("pipeline creation ({:?}, variant {})", d.kernel, d.variant),
+                    reason: e.to_string(),
+                });
+            }
+            let _ = slot.set(pipeline);
+        }
         for d in dispatches.iter().filter(|d| d.kernel == Kernel::Linear) {
             let family = self.gemm.family();
             let wanted = family.shared_key(d.variant);
@@ -467,20 +519,17 @@ impl Gpu {
                 .unwrap_or_else(|| panic!("no linear pipeline has key {variant}"));
             return p
                 .get_or_init(|| (self.gemm.family()).pipeline(&self.device, self.layout(k), *key));
-        } else if variant != 0 {
-            // Callers ask only for what `has_variant` offered: a variant's
-            // Params differ from the family's own, so no silent fallback.
-            let (_, p) = (self.variants.iter())
-                .find(|(key, _)| *key == (k, variant))
-                .unwrap_or_else(|| panic!("{k:?} variant {variant} was not built"));
-            return p;
         }
-        self.pipeline(k)
+        // Callers ask only for what `has_variant` offered: a variant's
+        // Params differ from the family's own, so no silent fallback.
+        let (slot, compile) = (self.lazy_pipeline(k, variant))
+            .unwrap_or_else(|| panic!("{k:?} variant {variant} was not offered"));
+        slot.get_or_init(compile)
     }
 
     /// Whether this adapter has variant `variant` of kernel `k` (kernels::VARIANTS).
     pub fn has_variant(&self, k: Kernel, variant: u32) -> bool {
-        self.variants.iter().any(|(key, _)| *key == (k, variant))
+        (self.variants.iter()).any(|(v, _)| (v.kernel, v.variant) == (k, variant))
     }
 
     pub fn layout(&self, k: Kernel) -> &wgpu::BindGroupLayout {
