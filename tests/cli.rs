@@ -982,3 +982,25 @@ fn a_legacy_model_refuses_a_warm_start_reference_by_name() {
         "{e}"
     );
 }
+
+/// `info` shows a step schedule only where `sample --schedule` takes one:
+/// not for the legacy EDM (or DDPM) pipelines.
+#[test]
+fn info_shows_no_step_schedule_for_legacy_pipelines() {
+    let dir = scratch("cli-info-legacy");
+    for (fixture, has_schedule) in [("edm_dit_small", false), ("idql_small", true)] {
+        let model = dir.join(format!("{fixture}.safetensors"));
+        convert_cli(
+            "cleandiffuser",
+            &fixtures().join("cleandiffuser").join(fixture),
+            &model,
+        );
+        let info: serde_json::Value =
+            serde_json::from_str(&run_ok(scoreflow().arg("info").arg(&model))).unwrap();
+        assert_eq!(
+            info["diffusion"].get("schedule").is_some(),
+            has_schedule,
+            "{fixture}: {info}"
+        );
+    }
+}

@@ -488,8 +488,18 @@ fn info(path: &Path, memory: bool) -> Result<()> {
         serde_json::json!({"sampler": m.diffusion.sampler, "steps": m.diffusion.steps,
                            "guidance": m.diffusion.guidance})
     } else if scoreflow::cd::ARCHITECTURES.contains(&arch) {
-        serde_json::json!({"sampler": m.diffusion.sampler, "schedule": m.diffusion.schedule,
-                           "steps": m.diffusion.steps, "guidance": m.diffusion.guidance})
+        let mut d = serde_json::json!({"sampler": m.diffusion.sampler,
+                                       "schedule": m.diffusion.schedule,
+                                       "steps": m.diffusion.steps,
+                                       "guidance": m.diffusion.guidance});
+        // The legacy DDPM and EDM pipelines take no step schedule (sample
+        // refuses --schedule there), so none is shown.
+        let cfg = scoreflow::cd::CleanDiffuser::check_file(&file)?;
+        use scoreflow::cd::SdeClass;
+        if matches!(cfg.diffusion.class, SdeClass::Ddpm | SdeClass::Edm) {
+            d.as_object_mut().map(|o| o.remove("schedule"));
+        }
+        d
     } else {
         serde_json::to_value(&m.diffusion).unwrap_or_default()
     };
