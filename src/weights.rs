@@ -169,18 +169,21 @@ pub fn read_file(path: &Path) -> Result<Vec<u8>> {
     }
     // A pipe has no size to check: read at most half the host's free
     // memory (`<(yes)` would otherwise fill it).
-    use std::io::Read as _;
     let cap = crate::gpu::host_memory_available().map_or(u64::MAX, |m| m / 2);
-    let mut bytes = Vec::new();
-    (std::fs::File::open(path).map_err(io)?)
-        .take(cap.saturating_add(1))
-        .read_to_end(&mut bytes)
-        .map_err(io)?;
+    let bytes = read_prefix(path, cap.saturating_add(1)).map_err(io)?;
     if bytes.len() as u64 > cap {
         return Err(io(std::io::Error::other(format!(
             "the pipe gave more than {cap} bytes (half the free memory) without ending"
         ))));
     }
+    Ok(bytes)
+}
+
+/// The first `n` bytes of a file or pipe (fewer if it ends sooner).
+pub fn read_prefix(path: &Path, n: u64) -> std::io::Result<Vec<u8>> {
+    use std::io::Read as _;
+    let mut bytes = Vec::new();
+    std::fs::File::open(path)?.take(n).read_to_end(&mut bytes)?;
     Ok(bytes)
 }
 

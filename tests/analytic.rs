@@ -22,16 +22,7 @@ fn means() -> Vec<f32> {
 }
 
 fn mixture() -> Model {
-    let diffusion = DiffusionDefaults {
-        sigma_data: 1.0,
-        sigma_min: 0.01,
-        sigma_max: 10.0,
-        rho: 7.0,
-        sampler: "heun".into(),
-        schedule: "karras".into(),
-        steps: 10,
-        guidance: 1.0,
-    };
+    let diffusion = mixture_defaults();
     let (meta, tensors) = scoreflow::model::gmm::model(&PI, &means(), &STD, T, A, diffusion);
     let bytes = model_bytes(&meta, &tensors).unwrap();
     Model::from_file(gpu(), &ModelFile::from_bytes("gmm".into(), &bytes).unwrap()).unwrap()

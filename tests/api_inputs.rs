@@ -126,16 +126,7 @@ fn tensors_whose_shape_disagrees_with_their_values_are_errors() {
         Err(e) => assert_has(&e.to_string(), &["`w`", "[2, 3]", "5 values"]),
         Ok(_) => panic!("wrote a tensor of 5 values as [2, 3]"),
     }
-    let d = scoreflow::weights::DiffusionDefaults {
-        sigma_data: 1.0,
-        sigma_min: 0.01,
-        sigma_max: 10.0,
-        rho: 7.0,
-        sampler: "heun".into(),
-        schedule: "karras".into(),
-        steps: 10,
-        guidance: 1.0,
-    };
+    let d = mixture_defaults();
     // Two components of [t = 2, A = 3]: means need 12 values.
     let (meta, tensors) =
         scoreflow::model::gmm::model(&[0.5, 0.5], &[1.0; 11], &[0.3, 0.3], 2, 3, d);
@@ -157,16 +148,7 @@ fn tensors_whose_shape_disagrees_with_their_values_are_errors() {
 /// the caller never passed.
 #[test]
 fn a_policy_refuses_a_model_without_observations() {
-    let d = scoreflow::weights::DiffusionDefaults {
-        sigma_data: 1.0,
-        sigma_min: 0.01,
-        sigma_max: 10.0,
-        rho: 7.0,
-        sampler: "heun".into(),
-        schedule: "karras".into(),
-        steps: 10,
-        guidance: 1.0,
-    };
+    let d = mixture_defaults();
     let (meta, tensors) =
         scoreflow::model::gmm::model(&[0.5, 0.5], &[1.0; 12], &[0.3, 0.3], 2, 3, d);
     let m = scoreflow::Model::from_file(gpu(), &file_of(&meta, &tensors)).unwrap();

@@ -493,10 +493,12 @@ fn info(path: &Path, memory: bool) -> Result<()> {
                                        "steps": m.diffusion.steps,
                                        "guidance": m.diffusion.guidance});
         // The legacy DDPM and EDM pipelines take no step schedule (sample
-        // refuses --schedule there), so none is shown.
-        let cfg = scoreflow::cd::CleanDiffuser::check_file(&file)?;
+        // refuses --schedule there), so none is shown. The config parses:
+        // check_model_file read it above.
+        let cfg: Option<scoreflow::cd::CdConfig> = serde_json::from_value(m.config.clone()).ok();
         use scoreflow::cd::SdeClass;
-        if matches!(cfg.diffusion.class, SdeClass::Ddpm | SdeClass::Edm) {
+        let class = cfg.map(|c| c.diffusion.class);
+        if matches!(class, Some(SdeClass::Ddpm | SdeClass::Edm)) {
             d.as_object_mut().map(|o| o.remove("schedule"));
         }
         d
@@ -1082,26 +1084,19 @@ fn replaces_only(output: &Path, ours: impl Fn(&Path) -> bool, is_not: &str) -> R
     Ok(())
 }
 
-/// The first `n` bytes of a file (fewer if it is shorter).
-fn head(path: &Path, n: u64) -> Option<Vec<u8>> {
-    use std::io::Read as _;
-    let mut bytes = Vec::new();
-    std::fs::File::open(path)
-        .ok()?
-        .take(n)
-        .read_to_end(&mut bytes)
-        .ok()?;
-    Some(bytes)
-}
-
 /// The `__metadata__` of a safetensors file, from its header alone.
 fn safetensors_metadata(path: &Path) -> Option<serde_json::Map<String, serde_json::Value>> {
-    let len = u64::from_le_bytes(head(path, 8)?.try_into().ok()?);
+    let len = u64::from_le_bytes(
+        scoreflow::weights::read_prefix(path, 8)
+            .ok()?
+            .try_into()
+            .ok()?,
+    );
     // The safetensors crate's own header cap.
     if len > 100_000_000 {
         return None;
     }
-    let bytes = head(path, 8 + len)?;
+    let bytes = scoreflow::weights::read_prefix(path, 8 + len).ok()?;
     let header: serde_json::Value = serde_json::from_slice(bytes.get(8..)?).ok()?;
     header.get("__metadata__")?.as_object().cloned()
 }
@@ -1360,7 +1355,7 @@ fn demo(
     // An existing file is replaced only if it is a picture (an earlier demo's).
     replaces_only(
         svg,
-        |p| head(p, 4096).is_some_and(|b| is_svg(&b)),
+        |p| scoreflow::weights::read_prefix(p, 4096).is_ok_and(|b| is_svg(&b)),
         "an SVG picture",
     )?;
     let gpu = Gpu::new()?;

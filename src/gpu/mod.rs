@@ -116,19 +116,13 @@ pub struct Gpu {
     /// Every kernel family's pipeline, compiled on first use (a BESO
     /// policy needs a handful of the families; compiling all of them
     /// made a cold first run minutes long on lavapipe), and its layout.
-    pipelines: Vec<(
-        std::sync::OnceLock<wgpu::ComputePipeline>,
-        wgpu::BindGroupLayout,
-    )>,
+    pipelines: Vec<(Lazy, wgpu::BindGroupLayout)>,
     /// The linear family's pipelines by key, each compiled on first use: on
     /// lavapipe the Sg8 tiles take 0.05-0.5 s each, and a batch-1 policy
     /// needs one or two of them.
-    linear: Vec<(u32, std::sync::OnceLock<wgpu::ComputePipeline>)>,
+    linear: Vec<(u32, Lazy)>,
     /// The kernel variants this adapter qualifies for (kernels::VARIANTS).
-    variants: Vec<(
-        &'static kernels::Variant,
-        std::sync::OnceLock<wgpu::ComputePipeline>,
-    )>,
+    variants: Vec<(&'static kernels::Variant, Lazy)>,
     /// What the GEMM variant choice depends on (see gemm.rs).
     pub gemm: gemm::GemmCaps,
     lost: Arc<std::sync::atomic::AtomicBool>,
@@ -173,14 +167,25 @@ pub fn host_memory_available() -> Option<u64> {
 /// `TooLarge` when `bytes` of host memory (for `what`) pass
 /// [`host_memory_available`]: refused before the allocation aborts.
 pub fn check_host_fits(what: &str, bytes: u64) -> Result<()> {
-    match host_memory_available() {
+    within(host_memory_available(), what, bytes, |need, left| {
+        format!("{need} of host memory, and {left} is available")
+    })
+}
+
+/// `Ok` unless `bytes` pass `left` (where known); else `TooLarge` for
+/// `what`, worded by `says` from the two sizes in GiB.
+fn within(
+    left: Option<u64>,
+    what: &str,
+    bytes: u64,
+    says: impl FnOnce(String, String) -> String,
+) -> Result<()> {
+    match left {
         Some(left) if bytes > left => {
-            let gib = |b: u64| b as f64 / (1u64 << 30) as f64;
+            let gib = |b: u64| format!("{:.1} GiB", b as f64 / (1u64 << 30) as f64);
             Err(Error::TooLarge(format!(
-                "{what} needs about {:.1} GiB of host memory, and {:.1} GiB is available; \
-                 split it into smaller calls",
-                gib(bytes),
-                gib(left)
+                "{what} needs about {}; split it into smaller calls",
+                says(gib(bytes), gib(left))
             )))
         }
         _ => Ok(()),
@@ -459,21 +464,9 @@ impl Gpu {
                     reason: format!("{:?} variant {} was not offered", d.kernel, d.variant),
                 });
             };
-            if slot.get().is_some() {
-                continue;
-            }
-            let validation = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
-            let internal = self.device.push_error_scope(wgpu::ErrorFilter::Internal);
-            let pipeline = compile();
-            let internal = pollster::block_on(internal.pop());
-            let validation = pollster::block_on(validation.pop());
-            if let Some(e) = validation.or(internal) {
-                return Err(Error::Gpu {
-                    during: format!("pipeline creation ({:?}, variant {})", d.kernel, d.variant),
-                    reason: e.to_string(),
-                });
-            }
-            let _ = slot.set(pipeline);
+            self.compile_scoped(slot, compile, || {
+                format!("pipeline creation ({:?}, variant {})", d.kernel, d.variant)
+            })?;
         }
         for d in dispatches.iter().filter(|d| d.kernel == Kernel::Linear) {
             let family = self.gemm.family();
@@ -486,26 +479,42 @@ impl Gpu {
                     reason: format!("no {:?} pipeline has key {}", self.gemm.family(), d.variant),
                 });
             };
-            if slot.get().is_some() {
-                continue;
-            }
-            let validation = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
-            let internal = self.device.push_error_scope(wgpu::ErrorFilter::Internal);
-            let pipeline =
-                (self.gemm.family()).pipeline(&self.device, self.layout(Kernel::Linear), *key);
-            let internal = pollster::block_on(internal.pop());
-            let validation = pollster::block_on(validation.pop());
-            if let Some(e) = validation.or(internal) {
-                return Err(Error::Gpu {
-                    during: format!(
-                        "pipeline creation ({:?} linear, key {key})",
-                        self.gemm.family()
-                    ),
-                    reason: e.to_string(),
-                });
-            }
-            let _ = slot.set(pipeline);
+            let compile =
+                || (self.gemm.family()).pipeline(&self.device, self.layout(Kernel::Linear), *key);
+            self.compile_scoped(slot, compile, || {
+                format!(
+                    "pipeline creation ({:?} linear, key {key})",
+                    self.gemm.family()
+                )
+            })?;
         }
+        Ok(())
+    }
+
+    /// Fills `slot` with `compile()`'s pipeline, built under validation and
+    /// internal error scopes; a failure is an error (`during`) and leaves
+    /// the slot empty, so a later call tries again.
+    fn compile_scoped(
+        &self,
+        slot: &Lazy,
+        compile: impl FnOnce() -> wgpu::ComputePipeline,
+        during: impl FnOnce() -> String,
+    ) -> Result<()> {
+        if slot.get().is_some() {
+            return Ok(());
+        }
+        let validation = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
+        let internal = self.device.push_error_scope(wgpu::ErrorFilter::Internal);
+        let pipeline = compile();
+        let internal = pollster::block_on(internal.pop());
+        let validation = pollster::block_on(validation.pop());
+        if let Some(e) = validation.or(internal) {
+            return Err(Error::Gpu {
+                during: during(),
+                reason: e.to_string(),
+            });
+        }
+        let _ = slot.set(pipeline);
         Ok(())
     }
 
@@ -551,18 +560,9 @@ impl Gpu {
     /// `TooLarge` when `bytes` (of `what`) pass [`Gpu::memory_budget`]:
     /// refused up front rather than allocated until the process aborts.
     pub fn check_fits(&self, what: &str, bytes: u64) -> Result<()> {
-        match self.memory_budget() {
-            Some(budget) if bytes > budget => {
-                let gib = |b: u64| b as f64 / (1u64 << 30) as f64;
-                Err(Error::TooLarge(format!(
-                    "{what} needs about {:.1} GiB, and this adapter's memory (the host's) has \
-                     {:.1} GiB available; split it into smaller calls",
-                    gib(bytes),
-                    gib(budget)
-                )))
-            }
-            _ => Ok(()),
-        }
+        within(self.memory_budget(), what, bytes, |need, left| {
+            format!("{need}, and this adapter's memory (the host's) has {left} available")
+        })
     }
 
     /// The GL backend (one call at a time: see `gl_serial`).

@@ -187,6 +187,21 @@ pub fn load_model(name: &str) -> scoreflow::Model {
     scoreflow::Model::from_file(gpu(), &fixture_model(name)).unwrap()
 }
 
+/// Heun on a 10-step Karras schedule over sigma 0.01 to 10: the diffusion
+/// defaults the tests' Gaussian-mixture models carry.
+pub fn mixture_defaults() -> scoreflow::weights::DiffusionDefaults {
+    scoreflow::weights::DiffusionDefaults {
+        sigma_data: 1.0,
+        sigma_min: 0.01,
+        sigma_max: 10.0,
+        rho: 7.0,
+        sampler: "heun".into(),
+        schedule: "karras".into(),
+        steps: 10,
+        guidance: 1.0,
+    }
+}
+
 /// The `scoreflow` binary of this build.
 pub fn scoreflow() -> std::process::Command {
     std::process::Command::new(env!("CARGO_BIN_EXE_scoreflow"))
