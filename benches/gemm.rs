@@ -10,6 +10,10 @@
 //! CPU-second of this process (on a shared machine the wall clock also
 //! counts other jobs), max abs and relative error. Exits 1 if a check fails.
 //!
+//! A `first_dispatch` line per tile shape gives its first dispatch's
+//! milliseconds: llvmpipe's JIT compile when MESA_SHADER_CACHE_DIR is a new
+//! folder.
+//!
 //! It uses the engine's device (`Features::SUBGROUP` when the adapter has
 //! it) and builds every family's pipelines through gemm.rs.
 //!
@@ -362,6 +366,20 @@ fn main() {
                 wg_tiles: 0,
             });
         }
+    }
+    // The first dispatch of each tile shape: llvmpipe compiles a pipeline's
+    // machine code there, not at creation, so with an empty Mesa cache
+    // (MESA_SHADER_CACHE_DIR=$(mktemp -d)) this is what a cold first run
+    // pays per tile; with a warm one, the cache load.
+    for plan in &all {
+        let p = Problem::new(plan.rows as usize + 1, 36, 40, 9, 40, 7);
+        let t = Instant::now();
+        once(gpu, &pipe(plan), plan, &p, 1);
+        println!(
+            "{{\"first_dispatch\":\"{}\",\"ms\":{:.1}}}",
+            plan.name(),
+            t.elapsed().as_secs_f64() * 1e3
+        );
     }
     // The plans to time at a shape: the planner's, portable, and the asked-for.
     let plans_at = |m: usize, k: usize, n: usize| -> Vec<LinearPlan> {

@@ -83,6 +83,25 @@ fn store8(m0: u32, n0: u32, a: Acc8, count: u32) {
     }
 }
 
+// b where take, else a (WGSL's select has no struct form). The tiles store
+// their 8-row groups in a loop that picks the group's accumulators with
+// this, so store8 (8 inlined copies of store_row's epilogue) is compiled
+// once, not once per group: llvmpipe JITs a shader at its first dispatch,
+// and with a store8 per group the 64-row tile took 197 s there, the
+// 12-row one 10 s (0.9 s and 0.7 s this way, at the same speed).
+fn pick8(a: Acc8, b: Acc8, take: bool) -> Acc8 {
+    return Acc8(
+        select(a.r0, b.r0, take),
+        select(a.r1, b.r1, take),
+        select(a.r2, b.r2, take),
+        select(a.r3, b.r3, take),
+        select(a.r4, b.r4, take),
+        select(a.r5, b.r5, take),
+        select(a.r6, b.r6, take),
+        select(a.r7, b.r7, take),
+    );
+}
+
 fn zero8() -> Acc8 {
     let z = vec4<f32>(0.0);
     return Acc8(z, z, z, z, z, z, z, z);
@@ -119,8 +138,12 @@ fn tile_r12(m0: u32, n0: u32, lane: u32) {
         a0 = fma8(a0, x[xr0 + k], wt);
         a1 = fma4(a1, x[xr1 + k], wt);
     }
-    store8(m0, n0, a0, 8u);
-    store8(m0 + 8u, n0, a1, 4u);
+    let groups = min(2u, (p.m - m0 + 7u) / 8u);
+    for (var g = 0u; g < groups; g++) {
+        var a = a0;
+        a = pick8(a, a1, g == 1u);
+        store8(m0 + 8u * g, n0, a, min(8u, 12u - 8u * g));
+    }
 }
 // @end
 
@@ -140,9 +163,13 @@ fn tile_r24(m0: u32, n0: u32, lane: u32) {
         a1 = fma8(a1, x[xr1 + k], wt);
         a2 = fma8(a2, x[xr2 + k], wt);
     }
-    store8(m0, n0, a0, 8u);
-    store8(m0 + 8u, n0, a1, 8u);
-    store8(m0 + 16u, n0, a2, 8u);
+    let groups = min(3u, (p.m - m0 + 7u) / 8u);
+    for (var g = 0u; g < groups; g++) {
+        var a = a0;
+        a = pick8(a, a1, g == 1u);
+        a = pick8(a, a2, g == 2u);
+        store8(m0 + 8u * g, n0, a, min(8u, 24u - 8u * g));
+    }
 }
 // @end
 
@@ -165,10 +192,14 @@ fn tile_r32(m0: u32, n0: u32, lane: u32) {
         a2 = fma8(a2, x[xr2 + k], wt);
         a3 = fma8(a3, x[xr3 + k], wt);
     }
-    store8(m0, n0, a0, 8u);
-    store8(m0 + 8u, n0, a1, 8u);
-    store8(m0 + 16u, n0, a2, 8u);
-    store8(m0 + 24u, n0, a3, 8u);
+    let groups = min(4u, (p.m - m0 + 7u) / 8u);
+    for (var g = 0u; g < groups; g++) {
+        var a = a0;
+        a = pick8(a, a1, g == 1u);
+        a = pick8(a, a2, g == 2u);
+        a = pick8(a, a3, g == 3u);
+        store8(m0 + 8u * g, n0, a, min(8u, 32u - 8u * g));
+    }
 }
 // @end
 
@@ -203,14 +234,18 @@ fn tile_r64(m0: u32, n0: u32, lane: u32) {
         a6 = fma8(a6, x[xr6 + k], wt);
         a7 = fma8(a7, x[xr7 + k], wt);
     }
-    store8(m0, n0, a0, 8u);
-    store8(m0 + 8u, n0, a1, 8u);
-    store8(m0 + 16u, n0, a2, 8u);
-    store8(m0 + 24u, n0, a3, 8u);
-    store8(m0 + 32u, n0, a4, 8u);
-    store8(m0 + 40u, n0, a5, 8u);
-    store8(m0 + 48u, n0, a6, 8u);
-    store8(m0 + 56u, n0, a7, 8u);
+    let groups = min(8u, (p.m - m0 + 7u) / 8u);
+    for (var g = 0u; g < groups; g++) {
+        var a = a0;
+        a = pick8(a, a1, g == 1u);
+        a = pick8(a, a2, g == 2u);
+        a = pick8(a, a3, g == 3u);
+        a = pick8(a, a4, g == 4u);
+        a = pick8(a, a5, g == 5u);
+        a = pick8(a, a6, g == 6u);
+        a = pick8(a, a7, g == 7u);
+        store8(m0 + 8u * g, n0, a, min(8u, 64u - 8u * g));
+    }
 }
 // @end
 

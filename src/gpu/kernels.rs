@@ -333,7 +333,7 @@ impl Kernel {
         })
     }
 
-    /// The family's own pipeline (lavapipe's JIT takes 0.05-0.5 s each).
+    /// The family's own pipeline.
     pub(super) fn compile(
         self,
         device: &wgpu::Device,

@@ -113,13 +113,13 @@ pub struct Gpu {
     pub subgroups: Option<(u32, u32)>,
     /// Timestamps can be written between dispatches (profiling).
     pub timestamps: bool,
-    /// Every kernel family's pipeline, compiled on first use (a BESO
-    /// policy needs a handful of the families; compiling all of them
-    /// made a cold first run minutes long on lavapipe), and its layout.
+    /// Every kernel family's pipeline, created on first use (a BESO
+    /// policy needs a handful of the families), and its layout.
     pipelines: Vec<(Lazy, wgpu::BindGroupLayout)>,
-    /// The linear family's pipelines by key, each compiled on first use: on
-    /// lavapipe the Sg8 tiles take 0.05-0.5 s each, and a batch-1 policy
-    /// needs one or two of them.
+    /// The linear family's pipelines by key, each created on first use (on
+    /// lavapipe the Sg8 tiles take 0.05-0.33 s to create and 0.65-0.92 s
+    /// to JIT at their first dispatch on a cold Mesa cache; a batch-1
+    /// policy needs one or two of them).
     linear: Vec<(u32, Lazy)>,
     /// The kernel variants this adapter qualifies for (kernels::VARIANTS).
     variants: Vec<(&'static kernels::Variant, Lazy)>,
