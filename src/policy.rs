@@ -262,8 +262,9 @@ impl Normalizer {
 
 /// Upstream BESO's `predict` for many environments at once: per-environment
 /// observation window and action history, the normaliser on the way in and
-/// out, and one sample call per step for every environment that shares a
-/// history length (all of them, when they reset together).
+/// out, and one sample call per step for all environments, however their
+/// resets are staggered (the network is causal; otherwise one call per
+/// history length in use).
 pub struct Policy {
     model: std::sync::Arc<crate::engine::Model>,
     pub settings: crate::engine::Settings,
@@ -402,23 +403,36 @@ impl Policy {
             .sigma_max
             .unwrap_or(self.model.meta.diffusion.sigma_max);
         let mut out = vec![0.0; n * a];
-        // Environments with the same history length share one sample call.
+        // One sample call per history length in use; with a causal network
+        // (BESO's GPT) one call for all, at the longest: a shorter history
+        // is the prefix of that window (zeros after it), and its action is
+        // read at its own last position. Environments that reset at
+        // different ticks then still share one call and one plan.
         let mut calls = self.calls;
         let mut lengths: Vec<usize> = envs.iter().map(|h| h.obs.len()).collect();
         lengths.sort_unstable();
         lengths.dedup();
+        let causal = self.model.net.causal();
+        if causal {
+            lengths = lengths.split_off(lengths.len() - 1);
+        }
         for t in lengths {
-            let members: Vec<usize> = (0..n).filter(|&e| envs[e].obs.len() == t).collect();
+            let members: Vec<usize> = (0..n)
+                .filter(|&e| envs[e].obs.len() == t || causal)
+                .collect();
             let mut o = Vec::with_capacity(members.len() * t * s);
             let mut gl = Vec::with_capacity(members.len() * g * s);
             let mut x = Vec::with_capacity(members.len() * t * a);
             for &e in &members {
                 let h = &envs[e];
+                let pad = t - h.obs.len();
                 h.obs.iter().for_each(|v| o.extend_from_slice(v));
+                o.resize(o.len() + pad * s, 0.0);
                 gl.extend_from_slice(&scaled_goal[e * g * s..(e + 1) * g * s]);
                 // Previous clipped actions, then fresh noise at sigma_max.
                 h.actions.iter().for_each(|v| x.extend_from_slice(v));
                 x.extend(x_new[e * a..(e + 1) * a].iter().map(|v| v * sigma_max));
+                x.resize(x.len() + pad * a, 0.0);
             }
             let res = self.model.sample(&crate::engine::SampleRequest {
                 obs: &o,
@@ -433,7 +447,7 @@ impl Policy {
             })?;
             calls += 1;
             for (k, &e) in members.iter().enumerate() {
-                let at = (k * t + t - 1) * a;
+                let at = (k * t + envs[e].obs.len() - 1) * a;
                 let mut act = res.x0[at..at + a].to_vec();
                 norm.clip(&mut act);
                 out[e * a..(e + 1) * a].copy_from_slice(&norm.action_out(&act));

@@ -150,3 +150,63 @@ fn stochastic_samplers_draw_fresh_step_noise_every_tick() {
         "{why}"
     );
 }
+
+#[test]
+fn staggered_resets_share_one_call_and_match_single_environment_policies() {
+    // Its own device, so the buffer counters see only this test's work.
+    let gpu = scoreflow::Gpu::new().unwrap();
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("weights/demo.safetensors");
+    let model = Arc::new(Model::open(gpu.clone(), path).unwrap());
+    let (s, a, n) = (4, 2, 3);
+    let window = model.dims().obs_seq_len;
+    assert!(window >= 2, "the test needs a window of several steps");
+    let mut all = Policy::new(model.clone(), n, ddim3()).unwrap();
+    let mut alone: Vec<Policy> = (0..n)
+        .map(|_| Policy::new(model.clone(), 1, ddim3()).unwrap())
+        .collect();
+    let goal: Vec<f32> = (0..n * s).map(|i| 0.1 * (i % 5) as f32 - 0.2).collect();
+    let ticks = 3 * window + 2;
+    let mut created_after_warmup = None;
+    let mut worst = 0f32;
+    for tick in 0..ticks {
+        // Environment e resets every window + e ticks: their history
+        // lengths drift apart and mix at every tick.
+        for e in 0..n {
+            if tick > 0 && tick % (window + e) == 0 {
+                all.reset(e).unwrap();
+                alone[e].reset(0).unwrap();
+            }
+        }
+        let obs: Vec<f32> = (0..n * s)
+            .map(|i| ((tick * 7 + i) % 11) as f32 * 0.05 - 0.25)
+            .collect();
+        let x_new: Vec<f32> = (0..n * a)
+            .map(|i| ((tick * 3 + i) % 7) as f32 * 0.3 - 0.9)
+            .collect();
+        let got = all.act_with_noise(&obs, &goal, &x_new).unwrap();
+        for e in 0..n {
+            let want = alone[e]
+                .act_with_noise(
+                    &obs[e * s..(e + 1) * s],
+                    &goal[e * s..(e + 1) * s],
+                    &x_new[e * a..(e + 1) * a],
+                )
+                .unwrap();
+            let err = max_abs_diff(&got[e * a..(e + 1) * a], &want);
+            worst = worst.max(err);
+            assert!(err < 1e-5, "tick {tick} env {e}: {got:?} vs {want:?}");
+        }
+        if tick == window {
+            created_after_warmup = Some(gpu.created.snapshot());
+        }
+    }
+    println!("max |staggered - alone| over {ticks} ticks: {worst:.3e}");
+    // Once one environment has a full window, every tick is the same call
+    // shape: staggered resets build nothing new. (The single-environment
+    // policies share the device, but by then their shapes exist too.)
+    assert_eq!(
+        gpu.created.snapshot(),
+        created_after_warmup.unwrap(),
+        "a tick after the warm-up created buffers or bind groups"
+    );
+}

@@ -336,6 +336,10 @@ impl BesoGpt {
 }
 
 impl Network for BesoGpt {
+    /// Upstream's attention mask is tril(ones): token i sees j <= i only.
+    fn causal(&self) -> bool {
+        true
+    }
     fn dims(&self) -> Dims {
         Dims {
             obs_dim: self.cfg.obs_dim,

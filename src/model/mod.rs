@@ -90,6 +90,12 @@ pub trait Network: Send + Sync {
     fn encode(&self, e: &EvalArgs, out: &mut Vec<Dispatch>);
     /// Dispatches per evaluation that are the network proper.
     fn layers(&self) -> usize;
+    /// True when position i's output depends on positions 0..=i only (a
+    /// causal mask), so a shorter history run as the prefix of a longer
+    /// window, with anything after it, gives the same outputs there.
+    fn causal(&self) -> bool {
+        false
+    }
 }
 
 /// A plan's activation buffers under the model's own buffer names (each
