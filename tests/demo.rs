@@ -171,10 +171,10 @@ fn staggered_resets_share_one_call_and_match_single_environment_policies() {
     for tick in 0..ticks {
         // Environment e resets every window + e ticks: their history
         // lengths drift apart and mix at every tick.
-        for e in 0..n {
+        for (e, single) in alone.iter_mut().enumerate() {
             if tick > 0 && tick % (window + e) == 0 {
                 all.reset(e).unwrap();
-                alone[e].reset(0).unwrap();
+                single.reset(0).unwrap();
             }
         }
         let obs: Vec<f32> = (0..n * s)
