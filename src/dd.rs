@@ -406,6 +406,13 @@ impl DecisionDiffuser {
         self.plans.len()
     }
 
+    /// How this model's calls are submitted: `submits().set_dispatches_per_submit`
+    /// bounds each submit, and `submits().cancel()` (from any thread) ends
+    /// the calls in flight at their next submit boundary.
+    pub fn submits(&self) -> &Arc<crate::gpu::Submits> {
+        &self.plans.submits
+    }
+
     pub fn gpu(&self) -> &Arc<Gpu> {
         &self.gpu
     }
@@ -532,7 +539,8 @@ impl DecisionDiffuser {
             }
         }
         let per_chain = c.n_timesteps * (self.net.dispatches_per_eval() + 2) + 2;
-        let recorder = Recorder::new(gpu.clone(), (per_chain * chunks.len()) as u64);
+        let recorder = Recorder::new(gpu.clone(), (per_chain * chunks.len()) as u64)
+            .with_submits(self.plans.submits.clone());
         let mut plan = Plan {
             chunks,
             recorder,

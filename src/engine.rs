@@ -206,6 +206,13 @@ impl Model {
             .store(on, std::sync::atomic::Ordering::Relaxed);
     }
 
+    /// How this model's calls are submitted: `submits().set_dispatches_per_submit`
+    /// bounds each submit, and `submits().cancel()` (from any thread) ends
+    /// the calls in flight at their next submit boundary.
+    pub fn submits(&self) -> &Arc<crate::gpu::Submits> {
+        &self.plans.submits
+    }
+
     /// Drops the buffers and bind groups built for earlier call shapes
     /// (the next call of each shape builds them again).
     pub fn clear_plans(&self) {
@@ -616,7 +623,8 @@ impl Model {
             .net
             .activations(gpu, per_chunk.min(key.batch) * key.passes, key.t);
         let layers_per_eval = 3 + 7 * self.net.layers() as u64;
-        let recorder = Recorder::new(gpu.clone(), layers_per_eval * 4 * chunks.len() as u64);
+        let recorder = Recorder::new(gpu.clone(), layers_per_eval * 4 * chunks.len() as u64)
+            .with_submits(self.plans.submits.clone());
         let mut plan = Plan {
             chunks,
             act,

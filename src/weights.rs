@@ -287,8 +287,16 @@ impl ModelFile {
                 ));
             }
             if let Some(i) = t.data.iter().position(|v| !v.is_finite()) {
+                // Weights stored wider than f32 arrive here converted: a
+                // finite float64 past f32::MAX is inf by now.
+                let why = if t.data[i].is_nan() {
+                    "NaN"
+                } else {
+                    "inf as float32 (inf in the file, or a float64 value past +-3.4e38)"
+                };
                 problems.push(format!(
-                    "tensor `{name}` has a non-finite value at flat index {i}"
+                    "tensor `{name}` has a non-finite value at flat index {i}: {why}; \
+                     expected finite float32 values"
                 ));
             }
         }

@@ -233,6 +233,11 @@ fn files_that_would_not_load_or_sample_fail_the_device_free_check() {
     let (meta, mut tensors) = beso_parts();
     tensors.values_mut().next().unwrap().data[0] = f32::NAN;
     assert!(err_text(check_model_file(&file_of(&meta, &tensors))).contains("non-finite"));
+    // A float64 weight past f32::MAX is inf once converted: said so.
+    let (meta, mut tensors) = beso_parts();
+    tensors.values_mut().next().unwrap().data[0] = 1e300f64 as f32;
+    let why = err_text(check_model_file(&file_of(&meta, &tensors)));
+    assert!(why.contains("float64 value past"), "{why}");
     let (mut meta, tensors) = beso_parts();
     meta.diffusion.steps = 0;
     assert!(err_text(check_model_file(&file_of(&meta, &tensors))).contains("steps"));

@@ -190,3 +190,33 @@ fn a_device_too_small_for_one_sample_says_so() {
         .sample(&few)
         .is_ok_and(|o| o.x0.iter().all(|v| v.is_finite())));
 }
+
+#[test]
+fn split_submits_give_the_same_samples() {
+    let n = 6;
+    let f = file("dd_small");
+    // Its own model: the submit control is per model.
+    let cd = CleanDiffuser::from_file(gpu(), &f).unwrap();
+    let cond: Vec<f32> = (0..n).map(|i| (i as f32 * 0.3).sin()).collect();
+    let prior: Vec<f32> = (0..n * cd.cfg.backbone.per())
+        .map(|i| (i as f32 * 0.05).cos())
+        .collect();
+    let r = CdRequest {
+        condition: &cond,
+        prior: Some(&prior),
+        n,
+        w_cfg: Some(1.5),
+        steps: Some(4),
+        seed: 3,
+        ..Default::default()
+    };
+    let whole = cd.sample(&r).unwrap();
+    assert_eq!(whole.stats.submits, 1);
+    let total = whole.stats.dispatches;
+    for per in [1, 5, total] {
+        cd.submits().set_dispatches_per_submit(Some(per)).unwrap();
+        let split = cd.sample(&r).unwrap();
+        close(&whole.x0, &split.x0, &format!("{per} per submit"));
+        assert_eq!(split.stats.submits, total.div_ceil(per));
+    }
+}

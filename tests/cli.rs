@@ -568,10 +568,29 @@ fn cli_protects_files_and_checks_bench_and_demo_options() {
         (vec!["--min-iters", "0"], "--min-iters"),
         (vec!["--seconds", "nan"], "--seconds"),
         (vec!["--batch", "1000000000"], "split it into several calls"),
+        (
+            vec!["--dispatches-per-submit", "0"],
+            "`--dispatches-per-submit`",
+        ),
     ] {
         let e = run_err(scoreflow().arg("bench").arg(&tiny).args(&args));
         assert!(e.contains(want), "{args:?}: {e}");
     }
+    // Split submits show in bench's counters.
+    let out = scoreflow()
+        .arg("bench")
+        .arg(&tiny)
+        .args(["--batch", "2", "--seconds", "0", "--min-iters", "1"])
+        .args(["--dispatches-per-submit", "5"])
+        .output()
+        .unwrap();
+    assert!(out.status.success());
+    let row: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let (submits, dispatches) = (
+        row["submits_per_call"].as_u64().unwrap(),
+        row["dispatches_per_call"].as_u64().unwrap(),
+    );
+    assert_eq!(submits, dispatches.div_ceil(5), "{row}");
     // A bad value is named by the flag that set it.
     let e = run_err(
         scoreflow()

@@ -316,6 +316,23 @@ fn gpu_noise_is_reproducible_per_seed_and_per_row() {
 }
 
 #[test]
+fn split_submits_give_the_same_plan() {
+    let (meta, tensors) = converted("tiny");
+    let dd = load(&meta, &tensors).unwrap();
+    let cond: Vec<f32> = (0..8).map(|i| (i as f32 * 0.37).sin() * 0.8).collect();
+    let ret = vec![0.9f32; 2];
+    let whole = dd.sample(&request(&cond, &ret, 2, 5)).unwrap();
+    let total = whole.stats.dispatches;
+    for per in [1, 9, total] {
+        dd.submits().set_dispatches_per_submit(Some(per)).unwrap();
+        let split = dd.sample(&request(&cond, &ret, 2, 5)).unwrap();
+        assert_eq!(split.samples, whole.samples, "{per} per submit");
+        assert_eq!(split.chain, whole.chain, "{per} per submit");
+        assert_eq!(split.stats.submits, total.div_ceil(per));
+    }
+}
+
+#[test]
 fn cli_converts_and_samples_a_dd_model() {
     let dir = scratch("dd-cli");
     let model = dir.join("tiny_dd.safetensors");

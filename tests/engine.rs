@@ -330,3 +330,59 @@ fn more_noise_slots_rechunk_instead_of_outgrowing_a_binding() {
     assert_eq!(bits(&b.x0), bits(&open().sample(&noisy).unwrap().x0));
     assert_eq!(bits(&m.sample(&plain).unwrap().x0), bits(&a.x0));
 }
+
+#[test]
+fn split_submits_give_the_same_result_and_cancel_ends_a_call() {
+    let case = tiny_case();
+    // Its own device and model: the submit control is per model.
+    let model = Model::from_file(scoreflow::Gpu::new().unwrap(), &fixture_model("tiny")).unwrap();
+    let whole = model.sample(&case.request()).unwrap();
+    let total = whole.stats.dispatches;
+    assert_eq!(whole.stats.submits, 1);
+    for n in [1, 7, total - 1, total, total + 5] {
+        model.submits().set_dispatches_per_submit(Some(n)).unwrap();
+        let split = model.sample(&case.request()).unwrap();
+        assert_eq!(bits(&split.x0), bits(&whole.x0), "{n} per submit");
+        assert_eq!(split.stats.submits, total.div_ceil(n), "{n} per submit");
+        assert_eq!(split.stats.readbacks, 1);
+    }
+    assert!(model.submits().set_dispatches_per_submit(Some(0)).is_err());
+
+    // A long call, one dispatch per submit, cancelled from another thread:
+    // cancel until it returns (it reads the switch when it starts, so a
+    // single early cancel could land before that).
+    let long = Settings {
+        sampler: Some("heun".into()),
+        steps: Some(200),
+        ..case.settings()
+    };
+    let request = SampleRequest {
+        settings: long,
+        step_noise: None,
+        ..case.request()
+    };
+    model.submits().set_dispatches_per_submit(Some(1)).unwrap();
+    let result = std::thread::scope(|scope| {
+        let call = scope.spawn(|| model.sample(&request));
+        while !call.is_finished() {
+            model.submits().cancel();
+            std::thread::sleep(std::time::Duration::from_millis(2));
+        }
+        call.join().unwrap()
+    });
+    match result {
+        Err(scoreflow::Error::Cancelled { done, total }) => {
+            assert!(done > 0 && done < total, "{done} of {total}")
+        }
+        other => panic!(
+            "expected a cancelled call, got {:?}",
+            other.map(|o| o.stats)
+        ),
+    }
+    // The model is unchanged: the next calls run and give the same result.
+    let after = model.sample(&case.request()).unwrap();
+    assert_eq!(bits(&after.x0), bits(&whole.x0));
+    model.submits().set_dispatches_per_submit(None).unwrap();
+    let after = model.sample(&case.request()).unwrap();
+    assert_eq!((after.stats.submits, bits(&after.x0)), (1, bits(&whole.x0)));
+}

@@ -85,6 +85,11 @@ struct SamplingArgs {
     /// is noised before it is denoised again.
     #[arg(long, allow_negative_numbers = true)]
     warm_start_level: Option<f64>,
+    /// Split each sample call into submits of at most N dispatches, each
+    /// waited for before the next (default: one submit per call); keeps
+    /// every submit short where a GPU driver's watchdog resets long ones.
+    #[arg(long, allow_negative_numbers = true)]
+    dispatches_per_submit: Option<usize>,
 }
 
 impl SamplingArgs {
@@ -110,7 +115,13 @@ impl SamplingArgs {
         }
     }
 
-    /// The options given on the command line, by flag.
+    /// `--dispatches-per-submit` on the model's submit control.
+    fn apply_submits(&self, submits: &scoreflow::gpu::Submits) -> Result<()> {
+        (submits.set_dispatches_per_submit(self.dispatches_per_submit)).map_err(as_flags)
+    }
+
+    /// The sampling options given on the command line, by flag
+    /// (`--dispatches-per-submit` applies to every model, so not here).
     fn given(&self) -> Vec<&'static str> {
         [
             ("--sampler", self.sampler.is_some()),
@@ -201,6 +212,9 @@ enum Command {
         /// `device_ms` and `kernel_ms` (per call, by kernel) to each line.
         #[arg(long)]
         profile: bool,
+        /// Split each call into submits of at most N dispatches (as `sample`).
+        #[arg(long, allow_negative_numbers = true)]
+        dispatches_per_submit: Option<usize>,
     },
     /// Roll out the bundled policy on the point-mass task: success rate, mode
     /// split, time per action, and a picture of the trajectories.
@@ -297,6 +311,7 @@ fn run(cli: Cli) -> Result<()> {
             min_iters,
             seconds,
             profile,
+            dispatches_per_submit,
         } => {
             // The library's option names, as the flags that set them.
             (|| -> Result<()> {
@@ -356,6 +371,9 @@ fn run(cli: Cli) -> Result<()> {
                         ));
                     }
                     let dd = scoreflow::dd::DecisionDiffuser::from_file(gpu, &file)?;
+                    dd.submits()
+                        .set_dispatches_per_submit(dispatches_per_submit)
+                        .map_err(as_flags)?;
                     for (b, g) in settings() {
                         let row =
                             scoreflow::bench::bench_dd(&dd, &model, b, g, 1, min_iters, 1000, seconds)?;
@@ -365,6 +383,9 @@ fn run(cli: Cli) -> Result<()> {
                 }
                 if scoreflow::cd::ARCHITECTURES.contains(&arch) {
                     let cd = scoreflow::cd::CleanDiffuser::from_file(gpu, &file)?;
+                    cd.submits()
+                        .set_dispatches_per_submit(dispatches_per_submit)
+                        .map_err(as_flags)?;
                     let solver = sampler
                         .as_deref()
                         .map(str::parse::<scoreflow::cd::sde::Solver>)
@@ -382,6 +403,9 @@ fn run(cli: Cli) -> Result<()> {
                     return Ok(());
                 }
                 let m = Model::from_file(gpu, &file)?;
+                m.submits()
+                    .set_dispatches_per_submit(dispatches_per_submit)
+                    .map_err(as_flags)?;
                 for (b, g) in settings() {
                     let s = scoreflow::bench::BenchSetting {
                         batch: b,
@@ -570,6 +594,7 @@ fn sample(model_path: &Path, input: &Path, output: &Path, args: &SamplingArgs) -
     let obs = required(&tensors, input, "obs", "[B, t, S]")?;
     let gpu = Gpu::new()?;
     let model = Model::from_file(gpu, &file)?;
+    args.apply_submits(model.submits())?;
     let c = model.dims();
     // The history length, as the engine reads it (a model without
     // observations always spans its whole window).
@@ -682,6 +707,7 @@ fn sample_dd(
     let cond = required(&tensors, input, "cond_obs", "[B, O]")?;
     let gpu = Gpu::new()?;
     let dd = scoreflow::dd::DecisionDiffuser::from_file(gpu, file)?;
+    args.apply_submits(dd.submits())?;
     let batch = cond.shape[0];
     let c = &dd.cfg;
     expect_shape("cond_obs", cond, &[batch, c.obs_dim], "[B, O]")?;
@@ -783,6 +809,7 @@ fn sample_cd(
     )?;
     let gpu = Gpu::new()?;
     let cd = scoreflow::cd::CleanDiffuser::from_file(gpu, file)?;
+    args.apply_submits(cd.submits())?;
     // [n, cond], or [n, To, obs] frames (ChiUNet1d, PearceMlp): n leads.
     // The model's config decides whether `condition` is needed: a
     // backbone with no condition net takes its n from the noise or prior.
@@ -1200,6 +1227,7 @@ fn flag(option: &str) -> &'static str {
         "eta" => "--eta",
         "extra_steps" | "diffusion_x" => "--extra-steps",
         "warm_start_forward_level" | "warm_start" => "--warm-start-level",
+        "dispatches_per_submit" => "--dispatches-per-submit",
         _ => "",
     }
 }
@@ -1361,6 +1389,7 @@ fn demo(
     let gpu = Gpu::new()?;
     let adapter = gpu.adapter.to_string();
     let m = std::sync::Arc::new(Model::open(gpu, model)?);
+    sampling.apply_submits(m.submits())?;
     let resolved = beso_options(&m, sampling)?;
     let settings = sampling.settings();
     let progress = !json && std::io::IsTerminal::is_terminal(&std::io::stderr());

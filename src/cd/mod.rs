@@ -846,6 +846,13 @@ impl CleanDiffuser {
             .store(on, std::sync::atomic::Ordering::Relaxed);
     }
 
+    /// How this model's calls are submitted: `submits().set_dispatches_per_submit`
+    /// bounds each submit, and `submits().cancel()` (from any thread) ends
+    /// the calls in flight at their next submit boundary.
+    pub fn submits(&self) -> &Arc<crate::gpu::Submits> {
+        &self.plans.submits
+    }
+
     pub fn noise_schedule(&self) -> NoiseSchedule {
         self.schedule
     }
@@ -928,7 +935,7 @@ impl CleanDiffuser {
             inv_bufs,
             inv_bg: 0,
             state,
-            recorder: Recorder::new(gpu.clone(), 64),
+            recorder: Recorder::new(gpu.clone(), 64).with_submits(self.plans.submits.clone()),
             bind_groups: Vec::new(),
             net_bg: 0,
             step_bg: 0,

@@ -7,7 +7,7 @@ mod recorder;
 
 pub use kernels::{Kernel, SHADERS};
 pub use plans::{call_memory, PlanCache, DEFAULT_PLANS};
-pub use recorder::{CallStats, Dispatch, Recorder, PARAM_STRIDE};
+pub use recorder::{CallStats, Dispatch, Recorder, Submits, PARAM_STRIDE};
 
 use crate::error::{Error, Result};
 use std::sync::Arc;

@@ -14,6 +14,9 @@ pub const DEFAULT_PLANS: usize = 32;
 
 pub struct PlanCache<K, P> {
     inner: Mutex<Inner<K, P>>,
+    /// The model's submit bound and cancel switch, given to every plan's
+    /// recorder.
+    pub submits: Arc<super::recorder::Submits>,
 }
 
 /// One shape's plan, built once by the first caller; the cache's lock is
@@ -35,6 +38,7 @@ impl<K: Copy + Eq + Hash, P> Default for PlanCache<K, P> {
                 tick: 0,
                 cap: DEFAULT_PLANS,
             }),
+            submits: Arc::default(),
         }
     }
 }

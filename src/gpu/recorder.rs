@@ -5,6 +5,7 @@
 
 use super::{grid, Gpu, Kernel};
 use crate::error::{Error, Result};
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::sync::Arc;
 
 /// Bytes per parameter record (the common min_uniform_buffer_offset_alignment).
@@ -36,6 +37,47 @@ impl Dispatch {
     }
 }
 
+/// How a model's calls go to the device, shared by all its plans: by
+/// default a call is one submit. A bound on the dispatches per submit
+/// keeps each submit short (a GPU driver's watchdog may reset a device
+/// whose submit runs for seconds), and lets `cancel` end a call between
+/// submits: the call then waits for each submit before the next.
+#[derive(Debug, Default)]
+pub struct Submits {
+    /// 0: the whole call in one submit.
+    per_submit: AtomicUsize,
+    /// Bumped by `cancel`; a call stops when it changes under it.
+    generation: AtomicU64,
+}
+
+impl Submits {
+    /// At most `n` dispatches per submit (`None`: one submit per call).
+    /// `Some(0)` is refused.
+    pub fn set_dispatches_per_submit(&self, n: Option<usize>) -> Result<()> {
+        if n == Some(0) {
+            return Err(Error::option(
+                "dispatches_per_submit",
+                "is 0: expected at least 1 dispatch per submit (or none for one submit per call)",
+            ));
+        }
+        self.per_submit.store(n.unwrap_or(0), Ordering::Relaxed);
+        Ok(())
+    }
+
+    pub fn dispatches_per_submit(&self) -> Option<usize> {
+        Some(self.per_submit.load(Ordering::Relaxed)).filter(|&n| n > 0)
+    }
+
+    /// Ends every call of the model that is running now at its next submit
+    /// boundary with `Error::Cancelled` (what was submitted finishes
+    /// first). Calls that start later are not affected. With one submit
+    /// per call (the default) a call has no boundary: set
+    /// `set_dispatches_per_submit` for cancel to take effect.
+    pub fn cancel(&self) {
+        self.generation.fetch_add(1, Ordering::SeqCst);
+    }
+}
+
 /// Per-plan state that lives across calls: the parameter buffer (grown only
 /// when a call needs more records) and the readback buffer.
 pub struct Recorder {
@@ -50,6 +92,8 @@ pub struct Recorder {
     pub profiling: bool,
     pub profile: Vec<f64>,
     timer: Option<Timer>,
+    /// The owning model's submit bound and cancel switch.
+    pub submits: Arc<Submits>,
 }
 
 /// Timestamp queries and their resolve/readback buffers, kept across calls.
@@ -91,7 +135,14 @@ impl Recorder {
             profiling: false,
             profile: Vec::new(),
             timer: None,
+            submits: Arc::default(),
         }
+    }
+
+    /// The recorder with `submits` as its model's shared control.
+    pub fn with_submits(mut self, submits: Arc<Submits>) -> Self {
+        self.submits = submits;
+        self
     }
 
     fn param_buffer(gpu: &Gpu, records: u64) -> wgpu::Buffer {
@@ -193,80 +244,98 @@ impl Recorder {
         let validation = gpu.device.push_error_scope(wgpu::ErrorFilter::Validation);
         let oom = gpu.device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
         gpu.queue.write_buffer(&self.params, 0, &self.staging);
-        let mut encoder = gpu
-            .device
-            .create_command_encoder(&wgpu::CommandEncoderDescriptor {
-                label: Some("sample"),
-            });
-        {
-            let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
-                label: Some("sample"),
-                timestamp_writes: None,
-            });
-            let max_dim = gpu.limits.max_compute_workgroups_per_dimension;
-            let mut current: Option<(Kernel, u32)> = None;
-            for (i, d) in dispatches.iter().enumerate() {
-                if current != Some((d.kernel, d.variant)) {
-                    pass.set_pipeline(gpu.pipeline_variant(d.kernel, d.variant));
-                    current = Some((d.kernel, d.variant));
+        let generation = self.submits.generation.load(Ordering::SeqCst);
+        let per_submit = (self.submits.dispatches_per_submit()).unwrap_or(dispatches.len().max(1));
+        let segments: Vec<std::ops::Range<usize>> = (0..dispatches.len().max(1))
+            .step_by(per_submit)
+            .map(|i| i..(i + per_submit).min(dispatches.len()))
+            .collect();
+        let max_dim = gpu.limits.max_compute_workgroups_per_dimension;
+        let mut submitted = None;
+        let mut poll = Ok(wgpu::PollStatus::QueueEmpty);
+        let mut cancelled = None;
+        for (n, range) in segments.iter().enumerate() {
+            if let Some(index) = submitted.take() {
+                // Each submit waits for the last, so a cancel takes effect
+                // at the next boundary.
+                poll = wait(&gpu, index);
+                if poll.is_err() {
+                    break;
                 }
-                pass.set_bind_group(
-                    0,
-                    &bind_groups[d.bind_group],
-                    &[(i as u64 * PARAM_STRIDE) as u32],
-                );
-                if let Some(t) = timer.filter(|_| (i as u32) < timed) {
-                    pass.write_timestamp(&t.queries, i as u32);
+                if self.submits.generation.load(Ordering::SeqCst) != generation {
+                    cancelled = Some(range.start);
+                    break;
                 }
-                let (x, y) = grid(d.invocations, max_dim);
-                pass.dispatch_workgroups(x, y, 1);
             }
-            if let Some(t) = timer {
-                pass.write_timestamp(&t.queries, timed);
+            let last = n + 1 == segments.len();
+            let mut encoder = gpu
+                .device
+                .create_command_encoder(&wgpu::CommandEncoderDescriptor {
+                    label: Some("sample"),
+                });
+            {
+                let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                    label: Some("sample"),
+                    timestamp_writes: None,
+                });
+                let mut current: Option<(Kernel, u32)> = None;
+                for (i, d) in dispatches
+                    .iter()
+                    .enumerate()
+                    .take(range.end)
+                    .skip(range.start)
+                {
+                    if current != Some((d.kernel, d.variant)) {
+                        pass.set_pipeline(gpu.pipeline_variant(d.kernel, d.variant));
+                        current = Some((d.kernel, d.variant));
+                    }
+                    pass.set_bind_group(
+                        0,
+                        &bind_groups[d.bind_group],
+                        &[(i as u64 * PARAM_STRIDE) as u32],
+                    );
+                    if let Some(t) = timer.filter(|_| (i as u32) < timed) {
+                        pass.write_timestamp(&t.queries, i as u32);
+                    }
+                    let (x, y) = grid(d.invocations, max_dim);
+                    pass.dispatch_workgroups(x, y, 1);
+                }
+                if let Some(t) = timer.filter(|_| last) {
+                    pass.write_timestamp(&t.queries, timed);
+                }
             }
+            if last {
+                if let Some(t) = timer {
+                    encoder.resolve_query_set(&t.queries, 0..timed + 1, &t.resolve, 0);
+                    encoder.copy_buffer_to_buffer(
+                        &t.resolve,
+                        0,
+                        &t.readback,
+                        0,
+                        (timed as u64 + 1) * 8,
+                    );
+                }
+                let mut at = 0;
+                for (buf, offset, bytes) in outputs {
+                    encoder.copy_buffer_to_buffer(buf, *offset, readback, at, *bytes);
+                    at += bytes;
+                }
+            }
+            submitted = Some(gpu.queue.submit(Some(encoder.finish())));
         }
-        if let Some(t) = timer {
-            encoder.resolve_query_set(&t.queries, 0..timed + 1, &t.resolve, 0);
-            encoder.copy_buffer_to_buffer(&t.resolve, 0, &t.readback, 0, (timed as u64 + 1) * 8);
-        }
-        let mut at = 0;
-        for (buf, offset, bytes) in outputs {
-            encoder.copy_buffer_to_buffer(buf, *offset, readback, at, *bytes);
-            at += bytes;
-        }
-        let submitted = gpu.queue.submit(Some(encoder.finish()));
         let slice = readback.slice(0..total.max(4));
         let (tx, rx) = std::sync::mpsc::channel();
-        slice.map_async(wgpu::MapMode::Read, move |r| {
-            let _ = tx.send(r);
-        });
-        if let Some(t) = timer {
-            t.readback
-                .slice(0..(timed as u64 + 1) * 8)
-                .map_async(wgpu::MapMode::Read, |_| {});
-        }
-        // GL: wait in short slices (its context lock is held through one
-        // wait, and another thread that needs the device panics after 6 s
-        // without it; calls there are serialised anyway). Elsewhere one wait
-        // to completion: a wait that times out trips wgpu-core 30's
-        // queue-empty assert in Device::maintain when another thread
-        // triages meanwhile (gfx-rs/wgpu#9958, fixed after 30).
-        let wait_slice = gpu.is_gl().then(|| std::time::Duration::from_millis(50));
-        let poll = loop {
-            match gpu.device.poll(wgpu::PollType::Wait {
-                submission_index: Some(submitted.clone()),
-                timeout: wait_slice,
-            }) {
-                Err(wgpu::PollError::Timeout) if !gpu.is_lost() => continue,
-                Err(e) => {
-                    // The submit did not go through (a destroyed device, say):
-                    // one plain wait lets wgpu notice and report the loss.
-                    let _ = gpu.device.poll(wgpu::PollType::wait_indefinitely());
-                    break Err(e);
-                }
-                ok => break ok,
+        if let Some(index) = submitted {
+            slice.map_async(wgpu::MapMode::Read, move |r| {
+                let _ = tx.send(r);
+            });
+            if let Some(t) = timer {
+                t.readback
+                    .slice(0..(timed as u64 + 1) * 8)
+                    .map_async(wgpu::MapMode::Read, |_| {});
             }
-        };
+            poll = wait(&gpu, index);
+        }
         let oom = pollster::block_on(oom.pop());
         let validation = pollster::block_on(validation.pop());
         if let Some(e) = validation.or(oom) {
@@ -279,6 +348,12 @@ impl Recorder {
             during: "wait for the GPU".into(),
             reason: e.to_string(),
         })?;
+        if let Some(done) = cancelled {
+            return Err(Error::Cancelled {
+                done,
+                total: dispatches.len(),
+            });
+        }
         match rx.recv() {
             Ok(Ok(())) => {}
             Ok(Err(e)) => {
@@ -317,8 +392,8 @@ impl Recorder {
         }
         self.stats = CallStats {
             dispatches: dispatches.len(),
-            passes: 1,
-            submits: 1,
+            passes: segments.len(),
+            submits: segments.len(),
             readbacks: 1,
             network_dispatches: dispatches
                 .iter()
@@ -327,5 +402,33 @@ impl Recorder {
             ..CallStats::default()
         };
         Ok(out)
+    }
+}
+
+/// Waits for `index` to complete. GL: in short slices (its context lock is
+/// held through one wait, and another thread that needs the device panics
+/// after 6 s without it; calls there are serialised anyway). Elsewhere one
+/// wait to completion: a wait that times out trips wgpu-core 30's
+/// queue-empty assert in Device::maintain when another thread triages
+/// meanwhile (gfx-rs/wgpu#9958, fixed after 30).
+fn wait(
+    gpu: &Gpu,
+    index: wgpu::SubmissionIndex,
+) -> std::result::Result<wgpu::PollStatus, wgpu::PollError> {
+    let wait_slice = gpu.is_gl().then(|| std::time::Duration::from_millis(50));
+    loop {
+        match gpu.device.poll(wgpu::PollType::Wait {
+            submission_index: Some(index.clone()),
+            timeout: wait_slice,
+        }) {
+            Err(wgpu::PollError::Timeout) if !gpu.is_lost() => continue,
+            Err(e) => {
+                // The submit did not go through (a destroyed device, say):
+                // one plain wait lets wgpu notice and report the loss.
+                let _ = gpu.device.poll(wgpu::PollType::wait_indefinitely());
+                break Err(e);
+            }
+            ok => break ok,
+        }
     }
 }
