@@ -11,6 +11,7 @@
 //! one readback; the inverse-dynamics MLP (three small layers on two rows of
 //! the plan) then runs on the host.
 
+use crate::engine::MAX_GUIDANCE;
 use crate::error::{finite, Error, Result};
 use crate::gpu::{gemm::GemmCaps, CallStats, Dispatch, Gpu, Kernel, Recorder};
 use crate::model::temporal_unet::{Input, NetBuffers, TemporalUnet, TemporalUnetConfig};
@@ -305,9 +306,9 @@ impl DecisionDiffuser {
         cfg.validate().map_err(bad)?;
         // Checked as a call's guidance is.
         let g = file.meta.diffusion.guidance;
-        if !g.is_finite() || g.abs() > crate::engine::MAX_GUIDANCE {
+        if !g.is_finite() || g.abs() > MAX_GUIDANCE {
             return Err(bad(format!(
-                "default guidance {g}: expected a finite number within +-1000"
+                "default guidance {g}: expected a finite number within +-{MAX_GUIDANCE}"
             )));
         }
         file.check(&cfg.expected_tensors())?;
@@ -742,7 +743,7 @@ impl DecisionDiffuser {
             ));
         }
         let w = r.guidance.unwrap_or(self.meta.diffusion.guidance);
-        if !w.is_finite() || w.abs() > crate::engine::MAX_GUIDANCE {
+        if !w.is_finite() || w.abs() > MAX_GUIDANCE {
             let default = if r.guidance.is_none() {
                 " (the model file's default)"
             } else {
@@ -750,7 +751,7 @@ impl DecisionDiffuser {
             };
             return Err(Error::option(
                 "guidance",
-                format!("{w}{default}: expected a finite number within +-1000"),
+                format!("{w}{default}: expected a finite number within +-{MAX_GUIDANCE}"),
             ));
         }
         // w = 1 is the conditional pass alone, w = 0 the unconditional one

@@ -781,7 +781,7 @@ pub fn resolve_settings(d: &crate::weights::DiffusionDefaults, s: &Settings) -> 
         return Err(Error::option(
             "guidance",
             format!(
-                "{guidance}{}: expected a finite number within +-1000",
+                "{guidance}{}: expected a finite number within +-{MAX_GUIDANCE}",
                 from(s.guidance.is_some())
             ),
         ));

@@ -17,6 +17,7 @@ pub mod critic;
 pub mod presets;
 pub mod sde;
 
+use crate::engine::MAX_GUIDANCE;
 use crate::error::{finite, Error, Result};
 use crate::gpu::{gemm::GemmCaps, CallStats, Dispatch, Gpu, Kernel, Recorder};
 use crate::model::cd_mlp::{CdMlpConfig, MlpKind};
@@ -711,10 +712,10 @@ impl CleanDiffuser {
         if d.steps == 0
             || d.steps > MAX_STEPS
             || !d.guidance.is_finite()
-            || d.guidance.abs() > crate::engine::MAX_GUIDANCE
+            || d.guidance.abs() > MAX_GUIDANCE
         {
             return Err(bad(format!(
-                "default steps {} (1 to {MAX_STEPS}) and guidance {} (finite, within +-1000)",
+                "default steps {} (1 to {MAX_STEPS}) and guidance {} (finite, within +-{MAX_GUIDANCE})",
                 d.steps, d.guidance
             )));
         }
@@ -1435,11 +1436,11 @@ impl CleanDiffuser {
         let d = &self.meta.diffusion;
         let solver = r.solver.unwrap_or(self.default_solver);
         let w = r.w_cfg.unwrap_or(d.guidance);
-        if !w.is_finite() || w.abs() > crate::engine::MAX_GUIDANCE {
+        if !w.is_finite() || w.abs() > MAX_GUIDANCE {
             return Err(Error::option(
                 "w_cfg",
                 format!(
-                    "{w}{}: expected a finite number within +-1000",
+                    "{w}{}: expected a finite number within +-{MAX_GUIDANCE}",
                     if r.w_cfg.is_none() {
                         " (the model file's default)"
                     } else {

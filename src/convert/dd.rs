@@ -14,6 +14,7 @@
 
 use super::pickle::{read_safetensors_state_dict, read_torch_zip_entry};
 use crate::dd::{DdConfig, ARCHITECTURE};
+use crate::engine::MAX_GUIDANCE;
 use crate::error::{Error, Result};
 use crate::weights::{DiffusionDefaults, ModelFile, ModelMeta, Tensor, FORMAT_VERSION};
 use serde_json::Value;
@@ -540,7 +541,7 @@ pub fn convert_dd(
     };
     cfg.validate().map_err(|e| fail(&ckpt, e))?;
     // As the loader and every call check it, named by where it came from.
-    if !(guidance.is_finite() && guidance.abs() <= crate::engine::MAX_GUIDANCE) {
+    if !(guidance.is_finite() && guidance.abs() <= MAX_GUIDANCE) {
         let source = if overrides.guidance.is_some() {
             "the guidance override".to_string()
         } else {
@@ -549,7 +550,9 @@ pub fn convert_dd(
         };
         return Err(fail(
             &ckpt,
-            format!("guidance {guidance} ({source}): expected a finite number within +-1000"),
+            format!(
+                "guidance {guidance} ({source}): expected a finite number within +-{MAX_GUIDANCE}"
+            ),
         ));
     }
     // The training-only mask buffer of a different horizon would be flagged;
