@@ -338,8 +338,10 @@ pub fn read_safetensors(
                 .into(),
         ));
     }
-    let (_, header) =
-        safetensors::SafeTensors::read_metadata(bytes).map_err(|e| bad(e.to_string()))?;
+    // The crate's offset errors name no tensor, or not the one at fault:
+    // on a failure, say which tensor's bytes are wrong where we can.
+    let (_, header) = safetensors::SafeTensors::read_metadata(bytes)
+        .map_err(|e| bad(explain_layout(bytes).unwrap_or_else(|| e.to_string())))?;
     let st = safetensors::SafeTensors::deserialize(bytes).map_err(|e| bad(e.to_string()))?;
     let mut out = HashMap::new();
     for (name, view) in st.tensors() {
@@ -359,6 +361,83 @@ pub fn read_safetensors(
     }
     let metadata = header.metadata().clone().unwrap_or_default();
     Ok((out, metadata))
+}
+
+/// The first tensor whose `data_offsets` do not fit its dtype and shape,
+/// the tensors before it, or the file's length, in words; `None` when the
+/// layout looks right (the crate's own error then stands).
+fn explain_layout(bytes: &[u8]) -> Option<String> {
+    let n = u64::from_le_bytes(bytes.get(..8)?.try_into().ok()?);
+    let end = 8usize.checked_add(usize::try_from(n).ok()?)?;
+    let header: serde_json::Map<String, serde_json::Value> =
+        serde_json::from_slice(bytes.get(8..end)?).ok()?;
+    let data_len = (bytes.len() - end) as u64;
+    let mut spans = Vec::new();
+    for (name, info) in header.iter().filter(|(k, _)| *k != "__metadata__") {
+        let dtype = info.get("dtype")?.as_str()?;
+        let size: u64 = match dtype {
+            "F64" | "I64" | "U64" => 8,
+            "F32" | "I32" | "U32" => 4,
+            "F16" | "BF16" | "I16" | "U16" => 2,
+            "I8" | "U8" | "BOOL" | "F8_E4M3" | "F8_E5M2" => 1,
+            _ => return None,
+        };
+        let shape: Vec<u64> = (info.get("shape")?.as_array()?.iter())
+            .map(|d| d.as_u64())
+            .collect::<Option<_>>()?;
+        let offsets = info.get("data_offsets")?.as_array()?;
+        let (b, e) = (offsets.first()?.as_u64()?, offsets.get(1)?.as_u64()?);
+        let want = shape.iter().try_fold(size, |a, &d| a.checked_mul(d));
+        if e < b || want != Some(e - b) {
+            return Some(format!(
+                "tensor `{name}` ({dtype} {shape:?}) needs {} bytes, but its data_offsets \
+                 [{b}, {e}] span {}",
+                want.map_or("more than 2^64".into(), |w| w.to_string()),
+                e as i128 - b as i128
+            ));
+        }
+        spans.push((b, e, name));
+    }
+    spans.sort();
+    // (end of the tensors so far, the last of them)
+    let mut at: (u64, Option<&String>) = (0, None);
+    for &(b, e, name) in &spans {
+        if b != at.0 {
+            return Some(match at.1 {
+                None => format!(
+                    "tensor `{name}` starts at data byte {b}: expected the first to start at 0"
+                ),
+                Some(prev) => {
+                    format!(
+                    "tensor `{name}` starts at data byte {b} and {} `{prev}`, which ends at {}: \
+                     expected it to start there",
+                    if b < at.0 { "overlaps" } else { "leaves a gap after" },
+                    at.0
+                )
+                }
+            });
+        }
+        at = (e, Some(name));
+    }
+    let last =
+        at.1.map_or_else(|| "no tensor".to_string(), |n| format!("`{n}`"));
+    if at.0 > data_len {
+        return Some(format!(
+            "the file is truncated: tensor {last} ends at data byte {}, but the data section \
+             holds {data_len} bytes ({} of {} bytes in all)",
+            at.0,
+            bytes.len(),
+            end as u64 + at.0
+        ));
+    }
+    if at.0 < data_len {
+        return Some(format!(
+            "{} bytes follow the tensors' data ({last} ends at data byte {} of {data_len})",
+            data_len - at.0,
+            at.0
+        ));
+    }
+    None
 }
 
 fn to_f32(dtype: safetensors::Dtype, raw: &[u8]) -> Option<Vec<f32>> {

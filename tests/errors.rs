@@ -46,6 +46,68 @@ fn truncated_and_corrupt_files() {
     );
 }
 
+/// A safetensors file with tensors a (F32 [4]) and b (F32 [6]) at the given
+/// data offsets and `data` bytes after the header.
+fn laid_out(b_offsets: [u64; 2], data: usize) -> Vec<u8> {
+    let header = format!(
+        r#"{{"a":{{"dtype":"F32","shape":[4],"data_offsets":[0,16]}},"b":{{"dtype":"F32","shape":[6],"data_offsets":[{},{}]}}}}"#,
+        b_offsets[0], b_offsets[1]
+    );
+    let mut out = (header.len() as u64).to_le_bytes().to_vec();
+    out.extend_from_slice(header.as_bytes());
+    out.resize(out.len() + data, 0);
+    out
+}
+
+#[test]
+fn bad_tensor_offsets_name_the_tensor_and_the_bytes() {
+    for (offsets, data, want) in [
+        (
+            [16, 36],
+            36,
+            "tensor `b` (F32 [6]) needs 24 bytes, but its data_offsets [16, 36] span 20",
+        ),
+        (
+            [20, 44],
+            44,
+            "tensor `b` starts at data byte 20 and leaves a gap after `a`",
+        ),
+        (
+            [8, 32],
+            32,
+            "tensor `b` starts at data byte 8 and overlaps `a`",
+        ),
+        (
+            [16, 40],
+            26,
+            "truncated: tensor `b` ends at data byte 40, but the data section holds 26",
+        ),
+        (
+            [16, 40],
+            48,
+            "8 bytes follow the tensors' data (`b` ends at data byte 40 of 48)",
+        ),
+    ] {
+        let (e, m) = msg(ModelFile::from_bytes(
+            PathBuf::from("o.safetensors"),
+            &laid_out(offsets, data),
+        ));
+        assert!(
+            matches!(e, Error::BadFile { .. }) && m.contains(want),
+            "{offsets:?}: {m}"
+        );
+    }
+    // The right layout reads (the tensors are then not a model: another error).
+    let (_, m) = msg(ModelFile::from_bytes(
+        PathBuf::from("o.safetensors"),
+        &laid_out([16, 40], 40),
+    ));
+    assert!(
+        !m.contains("data_offsets") && !m.contains("data byte"),
+        "{m}"
+    );
+}
+
 #[test]
 fn a_torch_checkpoint_is_pointed_at_convert() {
     let path = fixtures().join("beso/tiny/model_state_dict.pth");
