@@ -8,7 +8,7 @@
 //! [`crate::engine`]. One `sample` call records the whole chain (initial
 //! draw, N steps of both CFG halves as one doubled batch, the fused step
 //! update and inpainting) as one encoder, one compute pass, one submit and
-//! one readback; the inverse-dynamics MLP (three small layers on two rows of
+//! one readback (by default: see `Submits`); the inverse-dynamics MLP (three small layers on two rows of
 //! the plan) then runs on the host.
 
 use crate::engine::MAX_GUIDANCE;
@@ -579,7 +579,7 @@ impl DecisionDiffuser {
         }
     }
 
-    /// Runs the plan's dispatches with one submit; returns, per chunk, the
+    /// Runs the plan's dispatches (one submit by default); returns, per chunk, the
     /// regions `region(chunk)` names as (offset, floats), read back once.
     fn run(
         &self,
@@ -696,8 +696,10 @@ impl DecisionDiffuser {
     }
 
     /// One planning run (upstream `conditional_sample` + the evaluation's
-    /// inverse dynamics): one submit, one readback, whatever the chunking.
+    /// inverse dynamics): one submit (by default) and one readback, whatever the chunking.
     pub fn sample(&self, r: &DdRequest) -> Result<DdOutput> {
+        // A cancel from here on ends this call (Submits::cancel).
+        let call = self.plans.submits.generation();
         // GL: one API call at a time (Gpu::serial).
         let _serial = self.gpu.serial();
         let c = &self.cfg;
@@ -847,6 +849,7 @@ impl DecisionDiffuser {
             }
         }
         plan.dispatches = ds;
+        plan.recorder.call = Some(call);
         let chain = r.return_chain;
         let out = self.run(plan, |ch| {
             let nc = ch.batch * per;

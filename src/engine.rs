@@ -329,6 +329,8 @@ impl Model {
 
     /// One sampling run for the whole batch: one submit, one readback.
     pub fn sample(&self, r: &SampleRequest) -> Result<SampleOutput> {
+        // A cancel from here on ends this call (Submits::cancel).
+        let call = self.plans.submits.generation();
         // GL: one API call at a time (Gpu::serial).
         let _serial = self.gpu.serial();
         let t = self.check_request(r)?;
@@ -513,6 +515,7 @@ impl Model {
             .map(|ch| (&ch.state, 0, (ch.rows * n_row) as u64 * 4))
             .collect();
         plan.recorder.profiling = self.profiling.load(std::sync::atomic::Ordering::Relaxed);
+        plan.recorder.call = Some(call);
         let x0 = plan
             .recorder
             .run(&plan.bind_groups, &plan.dispatches, &outputs)?;
@@ -840,6 +843,12 @@ fn check_defaults(file: &ModelFile) -> Result<()> {
     d.schedule
         .parse::<Schedule>()
         .map_err(|e| bad(format!("default schedule: {e}")))?;
+    // The defaults alone must make a valid call: a bad one is the file's
+    // fault, not an option the caller gave.
+    resolve_settings(d, &Settings::default()).map_err(|e| match e {
+        Error::BadOption { name, reason } => bad(format!("default `{name}`: {reason}")),
+        e => e,
+    })?;
     Ok(())
 }
 
@@ -873,7 +882,6 @@ pub fn check_model_file(file: &ModelFile) -> Result<()> {
         return Err(unknown_architecture(arch));
     }
     check_defaults(file)?;
-    resolve_settings(&file.meta.diffusion, &Settings::default())?;
     let (obs_dim, action_dim) = if arch == "beso_gpt" {
         let c = model::beso_gpt::BesoGptConfig::checked(file)?;
         (c.obs_dim, c.action_dim)

@@ -61,10 +61,11 @@ pub enum Error {
         index: usize,
         value: f32,
     },
-    /// `Submits::cancel` ended the call at a submit boundary; the model
-    /// is unchanged and the next call runs normally.
-    #[error("the call was cancelled after {done} of its {total} dispatches")]
-    Cancelled { done: usize, total: usize },
+    /// `Submits::cancel` ended the call at a submit boundary, after `done`
+    /// dispatches had run; the model is unchanged and the next call runs
+    /// normally.
+    #[error("the call was cancelled at a submit boundary, after {done} dispatches had run")]
+    Cancelled { done: usize },
 }
 
 pub type Result<T> = std::result::Result<T, Error>;

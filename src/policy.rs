@@ -414,7 +414,7 @@ impl Policy {
         lengths.dedup();
         let causal = self.model.net.causal();
         if causal {
-            lengths = lengths.split_off(lengths.len() - 1);
+            lengths = vec![*lengths.last().expect("n_envs >= 1")];
         }
         for t in lengths {
             let members: Vec<usize> = (0..n)

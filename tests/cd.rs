@@ -186,13 +186,15 @@ fn requests_are_validated() {
         },
         "w_cfg",
     );
-    bad(
-        CdRequest {
-            temperature: Some(f32::INFINITY),
-            ..ok.clone()
-        },
-        "temperature",
-    );
+    for t in [f32::INFINITY, 1e30, -0.5] {
+        bad(
+            CdRequest {
+                temperature: Some(t),
+                ..ok.clone()
+            },
+            "temperature",
+        );
+    }
     let noise = vec![0.0f32; 8];
     bad(
         CdRequest {

@@ -220,3 +220,51 @@ fn split_submits_give_the_same_samples() {
         assert_eq!(split.stats.submits, total.div_ceil(per));
     }
 }
+
+#[test]
+fn a_cancel_between_parts_ends_the_call() {
+    let n = 24;
+    let (_, parts, _) = whole_and_cramped("dd_small", n);
+    let per = parts.cfg.backbone.per();
+    let cond: Vec<f32> = (0..n).map(|i| (i as f32 * 0.3).sin()).collect();
+    let prior: Vec<f32> = (0..n * per).map(|i| (i as f32 * 0.05).cos()).collect();
+    let r = CdRequest {
+        condition: &cond,
+        prior: Some(&prior),
+        n,
+        w_cfg: Some(1.5),
+        steps: Some(40),
+        seed: 2,
+        ..Default::default()
+    };
+    let whole = parts.sample(&r).unwrap();
+    assert!(whole.stats.submits > 1, "the call runs in parts");
+    // A bound no part reaches: every part is one submit, so a cancel can
+    // only act between parts.
+    parts
+        .submits()
+        .set_dispatches_per_submit(Some(1 << 30))
+        .unwrap();
+    let result = std::thread::scope(|scope| {
+        let call = scope.spawn(|| parts.sample(&r));
+        while !call.is_finished() {
+            parts.submits().cancel();
+            std::thread::sleep(std::time::Duration::from_millis(1));
+        }
+        call.join().unwrap()
+    });
+    match result {
+        Err(scoreflow::Error::Cancelled { done }) => {
+            assert!(
+                done < whole.stats.dispatches,
+                "{done} of {}",
+                whole.stats.dispatches
+            )
+        }
+        other => panic!(
+            "expected a cancelled call, got {:?}",
+            other.map(|o| o.stats)
+        ),
+    }
+    close(&parts.sample(&r).unwrap().x0, &whole.x0, "after the cancel");
+}

@@ -568,10 +568,7 @@ fn cli_protects_files_and_checks_bench_and_demo_options() {
         (vec!["--min-iters", "0"], "--min-iters"),
         (vec!["--seconds", "nan"], "--seconds"),
         (vec!["--batch", "1000000000"], "split it into several calls"),
-        (
-            vec!["--dispatches-per-submit", "0"],
-            "`--dispatches-per-submit`",
-        ),
+        (vec!["--dispatches-per-submit", "0"], "0 is not in 1.."),
     ] {
         let e = run_err(scoreflow().arg("bench").arg(&tiny).args(&args));
         assert!(e.contains(want), "{args:?}: {e}");

@@ -194,13 +194,14 @@ fn staggered_resets_share_one_call_and_match_single_environment_policies() {
                 .unwrap();
             let err = max_abs_diff(&got[e * a..(e + 1) * a], &want);
             worst = worst.max(err);
-            assert!(err < 1e-5, "tick {tick} env {e}: {got:?} vs {want:?}");
+            // Bitwise: the GEMMs' rows do not depend on M, and every call
+            // here has few enough tokens for one attention kernel.
+            assert_eq!(err, 0.0, "tick {tick} env {e}: {got:?} vs {want:?}");
         }
         if tick == window {
             created_after_warmup = Some(gpu.created.snapshot());
         }
     }
-    println!("max |staggered - alone| over {ticks} ticks: {worst:.3e}");
     // Once one environment has a full window, every tick is the same call
     // shape: staggered resets build nothing new. (The single-environment
     // policies share the device, but by then their shapes exist too.)

@@ -349,8 +349,8 @@ fn split_submits_give_the_same_result_and_cancel_ends_a_call() {
     assert!(model.submits().set_dispatches_per_submit(Some(0)).is_err());
 
     // A long call, one dispatch per submit, cancelled from another thread:
-    // cancel until it returns (it reads the switch when it starts, so a
-    // single early cancel could land before that).
+    // cancel until it returns (a cancel before the call begins does not
+    // count, and the thread may not have begun at the first).
     let long = Settings {
         sampler: Some("heun".into()),
         steps: Some(200),
@@ -361,6 +361,8 @@ fn split_submits_give_the_same_result_and_cancel_ends_a_call() {
         step_noise: None,
         ..case.request()
     };
+    model.submits().set_dispatches_per_submit(None).unwrap();
+    let long_total = model.sample(&request).unwrap().stats.dispatches;
     model.submits().set_dispatches_per_submit(Some(1)).unwrap();
     let result = std::thread::scope(|scope| {
         let call = scope.spawn(|| model.sample(&request));
@@ -371,8 +373,8 @@ fn split_submits_give_the_same_result_and_cancel_ends_a_call() {
         call.join().unwrap()
     });
     match result {
-        Err(scoreflow::Error::Cancelled { done, total }) => {
-            assert!(done > 0 && done < total, "{done} of {total}")
+        Err(scoreflow::Error::Cancelled { done }) => {
+            assert!(done < long_total, "{done} of {long_total}")
         }
         other => panic!(
             "expected a cancelled call, got {:?}",

@@ -208,6 +208,65 @@ fn non_finite_weights_are_rejected() {
 }
 
 #[test]
+fn a_float64_weight_past_f32_max_is_named() {
+    // The tiny model's file with one tensor rewritten as F64 (1e300 first).
+    let bytes = tiny_bytes();
+    let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+    let mut header: serde_json::Map<String, serde_json::Value> =
+        serde_json::from_slice(&bytes[8..8 + n]).unwrap();
+    let data = &bytes[8 + n..];
+    let offsets = |v: &serde_json::Value| {
+        let o = v["data_offsets"].as_array().unwrap();
+        (
+            o[0].as_u64().unwrap() as usize,
+            o[1].as_u64().unwrap() as usize,
+        )
+    };
+    let mut names: Vec<String> = (header.keys())
+        .filter(|k| *k != "__metadata__")
+        .cloned()
+        .collect();
+    names.sort_by_key(|k| offsets(&header[k]).0);
+    let target = "inner_model.tok_emb.bias";
+    let mut out = Vec::new();
+    for k in names {
+        let (b, e) = offsets(&header[&k]);
+        let mut raw = data[b..e].to_vec();
+        if k == target {
+            let mut wide: Vec<f64> = (raw.chunks_exact(4))
+                .map(|c| f32::from_le_bytes(c.try_into().unwrap()) as f64)
+                .collect();
+            wide[0] = 1e300;
+            raw = wide.iter().flat_map(|v| v.to_le_bytes()).collect();
+            header[&k]["dtype"] = "F64".into();
+        }
+        header[&k]["data_offsets"] = serde_json::json!([out.len(), out.len() + raw.len()]);
+        out.extend(raw);
+    }
+    let h = serde_json::to_vec(&serde_json::Value::Object(header)).unwrap();
+    let mut file = (h.len() as u64).to_le_bytes().to_vec();
+    file.extend(h);
+    file.extend(out);
+    let f = ModelFile::from_bytes(PathBuf::from("wide.safetensors"), &file);
+    let (_, m) = msg(f.and_then(|f| scoreflow::Model::from_file(gpu(), &f)));
+    assert!(
+        m.contains(target) && m.contains("float64 value past"),
+        "{m}"
+    );
+}
+
+#[test]
+fn a_bad_default_is_the_files_fault_at_load() {
+    let mut f = fixture_model("tiny");
+    f.meta.diffusion.steps = 0;
+    let (e, m) = msg(scoreflow::Model::from_file(gpu(), &f));
+    assert!(
+        matches!(e, Error::BadMetadata { .. }) && m.contains("default `steps`"),
+        "{m}"
+    );
+}
+
+#[test]
 fn unknown_architecture() {
     let mut f = fixture_model("tiny");
     f.meta.architecture = "unet9000".into();

@@ -88,8 +88,8 @@ struct SamplingArgs {
     /// Split each sample call into submits of at most N dispatches, each
     /// waited for before the next (default: one submit per call); keeps
     /// every submit short where a GPU driver's watchdog resets long ones.
-    #[arg(long, allow_negative_numbers = true)]
-    dispatches_per_submit: Option<usize>,
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
+    dispatches_per_submit: Option<u64>,
 }
 
 impl SamplingArgs {
@@ -117,7 +117,9 @@ impl SamplingArgs {
 
     /// `--dispatches-per-submit` on the model's submit control.
     fn apply_submits(&self, submits: &scoreflow::gpu::Submits) -> Result<()> {
-        (submits.set_dispatches_per_submit(self.dispatches_per_submit)).map_err(as_flags)
+        submits
+            .set_dispatches_per_submit(self.dispatches_per_submit.map(saturating_usize))
+            .map_err(as_flags)
     }
 
     /// The sampling options given on the command line, by flag
@@ -213,8 +215,8 @@ enum Command {
         #[arg(long)]
         profile: bool,
         /// Split each call into submits of at most N dispatches (as `sample`).
-        #[arg(long, allow_negative_numbers = true)]
-        dispatches_per_submit: Option<usize>,
+        #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
+        dispatches_per_submit: Option<u64>,
     },
     /// Roll out the bundled policy on the point-mass task: success rate, mode
     /// split, time per action, and a picture of the trajectories.
@@ -313,6 +315,7 @@ fn run(cli: Cli) -> Result<()> {
             profile,
             dispatches_per_submit,
         } => {
+            let dispatches_per_submit = dispatches_per_submit.map(saturating_usize);
             // The library's option names, as the flags that set them.
             (|| -> Result<()> {
                 if min_iters == 0 {
@@ -1210,6 +1213,10 @@ fn replaces_only_a_result(output: &Path) -> Result<()> {
 }
 
 /// The CLI flag of a library option name.
+fn saturating_usize(n: u64) -> usize {
+    usize::try_from(n).unwrap_or(usize::MAX)
+}
+
 fn flag(option: &str) -> &'static str {
     match option {
         "sampler" | "solver" => "--sampler",
@@ -1228,6 +1235,7 @@ fn flag(option: &str) -> &'static str {
         "extra_steps" | "diffusion_x" => "--extra-steps",
         "warm_start_forward_level" | "warm_start" => "--warm-start-level",
         "dispatches_per_submit" => "--dispatches-per-submit",
+        "temperature" => "--temperature",
         _ => "",
     }
 }

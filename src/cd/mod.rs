@@ -63,6 +63,9 @@ pub const ARCHITECTURES: &[&str] = &[
 
 /// The most sampling steps or Diffusion-X repeats a call may ask for.
 pub const MAX_STEPS: usize = 10_000;
+/// The largest `temperature` (the initial noise's scale) a call takes: past
+/// it the start is far outside any data range a model was trained on.
+pub const MAX_TEMPERATURE: f32 = 1e3;
 
 /// The most discrete levels a DiscreteDiffusionSDE may have (its alpha /
 /// sigma and time-embedding tables hold one row per level; upstream's
@@ -396,8 +399,11 @@ impl CdConfig {
                 ));
             }
         }
-        if !self.temperature.is_finite() {
-            bad.push(format!("temperature {} must be finite", self.temperature));
+        if !(0.0..=MAX_TEMPERATURE).contains(&self.temperature) {
+            bad.push(format!(
+                "temperature {} must be within 0 to {MAX_TEMPERATURE}",
+                self.temperature
+            ));
         }
         if bad.is_empty() {
             Ok(())
@@ -1150,7 +1156,13 @@ impl CleanDiffuser {
 
     /// A checked call as consecutive calls of at most `part` samples: each
     /// input's rows are sliced (`step_noise` per draw), the results joined.
-    fn sample_in_parts(&self, r: &CdRequest, part: usize, row0: usize) -> Result<CdOutput> {
+    fn sample_in_parts(
+        &self,
+        r: &CdRequest,
+        part: usize,
+        row0: usize,
+        call: u64,
+    ) -> Result<CdOutput> {
         let n = r.n;
         let per = self.cfg.backbone.per();
         // Rows a..b of an [n, width] input.
@@ -1185,7 +1197,15 @@ impl CleanDiffuser {
                     .map(|(w, reference)| WarmStart { reference, ..w }),
                 ..r.clone()
             };
-            let out = self.sample_rows(&sub, row0 + a)?;
+            let out = self
+                .sample_rows(&sub, row0 + a, call)
+                .map_err(|e| match e {
+                    // `done` counts the earlier parts' dispatches too.
+                    Error::Cancelled { done } => Error::Cancelled {
+                        done: done + joined.as_ref().map_or(0, |j| j.stats.dispatches),
+                    },
+                    e => e,
+                })?;
             match &mut joined {
                 None => joined = Some(out),
                 Some(j) => {
@@ -1229,10 +1249,13 @@ impl CleanDiffuser {
                 format!("{diffusion_x}: expected at most {MAX_STEPS}"),
             ));
         }
-        if !temperature.is_finite() {
+        if !(0.0..=MAX_TEMPERATURE).contains(&temperature) {
             return Err(Error::option(
                 "temperature",
-                format!("{temperature}: expected a finite number"),
+                format!(
+                    "{temperature}: expected 0 to {MAX_TEMPERATURE} (it scales the initial \
+                     noise; 0 starts from zero)"
+                ),
             ));
         }
         let class = self.cfg.diffusion.class;
@@ -1405,12 +1428,14 @@ impl CleanDiffuser {
     /// a call too large for one binding runs as parts of as many samples as
     /// fit, one submit each, with the rows a single call would give.
     pub fn sample(&self, r: &CdRequest) -> Result<CdOutput> {
-        self.sample_rows(r, 0)
+        // A cancel from here on ends this call, parts included (Submits::cancel).
+        let call = self.plans.submits.generation();
+        self.sample_rows(r, 0, call)
     }
 
     /// [`Self::sample`] for samples `row0..row0 + r.n` of a larger call (the
     /// GPU noise is keyed by the row).
-    fn sample_rows(&self, r: &CdRequest, row0: usize) -> Result<CdOutput> {
+    fn sample_rows(&self, r: &CdRequest, row0: usize, call: u64) -> Result<CdOutput> {
         // GL: one API call at a time (Gpu::serial).
         let _serial = self.gpu.serial();
         let bc = &self.cfg.backbone;
@@ -1584,7 +1609,7 @@ impl CleanDiffuser {
             )));
         }
         if part < n {
-            return self.sample_in_parts(r, part, row0);
+            return self.sample_in_parts(r, part, row0, call);
         }
         let plan = self.plan(key)?;
         let mut plan = plan.lock().unwrap();
@@ -1828,6 +1853,7 @@ impl CleanDiffuser {
             outputs.push((&plan.inv_bufs[2], 0, bytes));
         }
         plan.recorder.profiling = self.profiling.load(std::sync::atomic::Ordering::Relaxed);
+        plan.recorder.call = Some(call);
         let mut read = plan.recorder.run(&plan.bind_groups, &ds, &outputs)?;
         let profile = (ds.iter())
             .zip(&plan.recorder.profile)

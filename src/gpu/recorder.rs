@@ -1,7 +1,9 @@
 //! Records a whole sample call (every step, both CFG halves, every chunk) as
 //! a list of dispatches, then runs it as one encoder, one compute pass, one
-//! submit and one readback. Parameters go into one uniform buffer, one
-//! 256-byte record per dispatch, bound by dynamic offset.
+//! submit and one readback (or, with a bound set on the model's `Submits`,
+//! consecutive submits of at most that many dispatches, one readback).
+//! Parameters go into one uniform buffer, one 256-byte record per
+//! dispatch, bound by dynamic offset.
 
 use super::{grid, Gpu, Kernel};
 use crate::error::{Error, Result};
@@ -76,6 +78,13 @@ impl Submits {
     pub fn cancel(&self) {
         self.generation.fetch_add(1, Ordering::SeqCst);
     }
+
+    /// The count of cancels so far: a model reads it when a call begins
+    /// (`Recorder::call`), so a cancel while the call still builds its plan
+    /// or runs an earlier part counts too.
+    pub fn generation(&self) -> u64 {
+        self.generation.load(Ordering::SeqCst)
+    }
 }
 
 /// Per-plan state that lives across calls: the parameter buffer (grown only
@@ -94,6 +103,9 @@ pub struct Recorder {
     timer: Option<Timer>,
     /// The owning model's submit bound and cancel switch.
     pub submits: Arc<Submits>,
+    /// `submits.generation()` when the current call began, set by the
+    /// model before `run` (taken by it); `None`: when `run` starts.
+    pub call: Option<u64>,
 }
 
 /// Timestamp queries and their resolve/readback buffers, kept across calls.
@@ -136,6 +148,7 @@ impl Recorder {
             profile: Vec::new(),
             timer: None,
             submits: Arc::default(),
+            call: None,
         }
     }
 
@@ -203,15 +216,29 @@ impl Recorder {
             self.readback = Some((buf, size));
         }
         let readback = &self.readback.as_ref().unwrap().0;
-        // Timestamp i is written before dispatch i, the last after the last
-        // one; dispatches past the query limit go untimed.
-        let timed = if self.profiling && gpu.timestamps {
-            (dispatches.len() as u32).min(MAX_QUERIES - 1)
+        let generation = self
+            .call
+            .take()
+            .unwrap_or_else(|| self.submits.generation());
+        let per_submit = self.submits.dispatches_per_submit();
+        let per_submit = per_submit.unwrap_or(dispatches.len()).max(1);
+        let segments: Vec<std::ops::Range<usize>> = (0..dispatches.len().max(1))
+            .step_by(per_submit)
+            .map(|i| i..(i + per_submit).min(dispatches.len()))
+            .collect();
+        // Timestamp i is written before dispatch i, and one at the end of
+        // each segment (query `timed + segment`), so no dispatch's time
+        // takes in the wait between submits; dispatches past the query
+        // limit go untimed.
+        let ends = segments.len() as u32;
+        let timed = if self.profiling && gpu.timestamps && ends < MAX_QUERIES {
+            (dispatches.len() as u32).min(MAX_QUERIES - ends)
         } else {
             0
         };
-        if timed > 0 && self.timer.as_ref().is_none_or(|t| t.count < timed + 1) {
-            let count = (timed + 1).next_power_of_two().min(MAX_QUERIES);
+        let queries = timed + ends;
+        if timed > 0 && self.timer.as_ref().is_none_or(|t| t.count < queries) {
+            let count = queries.next_power_of_two().min(MAX_QUERIES);
             let bytes = count as u64 * 8;
             let buffer = |label, usage| {
                 gpu.device.create_buffer(&wgpu::BufferDescriptor {
@@ -244,12 +271,6 @@ impl Recorder {
         let validation = gpu.device.push_error_scope(wgpu::ErrorFilter::Validation);
         let oom = gpu.device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
         gpu.queue.write_buffer(&self.params, 0, &self.staging);
-        let generation = self.submits.generation.load(Ordering::SeqCst);
-        let per_submit = (self.submits.dispatches_per_submit()).unwrap_or(dispatches.len().max(1));
-        let segments: Vec<std::ops::Range<usize>> = (0..dispatches.len().max(1))
-            .step_by(per_submit)
-            .map(|i| i..(i + per_submit).min(dispatches.len()))
-            .collect();
         let max_dim = gpu.limits.max_compute_workgroups_per_dimension;
         let mut submitted = None;
         let mut poll = Ok(wgpu::PollStatus::QueueEmpty);
@@ -262,10 +283,13 @@ impl Recorder {
                 if poll.is_err() {
                     break;
                 }
-                if self.submits.generation.load(Ordering::SeqCst) != generation {
-                    cancelled = Some(range.start);
-                    break;
-                }
+            }
+            if gpu.is_lost() {
+                break;
+            }
+            if self.submits.generation() != generation {
+                cancelled = Some(range.start);
+                break;
             }
             let last = n + 1 == segments.len();
             let mut encoder = gpu
@@ -279,12 +303,7 @@ impl Recorder {
                     timestamp_writes: None,
                 });
                 let mut current: Option<(Kernel, u32)> = None;
-                for (i, d) in dispatches
-                    .iter()
-                    .enumerate()
-                    .take(range.end)
-                    .skip(range.start)
-                {
+                for (i, d) in range.clone().zip(&dispatches[range.clone()]) {
                     if current != Some((d.kernel, d.variant)) {
                         pass.set_pipeline(gpu.pipeline_variant(d.kernel, d.variant));
                         current = Some((d.kernel, d.variant));
@@ -300,19 +319,19 @@ impl Recorder {
                     let (x, y) = grid(d.invocations, max_dim);
                     pass.dispatch_workgroups(x, y, 1);
                 }
-                if let Some(t) = timer.filter(|_| last) {
-                    pass.write_timestamp(&t.queries, timed);
+                if let Some(t) = timer {
+                    pass.write_timestamp(&t.queries, timed + n as u32);
                 }
             }
             if last {
                 if let Some(t) = timer {
-                    encoder.resolve_query_set(&t.queries, 0..timed + 1, &t.resolve, 0);
+                    encoder.resolve_query_set(&t.queries, 0..queries, &t.resolve, 0);
                     encoder.copy_buffer_to_buffer(
                         &t.resolve,
                         0,
                         &t.readback,
                         0,
-                        (timed as u64 + 1) * 8,
+                        queries as u64 * 8,
                     );
                 }
                 let mut at = 0;
@@ -331,7 +350,7 @@ impl Recorder {
             });
             if let Some(t) = timer {
                 t.readback
-                    .slice(0..(timed as u64 + 1) * 8)
+                    .slice(0..queries as u64 * 8)
                     .map_async(wgpu::MapMode::Read, |_| {});
             }
             poll = wait(&gpu, index);
@@ -344,15 +363,19 @@ impl Recorder {
                 reason: e.to_string(),
             });
         }
+        self.profile.clear();
+        if gpu.is_lost() {
+            return Err(Error::Gpu {
+                during: "sample".into(),
+                reason: "the device was lost during the call; create a new engine".into(),
+            });
+        }
         poll.map_err(|e| Error::Gpu {
             during: "wait for the GPU".into(),
             reason: e.to_string(),
         })?;
         if let Some(done) = cancelled {
-            return Err(Error::Cancelled {
-                done,
-                total: dispatches.len(),
-            });
+            return Err(Error::Cancelled { done });
         }
         match rx.recv() {
             Ok(Ok(())) => {}
@@ -377,15 +400,24 @@ impl Recorder {
             bytemuck::pod_collect_to_vec::<u8, f32>(&view[..total as usize])
         };
         readback.unmap();
-        self.profile.clear();
         if let Some(t) = timer {
-            let slice = t.readback.slice(0..(timed as u64 + 1) * 8);
+            let slice = t.readback.slice(0..queries as u64 * 8);
             if let Ok(view) = slice.get_mapped_range() {
                 let ticks: Vec<u64> = bytemuck::pod_collect_to_vec(&view[..]);
                 let period = gpu.queue.get_timestamp_period() as f64 * 1e-9;
-                self.profile = ticks
-                    .windows(2)
-                    .map(|w| w[1].saturating_sub(w[0]) as f64 * period)
+                // A dispatch ends where the next one starts, or at its
+                // segment's end stamp when it is the segment's last timed one.
+                let timed = timed as usize;
+                self.profile = (0..timed)
+                    .map(|i| {
+                        let segment = i / per_submit;
+                        let end = if i + 1 < timed && i + 1 < segments[segment].end {
+                            ticks[i + 1]
+                        } else {
+                            ticks[timed + segment]
+                        };
+                        end.saturating_sub(ticks[i]) as f64 * period
+                    })
                     .collect();
             }
             t.readback.unmap();
