@@ -69,6 +69,22 @@ pub fn run(
             ),
         ));
     }
+    // The point mass observes 4 values, takes 2 and has one goal state.
+    let d = model.dims();
+    if (d.obs_dim, d.action_dim, d.goal_seq_len) != (sim::OBS_DIM, sim::ACTION_DIM, 1) {
+        return Err(crate::Error::input(
+            "model",
+            format!(
+                "has obs_dim {}, action_dim {} and goal_seq_len {}: the demo's point mass \
+                 needs a BESO policy with {}, {} and 1 (such as weights/demo.safetensors)",
+                d.obs_dim,
+                d.action_dim,
+                d.goal_seq_len,
+                sim::OBS_DIM,
+                sim::ACTION_DIM
+            ),
+        ));
+    }
     let mut jitter = NoiseStream::new(settings.seed.wrapping_add(1));
     let mut envs: Vec<PointMass> = (0..episodes)
         .map(|i| {

@@ -69,7 +69,9 @@ pub struct SampleRequest<'a> {
     pub batch: usize,
     /// Starting point [B, t, A], already scaled by sigma_max; else drawn from the seed.
     pub x_init: Option<&'a [f32]>,
-    /// One standard-normal draw per step [steps, B, t, A]; else drawn from the seed.
+    /// The standard-normal draws [steps x draws, B, t, A] in the order the
+    /// sampler takes them (`SamplerInfo::draws_per_step`: 2 for dpmpp_sde,
+    /// else 1, used or not); else drawn from the seed.
     pub step_noise: Option<&'a [f32]>,
     pub settings: Settings,
 }

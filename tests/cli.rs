@@ -627,6 +627,12 @@ fn cli_protects_files_and_checks_bench_and_demo_options() {
     assert!(e.contains("refusing to overwrite"), "{e}");
     let e = run_err(&mut demo(&["--svg", notes.to_str().unwrap()]));
     assert!(e.contains("not an SVG"), "{e}");
+    // A model of other sizes is refused by what the point mass needs.
+    let e = run_err(&mut demo(&["--model", model, "--svg", "/dev/null"]));
+    assert!(e.contains("the demo's point mass needs"), "{e}");
+    // A folder is named as one.
+    let e = run_err(&mut demo(&["--svg", dir.to_str().unwrap()]));
+    assert!(e.contains("it is a folder; expected a file path"), "{e}");
     // Any XML file is not a picture: its first element must be <svg.
     let pom = dir.join("pom.xml");
     let xml = "<?xml version=\"1.0\"?>\n<!-- a build file -->\n<project></project>\n";

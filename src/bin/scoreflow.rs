@@ -42,10 +42,13 @@ struct SamplingArgs {
     /// Noise schedule; default: the model's.
     #[arg(long)]
     schedule: Option<String>,
+    /// Sampling steps; default: the model's.
     #[arg(long, allow_negative_numbers = true)]
     steps: Option<usize>,
+    /// Lowest noise level of the schedule; default: the model's.
     #[arg(long, allow_negative_numbers = true)]
     sigma_min: Option<f32>,
+    /// Highest noise level (and the drawn start's scale); default: the model's.
     #[arg(long, allow_negative_numbers = true)]
     sigma_max: Option<f32>,
     /// Karras schedule exponent.
@@ -158,12 +161,17 @@ enum Command {
         #[arg(long)]
         memory: bool,
     },
-    /// Sample x0 and actions for the obs/goal in IN; write them to OUT.
+    /// Sample a model on the inputs in a safetensors file (BESO: obs, goal;
+    /// Decision Diffuser: cond_obs, returns; CleanDiffuser: condition, prior,
+    /// ...: README.md) and write the results (x0 and actions, or samples) to
+    /// another.
     Sample {
         model: PathBuf,
+        /// The input tensors (safetensors).
         #[arg(long)]
         input: PathBuf,
-        #[arg(long)]
+        /// Where the results go (safetensors; replaces only an earlier output).
+        #[arg(short, long)]
         output: PathBuf,
         #[command(flatten)]
         sampling: SamplingArgs,
@@ -457,20 +465,32 @@ fn run(cli: Cli) -> Result<()> {
         }
         Command::Samplers => {
             say!(
-                "{:<20} {:>14} {:>11}  paper",
+                "{:<20} {:>12} {:>11} {:>11}  paper",
                 "sampler",
                 "evals/step",
-                "stochastic"
+                "stochastic",
+                "noise/step"
             );
             for s in SAMPLERS {
+                // Every two-evaluation sampler takes one Euler-like
+                // evaluation on its last step (to sigma 0).
+                let evals = match s.evals_per_step {
+                    2 => "2 (1 last)".to_string(),
+                    n => n.to_string(),
+                };
                 say!(
-                    "{:<20} {:>14} {:>11}  {}",
+                    "{:<20} {:>12} {:>11} {:>11}  {}",
                     s.name,
-                    s.evals_per_step,
+                    evals,
                     if s.stochastic { "yes" } else { "no" },
+                    s.draws_per_step,
                     s.paper
                 );
             }
+            say!(
+                "noise/step: rows of sample's step_noise per step, [steps x noise/step, B, t, A] \
+                 (drawn on the GPU when not given; unused rows of deterministic samplers are ignored)"
+            );
             say!(
                 "schedules: {}",
                 Schedule::ALL
@@ -532,7 +552,7 @@ fn info(path: &Path, memory: bool) -> Result<()> {
     } else {
         serde_json::to_value(&m.diffusion).unwrap_or_default()
     };
-    let info = serde_json::json!({
+    let mut info = serde_json::json!({
         "model": path.display().to_string(),
         "architecture": m.architecture,
         "config": m.config,
@@ -541,6 +561,7 @@ fn info(path: &Path, memory: bool) -> Result<()> {
         "normalizer": m.normalizer,
         "source": m.source,
     });
+    f32_digits(&mut info);
     // With --memory every line is one JSON object.
     if memory {
         say!("{info}");
@@ -1105,13 +1126,19 @@ fn replaces_only(output: &Path, ours: impl Fn(&Path) -> bool, is_not: &str) -> R
             return Ok(());
         }
     }
-    if !(meta.is_file() && ours(output)) {
-        return Err(Error::Overwrite {
-            path: output.to_path_buf(),
-            why: format!("it exists and is not {is_not}"),
-        });
-    }
-    Ok(())
+    let why = if meta.is_dir() {
+        "it is a folder; expected a file path".to_string()
+    } else if !meta.is_file() {
+        "it is a device or other special file, not a regular file".to_string()
+    } else if !ours(output) {
+        format!("it exists and is not {is_not}")
+    } else {
+        return Ok(());
+    };
+    Err(Error::Overwrite {
+        path: output.to_path_buf(),
+        why,
+    })
 }
 
 /// The `__metadata__` of a safetensors file, from its header alone.
@@ -1213,6 +1240,25 @@ fn replaces_only_a_result(output: &Path) -> Result<()> {
 }
 
 /// The CLI flag of a library option name.
+/// Numbers that are f32 values widened to f64 (0.10000000149011612) are
+/// written with the f32's own shortest digits (0.1).
+fn f32_digits(v: &mut serde_json::Value) {
+    match v {
+        serde_json::Value::Number(n) if n.is_f64() => {
+            let x = n.as_f64().unwrap_or_default();
+            let short = (x as f32).to_string().parse::<f64>().ok();
+            if (x as f32) as f64 == x {
+                if let Some(n2) = short.and_then(serde_json::Number::from_f64) {
+                    *n = n2;
+                }
+            }
+        }
+        serde_json::Value::Array(a) => a.iter_mut().for_each(f32_digits),
+        serde_json::Value::Object(o) => o.values_mut().for_each(f32_digits),
+        _ => {}
+    }
+}
+
 fn saturating_usize(n: u64) -> usize {
     usize::try_from(n).unwrap_or(usize::MAX)
 }
