@@ -202,14 +202,14 @@ enum Command {
         /// Comma-separated batch sizes.
         #[arg(long, default_value = "1,64", allow_negative_numbers = true)]
         batch: String,
-        /// Comma-separated guidance values.
-        #[arg(long, default_value = "1", allow_negative_numbers = true)]
-        guidance: String,
-        /// The sampler (BESO default ddim) or CleanDiffuser solver (default:
-        /// the model file's).
+        /// Comma-separated guidance values [default: the model file's].
+        #[arg(long, allow_negative_numbers = true)]
+        guidance: Option<String>,
+        /// The sampler (BESO) or CleanDiffuser solver [default: the model
+        /// file's; the kitchen and block_push presets: ddim].
         #[arg(long)]
         sampler: Option<String>,
-        /// Sampling steps (BESO default 3; CleanDiffuser: the model file's).
+        /// Sampling steps [default: the model file's; the presets: 3].
         #[arg(long, allow_negative_numbers = true)]
         steps: Option<usize>,
         /// Measured calls: at least this many (1 or more)...
@@ -336,7 +336,6 @@ fn run(cli: Cli) -> Result<()> {
                     ));
                 }
                 let batches = parse_list::<usize>("--batch", &batch)?;
-                let guidances = parse_list::<f32>("--guidance", &guidance)?;
                 let is_preset = scoreflow::model::beso_gpt::preset(&model).is_some()
                     || scoreflow::cd::presets::PRESETS.contains(&model.as_str());
                 if !is_preset && !Path::new(&model).exists() {
@@ -350,8 +349,6 @@ fn run(cli: Cli) -> Result<()> {
                     ));
                 }
                 let gpu = Gpu::new()?;
-                let settings =
-                    || (batches.iter()).flat_map(|&b| guidances.iter().map(move |&g| (b, g)));
                 // Read once; the architecture picks the model type.
                 // A preset name gives random weights at its size (as `synth`).
                 let preset = match scoreflow::model::beso_gpt::preset(&model) {
@@ -365,6 +362,12 @@ fn run(cli: Cli) -> Result<()> {
                     }
                     None => scoreflow::weights::ModelFile::open(&model)?,
                 };
+                let guidances = match &guidance {
+                    Some(g) => parse_list::<f32>("--guidance", g)?,
+                    None => vec![file.meta.diffusion.guidance],
+                };
+                let settings =
+                    || (batches.iter()).flat_map(|&b| guidances.iter().map(move |&g| (b, g)));
                 let arch = file.meta.architecture.as_str();
                 if arch == scoreflow::dd::ARCHITECTURE {
                     // Upstream's planner always runs its N-step DDPM chain.
@@ -421,8 +424,8 @@ fn run(cli: Cli) -> Result<()> {
                     let s = scoreflow::bench::BenchSetting {
                         batch: b,
                         guidance: g,
-                        sampler: sampler.clone().unwrap_or_else(|| "ddim".into()),
-                        steps: steps.unwrap_or(3),
+                        sampler: sampler.clone().unwrap_or_else(|| m.meta.diffusion.sampler.clone()),
+                        steps: steps.unwrap_or(m.meta.diffusion.steps),
                     };
                     let mut row = scoreflow::bench::bench(&m, &model, &s, 2, min_iters, 1000, seconds)?;
                     if profile {
