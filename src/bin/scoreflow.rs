@@ -236,7 +236,9 @@ enum Command {
         /// Print one JSON object instead of the summary.
         #[arg(long)]
         json: bool,
-        /// Where to write the SVG picture of the trajectories.
+        /// Where to write the SVG picture of the trajectories (the default:
+        /// docs/demo.svg where a docs/ folder exists, as in the checkout,
+        /// else demo.svg).
         #[arg(long, default_value = DEMO_SVG)]
         svg: PathBuf,
         #[command(flatten)]
@@ -1417,16 +1419,18 @@ fn demo(
     } else {
         model
     };
+    // The default goes to the checkout's docs/ (the README's picture) when
+    // run there, else to demo.svg here: no folder is made.
+    let svg = if svg == Path::new(DEMO_SVG) && !Path::new("docs").is_dir() {
+        Path::new("demo.svg")
+    } else {
+        svg
+    };
     refuse_overwrite(svg, &[model])?;
-    // The default's folder is made; one the user names must exist, as for
-    // every other output (checked before the run, not after it).
+    // The folder must exist, as for every other output (checked before the
+    // run, not after it).
     if let Some(dir) = svg.parent().filter(|d| !d.as_os_str().is_empty()) {
-        if svg == Path::new(DEMO_SVG) {
-            std::fs::create_dir_all(dir).map_err(|source| Error::Write {
-                path: dir.to_path_buf(),
-                source,
-            })?;
-        } else if !dir.is_dir() {
+        if !dir.is_dir() {
             return Err(Error::option(
                 "--svg",
                 format!(
