@@ -52,7 +52,9 @@ pub fn usage() -> String {
 /// The command line, or what is wrong with it: a typo must not start a
 /// million runs of the default, nor panic on a missing corpus folder.
 pub fn parse_args(args: &[String]) -> Result<Command, String> {
-    let target = args.first().map(String::as_str).unwrap_or("model_file");
+    let Some(target) = args.first().map(String::as_str) else {
+        return Err("TARGET is missing".into());
+    };
     if target == "init" {
         if args.len() > 1 {
             return Err(format!("`init` takes no arguments, got {:?}", &args[1..]));
@@ -157,20 +159,15 @@ fn main() {
         let t0 = Instant::now();
         let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| match target {
             "model_file" => fuzz::model_file(&gpu, &input),
-            "request" => {
-                if fuzz::request(&model, &input) {
-                    accepted += 1;
-                }
-            }
-            "cd_request" => {
-                if fuzz::cd_request(&cd_models, &input) {
-                    accepted += 1;
-                }
-            }
+            "request" => fuzz::request(&model, &input),
+            "cd_request" => fuzz::cd_request(&cd_models, &input),
             "torch_zip" => fuzz::torch_zip(&input),
             "hydra_config" => fuzz::hydra_config(&input),
             other => unreachable!("parse_args admits only fuzz::TARGETS, not {other}"),
         }));
+        // Inputs that parsed (or loaded, or sampled): mutations that still
+        // reach the deeper code.
+        accepted += u64::from(matches!(r, Ok(true)));
         let dt = t0.elapsed();
         slowest = slowest.max(dt);
         if r.is_err() || dt > Duration::from_secs(10) {

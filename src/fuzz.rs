@@ -19,13 +19,15 @@ pub const TARGETS: &[&str] = &[
 
 /// Model files: safetensors header, metadata JSON, tensor table, dtypes,
 /// shapes, offsets; files that parse are also loaded onto the GPU.
-pub fn model_file(gpu: &Arc<Gpu>, data: &[u8]) {
-    if let Ok(file) = ModelFile::from_bytes(PathBuf::from("fuzz.safetensors"), data) {
-        if crate::cd::ARCHITECTURES.contains(&file.meta.architecture.as_str()) {
-            let _ = crate::cd::CleanDiffuser::from_file(gpu.clone(), &file);
-        } else {
-            let _ = Model::from_file(gpu.clone(), &file);
-        }
+/// Returns whether the file loaded.
+pub fn model_file(gpu: &Arc<Gpu>, data: &[u8]) -> bool {
+    let Ok(file) = ModelFile::from_bytes(PathBuf::from("fuzz.safetensors"), data) else {
+        return false;
+    };
+    if crate::cd::ARCHITECTURES.contains(&file.meta.architecture.as_str()) {
+        crate::cd::CleanDiffuser::from_file(gpu.clone(), &file).is_ok()
+    } else {
+        Model::from_file(gpu.clone(), &file).is_ok()
     }
 }
 
@@ -316,27 +318,29 @@ pub fn cd_request(models: &[crate::cd::CleanDiffuser], data: &[u8]) -> bool {
     }
 }
 
-/// Checkpoint readers: torch zip-pickle.
-pub fn torch_zip(data: &[u8]) {
-    let _ = crate::convert::pickle::read_torch_zip(std::path::Path::new("fuzz.pth"), data);
+/// Checkpoint readers: torch zip-pickle. Returns whether it read.
+pub fn torch_zip(data: &[u8]) -> bool {
+    crate::convert::pickle::read_torch_zip(std::path::Path::new("fuzz.pth"), data).is_ok()
 }
 
-/// Hydra configs with `${...}` interpolation.
-pub fn hydra_config(data: &[u8]) {
-    if let Ok(text) = std::str::from_utf8(data) {
-        if let Ok(cfg) =
-            crate::convert::HydraConfig::parse(std::path::Path::new("config.yaml"), text)
-        {
-            for key in [
-                "agents.model.inner_model.embed_dim",
-                "agents.sigma_min",
-                "obs_dim",
-                "a.b.c",
-            ] {
-                let _ = cfg.lookup(key);
-            }
-        }
+/// Hydra configs with `${...}` interpolation. Returns whether it parsed.
+pub fn hydra_config(data: &[u8]) -> bool {
+    let Ok(text) = std::str::from_utf8(data) else {
+        return false;
+    };
+    let Ok(cfg) = crate::convert::HydraConfig::parse(std::path::Path::new("config.yaml"), text)
+    else {
+        return false;
+    };
+    for key in [
+        "agents.model.inner_model.embed_dim",
+        "agents.sigma_min",
+        "obs_dim",
+        "a.b.c",
+    ] {
+        let _ = cfg.lookup(key);
     }
+    true
 }
 
 /// A sample request decoded from bytes (shapes, values, sampler options)

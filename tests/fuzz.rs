@@ -32,7 +32,12 @@ fn replay(target: &str, mutations: usize, mut run: impl FnMut(&[u8])) {
 #[test]
 fn model_file_target() {
     let gpu = common::gpu();
-    replay("model_file", 3000, |d| fuzz::model_file(&gpu, d));
+    let mut accepted = 0;
+    replay("model_file", 3000, |d| {
+        accepted += fuzz::model_file(&gpu, d) as usize
+    });
+    // The valid seeds at least load.
+    assert!(accepted > 0, "no model file loaded");
 }
 
 #[test]
@@ -61,10 +66,18 @@ fn cd_request_target() {
 
 #[test]
 fn torch_zip_target() {
-    replay("torch_zip", 5000, fuzz::torch_zip);
+    let mut accepted = 0;
+    replay("torch_zip", 5000, |d| {
+        accepted += fuzz::torch_zip(d) as usize
+    });
+    assert!(accepted > 0, "no checkpoint read");
 }
 
 #[test]
 fn hydra_config_target() {
-    replay("hydra_config", 5000, fuzz::hydra_config);
+    let mut accepted = 0;
+    replay("hydra_config", 5000, |d| {
+        accepted += fuzz::hydra_config(d) as usize
+    });
+    assert!(accepted > 0, "no config parsed");
 }

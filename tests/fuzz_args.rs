@@ -47,8 +47,10 @@ fn targets_and_counts_are_checked() {
             seed: 0x5EED,
         })
     );
+    // No target is a usage error, not a million runs of one.
+    assert!(parse(&[]).unwrap_err().contains("TARGET is missing"));
     assert_eq!(
-        parse(&[]),
+        parse(&["model_file"]),
         Ok(Command::Run {
             target: "model_file".into(),
             execs: 1_000_000,
