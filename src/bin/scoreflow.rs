@@ -455,7 +455,7 @@ fn run(cli: Cli) -> Result<()> {
                 Some(cfg) => scoreflow::model::beso_gpt::random_model(&cfg, seed),
                 None => scoreflow::cd::presets::random_model(&preset, seed).ok_or_else(|| {
                     Error::option(
-                        "preset",
+                        "PRESET",
                         format!(
                             "{preset:?}: expected kitchen, block_push, {}",
                             scoreflow::cd::presets::PRESETS.join(", ")
@@ -1408,7 +1408,7 @@ fn demo(
     let most = scoreflow::policy::MAX_ENVS;
     if episodes == 0 || episodes > most {
         return Err(Error::option(
-            "episodes",
+            "--episodes",
             format!("{episodes}: expected 1 to {most} episodes (one batch row each)"),
         ));
     }
