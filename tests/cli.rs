@@ -408,6 +408,23 @@ fn cli_injects_noise_into_a_model_without_observations() {
     );
     assert!(e.contains("refusing to overwrite"), "{e}");
     assert_eq!(std::fs::read_to_string(&other).unwrap(), "keep me");
+    // A file of the checkpoint folder is named as one.
+    let copy = dir.join("run_copy");
+    std::fs::create_dir_all(copy.join(".hydra")).unwrap();
+    for f in ["model_state_dict.pth", ".hydra/config.yaml"] {
+        std::fs::copy(run.join(f), copy.join(f)).unwrap();
+    }
+    let config = copy.join(".hydra/config.yaml");
+    let before = std::fs::read(&config).unwrap();
+    let e = run_err(
+        scoreflow()
+            .args(["convert", "beso"])
+            .arg(&copy)
+            .arg("-o")
+            .arg(&config),
+    );
+    assert!(e.contains("a file of the checkpoint folder"), "{e}");
+    assert_eq!(std::fs::read(&config).unwrap(), before);
 }
 
 #[test]

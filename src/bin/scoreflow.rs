@@ -301,7 +301,16 @@ fn run(cli: Cli) -> Result<()> {
             refuse_overwrite(&output, &inputs)?;
             // A converter reads several files (state dict, configs, inverse
             // dynamics): none of those may be replaced.
-            replaces_only_a_model(&output, "a checkpoint or config of the run?")?;
+            let inside = |p: &Path| -> Option<bool> {
+                let dir = checkpoint.canonicalize().ok()?;
+                Some(p.canonicalize().ok()?.starts_with(dir))
+            };
+            let why = if output.is_file() && inside(&output) == Some(true) {
+                "a file of the checkpoint folder this command reads?"
+            } else {
+                "a checkpoint or config of the run?"
+            };
+            replaces_only_a_model(&output, why)?;
             scoreflow::convert::convert_main(&kind, &checkpoint, &output, normalizer.as_deref())?;
             say!("wrote {}", output.display());
             if kind == "beso" && normalizer.is_none() {
