@@ -368,7 +368,14 @@ pub fn read_safetensors(
 /// layout looks right (the crate's own error then stands).
 fn explain_layout(bytes: &[u8]) -> Option<String> {
     let n = u64::from_le_bytes(bytes.get(..8)?.try_into().ok()?);
-    let end = 8usize.checked_add(usize::try_from(n).ok()?)?;
+    if n > bytes.len() as u64 - 8 {
+        return Some(format!(
+            "its first 8 bytes give a header of {n} bytes, but only {} bytes follow them \
+             (a truncated file, or not a safetensors file)",
+            bytes.len() - 8
+        ));
+    }
+    let end = 8 + n as usize;
     let header: serde_json::Map<String, serde_json::Value> =
         serde_json::from_slice(bytes.get(8..end)?).ok()?;
     let data_len = (bytes.len() - end) as u64;
@@ -386,7 +393,10 @@ fn explain_layout(bytes: &[u8]) -> Option<String> {
             .map(|d| d.as_u64())
             .collect::<Option<_>>()?;
         let offsets = info.get("data_offsets")?.as_array()?;
-        let (b, e) = (offsets.first()?.as_u64()?, offsets.get(1)?.as_u64()?);
+        if offsets.len() != 2 {
+            return None;
+        }
+        let (b, e) = (offsets[0].as_u64()?, offsets[1].as_u64()?);
         let want = shape.iter().try_fold(size, |a, &d| a.checked_mul(d));
         if e < b || want != Some(e - b) {
             return Some(format!(

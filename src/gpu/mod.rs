@@ -194,39 +194,50 @@ fn within(
 
 /// A reentrant turn for one thread at a time (GL only, see `gl_serial`):
 /// the owner and its depth, so a call that drops a model (or a model's
-/// drop inside a call) on the same thread does not deadlock.
+/// drop inside a call) on the same thread does not deadlock. Turns go in
+/// the order they were asked for (tickets): a thread that calls again and
+/// again cannot keep another waiting (it kept a cancelled call waiting for
+/// seconds behind calls that began after the cancel).
 #[derive(Default)]
 struct Serial {
-    owner: std::sync::Mutex<Option<(std::thread::ThreadId, usize)>>,
+    state: std::sync::Mutex<Turns>,
     free: std::sync::Condvar,
+}
+
+#[derive(Default)]
+struct Turns {
+    owner: Option<(std::thread::ThreadId, usize)>,
+    /// The next ticket to hand out, and the one whose turn it is.
+    next: u64,
+    serving: u64,
 }
 
 impl Serial {
     fn acquire(&self) {
         let me = std::thread::current().id();
-        let mut o = self.owner.lock().unwrap_or_else(|e| e.into_inner());
-        loop {
-            match o.as_mut() {
-                None => {
-                    *o = Some((me, 1));
-                    return;
-                }
-                Some((t, depth)) if *t == me => {
-                    *depth += 1;
-                    return;
-                }
-                Some(_) => o = self.free.wait(o).unwrap_or_else(|e| e.into_inner()),
+        let mut s = self.state.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some((t, depth)) = s.owner.as_mut() {
+            if *t == me {
+                *depth += 1;
+                return;
             }
         }
+        let ticket = s.next;
+        s.next += 1;
+        while s.owner.is_some() || s.serving != ticket {
+            s = self.free.wait(s).unwrap_or_else(|e| e.into_inner());
+        }
+        s.owner = Some((me, 1));
     }
 
     fn release(&self) {
-        let mut o = self.owner.lock().unwrap_or_else(|e| e.into_inner());
-        if let Some((_, depth)) = o.as_mut() {
+        let mut s = self.state.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some((_, depth)) = s.owner.as_mut() {
             *depth -= 1;
             if *depth == 0 {
-                *o = None;
-                self.free.notify_one();
+                s.owner = None;
+                s.serving += 1;
+                self.free.notify_all();
             }
         }
     }
@@ -678,4 +689,37 @@ pub fn grid(invocations: u64, max_dim: u32) -> (u32, u32) {
     let x = groups.min(max_dim as u64);
     let y = groups.div_ceil(x);
     (x as u32, y as u32)
+}
+
+#[cfg(test)]
+mod serial_tests {
+    use super::Serial;
+    use std::sync::{Arc, Mutex};
+
+    #[test]
+    fn turns_go_in_the_order_they_were_asked_for() {
+        let s = Arc::new(Serial::default());
+        s.acquire();
+        // Reentrant on the owning thread.
+        s.acquire();
+        s.release();
+        let order = Arc::new(Mutex::new(Vec::new()));
+        let (s2, o2) = (s.clone(), order.clone());
+        let waiter = std::thread::spawn(move || {
+            s2.acquire();
+            o2.lock().unwrap().push("waiter");
+            s2.release();
+        });
+        // Once the waiter holds its ticket, give the turn back and ask
+        // again at once: the waiter goes first.
+        while s.state.lock().unwrap().next < 2 {
+            std::thread::yield_now();
+        }
+        s.release();
+        s.acquire();
+        order.lock().unwrap().push("owner again");
+        s.release();
+        waiter.join().unwrap();
+        assert_eq!(*order.lock().unwrap(), ["waiter", "owner again"]);
+    }
 }
