@@ -118,11 +118,8 @@ impl SamplingArgs {
         }
     }
 
-    /// `--dispatches-per-submit` on the model's submit control.
     fn apply_submits(&self, submits: &scoreflow::gpu::Submits) -> Result<()> {
-        submits
-            .set_dispatches_per_submit(self.dispatches_per_submit.map(saturating_usize))
-            .map_err(as_flags)
+        apply_submits(submits, self.dispatches_per_submit)
     }
 
     /// The sampling options given on the command line, by flag
@@ -334,7 +331,6 @@ fn run(cli: Cli) -> Result<()> {
             profile,
             dispatches_per_submit,
         } => {
-            let dispatches_per_submit = dispatches_per_submit.map(saturating_usize);
             // The library's option names, as the flags that set them.
             (|| -> Result<()> {
                 if min_iters == 0 {
@@ -396,9 +392,7 @@ fn run(cli: Cli) -> Result<()> {
                         ));
                     }
                     let dd = scoreflow::dd::DecisionDiffuser::from_file(gpu, &file)?;
-                    dd.submits()
-                        .set_dispatches_per_submit(dispatches_per_submit)
-                        .map_err(as_flags)?;
+                    apply_submits(dd.submits(), dispatches_per_submit)?;
                     for (b, g) in settings() {
                         let row =
                             scoreflow::bench::bench_dd(&dd, &model, b, g, 1, min_iters, 1000, seconds)?;
@@ -408,9 +402,7 @@ fn run(cli: Cli) -> Result<()> {
                 }
                 if scoreflow::cd::ARCHITECTURES.contains(&arch) {
                     let cd = scoreflow::cd::CleanDiffuser::from_file(gpu, &file)?;
-                    cd.submits()
-                        .set_dispatches_per_submit(dispatches_per_submit)
-                        .map_err(as_flags)?;
+                    apply_submits(cd.submits(), dispatches_per_submit)?;
                     let solver = sampler
                         .as_deref()
                         .map(str::parse::<scoreflow::cd::sde::Solver>)
@@ -428,9 +420,7 @@ fn run(cli: Cli) -> Result<()> {
                     return Ok(());
                 }
                 let m = Model::from_file(gpu, &file)?;
-                m.submits()
-                    .set_dispatches_per_submit(dispatches_per_submit)
-                    .map_err(as_flags)?;
+                apply_submits(m.submits(), dispatches_per_submit)?;
                 for (b, g) in settings() {
                     let s = scoreflow::bench::BenchSetting {
                         batch: b,
@@ -1273,8 +1263,11 @@ fn f32_digits(v: &mut serde_json::Value) {
     }
 }
 
-fn saturating_usize(n: u64) -> usize {
-    usize::try_from(n).unwrap_or(usize::MAX)
+/// `--dispatches-per-submit` (None: one submit per call) on a model's
+/// submit control.
+fn apply_submits(submits: &scoreflow::gpu::Submits, n: Option<u64>) -> Result<()> {
+    let n = n.map(|n| usize::try_from(n).unwrap_or(usize::MAX));
+    submits.set_dispatches_per_submit(n).map_err(as_flags)
 }
 
 fn flag(option: &str) -> &'static str {
