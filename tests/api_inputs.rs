@@ -249,16 +249,7 @@ fn files_that_would_not_load_or_sample_fail_the_device_free_check() {
     meta.normalizer.kind = "bogus".into();
     assert!(err_text(check_model_file(&file_of(&meta, &tensors))).contains("bogus"));
     // A Gaussian-mixture file with a tensor missing.
-    let defaults = scoreflow::weights::DiffusionDefaults {
-        sigma_data: 1.0,
-        sigma_min: 0.01,
-        sigma_max: 10.0,
-        rho: 7.0,
-        sampler: "heun".into(),
-        schedule: "karras".into(),
-        steps: 10,
-        guidance: 1.0,
-    };
+    let defaults = mixture_defaults();
     let (gmm_meta, mut gmm_tensors) =
         scoreflow::model::gmm::model(&[0.5, 0.5], &[1.0, -1.0], &[0.3, 0.3], 1, 1, defaults);
     check_model_file(&file_of(&gmm_meta, &gmm_tensors)).unwrap();

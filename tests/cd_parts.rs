@@ -245,26 +245,11 @@ fn a_cancel_between_parts_ends_the_call() {
         .submits()
         .set_dispatches_per_submit(Some(1 << 30))
         .unwrap();
-    let result = std::thread::scope(|scope| {
-        let call = scope.spawn(|| parts.sample(&r));
-        while !call.is_finished() {
-            parts.submits().cancel();
-            std::thread::sleep(std::time::Duration::from_millis(1));
-        }
-        call.join().unwrap()
-    });
-    match result {
-        Err(scoreflow::Error::Cancelled { done }) => {
-            assert!(
-                done < whole.stats.dispatches,
-                "{done} of {}",
-                whole.stats.dispatches
-            )
-        }
-        other => panic!(
-            "expected a cancelled call, got {:?}",
-            other.map(|o| o.stats)
-        ),
-    }
+    let done = cancel_during(parts.submits(), || parts.sample(&r));
+    assert!(
+        done < whole.stats.dispatches,
+        "{done} of {}",
+        whole.stats.dispatches
+    );
     close(&parts.sample(&r).unwrap().x0, &whole.x0, "after the cancel");
 }

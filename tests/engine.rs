@@ -348,9 +348,7 @@ fn split_submits_give_the_same_result_and_cancel_ends_a_call() {
     }
     assert!(model.submits().set_dispatches_per_submit(Some(0)).is_err());
 
-    // A long call, one dispatch per submit, cancelled from another thread:
-    // cancel until it returns (a cancel before the call begins does not
-    // count, and the thread may not have begun at the first).
+    // A long call, one dispatch per submit, cancelled from another thread.
     let long = Settings {
         sampler: Some("heun".into()),
         steps: Some(200),
@@ -364,23 +362,8 @@ fn split_submits_give_the_same_result_and_cancel_ends_a_call() {
     model.submits().set_dispatches_per_submit(None).unwrap();
     let long_total = model.sample(&request).unwrap().stats.dispatches;
     model.submits().set_dispatches_per_submit(Some(1)).unwrap();
-    let result = std::thread::scope(|scope| {
-        let call = scope.spawn(|| model.sample(&request));
-        while !call.is_finished() {
-            model.submits().cancel();
-            std::thread::sleep(std::time::Duration::from_millis(2));
-        }
-        call.join().unwrap()
-    });
-    match result {
-        Err(scoreflow::Error::Cancelled { done }) => {
-            assert!(done < long_total, "{done} of {long_total}")
-        }
-        other => panic!(
-            "expected a cancelled call, got {:?}",
-            other.map(|o| o.stats)
-        ),
-    }
+    let done = cancel_during(model.submits(), || model.sample(&request));
+    assert!(done < long_total, "{done} of {long_total}");
     // The model is unchanged: the next calls run and give the same result.
     let after = model.sample(&case.request()).unwrap();
     assert_eq!(bits(&after.x0), bits(&whole.x0));

@@ -202,6 +202,29 @@ pub fn mixture_defaults() -> scoreflow::weights::DiffusionDefaults {
     }
 }
 
+/// Runs `call` on another thread and cancels through `submits` until it
+/// returns (a cancel before the call begins does not count, and the thread
+/// may not have begun at the first); returns the `done` of the
+/// `Error::Cancelled` it must end with.
+pub fn cancel_during<T: Send>(
+    submits: &scoreflow::gpu::Submits,
+    call: impl FnOnce() -> scoreflow::Result<T> + Send,
+) -> usize {
+    let result = std::thread::scope(|scope| {
+        let call = scope.spawn(call);
+        while !call.is_finished() {
+            submits.cancel();
+            std::thread::sleep(std::time::Duration::from_millis(1));
+        }
+        call.join().unwrap()
+    });
+    match result {
+        Err(scoreflow::Error::Cancelled { done }) => done,
+        Err(e) => panic!("expected a cancelled call, got {e}"),
+        Ok(_) => panic!("expected a cancelled call, got a result"),
+    }
+}
+
 /// The `scoreflow` binary of this build.
 pub fn scoreflow() -> std::process::Command {
     std::process::Command::new(env!("CARGO_BIN_EXE_scoreflow"))
