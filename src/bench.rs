@@ -229,10 +229,7 @@ fn inputs(model: &Model, batch: usize) -> Result<(Vec<f32>, Vec<f32>)> {
     let c = model.dims();
     let t = c.obs_seq_len;
     let row_values = (t + c.goal_seq_len) * c.obs_dim + t * c.action_dim;
-    crate::gpu::check_host_fits(
-        &format!("a bench call of batch {batch}"),
-        (batch as u64) * (row_values * 4) as u64,
-    )?;
+    host_fits(batch, row_values)?;
     let obs: Vec<f32> = (0..batch * t * c.obs_dim)
         .map(|i| ((i % 97) as f32 / 48.5) - 1.0)
         .collect();
@@ -276,10 +273,7 @@ pub fn bench_dd(
     let o = dd.cfg.obs_dim;
     crate::engine::check_result_size(batch, o)?;
     let (h, a) = (dd.cfg.horizon, dd.cfg.action_dim);
-    crate::gpu::check_host_fits(
-        &format!("a bench call of batch {batch}"),
-        (batch * (o + 1 + h * o + a) * 4) as u64,
-    )?;
+    host_fits(batch, o + 1 + h * o + a)?;
     let cond: Vec<f32> = (0..batch * o)
         .map(|i| ((i % 97) as f32 / 48.5) - 1.0)
         .collect();
@@ -322,9 +316,15 @@ pub fn bench_dd(
 fn cd_host_fits(cd: &crate::cd::CleanDiffuser, batch: usize) -> Result<()> {
     let (cond, per) = (cd.cfg.backbone.cond_dim(), cd.cfg.backbone.per());
     let prior = cd.cfg.diffusion.fix_mask.is_some() as usize;
+    host_fits(batch, cond + (1 + prior) * per)
+}
+
+/// [`crate::gpu::check_host_fits`] for a bench call's host inputs and
+/// result: `values_per_row` f32s for each of `batch` rows.
+fn host_fits(batch: usize, values_per_row: usize) -> Result<()> {
     crate::gpu::check_host_fits(
         &format!("a bench call of batch {batch}"),
-        (batch as u64) * ((cond + (1 + prior) * per) * 4) as u64,
+        (batch as u64).saturating_mul(values_per_row as u64 * 4),
     )
 }
 
