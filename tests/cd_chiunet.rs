@@ -132,6 +132,17 @@ fn unsupported_configurations_are_typed_errors() {
         m["net"]["kwargs"]["model_dim"] = 24.into()
     }));
     assert!(e.contains("diffusion.downs.0.0.conv1.0.weight"), "{e}");
+    // A first width factor upstream's final_conv cannot take is named as
+    // the config's fault (it was a misshapen final_conv tensor).
+    let e = convert(&edited("mult", |m| {
+        m["net"]["kwargs"]["dim_mult"] = serde_json::json!([2, 2])
+    }));
+    assert!(e.contains("dim_mult starts with 2"), "{e}");
+    assert!(!e.contains("final_conv.3.weight"), "{e}");
+    let e = convert(&edited("rows", |m| {
+        m["fix_mask"] = serde_json::json!({"shape": [8, 2], "rows": [8]})
+    }));
+    assert!(e.contains("from -8 to 7"), "{e}");
 }
 
 #[test]

@@ -802,8 +802,9 @@ pub fn convert_cleandiffuser(
                     Some(i) if (-h..h).contains(&i) => i.rem_euclid(h) as usize,
                     _ => {
                         return Err(bad(format!(
-                            "fix_mask.rows has {r}: expected row indices in -{h}..{h} \
-                             (the sample's first axis, {h} rows)"
+                            "fix_mask.rows has {r}: expected row indices from -{h} to {} \
+                             (the sample's first axis, {h} rows)",
+                            h - 1
                         )))
                     }
                 };

@@ -115,6 +115,17 @@ impl ChiUnet1dConfig {
             "ChiUNet1d asserts Ta = 2^n",
         ));
         bad.extend(self.timestep_emb_type.check_width("emb_dim", self.emb_dim));
+        // Upstream's final_conv takes model_dim channels, but the up path
+        // ends at model_dim x dim_mult[0]: any other first factor fails in
+        // its forward, so no such checkpoint can have been trained.
+        if let Some(&m) = self.dim_mult.first().filter(|&&m| m != 1) {
+            bad.push(format!(
+                "dim_mult starts with {m}: ChiUNet1d's final_conv takes model_dim ({}) \
+                 channels and its up path ends with model_dim x {m}, so upstream runs \
+                 only dim_mult[0] = 1",
+                self.model_dim
+            ));
+        }
         if bad.is_empty() {
             bad = self.spec().validate();
         }
