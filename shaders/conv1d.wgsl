@@ -45,7 +45,8 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
             let wrow = (c * p.ci + i) * p.k;
             for (var kk = 0u; kk < p.k; kk++) {
                 let wv = w[wrow + kk];
-                acc += wv * vec4<f32>(win[kk], win[s + kk], win[2u * s + kk], win[3u * s + kk]);
+                // fma: the GEMM path's order (unet1d.rs), bit for bit.
+                acc = fma(vec4<f32>(wv), vec4<f32>(win[kk], win[s + kk], win[2u * s + kk], win[3u * s + kk]), acc);
             }
         }
     } else {

@@ -215,8 +215,8 @@ struct Chunk {
     arena: wgpu::Buffer,
     remb: wgpu::Buffer,
     rowt: wgpu::Buffer,
-    /// Mish(e) rows and time biases.
-    buffers: (wgpu::Buffer, wgpu::Buffer),
+    /// The trunk's Mish(e) rows, time biases and GEMM-convolution scratch.
+    buffers: crate::model::unet1d::TrunkScratch,
     net_bg: usize,
     ddpm_bg: usize,
     rng_bg: usize,
@@ -476,7 +476,9 @@ impl DecisionDiffuser {
 
     /// Batch rows per chunk: the most whose arena fits one binding.
     fn chunk_rows(&self, key: &PlanKey) -> Result<usize> {
-        let per_row = self.arena_floats(key, 1) as u64 * 4;
+        // The arena, or the trunk's largest scratch buffer, per batch row.
+        let scratch = self.net.trunk.scratch_floats_per_row() * key.passes;
+        let per_row = self.arena_floats(key, 1).max(scratch) as u64 * 4;
         let limit = self.gpu.max_binding().min(u32::MAX as u64 / 2);
         let rows = (limit / per_row) as usize;
         if rows == 0 {
@@ -539,7 +541,9 @@ impl DecisionDiffuser {
                 )?;
             }
         }
-        let per_chain = c.n_timesteps * (self.net.dispatches_per_eval() + 2) + 2;
+        // The first chunk is the largest (the most GEMM convolutions).
+        let rows = chunks[0].batch * key.passes;
+        let per_chain = c.n_timesteps * (self.net.dispatches_per_eval(rows) + 2) + 2;
         let recorder = Recorder::new(gpu.clone(), (per_chain * chunks.len()) as u64)
             .with_submits(self.plans.submits.clone());
         let mut plan = Plan {
@@ -563,8 +567,10 @@ impl DecisionDiffuser {
                 params,
                 &NetBuffers {
                     arena: &ch.arena,
-                    e: &ch.buffers.0,
-                    tb: &ch.buffers.1,
+                    e: &ch.buffers.e,
+                    tb: &ch.buffers.tb,
+                    cols: &ch.buffers.cols,
+                    conv_out: &ch.buffers.conv_out,
                     remb: &ch.remb,
                     rowt: &ch.rowt,
                 },
@@ -650,10 +656,13 @@ impl DecisionDiffuser {
         returns: &[f32],
         batch: usize,
     ) -> Result<()> {
-        if batch == 0 {
-            return Err(Error::input("batch", "is 0: expected at least one row"));
-        }
         let (name, v, per) = cond_or_x;
+        if batch == 0 {
+            return Err(Error::input(
+                "batch",
+                format!("is 0 (`{name}` has no rows): expected at least one sample"),
+            ));
+        }
         if v.len() != batch * per {
             return Err(Error::input(
                 name,
@@ -862,7 +871,9 @@ impl DecisionDiffuser {
         let mut stats = plan.recorder.stats;
         stats.evals = steps;
         stats.chunks = plan.chunks.len();
-        stats.network_dispatches = plan.chunks.len() * steps * self.net.dispatches_per_eval();
+        stats.network_dispatches = (plan.chunks.iter())
+            .map(|ch| steps * self.net.dispatches_per_eval(ch.batch * passes))
+            .sum();
 
         let mut samples = Vec::with_capacity(n);
         let mut chain_out = r.return_chain.then(|| vec![0.0; (steps + 1) * n]);

@@ -557,8 +557,8 @@ impl Model {
         })
     }
 
-    /// GPU memory a sample call of `batch` rows (full window, guidance on)
-    /// allocates, by part.
+    /// GPU memory a sample call of `batch` rows (full window, the model's
+    /// default guidance: two passes where it guides) allocates, by part.
     pub fn memory_report(&self, batch: usize) -> Result<serde_json::Value> {
         if batch == 0 {
             return Err(Error::input("batch", "is 0: expected at least one row"));
@@ -566,14 +566,22 @@ impl Model {
         let c = self.net.dims();
         let t = c.obs_seq_len;
         check_result_size(batch, t * c.action_dim)?;
+        let guidance = self.meta.diffusion.guidance;
+        let passes = if guidance == 1.0 || guidance == 0.0 {
+            1
+        } else {
+            2
+        };
         let slots = 8u64;
-        let rows = self.chunk_rows(t, 2, slots as u32).min(batch);
+        let rows = self.chunk_rows(t, passes, slots as u32).min(batch);
         let chunks = batch.div_ceil(rows);
-        let act = self.net.activation_bytes(rows * 2, t);
+        let act = self.net.activation_bytes(rows * passes, t);
         let state = slots * (batch as u64 * (t * c.action_dim) as u64 * 4);
         let inputs = batch as u64 * ((t + c.goal_seq_len) * c.obs_dim) as u64 * 4;
         Ok(serde_json::json!({
             "batch": batch,
+            "guidance": guidance,
+            "passes": passes,
             "chunks": chunks,
             "rows_per_chunk": rows,
             "weights_bytes": self.net.weight_bytes(),

@@ -4,7 +4,8 @@
 //! fixtures: kernel 5 and 3, two and four levels, widths whose GroupNorm
 //! group counts are 2, 3, 4, 6 and 8, emb_dim not a multiple of 4, FiLM and
 //! additive conditioning, positional and fourier time, int and float t,
-//! with and without the condition, batch 3; and the portable kernels
+//! with and without the condition, batch 3; convolutions as im2col + GEMM
+//! (wide ones, and narrow ones at enough rows); and the portable kernels
 //! against the adapter's fast ones.
 
 mod common;
@@ -154,10 +155,77 @@ fn chiunet_matches_an_f64_reference_at_unusual_sizes() {
     );
     // One level: no down or up path at all; 32 actions.
     check(cfg(4, 3, 2, 16, 8, 3, true, &[1], 32, Positional), 2, 3);
+    // The GEMM convolutions (im2col + GEMM): widths [2, 96, 384], so the
+    // 384-wide convs are wide (GEMM only) and the rest narrow; batch 9 puts
+    // the 16-position level's narrow convs on the GEMM (144 rows) and
+    // leaves the 8-position level's direct (72).
+    check(gemm_cfg(), 9, 5);
+}
+
+fn gemm_cfg() -> ChiUnet1dConfig {
+    cfg(
+        2,
+        4,
+        2,
+        96,
+        16,
+        5,
+        true,
+        &[1, 4],
+        16,
+        TimeEmbedding::Positional,
+    )
+}
+
+#[test]
+fn convolutions_take_the_gemm_by_width_and_rows() {
+    use scoreflow::cd::CdRequest;
+    let c = gemm_cfg();
+    let (file, _) = model(&c, 6);
+    let m = CleanDiffuser::from_file(gpu(), &file).unwrap();
+    let per_eval = |n: usize| {
+        let cond = vec![0.1f32; n * c.cond_dim()];
+        let out = m
+            .sample(&CdRequest {
+                condition: &cond,
+                n,
+                seed: 1,
+                ..Default::default()
+            })
+            .unwrap();
+        out.stats.network_dispatches / out.stats.evals
+    };
+    // A conv on the GEMM is 3 dispatches (im2col, GEMM, permute), a direct
+    // one 1: more rows move more convs onto the GEMM. The portable GEMM
+    // family (GL) sums in another order, so there narrow convs stay direct.
+    let (one, nine, many) = (per_eval(1), per_eval(9), per_eval(16));
+    if gpu().gemm.family() == scoreflow::gpu::gemm::LinearFamily::Portable {
+        assert!(one == nine && nine == many, "{one} {nine} {many}");
+    } else {
+        assert!(one < nine && nine < many, "{one} {nine} {many}");
+    }
+    // Both paths sum in one order: row 0 is bitwise the same at batch 1
+    // (direct) and 16 (GEMM).
+    let x0 = |n: usize| {
+        let cond: Vec<f32> = (0..n * c.cond_dim())
+            .map(|i| (i as f32 * 0.3).sin())
+            .collect();
+        m.sample(&CdRequest {
+            condition: &cond,
+            n,
+            seed: 1,
+            ..Default::default()
+        })
+        .unwrap()
+        .x0
+    };
+    let (a, b) = (x0(1), x0(16));
+    assert_eq!(a, b[..c.per()]);
 }
 
 #[test]
 fn chiunet_portable_kernels_match_too() {
+    portable_matches(gemm_cfg(), 9);
     let c = cfg(
         3,
         5,
@@ -170,15 +238,20 @@ fn chiunet_portable_kernels_match_too() {
         16,
         TimeEmbedding::Positional,
     );
+    portable_matches(c, 2);
+}
+
+/// The portable kernels (and GEMM family) against the adapter's fast ones.
+fn portable_matches(c: ChiUnet1dConfig, n: usize) {
     let (file, _) = model(&c, 4);
     let portable =
         CleanDiffuser::from_file(scoreflow::Gpu::portable(None).unwrap(), &file).unwrap();
     let fast = CleanDiffuser::from_file(gpu(), &file).unwrap();
     let per = c.horizon * c.act_dim;
-    let x: Vec<f32> = (0..2 * per)
+    let x: Vec<f32> = (0..n * per)
         .map(|i| ((i * 37 % 101) as f32 / 50.0) - 1.0)
         .collect();
-    let cond: Vec<f32> = (0..2 * c.cond_dim())
+    let cond: Vec<f32> = (0..n * c.cond_dim())
         .map(|i| (i as f32 * 0.37).sin())
         .collect();
     let a = portable

@@ -271,6 +271,16 @@ fn cli_checks_shapes_options_and_outputs() {
     let before = std::fs::read(&good).unwrap();
     assert!(run_err(&mut sample_cmd(&tiny, &good, &good, &[])).contains("refusing to overwrite"));
     assert_eq!(std::fs::read(&good).unwrap(), before);
+    // A hard link to the input is named as given, and as the input's.
+    let link = dir.join("link.safetensors");
+    std::fs::hard_link(&good, &link).unwrap();
+    let e = run_err(&mut sample_cmd(&tiny, &good, &link, &[]));
+    assert!(
+        e.contains("refusing to overwrite")
+            && e.contains("link.safetensors: it is the same file as"),
+        "{e}"
+    );
+    assert_eq!(std::fs::read(&good).unwrap(), before);
     // Nor may convert's output be one of the files it reads.
     let run = dir.join("run");
     std::fs::create_dir_all(&run).unwrap();

@@ -36,7 +36,9 @@ struct Cli {
 // the engine, not the parser, says which values are out of range.
 #[derive(clap::Args, Clone, Debug, Default)]
 struct SamplingArgs {
-    /// Sampler (upstream name); default: the model's.
+    /// Sampler (`scoreflow samplers`; upstream BESO's `dpm` and `ancestral`
+    /// keys work too, but its `dpmpp_2m_sde` key is `dpmpp_sde` here);
+    /// default: the model's.
     #[arg(long)]
     sampler: Option<String>,
     /// Noise schedule; default: the model's.
@@ -233,11 +235,11 @@ enum Command {
         /// Print one JSON object instead of the summary.
         #[arg(long)]
         json: bool,
-        /// Where to write the SVG picture of the trajectories (the default:
+        /// Where to write the SVG picture of the trajectories [default:
         /// docs/demo.svg where a docs/ folder exists, as in the checkout,
-        /// else demo.svg).
-        #[arg(long, default_value = DEMO_SVG)]
-        svg: PathBuf,
+        /// else demo.svg]
+        #[arg(long)]
+        svg: Option<PathBuf>,
         #[command(flatten)]
         sampling: SamplingArgs,
     },
@@ -444,7 +446,7 @@ fn run(cli: Cli) -> Result<()> {
             json,
             svg,
             sampling,
-        } => demo(&model, episodes, json, &svg, &sampling),
+        } => demo(&model, episodes, json, svg.as_deref(), &sampling),
         Command::Synth {
             preset,
             output,
@@ -724,7 +726,7 @@ fn sample_dd(
         args,
         &[],
         "does not apply to a Decision Diffuser model (a fixed DDPM chain over its \
-         own schedule); only --guidance and --seed do",
+         own schedule); only --guidance, --seed and --dispatches-per-submit do",
     )?;
     let tensors = read_inputs(input)?;
     only_inputs(
@@ -1105,9 +1107,17 @@ fn same_file(a: &Path, b: &Path) -> bool {
 /// caller's data is never overwritten.
 fn refuse_overwrite(output: &Path, inputs: &[&Path]) -> Result<()> {
     match inputs.iter().find(|i| same_file(output, i)) {
+        // The path as given; a link to an input names the input too.
         Some(i) => Err(Error::Overwrite {
-            path: i.to_path_buf(),
-            why: "it is an input of this command".into(),
+            path: output.to_path_buf(),
+            why: if output == *i {
+                "it is an input of this command".into()
+            } else {
+                format!(
+                    "it is the same file as {}, an input of this command",
+                    i.display()
+                )
+            },
         }),
         None => Ok(()),
     }
@@ -1218,6 +1228,13 @@ fn beso_options(model: &Model, args: &SamplingArgs) -> Result<scoreflow::engine:
     }
     if resolved.schedule.uses("rho") {
         used.push("--rho");
+    }
+    if args.sampler.as_deref() == Some("dpmpp_2m_sde") {
+        // The one name upstream BESO spends on another sampler.
+        eprintln!(
+            "note: --sampler dpmpp_2m_sde is k-diffusion's DPM-Solver++(2M) SDE; upstream \
+             BESO's `dpmpp_2m_sde` key runs sample_dpmpp_sde, which is `--sampler dpmpp_sde`"
+        );
     }
     for ignored in args.given().into_iter().filter(|f| !used.contains(f)) {
         eprintln!(
@@ -1397,14 +1414,11 @@ fn is_svg(bytes: &[u8]) -> bool {
     }
 }
 
-/// `demo --svg`'s default, inside the checkout.
-const DEMO_SVG: &str = "docs/demo.svg";
-
 fn demo(
     model: &Path,
     episodes: usize,
     json: bool,
-    svg: &Path,
+    svg: Option<&Path>,
     sampling: &SamplingArgs,
 ) -> Result<()> {
     let most = scoreflow::policy::MAX_ENVS;
@@ -1423,11 +1437,11 @@ fn demo(
     };
     // The default goes to the checkout's docs/ (the README's picture) when
     // run there, else to demo.svg here: no folder is made.
-    let svg = if svg == Path::new(DEMO_SVG) && !Path::new("docs").is_dir() {
-        Path::new("demo.svg")
+    let svg = svg.unwrap_or(if Path::new("docs").is_dir() {
+        Path::new("docs/demo.svg")
     } else {
-        svg
-    };
+        Path::new("demo.svg")
+    });
     refuse_overwrite(svg, &[model])?;
     // The folder must exist, as for every other output (checked before the
     // run, not after it).

@@ -64,7 +64,7 @@ impl Stage<'_> {
 /// activation buffers.
 pub trait Backbone: Send + Sync + 'static {
     type Bufs: Send + Sync + 'static;
-    fn dispatches_per_eval(&self) -> usize;
+    fn dispatches_per_eval(&self, rows: usize) -> usize;
     fn io(&self) -> Io;
     /// Bytes of the largest buffer a plan of `rows` rows and `evals`
     /// evaluations binds (checked against the device's binding limit).
@@ -120,7 +120,7 @@ pub trait Backbone: Send + Sync + 'static {
 
 /// A [`Backbone`] with its buffers' type erased: what `CleanDiffuser` holds.
 pub trait Net: Send + Sync {
-    fn dispatches_per_eval(&self) -> usize;
+    fn dispatches_per_eval(&self, rows: usize) -> usize;
     fn io(&self) -> Io;
     fn largest_buffer(&self, rows: usize, evals: usize) -> u64;
     fn buffers(&self, gpu: &Gpu, rows: usize, evals: usize) -> Box<dyn Any + Send + Sync>;
@@ -157,8 +157,8 @@ fn bufs<B: Backbone>(b: &(dyn Any + Send + Sync)) -> &B::Bufs {
 }
 
 impl<B: Backbone> Net for B {
-    fn dispatches_per_eval(&self) -> usize {
-        Backbone::dispatches_per_eval(self)
+    fn dispatches_per_eval(&self, rows: usize) -> usize {
+        Backbone::dispatches_per_eval(self, rows)
     }
     fn io(&self) -> Io {
         Backbone::io(self)
@@ -255,7 +255,7 @@ impl CdMlp {
 
 impl Backbone for CdMlp {
     type Bufs = MlpBuffers;
-    fn dispatches_per_eval(&self) -> usize {
+    fn dispatches_per_eval(&self, _rows: usize) -> usize {
         CdMlp::dispatches_per_eval(self)
     }
     fn io(&self) -> Io {
@@ -328,7 +328,7 @@ impl Backbone for CdMlp {
 
 impl Backbone for Dit1d {
     type Bufs = DitBuffers;
-    fn dispatches_per_eval(&self) -> usize {
+    fn dispatches_per_eval(&self, _rows: usize) -> usize {
         Dit1d::dispatches_per_eval(self)
     }
     fn io(&self) -> Io {
@@ -408,8 +408,8 @@ impl Backbone for Dit1d {
 
 impl Backbone for ChiUnet1d {
     type Bufs = ChiBuffers;
-    fn dispatches_per_eval(&self) -> usize {
-        ChiUnet1d::dispatches_per_eval(self)
+    fn dispatches_per_eval(&self, rows: usize) -> usize {
+        ChiUnet1d::dispatches_per_eval(self, rows)
     }
     // Token-major rows of act_dim; the net permutes them itself.
     fn io(&self) -> Io {
@@ -468,7 +468,7 @@ impl Backbone for ChiUnet1d {
 
 impl Backbone for PearceMlp {
     type Bufs = PearceBuffers;
-    fn dispatches_per_eval(&self) -> usize {
+    fn dispatches_per_eval(&self, _rows: usize) -> usize {
         PearceMlp::dispatches_per_eval(self)
     }
     fn io(&self) -> Io {
@@ -527,8 +527,8 @@ impl Backbone for PearceMlp {
 
 impl Backbone for JannerUnet1d {
     type Bufs = JannerBuffers;
-    fn dispatches_per_eval(&self) -> usize {
-        JannerUnet1d::dispatches_per_eval(self)
+    fn dispatches_per_eval(&self, rows: usize) -> usize {
+        JannerUnet1d::dispatches_per_eval(self, rows)
     }
     fn io(&self) -> Io {
         let w = self.cfg.in_dim;
@@ -600,7 +600,7 @@ impl Backbone for JannerUnet1d {
 
 impl Backbone for ChiTransformer {
     type Bufs = ChiTransformerBuffers;
-    fn dispatches_per_eval(&self) -> usize {
+    fn dispatches_per_eval(&self, _rows: usize) -> usize {
         ChiTransformer::dispatches_per_eval(self)
     }
     fn io(&self) -> Io {

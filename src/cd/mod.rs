@@ -1874,7 +1874,7 @@ impl CleanDiffuser {
         let mut stats = plan.recorder.stats;
         stats.evals = prog.evaluations();
         stats.chunks = 1;
-        stats.network_dispatches = stats.evals * self.net.dispatches_per_eval();
+        stats.network_dispatches = stats.evals * self.net.dispatches_per_eval(plan.rows);
         Ok(CdOutput {
             x0,
             schedule_t: coeffs

@@ -69,6 +69,8 @@ pub const SHADERS: &[(&str, &str)] = &[
         "cross_attention.wgsl",
         include_str!("../../shaders/cross_attention.wgsl"),
     ),
+    // The U-Nets' wide convolutions as im2col rows + a GEMM.
+    ("im2col.wgsl", include_str!("../../shaders/im2col.wgsl")),
 ];
 
 /// Faster kernels for some adapters, each a variant of a family above with
@@ -249,10 +251,11 @@ pub enum Kernel {
     Permute,
     Pearce,
     CrossAttention,
+    Im2col,
 }
 
 impl Kernel {
-    pub const ALL: [Kernel; 18] = [
+    pub const ALL: [Kernel; 19] = [
         Kernel::Linear,
         Kernel::LayerNorm,
         Kernel::Attention,
@@ -271,6 +274,7 @@ impl Kernel {
         Kernel::Permute,
         Kernel::Pearce,
         Kernel::CrossAttention,
+        Kernel::Im2col,
     ];
 
     pub fn name(self) -> &'static str {
@@ -298,7 +302,7 @@ impl Kernel {
             Kernel::Ddpm => &[false],
             Kernel::CdSde => &[true, true, false, false],
             Kernel::Dit => &[true, true, false],
-            Kernel::Permute => &[true, false],
+            Kernel::Permute | Kernel::Im2col => &[true, false],
             Kernel::Pearce | Kernel::CrossAttention => &[true, true, true, false],
         }
     }

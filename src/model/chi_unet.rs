@@ -189,6 +189,9 @@ pub enum Buf {
     Arena,
     E,
     Tb,
+    /// The trunk's GEMM convolutions' im2col rows and outputs.
+    Cols,
+    ConvOut,
     RowT,
 }
 
@@ -261,7 +264,7 @@ impl ChiUnet1d {
             Buf::CondMish => rows * e,
             Buf::Arena => self.trunk.sequence_arena_floats(rows),
             // plan_buffers sizes these.
-            Buf::E | Buf::Tb => 0,
+            Buf::E | Buf::Tb | Buf::Cols | Buf::ConvOut => 0,
             Buf::RowT => rows,
         };
         (floats.max(1) * 4) as u64
@@ -287,8 +290,7 @@ impl ChiUnet1d {
             .map(|&b| self.bytes(b, rows, evals))
             .max()
             .unwrap_or(0)
-            .max((rows * pad4(self.trunk.cond_cols()) * 4) as u64)
-            .max((rows * pad4(2 * self.cfg.emb_dim) * 4) as u64)
+            .max((rows * self.trunk.scratch_floats_per_row() * 4) as u64)
     }
 
     pub fn buffers(&self, gpu: &Gpu, rows: usize, evals: usize) -> ChiBuffers {
@@ -301,9 +303,13 @@ impl ChiUnet1d {
                 )
             })
             .collect();
-        let (e, tb) = self.trunk.plan_buffers(gpu, rows);
-        bufs.push((Buf::E, e));
-        bufs.push((Buf::Tb, tb));
+        let t = self.trunk.plan_buffers(gpu, rows);
+        bufs.extend([
+            (Buf::E, t.e),
+            (Buf::Tb, t.tb),
+            (Buf::Cols, t.cols),
+            (Buf::ConvOut, t.conv_out),
+        ]);
         bufs.push((
             Buf::RowT,
             gpu.storage("chiunet row times", self.bytes(Buf::RowT, rows, evals)),
@@ -346,6 +352,8 @@ impl ChiUnet1d {
                 arena: b.get(Buf::Arena),
                 e: b.get(Buf::E),
                 tb: b.get(Buf::Tb),
+                cols: b.get(Buf::Cols),
+                conv_out: b.get(Buf::ConvOut),
                 gather: Some(GatherBuffers {
                     time: b.get(Buf::TimeMish),
                     cond: b.get(Buf::CondMish),
@@ -362,8 +370,8 @@ impl ChiUnet1d {
         first
     }
 
-    pub fn dispatches_per_eval(&self) -> usize {
-        2 + self.trunk.dispatches_per_eval()
+    pub fn dispatches_per_eval(&self, rows: usize) -> usize {
+        2 + self.trunk.dispatches_per_eval(rows)
     }
 
     /// The per-call start: the time MLPs over `evals` feature rows (written
@@ -401,7 +409,7 @@ impl ChiUnet1d {
         let input = self.trunk.sequence_input(rows);
         self.trunk
             .encode(caps, bg + 1, rows, rows, eval, false, input, out);
-        let bg_out = bg + 1 + self.trunk.dispatches_per_eval();
+        let bg_out = bg + 1 + self.trunk.bind_groups();
         out.push(self.trunk.permute_out(bg_out, rows));
     }
 }

@@ -193,6 +193,9 @@ pub enum Buf {
     Arena,
     E,
     Tb,
+    /// The trunk's GEMM convolutions' im2col rows and outputs.
+    Cols,
+    ConvOut,
 }
 
 pub type JannerBuffers = super::Buffers<Buf>;
@@ -322,7 +325,7 @@ impl JannerUnet1d {
             Buf::Cond | Buf::Emb => rows * e,
             Buf::MapHidden => rows * pad4(4 * c.model_dim),
             Buf::Arena => self.trunk.sequence_arena_floats(rows),
-            Buf::E | Buf::Tb => 0,
+            Buf::E | Buf::Tb | Buf::Cols | Buf::ConvOut => 0,
         };
         (floats.max(1) * 4) as u64
     }
@@ -333,7 +336,7 @@ impl JannerUnet1d {
             .map(|b| self.bytes(b, rows, evals))
             .max()
             .unwrap_or(0)
-            .max((rows * pad4(self.trunk.cond_cols()) * 4) as u64)
+            .max((rows * self.trunk.scratch_floats_per_row() * 4) as u64)
     }
 
     pub fn buffers(&self, gpu: &Gpu, rows: usize, evals: usize) -> JannerBuffers {
@@ -347,9 +350,13 @@ impl JannerUnet1d {
                 )
             })
             .collect();
-        let (e, tb) = self.trunk.plan_buffers(gpu, rows);
-        bufs.push((Buf::E, e));
-        bufs.push((Buf::Tb, tb));
+        let t = self.trunk.plan_buffers(gpu, rows);
+        bufs.extend([
+            (Buf::E, t.e),
+            (Buf::Tb, t.tb),
+            (Buf::Cols, t.cols),
+            (Buf::ConvOut, t.conv_out),
+        ]);
         JannerBuffers::new(bufs)
     }
 
@@ -394,6 +401,8 @@ impl JannerUnet1d {
                 arena: b.get(Buf::Arena),
                 e: b.get(Buf::E),
                 tb: b.get(Buf::Tb),
+                cols: b.get(Buf::Cols),
+                conv_out: b.get(Buf::ConvOut),
                 gather: None,
             },
             out,
@@ -406,8 +415,8 @@ impl JannerUnet1d {
         first
     }
 
-    pub fn dispatches_per_eval(&self) -> usize {
-        5 + self.trunk.dispatches_per_eval()
+    pub fn dispatches_per_eval(&self, rows: usize) -> usize {
+        5 + self.trunk.dispatches_per_eval(rows)
     }
 
     /// The per-call start: the fourier time MLP over `evals` rows and the
@@ -472,7 +481,7 @@ impl JannerUnet1d {
         let input = self.trunk.sequence_input(rows);
         self.trunk
             .encode(caps, bg, rows, rows, 0, false, input, out);
-        bg += self.trunk.dispatches_per_eval();
+        bg += self.trunk.bind_groups();
         out.push(self.trunk.permute_out(bg, rows));
     }
 }

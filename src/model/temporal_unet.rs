@@ -171,6 +171,9 @@ pub struct NetBuffers<'a> {
     /// Mish(e) rows and the time biases (from [`Unet1d::plan_buffers`]).
     pub e: &'a wgpu::Buffer,
     pub tb: &'a wgpu::Buffer,
+    /// The trunk's GEMM convolutions' im2col rows and outputs.
+    pub cols: &'a wgpu::Buffer,
+    pub conv_out: &'a wgpu::Buffer,
     /// [batch, dim] Mish(returns_emb) rows of the conditional half.
     pub remb: &'a wgpu::Buffer,
     /// Per-row timesteps (u32), read when an evaluation asks for them.
@@ -358,6 +361,8 @@ impl TemporalUnet {
                 arena: b.arena,
                 e: b.e,
                 tb: b.tb,
+                cols: b.cols,
+                conv_out: b.conv_out,
                 gather: Some(GatherBuffers {
                     time: &self.temb,
                     cond: b.remb,

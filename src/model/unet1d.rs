@@ -509,6 +509,12 @@ enum Op {
         stride: usize,
         pad: usize,
         transposed: bool,
+        /// Whether `weights` ([W (co, ci, k); bias]) is resident: the direct
+        /// kernel can run this conv.
+        direct: bool,
+        /// `Some((W, bias))` layers where the conv can run as im2col rows + a
+        /// GEMM, W as [co, ci k] in the GEMM family's layout.
+        gemm: Option<(usize, usize)>,
         input: Src,
         output: Src,
     },
@@ -532,8 +538,21 @@ pub struct TrunkBuffers<'a> {
     /// [`Unet1d::plan_buffers`]).
     pub e: &'a wgpu::Buffer,
     pub tb: &'a wgpu::Buffer,
+    /// The GEMM convolutions' im2col rows and outputs.
+    pub cols: &'a wgpu::Buffer,
+    pub conv_out: &'a wgpu::Buffer,
     /// What E is gathered from (a spec with `gather`).
     pub gather: Option<GatherBuffers<'a>>,
+}
+
+/// The buffers one plan of the trunk needs besides the arena.
+pub struct TrunkScratch {
+    /// Conditioning rows E and block conditioning columns TB.
+    pub e: wgpu::Buffer,
+    pub tb: wgpu::Buffer,
+    /// See [`TrunkBuffers`].
+    pub cols: wgpu::Buffer,
+    pub conv_out: wgpu::Buffer,
 }
 
 pub struct GatherBuffers<'a> {
@@ -564,6 +583,28 @@ pub struct Unet1d {
     /// Module name -> (region, channel offset, channels, length) of its output.
     outputs: Vec<(String, Reg, usize, usize, usize)>,
     pub weight_bytes: u64,
+    /// Floats per network row of the im2col rows and of the GEMM output
+    /// (channels last) of the widest GEMM convolution; 0 without one.
+    cols_per_row: usize,
+    conv_out_per_row: usize,
+    /// [`CONV_GEMM_ROWS`] (or `SCOREFLOW_CONV_GEMM_ROWS`).
+    gemm_rows: usize,
+}
+
+/// Convolutions at least this wide (ci x k x co multiply-adds per output
+/// position, 1 MiB of weights) always run as im2col rows + a GEMM, whose
+/// kernels reach several times the direct kernels' FLOP rate, and keep only
+/// the GEMM's copy of their weights. Narrower ones keep both copies.
+pub const CONV_GEMM_WIDE: usize = 1 << 18;
+/// A narrower convolution runs as a GEMM when it has at least this many
+/// output rows (network rows x positions); below, the two extra dispatches
+/// and the im2col copy cost more than the GEMM saves, so it stays direct.
+pub const CONV_GEMM_ROWS: usize = 128;
+
+fn env_usize(name: &str, default: usize) -> usize {
+    (std::env::var(name).ok())
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(default)
 }
 
 fn pad4(n: usize) -> usize {
@@ -589,11 +630,12 @@ impl Unet1d {
     /// [`Unet1dSpec::expected_tensors`]).
     pub fn load(gpu: &Gpu, file: &ModelFile, spec: Unet1dSpec) -> Result<Self> {
         let get = |name: &str| -> Result<&[f32]> { Ok(&file.get(name)?.data) };
-        let mut layers: Vec<wgpu::Buffer> = Vec::new();
+        // Host copies first: which convs run as GEMMs decides their layout.
+        let mut host: Vec<(String, Vec<f32>)> = Vec::new();
         let mut ops = Vec::new();
         let mut upload = |label: &str, data: Vec<f32>| -> Result<usize> {
-            layers.push(gpu.upload_weights(label, &data)?);
-            Ok(layers.len() - 1)
+            host.push((label.to_string(), data));
+            Ok(host.len() - 1)
         };
         let packed = |p: &str| -> Result<Vec<f32>> {
             Ok([get(&format!("{p}.weight"))?, get(&format!("{p}.bias"))?].concat())
@@ -637,6 +679,8 @@ impl Unet1d {
                         stride: 1,
                         pad: kernel / 2,
                         transposed: false,
+                        direct: true,
+                        gemm: None,
                         input,
                         output,
                     };
@@ -671,6 +715,8 @@ impl Unet1d {
                             stride: 1,
                             pad: 0,
                             transposed: false,
+                            direct: true,
+                            gemm: None,
                             input: input.clone(),
                             output: output.clone(),
                         });
@@ -711,6 +757,8 @@ impl Unet1d {
                         stride: 2,
                         pad: 1,
                         transposed: false,
+                        direct: true,
+                        gemm: None,
                         input,
                         output: output.clone(),
                     });
@@ -747,6 +795,8 @@ impl Unet1d {
                         stride: 2,
                         pad: 1,
                         transposed: true,
+                        direct: true,
+                        gemm: None,
                         input,
                         output: output.clone(),
                     });
@@ -770,6 +820,8 @@ impl Unet1d {
             stride: 1,
             pad: fk / 2,
             transposed: false,
+            direct: true,
+            gemm: None,
             input: Src::Region(Reg::FinalIn, 0),
             output: Src::Region(Reg::Scratch1, 0),
         });
@@ -796,6 +848,8 @@ impl Unet1d {
             stride: 1,
             pad: 0,
             transposed: false,
+            direct: true,
+            gemm: None,
             input: Src::Region(Reg::FinalConv0, 0),
             output: Src::Region(Reg::Eps, 0),
         });
@@ -840,6 +894,59 @@ impl Unet1d {
             per_row += c * len;
         }
 
+        // The wide convolutions become im2col rows + a GEMM: W [co, ci k]
+        // with K padded to 4, in the GEMM family's layout, and the bias apart.
+        let (mut cols_per_row, mut conv_out_per_row) = (0, 0);
+        let wide = env_usize("SCOREFLOW_CONV_GEMM_WIDE", CONV_GEMM_WIDE);
+        for op in &mut ops {
+            if let Op::Conv {
+                weights,
+                ci,
+                co,
+                lout,
+                k,
+                transposed: false,
+                direct,
+                gemm,
+                ..
+            } = op
+            {
+                let (kk, kp) = (*ci * *k, pad4(*ci * *k));
+                // A narrow conv may change path with the batch only where
+                // both paths sum in one order (one fma chain over ci, then
+                // the taps, + bias: bitwise equal, so a row's result still
+                // does not depend on the batch); the portable GEMM sums
+                // dot products of 4, so there it stays direct.
+                if kk * *co < wide && gpu.gemm.family() == gemm::LinearFamily::Portable {
+                    continue;
+                }
+                let (label, data) = &host[*weights];
+                let mut w = vec![0.0f32; *co * kp];
+                for (o, row) in w.chunks_exact_mut(kp).enumerate() {
+                    row[..kk].copy_from_slice(&data[o * kk..(o + 1) * kk]);
+                }
+                let w = gemm::pack_weights(gpu.gemm.family(), &w, *co, kp / 4);
+                let bias = (label.clone() + " bias", data[*co * kk..].to_vec());
+                // A wide conv keeps only the GEMM's copy (in the direct
+                // layer's place); a narrow one, small by definition, both.
+                *direct = kk * *co < wide;
+                let w_layer = if *direct {
+                    host.push((label.clone() + " as GEMM", w));
+                    host.len() - 1
+                } else {
+                    host[*weights].1 = w;
+                    *weights
+                };
+                host.push(bias);
+                *gemm = Some((w_layer, host.len() - 1));
+                cols_per_row = cols_per_row.max(*lout * kp);
+                conv_out_per_row = conv_out_per_row.max(*lout * pad4(*co));
+            }
+        }
+        let layers = (host.iter())
+            .map(|(label, data)| gpu.upload_weights(label, data))
+            .collect::<Result<Vec<_>>>()?;
+
         let tb_width = cond_b.len();
         // In the layout the adapter's GEMM family reads (gemm::pack_weights).
         let cond_w = gemm::pack_weights(gpu.gemm.family(), &cond_w, tb_width, kp / 4);
@@ -860,6 +967,9 @@ impl Unet1d {
             tb_width,
             outputs,
             weight_bytes,
+            cols_per_row,
+            conv_out_per_row,
+            gemm_rows: env_usize("SCOREFLOW_CONV_GEMM_ROWS", CONV_GEMM_ROWS),
         })
     }
 
@@ -946,15 +1056,24 @@ impl Unet1d {
         }
     }
 
-    /// Buffers one plan of `rows` network rows needs besides the arena:
-    /// (conditioning rows E, block conditioning columns TB).
-    pub fn plan_buffers(&self, gpu: &Gpu, rows: usize) -> (wgpu::Buffer, wgpu::Buffer) {
-        let e = gpu.storage("Mish(e)", (rows * pad4(self.spec.cond_in) * 4) as u64);
-        let tb = gpu.storage(
-            "block conditioning",
-            (rows * pad4(self.tb_width) * 4) as u64,
-        );
-        (e, tb)
+    /// Buffers one plan of `rows` network rows needs besides the arena.
+    pub fn plan_buffers(&self, gpu: &Gpu, rows: usize) -> TrunkScratch {
+        let floats = |per_row: usize| (rows * per_row * 4) as u64;
+        TrunkScratch {
+            e: gpu.storage("Mish(e)", floats(pad4(self.spec.cond_in))),
+            tb: gpu.storage("block conditioning", floats(pad4(self.tb_width))),
+            cols: gpu.storage("im2col rows", floats(self.cols_per_row)),
+            conv_out: gpu.storage("GEMM conv output", floats(self.conv_out_per_row)),
+        }
+    }
+
+    /// Floats per network row of the largest buffer [`Unet1d::plan_buffers`]
+    /// makes (for the one-binding limits).
+    pub fn scratch_floats_per_row(&self) -> usize {
+        (self.cols_per_row)
+            .max(self.conv_out_per_row)
+            .max(pad4(self.spec.cond_in))
+            .max(pad4(self.tb_width))
     }
 
     /// Bind groups of one plan, pushed onto `out`; returns the first index.
@@ -973,23 +1092,70 @@ impl Unet1d {
         }
         out.push(gpu.bind(Kernel::Linear, params, &[e, &self.cond_w, &self.cond_b, tb]));
         for op in &self.ops {
-            out.push(match op {
-                Op::Conv { weights, .. } => {
-                    gpu.bind(Kernel::Conv1d, params, &[&self.layers[*weights], arena])
+            match op {
+                Op::Conv {
+                    weights,
+                    direct,
+                    gemm,
+                    ..
+                } => {
+                    // Both paths' bind groups where both exist: each
+                    // evaluation picks by its rows (Unet1d::conv_gemm).
+                    if *direct {
+                        let w = &self.layers[*weights];
+                        out.push(gpu.bind(Kernel::Conv1d, params, &[w, arena]));
+                    }
+                    if let Some((w, bias)) = gemm {
+                        let (w, bias) = (&self.layers[*w], &self.layers[*bias]);
+                        out.push(gpu.bind(Kernel::Im2col, params, &[arena, b.cols]));
+                        out.push(gpu.bind(Kernel::Linear, params, &[b.cols, w, bias, b.conv_out]));
+                        out.push(gpu.bind(Kernel::Permute, params, &[b.conv_out, arena]));
+                    }
                 }
-                Op::Norm { weights, .. } => gpu.bind(
+                Op::Norm { weights, .. } => out.push(gpu.bind(
                     Kernel::GroupNorm,
                     params,
                     &[&self.layers[*weights], tb, arena],
-                ),
-            });
+                )),
+            }
         }
         first
     }
 
     /// Dispatches (and bind groups) per network evaluation.
-    pub fn dispatches_per_eval(&self) -> usize {
-        usize::from(self.spec.gather.is_some()) + 1 + self.ops.len()
+    pub fn dispatches_per_eval(&self, rows: usize) -> usize {
+        let per_op = |op: &Op| 1 + 2 * usize::from(self.conv_gemm(op, rows));
+        usize::from(self.spec.gather.is_some()) + 1 + self.ops.iter().map(per_op).sum::<usize>()
+    }
+
+    /// Bind groups per evaluation (a conv with both paths has both's).
+    pub fn bind_groups(&self) -> usize {
+        let per_op = |op: &Op| match op {
+            Op::Conv { direct, gemm, .. } => usize::from(*direct) + 3 * usize::from(gemm.is_some()),
+            Op::Norm { .. } => 1,
+        };
+        usize::from(self.spec.gather.is_some()) + 1 + self.ops.iter().map(per_op).sum::<usize>()
+    }
+
+    /// Whether conv `op` runs as im2col + GEMM in an evaluation of `rows` rows.
+    fn conv_gemm(&self, op: &Op, rows: usize) -> bool {
+        match op {
+            Op::Conv {
+                direct,
+                gemm: Some(_),
+                lout,
+                k,
+                stride,
+                ..
+            } => {
+                // Where the adapter has the 8-lane direct kernel, a conv it
+                // cannot take (k > 5, stride 2) would run the generic one,
+                // slower than the GEMM at any batch (measured on lavapipe).
+                let generic = self.conv_sg8 && (*stride != 1 || *k > CONV1D_SG8_TAPS);
+                !direct || generic || rows * lout >= self.gemm_rows
+            }
+            _ => false,
+        }
     }
 
     /// The dispatches of one evaluation of `rows` rows (the first
@@ -1040,10 +1206,53 @@ impl Unet1d {
         lin.variant = gemm::pipeline_key(&params);
         out.push(lin);
         let tb_ld = pad4(self.tb_width) as u32;
-        let first_op = bg + 1;
-        for (i, op) in self.ops.iter().enumerate() {
-            let bg = first_op + i;
+        let mut bg = bg + 1;
+        for op in &self.ops {
             match op {
+                Op::Conv {
+                    ci,
+                    co,
+                    lin,
+                    lout,
+                    k,
+                    stride,
+                    pad,
+                    direct,
+                    input: src,
+                    output,
+                    ..
+                } if self.conv_gemm(op, rows) => {
+                    // After the direct path's bind group, where it has one.
+                    let bg = bg + usize::from(*direct);
+                    let x = self.view(src, rows, Some(input));
+                    let y = self.view(output, rows, Some(input));
+                    let (m, kk, ld) = (rows * lout, ci * k, pad4(ci * k));
+                    let geometry = [rows, *ci, *lin, *lout, *k, *stride, *pad];
+                    let mut im2col = geometry.map(|v| v as u32).to_vec();
+                    im2col.extend([x.off, x.bs, x.modulo, (ld / 4) as u32]);
+                    out.push(Dispatch::new(
+                        Kernel::Im2col,
+                        bg,
+                        &im2col,
+                        (m * ld / 4) as u64,
+                    ));
+                    let plan = gemm::plan(gemm_caps, m, *co, kk);
+                    let params = plan.params(m, *co, kk, ld / 4, pad4(*co), 0);
+                    let mut lin =
+                        Dispatch::new(Kernel::Linear, bg + 1, &params, plan.invocations(m, *co));
+                    lin.variant = gemm::pipeline_key(&params);
+                    out.push(lin);
+                    // [rows, lout, co] (ld pad4(co)) -> the channels-first output.
+                    let ldy = pad4(*co);
+                    out.push(permute(
+                        bg + 2,
+                        rows,
+                        *lout,
+                        *co,
+                        [0, lout * ldy, ldy],
+                        [y.off as usize, y.bs as usize, *lout],
+                    ));
+                }
                 Op::Conv {
                     ci,
                     co,
@@ -1155,6 +1364,12 @@ impl Unet1d {
                     out.push(norm);
                 }
             }
+            bg += match op {
+                Op::Conv { direct, gemm, .. } => {
+                    usize::from(*direct) + 3 * usize::from(gemm.is_some())
+                }
+                Op::Norm { .. } => 1,
+            };
         }
     }
 }
