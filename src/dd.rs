@@ -698,7 +698,10 @@ impl DecisionDiffuser {
         if let Some(r) = returns.iter().find(|r| r.abs() > MAX_RETURN) {
             return Err(Error::input(
                 "returns",
-                format!("has {r}: expected a normalised return within +-{MAX_RETURN:e}"),
+                format!(
+                    "has {}: expected a normalised return within +-{MAX_RETURN:e}",
+                    crate::error::show(*r)
+                ),
             ));
         }
         Ok(())
@@ -762,7 +765,10 @@ impl DecisionDiffuser {
             };
             return Err(Error::option(
                 "guidance",
-                format!("{w}{default}: expected a finite number within +-{MAX_GUIDANCE}"),
+                format!(
+                    "{}{default}: expected a finite number within +-{MAX_GUIDANCE}",
+                    crate::error::show(w)
+                ),
             ));
         }
         // w = 1 is the conditional pass alone, w = 0 the unconditional one

@@ -783,7 +783,8 @@ pub fn resolve_settings(d: &crate::weights::DiffusionDefaults, s: &Settings) -> 
         return Err(Error::option(
             "sigma_max",
             format!(
-                "{sigma_max}{}: expected at most {MAX_SIGMA:e}",
+                "{}{}: expected at most {MAX_SIGMA:e}",
+                crate::error::show(sigma_max),
                 from(s.sigma_max.is_some())
             ),
         ));
@@ -794,7 +795,8 @@ pub fn resolve_settings(d: &crate::weights::DiffusionDefaults, s: &Settings) -> 
         return Err(Error::option(
             "guidance",
             format!(
-                "{guidance}{}: expected a finite number within +-{MAX_GUIDANCE}",
+                "{}{}: expected a finite number within +-{MAX_GUIDANCE}",
+                crate::error::show(guidance),
                 from(s.guidance.is_some())
             ),
         ));

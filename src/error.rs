@@ -103,6 +103,16 @@ pub fn finite_output(what: &str, v: &[f32]) -> Result<()> {
 /// the networks' norms, and the output stops depending on the input.
 pub const MAX_INPUT: f32 = 1e8;
 
+/// A user's number as a message shows it: plain where that is short, else
+/// in exponent form (1e30, not thirty-one digits).
+pub fn show(v: f32) -> String {
+    if v == 0.0 || !v.is_finite() || (1e-4..1e6).contains(&v.abs()) {
+        format!("{v}")
+    } else {
+        format!("{v:e}")
+    }
+}
+
 /// `Ok` when every value of input `name` is finite and within
 /// [`MAX_INPUT`], else an error naming the first that is not.
 pub fn finite(name: &str, v: &[f32]) -> Result<()> {
@@ -113,8 +123,22 @@ pub fn finite(name: &str, v: &[f32]) -> Result<()> {
             format!(
                 "value at flat index {i} is {}: expected finite numbers within +-{MAX_INPUT:e} \
                  (model-space values; far larger ones overflow float32 inside the network)",
-                v[i]
+                show(v[i])
             ),
         )),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn large_and_tiny_numbers_show_in_exponent_form() {
+        use super::show;
+        assert_eq!(show(1e30), "1e30");
+        assert_eq!(show(-2.5e7), "-2.5e7");
+        assert_eq!(show(1e-7), "1e-7");
+        assert_eq!(show(1.25), "1.25");
+        assert_eq!(show(0.0), "0");
+        assert_eq!(show(f32::NAN), "NaN");
     }
 }

@@ -1465,7 +1465,8 @@ impl CleanDiffuser {
             return Err(Error::option(
                 "w_cfg",
                 format!(
-                    "{w}{}: expected a finite number within +-{MAX_GUIDANCE}",
+                    "{}{}: expected a finite number within +-{MAX_GUIDANCE}",
+                    crate::error::show(w),
                     if r.w_cfg.is_none() {
                         " (the model file's default)"
                     } else {
