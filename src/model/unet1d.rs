@@ -530,6 +530,17 @@ enum Op {
     },
 }
 
+impl Op {
+    /// Bind groups of the op: a conv has its direct and its GEMM path's
+    /// (im2col, GEMM, permute) where it has them.
+    fn bind_groups(&self) -> usize {
+        match self {
+            Op::Conv { direct, gemm, .. } => usize::from(*direct) + 3 * usize::from(gemm.is_some()),
+            Op::Norm { .. } => 1,
+        }
+    }
+}
+
 /// The per-plan buffers the trunk's bind groups name.
 pub struct TrunkBuffers<'a> {
     /// The activation arena.
@@ -894,8 +905,8 @@ impl Unet1d {
             per_row += c * len;
         }
 
-        // The wide convolutions become im2col rows + a GEMM: W [co, ci k]
-        // with K padded to 4, in the GEMM family's layout, and the bias apart.
+        // The GEMM path's weights: W [co, ci k] with K padded to 4, in the
+        // GEMM family's layout, and the bias apart.
         let (mut cols_per_row, mut conv_out_per_row) = (0, 0);
         let wide = env_usize("SCOREFLOW_CONV_GEMM_WIDE", CONV_GEMM_WIDE);
         for op in &mut ops {
@@ -1122,7 +1133,7 @@ impl Unet1d {
         first
     }
 
-    /// Dispatches (and bind groups) per network evaluation.
+    /// Dispatches per network evaluation of `rows` rows.
     pub fn dispatches_per_eval(&self, rows: usize) -> usize {
         let per_op = |op: &Op| 1 + 2 * usize::from(self.conv_gemm(op, rows));
         usize::from(self.spec.gather.is_some()) + 1 + self.ops.iter().map(per_op).sum::<usize>()
@@ -1130,11 +1141,8 @@ impl Unet1d {
 
     /// Bind groups per evaluation (a conv with both paths has both's).
     pub fn bind_groups(&self) -> usize {
-        let per_op = |op: &Op| match op {
-            Op::Conv { direct, gemm, .. } => usize::from(*direct) + 3 * usize::from(gemm.is_some()),
-            Op::Norm { .. } => 1,
-        };
-        usize::from(self.spec.gather.is_some()) + 1 + self.ops.iter().map(per_op).sum::<usize>()
+        let ops = self.ops.iter().map(Op::bind_groups).sum::<usize>();
+        usize::from(self.spec.gather.is_some()) + 1 + ops
     }
 
     /// Whether conv `op` runs as im2col + GEMM in an evaluation of `rows` rows.
@@ -1364,12 +1372,7 @@ impl Unet1d {
                     out.push(norm);
                 }
             }
-            bg += match op {
-                Op::Conv { direct, gemm, .. } => {
-                    usize::from(*direct) + 3 * usize::from(gemm.is_some())
-                }
-                Op::Norm { .. } => 1,
-            };
+            bg += op.bind_groups();
         }
     }
 }
