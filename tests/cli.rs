@@ -267,6 +267,13 @@ fn cli_checks_shapes_options_and_outputs() {
         stderr.contains("--s-churn is not used by sampler ddim"),
         "{stderr}"
     );
+    // Upstream BESO's `dpmpp_2m_sde` key is another sampler: said so.
+    let o = sample(&good, &["--sampler", "dpmpp_2m_sde"])
+        .output()
+        .unwrap();
+    assert!(o.status.success());
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(stderr.contains("`--sampler dpmpp_sde`"), "{stderr}");
     // The output may not overwrite an input; the input stays as it was.
     let before = std::fs::read(&good).unwrap();
     assert!(run_err(&mut sample_cmd(&tiny, &good, &good, &[])).contains("refusing to overwrite"));
