@@ -371,3 +371,22 @@ fn split_submits_give_the_same_result_and_cancel_ends_a_call() {
     let after = model.sample(&case.request()).unwrap();
     assert_eq!((after.stats.submits, bits(&after.x0)), (1, bits(&whole.x0)));
 }
+
+#[test]
+fn memory_report_follows_the_default_guidance() {
+    // One pass where the model's default guidance is 1 (or 0), both CFG
+    // halves where it guides: the report said two passes for every model.
+    let report = |guidance: f32| {
+        let mut f = fixture_model("tiny");
+        f.meta.diffusion.guidance = guidance;
+        let model = scoreflow::Model::from_file(gpu(), &f).unwrap();
+        model.memory_report(64).unwrap()
+    };
+    let (one, two) = (report(1.0), report(1.5));
+    assert_eq!(one["passes"], 1);
+    assert_eq!(one["guidance"], 1.0);
+    assert_eq!(two["passes"], 2);
+    let act = |r: &serde_json::Value| r["activation_bytes"].as_u64().unwrap();
+    assert!(act(&one) < act(&two), "{one} {two}");
+    assert_eq!(report(0.0)["passes"], 1);
+}
