@@ -183,30 +183,7 @@ fn convolutions_take_the_gemm_by_width_and_rows() {
     let c = gemm_cfg();
     let (file, _) = model(&c, 6);
     let m = CleanDiffuser::from_file(gpu(), &file).unwrap();
-    let per_eval = |n: usize| {
-        let cond = vec![0.1f32; n * c.cond_dim()];
-        let out = m
-            .sample(&CdRequest {
-                condition: &cond,
-                n,
-                seed: 1,
-                ..Default::default()
-            })
-            .unwrap();
-        out.stats.network_dispatches / out.stats.evals
-    };
-    // A conv on the GEMM is 3 dispatches (im2col, GEMM, permute), a direct
-    // one 1: more rows move more convs onto the GEMM. The portable GEMM
-    // family (GL) sums in another order, so there narrow convs stay direct.
-    let (one, nine, many) = (per_eval(1), per_eval(9), per_eval(16));
-    if gpu().gemm.family() == scoreflow::gpu::gemm::LinearFamily::Portable {
-        assert!(one == nine && nine == many, "{one} {nine} {many}");
-    } else {
-        assert!(one < nine && nine < many, "{one} {nine} {many}");
-    }
-    // Both paths sum in one order: row 0 is bitwise the same at batch 1
-    // (direct) and 16 (GEMM).
-    let x0 = |n: usize| {
+    let sample = |n: usize| {
         let cond: Vec<f32> = (0..n * c.cond_dim())
             .map(|i| (i as f32 * 0.3).sin())
             .collect();
@@ -217,10 +194,21 @@ fn convolutions_take_the_gemm_by_width_and_rows() {
             ..Default::default()
         })
         .unwrap()
-        .x0
     };
-    let (a, b) = (x0(1), x0(16));
-    assert_eq!(a, b[..c.per()]);
+    let (one, nine, many) = (sample(1), sample(9), sample(16));
+    let per_eval = |o: &scoreflow::cd::CdOutput| o.stats.network_dispatches / o.stats.evals;
+    let (d1, d9, d16) = (per_eval(&one), per_eval(&nine), per_eval(&many));
+    // A conv on the GEMM is 3 dispatches (im2col, GEMM, permute), a direct
+    // one 1: more rows move more convs onto the GEMM. The portable GEMM
+    // family (GL) sums in another order, so there narrow convs stay direct.
+    if gpu().gemm.family() == scoreflow::gpu::gemm::LinearFamily::Portable {
+        assert!(d1 == d9 && d9 == d16, "{d1} {d9} {d16}");
+    } else {
+        assert!(d1 < d9 && d9 < d16, "{d1} {d9} {d16}");
+    }
+    // Both paths sum in one order: row 0 is bitwise the same at batch 1
+    // (direct) and 16 (GEMM).
+    assert_eq!(one.x0, many.x0[..c.per()]);
 }
 
 #[test]

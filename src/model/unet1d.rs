@@ -1225,95 +1225,87 @@ impl Unet1d {
                     k,
                     stride,
                     pad,
+                    transposed,
                     direct,
                     input: src,
                     output,
                     ..
-                } if self.conv_gemm(op, rows) => {
-                    // After the direct path's bind group, where it has one.
-                    let bg = bg + usize::from(*direct);
-                    let x = self.view(src, rows, Some(input));
-                    let y = self.view(output, rows, Some(input));
-                    let (m, kk, ld) = (rows * lout, ci * k, pad4(ci * k));
-                    let geometry = [rows, *ci, *lin, *lout, *k, *stride, *pad];
-                    let mut im2col = geometry.map(|v| v as u32).to_vec();
-                    im2col.extend([x.off, x.bs, x.modulo, (ld / 4) as u32]);
-                    out.push(Dispatch::new(
-                        Kernel::Im2col,
-                        bg,
-                        &im2col,
-                        (m * ld / 4) as u64,
-                    ));
-                    let plan = gemm::plan(gemm_caps, m, *co, kk);
-                    let params = plan.params(m, *co, kk, ld / 4, pad4(*co), 0);
-                    let mut lin =
-                        Dispatch::new(Kernel::Linear, bg + 1, &params, plan.invocations(m, *co));
-                    lin.variant = gemm::pipeline_key(&params);
-                    out.push(lin);
-                    // [rows, lout, co] (ld pad4(co)) -> the channels-first output.
-                    let ldy = pad4(*co);
-                    out.push(permute(
-                        bg + 2,
-                        rows,
-                        *lout,
-                        *co,
-                        [0, lout * ldy, ldy],
-                        [y.off as usize, y.bs as usize, *lout],
-                    ));
-                }
-                Op::Conv {
-                    ci,
-                    co,
-                    lin,
-                    lout,
-                    k,
-                    stride,
-                    pad,
-                    transposed,
-                    input: src,
-                    output,
-                    ..
                 } => {
-                    debug_assert!(*transposed || 3 * stride + k <= 12);
                     let x = self.view(src, rows, Some(input));
                     let y = self.view(output, rows, Some(input));
-                    let mut conv = Dispatch::new(
-                        Kernel::Conv1d,
-                        bg,
-                        &[
-                            rows as u32,
-                            *ci as u32,
-                            *co as u32,
-                            *lin as u32,
-                            *lout as u32,
-                            *k as u32,
-                            *stride as u32,
-                            *pad as u32,
-                            *transposed as u32,
-                            x.off,
-                            x.bs,
-                            x.modulo,
-                            y.off,
-                            y.bs,
-                            (co * ci * k) as u32,
-                        ],
-                        // 4 output positions per invocation.
-                        (rows * co * lout.div_ceil(4)) as u64,
-                    );
-                    let plain = *stride == 1 && !*transposed && *k <= CONV1D_SG8_TAPS;
-                    let upsample = *transposed && (*k, *stride, *pad) == (4, 2, 1);
-                    if self.conv_sg8 && (plain || upsample) {
-                        // 8 channels x 8 positions (inputs when upsampling)
-                        // per 8-lane subgroup.
-                        // Rows of 16 or more: 16 positions per unit.
-                        let wide = plain && *lout >= 16;
-                        let width = if wide { 16 } else { 8 };
-                        let blocks = if upsample { lin } else { lout }.div_ceil(width);
-                        conv.variant = CONV1D_SG8;
-                        conv.params[15] = wide as u32;
-                        conv.invocations = (rows * co.div_ceil(8) * blocks * 8) as u64;
+                    if self.conv_gemm(op, rows) {
+                        // After the direct path's bind group, where it has one.
+                        let gbg = bg + usize::from(*direct);
+                        let (m, kk, ld) = (rows * lout, ci * k, pad4(ci * k));
+                        let geometry = [rows, *ci, *lin, *lout, *k, *stride, *pad];
+                        let mut im2col = geometry.map(|v| v as u32).to_vec();
+                        im2col.extend([x.off, x.bs, x.modulo, (ld / 4) as u32]);
+                        out.push(Dispatch::new(
+                            Kernel::Im2col,
+                            gbg,
+                            &im2col,
+                            (m * ld / 4) as u64,
+                        ));
+                        let plan = gemm::plan(gemm_caps, m, *co, kk);
+                        let params = plan.params(m, *co, kk, ld / 4, pad4(*co), 0);
+                        let mut lin = Dispatch::new(
+                            Kernel::Linear,
+                            gbg + 1,
+                            &params,
+                            plan.invocations(m, *co),
+                        );
+                        lin.variant = gemm::pipeline_key(&params);
+                        out.push(lin);
+                        // [rows, lout, co] (ld pad4(co)) -> the channels-first output.
+                        let ldy = pad4(*co);
+                        out.push(permute(
+                            gbg + 2,
+                            rows,
+                            *lout,
+                            *co,
+                            [0, lout * ldy, ldy],
+                            [y.off as usize, y.bs as usize, *lout],
+                        ));
+                    } else {
+                        debug_assert!(*transposed || 3 * stride + k <= 12);
+                        let mut conv = Dispatch::new(
+                            Kernel::Conv1d,
+                            bg,
+                            &[
+                                rows as u32,
+                                *ci as u32,
+                                *co as u32,
+                                *lin as u32,
+                                *lout as u32,
+                                *k as u32,
+                                *stride as u32,
+                                *pad as u32,
+                                *transposed as u32,
+                                x.off,
+                                x.bs,
+                                x.modulo,
+                                y.off,
+                                y.bs,
+                                (co * ci * k) as u32,
+                            ],
+                            // 4 output positions per invocation.
+                            (rows * co * lout.div_ceil(4)) as u64,
+                        );
+                        let plain = *stride == 1 && !*transposed && *k <= CONV1D_SG8_TAPS;
+                        let upsample = *transposed && (*k, *stride, *pad) == (4, 2, 1);
+                        if self.conv_sg8 && (plain || upsample) {
+                            // 8 channels x 8 positions (inputs when upsampling)
+                            // per 8-lane subgroup.
+                            // Rows of 16 or more: 16 positions per unit.
+                            let wide = plain && *lout >= 16;
+                            let width = if wide { 16 } else { 8 };
+                            let blocks = if upsample { lin } else { lout }.div_ceil(width);
+                            conv.variant = CONV1D_SG8;
+                            conv.params[15] = wide as u32;
+                            conv.invocations = (rows * co.div_ceil(8) * blocks * 8) as u64;
+                        }
+                        out.push(conv);
                     }
-                    out.push(conv);
                 }
                 Op::Norm {
                     c,
