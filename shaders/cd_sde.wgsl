@@ -63,7 +63,21 @@ const NONE: u32 = 0xffffffffu;
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let e = gid.x + gid.y * nwg.x * 64u;
-    if (e >= p.n) {
+    // gid.z is 0 (grids are 2D). Mixing it into every value a branch or a
+    // loop tests hides them from lavapipe's uniform inlining (Mesa 22.3),
+    // which would otherwise compile a copy specialised to them again at
+    // every bind of this pipeline.
+    let z = gid.z;
+    let mode = p.mode + z;
+    let flags = p.flags | z;
+    let passes = p.passes + z;
+    let has_ref = (p.ref_off | z) != NONE;
+    let has_z = (p.z_off | z) != NONE;
+    let has_prior = (p.prior_off | z) != NONE;
+    let bounded = (p.lo_off | z) != NONE;
+    let has_inv = (p.inv_off | z) != NONE;
+    let has_prev = ((bitcast<u32>(p.c_prev) & 0x7fffffffu) | z) != 0u;
+    if (e >= p.n + z) {
         return;
     }
     let row = e / p.per;
@@ -76,46 +90,45 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     var x = state[p.x_off + e];
     // fix_mask of element j (0 without one).
     var m = 0.0;
-    if (p.prior_off != NONE) {
+    if (has_prior) {
         m = state[p.prior_off + p.n + j];
     }
-    if (p.mode == 2u) {
+    if (mode == 2u) {
         let fc = pred[(row * net_rows + tok) * p.ldo + col];
         var d = p.a * x + p.s * fc;
-        if (p.passes == 2u) {
+        if (passes == 2u) {
             let du = p.a * x + p.s * pred[((p.rows + row) * net_rows + tok) * p.ldo + col];
             d = p.w * d + (1.0 - p.w) * du;
         }
         let dot = (p.c_x * x - p.c_eps * d) * (1.0 - m);
-        if ((p.flags & 32u) != 0u) {
+        if ((flags & 32u) != 0u) {
             x = state[p.ref_off + e] - (state[p.prev_off + e] + dot) / 2.0 * p.c_x0;
         } else {
-            if ((p.flags & 16u) != 0u) {
+            if ((flags & 16u) != 0u) {
                 state[p.ref_off + e] = x;
                 state[p.prev_off + e] = dot;
             }
             x = x - dot * p.c_x0;
         }
-    } else if (p.mode == 0u) {
+    } else if (mode == 0u) {
         var v = p.c_z * state[p.z_off + e];
-        if (p.ref_off != NONE) {
+        if (has_ref) {
             v = p.c_x * state[p.ref_off + e] + v;
         }
         x = v;
     } else {
         var out = pred[(row * net_rows + tok) * p.ldo + col];
-        if (p.passes == 2u) {
+        if (passes == 2u) {
             let un = pred[((p.rows + row) * net_rows + tok) * p.ldo + col];
             out = p.w * out + (1.0 - p.w) * un;
         }
         var eps: f32;
         var x0: f32;
-        let bounded = p.lo_off != NONE;
-        if ((p.flags & 8u) != 0u) {
+        if ((flags & 8u) != 0u) {
             // Rectified flow: only the final clamp uses the bounds.
             eps = out;
             x0 = x;
-        } else if ((p.flags & 1u) != 0u) {
+        } else if ((flags & 1u) != 0u) {
             eps = out;
             if (bounded) {
                 let lo = state[p.lo_off + j];
@@ -131,15 +144,15 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
             eps = (x - p.a * x0) / p.s;
         }
         var v: f32;
-        if ((p.flags & 64u) != 0u) {
+        if ((flags & 64u) != 0u) {
             // Legacy DDPM, in upstream's order: c_x (x - c_eps eps), or
             // c_x (c_x0 x + c_prev x0).
-            if ((p.flags & 1u) != 0u) {
+            if ((flags & 1u) != 0u) {
                 v = p.c_x * (x - p.c_eps * eps);
             } else {
                 v = p.c_x * (p.c_x0 * x + p.c_prev * x0);
             }
-        } else if ((p.flags & 128u) != 0u) {
+        } else if ((flags & 128u) != 0u) {
             // ddpm: (a_p/a_i) d + dir eps; ddim: a_p (d / a_i) + s_p eps;
             // d = x - s_i eps, as upstream (one of c_x, c_x0 is 0).
             let d = x - p.s * eps;
@@ -148,32 +161,32 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
         } else {
             v = p.c_x * x + p.c_eps * eps;
             v = v + p.c_x0 * x0;
-            if (p.c_prev != 0.0) {
+            if (has_prev) {
                 v = v + p.c_prev * state[p.prev_off + e];
             }
         }
-        if (p.z_off != NONE) {
+        if (has_z) {
             v = v + p.c_z * state[p.z_off + e];
         }
-        if ((p.flags & 4u) != 0u) {
+        if ((flags & 4u) != 0u) {
             state[p.prev_off + e] = x0;
         }
         x = v;
     }
-    if (p.prior_off != NONE) {
+    if (has_prior) {
         x = x * (1.0 - m) + state[p.prior_off + e] * m;
     }
-    if ((p.flags & 2u) != 0u && p.lo_off != NONE) {
+    if ((flags & 2u) != 0u && bounded) {
         x = min(max(x, state[p.lo_off + j]), state[p.lo_off + p.per + j]);
     }
     state[p.x_off + e] = x;
-    if (p.inv_off != NONE && tok == 1u) {
+    if (has_inv && tok == 1u) {
         state[p.inv_off + row * p.inv_ld + seg + col] = x;
     }
-    for (var h = 0u; h < p.passes; h++) {
+    for (var h = 0u; h < passes; h++) {
         let r = h * p.rows + row;
         xin[(r * net_rows + tok) * p.ldx + col] = p.in_scale * x;
-        for (var c = j; c < p.emb; c += p.per) {
+        for (var c = j; c < p.emb + z; c += p.per + z) {
             xin[r * p.ldx + p.per + c] = temb[p.t_row * p.emb + c];
         }
     }

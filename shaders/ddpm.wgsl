@@ -34,6 +34,10 @@ struct Params {
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let e = gid.x + gid.y * nwg.x * 64u;
+    // gid.z is 0 (grids are 2D). Adding it hides the mode from lavapipe's
+    // uniform inlining (Mesa 22.3): when the first dispatch's mode drops
+    // most of the code, it compiles a one-mode copy again at every bind.
+    let mode = p.mode + gid.z;
     if (e >= p.n) {
         return;
     }
@@ -41,7 +45,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     let r = e % p.per_row;
     let half_z = 0.5 * act[p.noise_off + e];
     var v: f32;
-    if (p.mode == 0u) {
+    if (mode == 0u) {
         v = half_z;
     } else {
         let x = act[p.x_off + e];

@@ -52,7 +52,11 @@ fn modulate(row: u32) {
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let id = gid.x + gid.y * nwg.x * 64u;
-    if (p.mode == 0u) {
+    // gid.z is 0 (grids are 2D). Adding it hides the mode from lavapipe's
+    // uniform inlining (Mesa 22.3): when the first dispatch's mode drops
+    // most of the code, it compiles a one-mode copy again at every bind.
+    let mode = p.mode + gid.z;
+    if (mode == 0u) {
         if (id < p.rows) {
             modulate(id);
         }
@@ -65,7 +69,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     let c = id % p.d;
     let xv = x[row * p.ld_x + c];
     let at = row * p.ld_y + c;
-    if (p.mode == 1u) {
+    if (mode == 1u) {
         y[at] = y[at] + table[(row / p.tokens) * p.ld_t + p.col_a + c] * xv;
     } else {
         y[at] = xv + table[p.t_off + (row % p.tokens) * p.ld_t + c];

@@ -43,7 +43,11 @@ fn gelu(v: f32) -> f32 {
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let e = gid.x + gid.y * nwg.x * 64u;
-    if (p.mode == 1u) {
+    // gid.z is 0 (grids are 2D). Adding it hides the mode from lavapipe's
+    // uniform inlining (Mesa 22.3): when the first dispatch's mode drops
+    // most of the code, it compiles a one-mode copy again at every bind.
+    let mode = p.mode + gid.z;
+    if (mode == 1u) {
         let groups = p.w;
         if (e >= p.rows * groups) {
             return;
@@ -81,7 +85,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     let r = e / p.ld_out;
     let j = e % p.ld_out;
     var v = 0.0;
-    if (p.mode == 0u) {
+    if (mode == 0u) {
         if (j < p.w) {
             v = a[r * p.lda + j] / p.div;
         } else if (j < p.w + p.act) {

@@ -202,4 +202,7 @@ fn pearce_matches_an_f64_reference_at_unusual_sizes() {
     check(cfg(5, 3, 10, 20, 7, TimeEmbedding::Positional), 4, 1);
     // hidden 40: 8 groups of 5; fourier time; one frame.
     check(cfg(2, 1, 16, 40, 3, TimeEmbedding::Fourier), 4, 2);
+    // Wider layers: 8 groups of 33 and of 32 channels.
+    check(cfg(3, 2, 12, 264, 5, TimeEmbedding::Positional), 3, 3);
+    check(cfg(3, 2, 16, 256, 5, TimeEmbedding::Fourier), 9, 4);
 }
