@@ -11,7 +11,7 @@
 # Needs gdb and the release binary (cargo build --release). It counts calls
 # of llvm::sys::getHostCPUName, which llvmpipe makes for every shader it
 # builds or loads from its disk cache (2-3 per shader). Exit 1 when a later
-# call builds any.
+# call builds any, 2 when gdb counted nothing.
 set -euo pipefail
 model=$1
 shift
@@ -35,13 +35,14 @@ EOF
 count() {
     local iters=$1
     shift
-    gdb -q -batch -x "$cmds" --args "$bin" bench "$model" --min-iters "$iters" --seconds 0 "$@" 2>&1 |
+    { gdb -q -batch -x "$cmds" --args "$bin" bench "$model" --min-iters "$iters" --seconds 0 "$@" 2>&1 || true; } |
         awk '/^\$1 = /{print $3}'
 }
 one=$(count 1 "$@")
 three=$(count 3 "$@")
-if [ -z "$one" ] || [ -z "$three" ]; then
-    echo "gdb did not report a count (is gdb installed, does the bench run?)" >&2
+# Every first call builds or loads its shaders, so 0 means gdb saw nothing.
+if [ -z "$one" ] || [ -z "$three" ] || [ "$one" -eq 0 ]; then
+    echo "gdb counted no shader builds (is gdb installed, can it trace, does the bench run?)" >&2
     exit 2
 fi
 later=$(((three - one) / 2))

@@ -4,8 +4,8 @@
 //! Mesa 22.3 recompiles a shader at every bind when its branches test
 //! parameter values it can inline (docs/performance-log.md, "Shaders
 //! compiled at every call"); these models cover every kernel family that
-//! had such branches. Needs gdb: CI installs it; elsewhere the test says so
-//! and passes without it.
+//! had such branches. Needs gdb: CI installs it; elsewhere, or where gdb
+//! cannot trace (no ptrace), the test says so and passes without counting.
 
 mod common;
 use common::*;
@@ -64,6 +64,14 @@ fn repeated_calls_build_no_shaders() {
     ];
     let script = concat!(env!("CARGO_MANIFEST_DIR"), "/scripts/count_compiles.sh");
     for (path, batch, extra) in cases {
+        // The bench runs (so a count of 0 below can only mean gdb saw nothing).
+        run_ok(
+            scoreflow()
+                .arg("bench")
+                .arg(&path)
+                .args(["--batch", batch, "--min-iters", "1", "--seconds", "0"])
+                .args(&extra),
+        );
         let out = Command::new("bash")
             .arg(script)
             .arg(&path)
@@ -75,6 +83,11 @@ fn repeated_calls_build_no_shaders() {
         let text = String::from_utf8_lossy(&out.stdout).into_owned()
             + &String::from_utf8_lossy(&out.stderr);
         println!("{}", text.trim());
+        if out.status.code() == Some(2) {
+            // gdb is there but could not count (no ptrace in this sandbox).
+            eprintln!("skipped: gdb could not trace the bench: {text}");
+            return;
+        }
         assert!(
             out.status.success(),
             "{} --batch {batch} {extra:?}: {text}",
