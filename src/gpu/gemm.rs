@@ -297,24 +297,10 @@ fn host_threads() -> u32 {
 }
 
 impl GemmCaps {
-    /// For the engine's device (the same answer as [`GemmCaps::from_adapter`]
-    /// gave when the device was created).
+    /// For the engine's device (what [`GemmCaps::from_adapter`] gave when
+    /// the device was created, GPU paths included).
     pub fn of(gpu: &Gpu) -> Self {
-        // The engine keeps the adapter type as its Debug name.
-        let device_type = match gpu.adapter.device_type.as_str() {
-            "DiscreteGpu" => wgpu::DeviceType::DiscreteGpu,
-            "IntegratedGpu" => wgpu::DeviceType::IntegratedGpu,
-            "VirtualGpu" => wgpu::DeviceType::VirtualGpu,
-            "Cpu" => wgpu::DeviceType::Cpu,
-            _ if gpu.is_cpu => wgpu::DeviceType::Cpu,
-            _ => wgpu::DeviceType::Other,
-        };
-        GemmCaps {
-            device_type,
-            subgroups: gpu.subgroups,
-            max_workgroup_bytes: gpu.limits.max_compute_workgroup_storage_size,
-            threads: host_threads(),
-        }
+        gpu.gemm.clone()
     }
 
     /// For a device created from an adapter with `info` and `limits`, with

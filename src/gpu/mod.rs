@@ -20,6 +20,8 @@ pub struct AdapterSummary {
     pub backend: String,
     pub device_type: String,
     pub driver: String,
+    /// The kernels a discrete GPU gets, on this adapter ([`Gpu::gpu_paths`]).
+    pub gpu_paths: bool,
 }
 
 impl std::fmt::Display for AdapterSummary {
@@ -36,7 +38,11 @@ impl std::fmt::Display for AdapterSummary {
             } else {
                 format!(", {}", self.driver)
             }
-        )
+        )?;
+        if self.gpu_paths {
+            write!(f, " [GPU kernel paths]")?;
+        }
+        Ok(())
     }
 }
 
@@ -62,6 +68,7 @@ fn summary(index: usize, a: &wgpu::Adapter) -> AdapterSummary {
         driver: format!("{} {}", info.driver, info.driver_info)
             .trim()
             .to_string(),
+        gpu_paths: false,
     }
 }
 
@@ -311,18 +318,34 @@ impl Gpu {
 
     /// `max_binding` lowers the largest storage binding the engine uses
     /// below the device's (to exercise chunking and size errors).
+    /// `SCOREFLOW_NO_SUBGROUPS=1` is [`Gpu::portable`], `SCOREFLOW_GPU_PATHS=1`
+    /// [`Gpu::gpu_paths`].
     pub fn with_options(wanted: Option<&str>, max_binding: Option<u64>) -> Result<Arc<Gpu>> {
         let subgroups = std::env::var_os("SCOREFLOW_NO_SUBGROUPS").is_none();
-        Self::build(wanted, max_binding, subgroups)
+        let gpu_paths = std::env::var_os("SCOREFLOW_GPU_PATHS").is_some();
+        Self::build(wanted, max_binding, subgroups, gpu_paths)
     }
 
     /// The adapter with subgroup operations off: the portable kernels only
     /// (what adapters without subgroups run; tests compare the two paths).
     pub fn portable(wanted: Option<&str>) -> Result<Arc<Gpu>> {
-        Self::build(wanted, None, false)
+        Self::build(wanted, None, false, false)
     }
 
-    fn build(wanted: Option<&str>, max_binding: Option<u64>, subgroups: bool) -> Result<Arc<Gpu>> {
+    /// The adapter running the kernels a discrete GPU with 32-lane
+    /// subgroups gets: the workgroup-memory GEMM tiles, no 8-lane variants.
+    /// On a CPU adapter this runs the GPU code paths end to end (tests,
+    /// before a GPU is at hand); they are slower there than its own.
+    pub fn gpu_paths(wanted: Option<&str>) -> Result<Arc<Gpu>> {
+        Self::build(wanted, None, true, true)
+    }
+
+    fn build(
+        wanted: Option<&str>,
+        max_binding: Option<u64>,
+        subgroups: bool,
+        gpu_paths: bool,
+    ) -> Result<Arc<Gpu>> {
         let adapters = enumerate();
         if adapters.is_empty() {
             return Err(Error::NoAdapter(
@@ -391,7 +414,10 @@ impl Gpu {
         let pipelines: Vec<_> = (Kernel::ALL.iter())
             .map(|k| (std::sync::OnceLock::new(), k.layout(&device)))
             .collect();
-        let gemm = gemm::GemmCaps::from_adapter(&info, features, &limits);
+        let mut gemm = gemm::GemmCaps::from_adapter(&info, features, &limits);
+        if gpu_paths {
+            gemm.device_type = wgpu::DeviceType::DiscreteGpu;
+        }
         let family = gemm.family();
         let mut shared: Vec<u32> = (family.keys().iter())
             .map(|&key| family.shared_key(key))
@@ -403,9 +429,15 @@ impl Gpu {
         let subgroups = features
             .contains(wgpu::Features::SUBGROUP)
             .then_some((info.subgroup_min_size, info.subgroup_max_size));
+        // GPU paths: the variants 32-lane subgroups qualify for (the
+        // kernels read their real size at run time).
+        let fit_as = subgroups
+            .filter(|_| gpu_paths)
+            .map(|_| (32, 32))
+            .or(subgroups);
         let variants = kernels::VARIANTS
             .iter()
-            .filter(|v| v.fits(subgroups) && std::env::var_os("SCOREFLOW_NO_VARIANTS").is_none())
+            .filter(|v| v.fits(fit_as) && std::env::var_os("SCOREFLOW_NO_VARIANTS").is_none())
             .map(|v| (v, std::sync::OnceLock::new()))
             .collect();
         if let Some(e) = pollster::block_on(scope.pop()) {
@@ -419,7 +451,10 @@ impl Gpu {
             gl_serial,
             device,
             queue,
-            adapter: summary(index, adapter),
+            adapter: AdapterSummary {
+                gpu_paths,
+                ..summary(index, adapter)
+            },
             limits,
             is_cpu: info.device_type == wgpu::DeviceType::Cpu,
             subgroups,
