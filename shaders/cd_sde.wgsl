@@ -76,7 +76,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     let has_prior = (p.prior_off | z) != NONE;
     let bounded = (p.lo_off | z) != NONE;
     let has_inv = (p.inv_off | z) != NONE;
-    let has_prev = ((bitcast<u32>(p.c_prev) & 0x7fffffffu) | z) != 0u;
+    let has_prev = bitcast<f32>(bitcast<u32>(p.c_prev) | z) != 0.0;
     if (e >= p.n + z) {
         return;
     }

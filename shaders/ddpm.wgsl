@@ -34,10 +34,13 @@ struct Params {
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let e = gid.x + gid.y * nwg.x * 64u;
-    // gid.z is 0 (grids are 2D). Adding it hides the mode from lavapipe's
-    // uniform inlining (Mesa 22.3): when the first dispatch's mode drops
-    // most of the code, it compiles a one-mode copy again at every bind.
+    // gid.z is 0 (grids are 2D). Mixing it into every value a branch tests
+    // hides them from lavapipe's uniform inlining (Mesa 22.3): when the
+    // first dispatch's values drop most of the code, it compiles such a copy
+    // again at every bind.
     let mode = p.mode + gid.z;
+    let passes = p.passes + gid.z;
+    let chain_off = p.chain_off | gid.z;
     if (e >= p.n) {
         return;
     }
@@ -51,7 +54,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
         let x = act[p.x_off + e];
         let ec = act[p.eps_off + e];
         var eps = ec;
-        if (p.passes == 2u) {
+        if (passes == 2u) {
             let eu = act[p.eps_off + p.batch * p.per_row + e];
             eps = eu + p.w * (ec - eu);
         }
@@ -67,7 +70,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
         v = act[p.cond_off + b * p.obs + r / p.h];
     }
     act[p.x_off + e] = v;
-    if (p.chain_off != 0xffffffffu) {
+    if (chain_off != 0xffffffffu) {
         act[p.chain_off + e] = v;
     }
 }

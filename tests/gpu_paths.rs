@@ -1,14 +1,16 @@
 //! The kernels a discrete GPU runs ([`scoreflow::Gpu::gpu_paths`]: the
 //! workgroup-memory GEMM tiles, with the U-Net convolution rules they imply,
 //! and only the variants 32-lane subgroups qualify for), end to end on this
-//! adapter against upstream: every BESO case and every CleanDiffuser case
-//! (MLPs, DiT1d, ChiUNet1d, PearceMlp, ... through each process and solver).
+//! adapter against upstream: every BESO case, every CleanDiffuser case
+//! (MLPs, DiT1d, ChiUNet1d, PearceMlp, ... through each process and solver)
+//! and the Decision Diffuser chains.
 //! A CPU adapter picks other kernels, so without this the GPU paths would
 //! first run on a GPU. `SCOREFLOW_GPU_PATHS=1 cargo test --release` runs the
 //! whole suite this way (slowly: the tiles' barriers are dear on llvmpipe).
 
 mod common;
 use common::*;
+use scoreflow::dd::DdRequest;
 use scoreflow::gpu::gemm::LinearFamily;
 use scoreflow::gpu::kernels::{ATTENTION_SG8, CONV1D_SG8, LAYERNORM_SUBGROUP_VEC4};
 use scoreflow::gpu::Kernel;
@@ -30,7 +32,9 @@ fn gpu_kernel_paths_match_upstream() {
 
     let mut models: HashMap<String, scoreflow::Model> = HashMap::new();
     let mut failures = Vec::new();
-    for case in &cases() {
+    let all = cases();
+    assert!(all.len() >= 13, "{} BESO cases", all.len());
+    for case in &all {
         let model = models
             .entry(case.model().to_string())
             .or_insert_with(|| load_model(case.model()));
@@ -48,4 +52,32 @@ fn gpu_kernel_paths_match_upstream() {
     let names = cd::cd_cases("");
     assert!(names.len() >= 40, "{} CleanDiffuser cases", names.len());
     cd::run_cases(&names);
+
+    for name in [
+        "tiny_sample_cfg_w1p2",
+        "odd_sample_cfg_w1p2",
+        "odd_sample_cond_w1",
+    ] {
+        let case = dd::DdCase::load(name);
+        let m = dd::model(case.json["model"].as_str().unwrap());
+        let out = m
+            .sample(&DdRequest {
+                cond_obs: &case.input["cond_obs"].data,
+                returns: &case.input["returns"].data,
+                batch: case.input["cond_obs"].shape[0],
+                guidance: Some(case.json["condition_guidance_w"].as_f64().unwrap() as f32),
+                x_noise: Some(&case.input["x_noise"].data),
+                step_noise: Some(&case.input["step_noise"].data),
+                seed: 0,
+                return_chain: false,
+            })
+            .unwrap();
+        let err = case.check("samples", &out.samples, &mut failures);
+        let act = case.check("action", &out.actions, &mut failures);
+        println!("{name:<22} samples {err:.2e} action {act:.2e}");
+    }
+    assert!(
+        failures.is_empty(),
+        "Decision Diffuser above tolerance: {failures:?}"
+    );
 }

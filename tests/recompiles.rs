@@ -4,8 +4,10 @@
 //! Mesa 22.3 recompiles a shader at every bind when its branches test
 //! parameter values it can inline (docs/performance-log.md, "Shaders
 //! compiled at every call"); these models cover every kernel family that
-//! had such branches. Needs gdb: CI installs it; elsewhere, or where gdb
-//! cannot trace (no ptrace), the test says so and passes without counting.
+//! had such branches. Needs gdb and llvmpipe: `.ci/run` installs gdb and
+//! sets SCOREFLOW_REQUIRE_GDB=1, which makes a count gdb could not take a
+//! failure. Elsewhere (no gdb, no ptrace, a hardware adapter) the test
+//! prints why (shown with --nocapture) and passes without counting.
 
 mod common;
 use common::*;
@@ -13,12 +15,10 @@ use std::process::Command;
 
 #[test]
 fn repeated_calls_build_no_shaders() {
+    let required = std::env::var_os("SCOREFLOW_REQUIRE_GDB").is_some();
     if Command::new("gdb").arg("--version").output().is_err() {
-        assert!(
-            std::env::var_os("CI").is_none(),
-            "gdb is missing (.ci/run installs it)"
-        );
-        eprintln!("skipped: gdb is not installed");
+        assert!(!required, "gdb is missing (.ci/run installs it)");
+        println!("skipped: gdb is not installed");
         return;
     }
     let dir = scratch("recompiles");
@@ -64,14 +64,6 @@ fn repeated_calls_build_no_shaders() {
     ];
     let script = concat!(env!("CARGO_MANIFEST_DIR"), "/scripts/count_compiles.sh");
     for (path, batch, extra) in cases {
-        // The bench runs (so a count of 0 below can only mean gdb saw nothing).
-        run_ok(
-            scoreflow()
-                .arg("bench")
-                .arg(&path)
-                .args(["--batch", batch, "--min-iters", "1", "--seconds", "0"])
-                .args(&extra),
-        );
         let out = Command::new("bash")
             .arg(script)
             .arg(&path)
@@ -83,9 +75,9 @@ fn repeated_calls_build_no_shaders() {
         let text = String::from_utf8_lossy(&out.stdout).into_owned()
             + &String::from_utf8_lossy(&out.stderr);
         println!("{}", text.trim());
-        if out.status.code() == Some(2) {
-            // gdb is there but could not count (no ptrace in this sandbox).
-            eprintln!("skipped: gdb could not trace the bench: {text}");
+        // 2: gdb counted nothing (no ptrace, or the adapter is not llvmpipe).
+        if out.status.code() == Some(2) && !required {
+            println!("skipped: gdb could not count: {text}");
             return;
         }
         assert!(

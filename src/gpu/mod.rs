@@ -332,10 +332,11 @@ impl Gpu {
         Self::build(wanted, None, false, false)
     }
 
-    /// The adapter running the kernels a discrete GPU with 32-lane
-    /// subgroups gets: the workgroup-memory GEMM tiles, no 8-lane variants.
-    /// On a CPU adapter this runs the GPU code paths end to end (tests,
-    /// before a GPU is at hand); they are slower there than its own.
+    /// The adapter running the kernel choices of a discrete GPU with
+    /// 32-lane subgroups: the workgroup-memory GEMM tiles, no 8-lane
+    /// variants. On a CPU adapter this runs the GPU code paths end to end
+    /// (tests, before a GPU is at hand); they are slower there than its
+    /// own. Subgroup kernels still run at the adapter's own width.
     pub fn gpu_paths(wanted: Option<&str>) -> Result<Arc<Gpu>> {
         Self::build(wanted, None, true, true)
     }
@@ -429,15 +430,17 @@ impl Gpu {
         let subgroups = features
             .contains(wgpu::Features::SUBGROUP)
             .then_some((info.subgroup_min_size, info.subgroup_max_size));
-        // GPU paths: the variants 32-lane subgroups qualify for (the
-        // kernels read their real size at run time).
+        // GPU paths: the variants 32-lane subgroups qualify for, of those
+        // the adapter's own sizes allow (the kernels read the real size at
+        // run time).
         let fit_as = subgroups
             .filter(|_| gpu_paths)
             .map(|_| (32, 32))
             .or(subgroups);
         let variants = kernels::VARIANTS
             .iter()
-            .filter(|v| v.fits(fit_as) && std::env::var_os("SCOREFLOW_NO_VARIANTS").is_none())
+            .filter(|v| v.fits(fit_as) && (!gpu_paths || v.fits(subgroups)))
+            .filter(|_| std::env::var_os("SCOREFLOW_NO_VARIANTS").is_none())
             .map(|v| (v, std::sync::OnceLock::new()))
             .collect();
         if let Some(e) = pollster::block_on(scope.pop()) {

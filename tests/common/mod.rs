@@ -2,6 +2,7 @@
 //! Shared test helpers: fixture paths, safetensors I/O, one GPU per process.
 
 pub mod cd;
+pub mod dd;
 pub mod reference;
 
 use scoreflow::weights::{read_safetensors, Tensor};
@@ -69,11 +70,14 @@ pub fn gpu() -> Arc<scoreflow::Gpu> {
         .clone()
 }
 
+/// The largest |a - b|; infinite where a difference is NaN (f32::max would
+/// drop it, and a NaN error passes every `err > tol` test).
 pub fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
     assert_eq!(a.len(), b.len(), "length mismatch");
     a.iter()
         .zip(b)
         .map(|(x, y)| (x - y).abs())
+        .map(|d| if d.is_nan() { f32::INFINITY } else { d })
         .fold(0.0, f32::max)
 }
 
