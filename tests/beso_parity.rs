@@ -2,36 +2,10 @@
 
 mod common;
 use common::*;
-use std::collections::HashMap;
 
 #[test]
 fn every_fixture_case_matches_upstream() {
-    let mut models: HashMap<String, scoreflow::Model> = HashMap::new();
-    let mut failures = Vec::new();
-    let all = cases();
-    assert!(
-        all.len() >= 13,
-        "expected the 13 upstream cases, found {}",
-        all.len()
-    );
-    for case in &all {
-        let model = models
-            .entry(case.model().to_string())
-            .or_insert_with(|| load_model(case.model()));
-        let out = model
-            .sample(&case.request())
-            .unwrap_or_else(|e| panic!("{}: {e}", case.name));
-        assert_eq!(
-            out.sigmas, case.expected["sigmas"].data,
-            "{}: schedule",
-            case.name
-        );
-        let err = max_abs_diff(&out.x0, &case.expected["x0"].data);
-        println!("{:<28} max |x0 - upstream| = {err:.3e}", case.name);
-        if err > 1e-4 {
-            failures.push(format!("{}: {err:.3e}", case.name));
-        }
-    }
+    let failures = beso_case_failures();
     assert!(failures.is_empty(), "cases above 1e-4: {failures:?}");
 }
 

@@ -14,7 +14,6 @@ use scoreflow::dd::DdRequest;
 use scoreflow::gpu::gemm::LinearFamily;
 use scoreflow::gpu::kernels::{ATTENTION_SG8, CONV1D_SG8, LAYERNORM_SUBGROUP_VEC4};
 use scoreflow::gpu::Kernel;
-use std::collections::HashMap;
 
 #[test]
 fn gpu_kernel_paths_match_upstream() {
@@ -30,23 +29,7 @@ fn gpu_kernel_paths_match_upstream() {
         assert!(gpu.has_variant(Kernel::LayerNorm, LAYERNORM_SUBGROUP_VEC4));
     }
 
-    let mut models: HashMap<String, scoreflow::Model> = HashMap::new();
-    let mut failures = Vec::new();
-    let all = cases();
-    assert!(all.len() >= 13, "{} BESO cases", all.len());
-    for case in &all {
-        let model = models
-            .entry(case.model().to_string())
-            .or_insert_with(|| load_model(case.model()));
-        let out = model
-            .sample(&case.request())
-            .unwrap_or_else(|e| panic!("{}: {e}", case.name));
-        let err = max_abs_diff(&out.x0, &case.expected["x0"].data);
-        println!("{:<28} max |x0 - upstream| = {err:.3e}", case.name);
-        if err > 1e-4 {
-            failures.push(format!("{}: {err:.3e}", case.name));
-        }
-    }
+    let mut failures = beso_case_failures();
     assert!(failures.is_empty(), "BESO cases above 1e-4: {failures:?}");
 
     let names = cd::cd_cases("");

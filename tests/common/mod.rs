@@ -191,6 +191,38 @@ pub fn load_model(name: &str) -> scoreflow::Model {
     scoreflow::Model::from_file(gpu(), &fixture_model(name)).unwrap()
 }
 
+/// Every upstream BESO case (at least the 13) through `gpu()`: the schedule
+/// must match exactly; returns the cases whose x0 is off by more than 1e-4.
+pub fn beso_case_failures() -> Vec<String> {
+    let mut models: HashMap<String, scoreflow::Model> = HashMap::new();
+    let mut failures = Vec::new();
+    let all = cases();
+    assert!(
+        all.len() >= 13,
+        "expected the 13 upstream cases, found {}",
+        all.len()
+    );
+    for case in &all {
+        let model = models
+            .entry(case.model().to_string())
+            .or_insert_with(|| load_model(case.model()));
+        let out = model
+            .sample(&case.request())
+            .unwrap_or_else(|e| panic!("{}: {e}", case.name));
+        assert_eq!(
+            out.sigmas, case.expected["sigmas"].data,
+            "{}: schedule",
+            case.name
+        );
+        let err = max_abs_diff(&out.x0, &case.expected["x0"].data);
+        println!("{:<28} max |x0 - upstream| = {err:.3e}", case.name);
+        if err > 1e-4 {
+            failures.push(format!("{}: {err:.3e}", case.name));
+        }
+    }
+    failures
+}
+
 /// Heun on a 10-step Karras schedule over sigma 0.01 to 10: the diffusion
 /// defaults the tests' Gaussian-mixture models carry.
 pub fn mixture_defaults() -> scoreflow::weights::DiffusionDefaults {
