@@ -77,7 +77,7 @@ fn run_cases(prefix: &str) {
     assert!(!names.is_empty(), "no {prefix} cases");
     let mut failures = Vec::new();
     for name in &names {
-        let case = CdCase::load(name);
+        let case = load_case(name);
         let m = case.model();
         let e = &case.expected;
         // Schedule tables: the f32 formulas reproduce upstream's to 1 ulp

@@ -4,7 +4,7 @@
 //! inverse-dynamics action, each at the case's suggested tolerance.
 
 mod common;
-use common::dd::{model, DdCase};
+use common::dd::{load_case, model, DdCase};
 use common::*;
 use scoreflow::dd::{DdRequest, DecisionDiffuser};
 use std::collections::HashMap;
@@ -23,7 +23,7 @@ fn network_passes_match_upstream_module_by_module() {
     let mut failures = Vec::new();
     for (m, case) in [("tiny", "tiny_eps"), ("odd", "odd_eps")] {
         let net = model(m);
-        let case = DdCase::load(case);
+        let case = load_case(case);
         let t = timesteps(&case);
         let returns = &case.input["returns"].data;
         // Host parts: the sinusoid and both embedding MLPs.
@@ -85,7 +85,7 @@ fn full_chains_match_upstream() {
         "odd_sample_cfg_w1p2",
         "odd_sample_cond_w1",
     ] {
-        let case = DdCase::load(name);
+        let case = load_case(name);
         let m = case.json["model"].as_str().unwrap().to_string();
         let dd = models
             .entry(if m == "tiny" { "tiny" } else { "odd" })
@@ -138,7 +138,7 @@ fn inverse_dynamics_matches_upstream() {
     let mut failures = Vec::new();
     for (m, name) in [("tiny", "tiny_inv_dyn"), ("odd", "odd_inv_dyn")] {
         let dd = model(m);
-        let case = DdCase::load(name);
+        let case = load_case(name);
         let x = &case.input["x"].data;
         let (h, o) = (dd.cfg.horizon, dd.cfg.obs_dim);
         let comb: Vec<f32> = x.chunks(h * o).flat_map(|r| r[..2 * o].to_vec()).collect();
@@ -158,7 +158,7 @@ fn single_steps_match_upstream_p_sample() {
     let mut failures = Vec::new();
     for (m, name) in [("tiny", "tiny_p_sample_step"), ("odd", "odd_p_sample_step")] {
         let dd = model(m);
-        let case = DdCase::load(name);
+        let case = load_case(name);
         let t = timesteps(&case);
         let w = case.json["condition_guidance_w"].as_f64().unwrap() as f32;
         let n = case.input["x_t"].data.len() / t.len();

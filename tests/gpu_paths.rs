@@ -41,7 +41,7 @@ fn gpu_kernel_paths_match_upstream() {
         "odd_sample_cfg_w1p2",
         "odd_sample_cond_w1",
     ] {
-        let case = dd::DdCase::load(name);
+        let case = dd::load_case(name);
         let m = dd::model(case.json["model"].as_str().unwrap());
         let out = m
             .sample(&DdRequest {

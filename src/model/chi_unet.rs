@@ -303,13 +303,12 @@ impl ChiUnet1d {
                 )
             })
             .collect();
-        let t = self.trunk.plan_buffers(gpu, rows);
-        bufs.extend([
-            (Buf::E, t.e),
-            (Buf::Tb, t.tb),
-            (Buf::Cols, t.cols),
-            (Buf::ConvOut, t.conv_out),
-        ]);
+        bufs.extend((self.trunk.plan_buffers(gpu, rows)).tagged([
+            Buf::E,
+            Buf::Tb,
+            Buf::Cols,
+            Buf::ConvOut,
+        ]));
         bufs.push((
             Buf::RowT,
             gpu.storage("chiunet row times", self.bytes(Buf::RowT, rows, evals)),

@@ -350,13 +350,12 @@ impl JannerUnet1d {
                 )
             })
             .collect();
-        let t = self.trunk.plan_buffers(gpu, rows);
-        bufs.extend([
-            (Buf::E, t.e),
-            (Buf::Tb, t.tb),
-            (Buf::Cols, t.cols),
-            (Buf::ConvOut, t.conv_out),
-        ]);
+        bufs.extend((self.trunk.plan_buffers(gpu, rows)).tagged([
+            Buf::E,
+            Buf::Tb,
+            Buf::Cols,
+            Buf::ConvOut,
+        ]));
         JannerBuffers::new(bufs)
     }
 

@@ -566,6 +566,19 @@ pub struct TrunkScratch {
     pub conv_out: wgpu::Buffer,
 }
 
+impl TrunkScratch {
+    /// The four buffers under a wrapper's own names for them, given in
+    /// field order (e, tb, cols, conv_out).
+    pub fn tagged<B>(self, [e, tb, cols, conv_out]: [B; 4]) -> [(B, wgpu::Buffer); 4] {
+        [
+            (e, self.e),
+            (tb, self.tb),
+            (cols, self.cols),
+            (conv_out, self.conv_out),
+        ]
+    }
+}
+
 pub struct GatherBuffers<'a> {
     /// [T, half] Mish(time part) rows, picked per evaluation (or per row).
     pub time: &'a wgpu::Buffer,

@@ -2,38 +2,25 @@
 //! loading a case and converting its model as the case's diffusion object
 //! builds it.
 
-use super::{fixtures, gpu, max_abs_diff, read_floats};
+use super::{fixtures, gpu, max_abs_diff, GoldenCase};
 use scoreflow::cd::sde::{NetTime, StepSchedule};
 use scoreflow::cd::CleanDiffuser;
 use scoreflow::cd::{CdRequest, SdeClass, WarmStart};
 use scoreflow::convert::cd::CdOverrides;
-use scoreflow::weights::Tensor;
-use std::collections::HashMap;
 use std::path::PathBuf;
 
 pub fn cd_dir() -> PathBuf {
     fixtures().join("cleandiffuser")
 }
 
-pub struct CdCase {
-    pub name: String,
-    pub json: serde_json::Value,
-    pub input: HashMap<String, Tensor>,
-    pub expected: HashMap<String, Tensor>,
+pub type CdCase = GoldenCase;
+
+/// The CleanDiffuser case `name`.
+pub fn load_case(name: &str) -> CdCase {
+    GoldenCase::load(&cd_dir(), name)
 }
 
-impl CdCase {
-    pub fn load(name: &str) -> Self {
-        let dir = cd_dir().join("cases").join(name);
-        CdCase {
-            name: name.into(),
-            json: serde_json::from_str(&std::fs::read_to_string(dir.join("case.json")).unwrap())
-                .unwrap(),
-            input: read_floats(&dir.join("input.safetensors")),
-            expected: read_floats(&dir.join("expected.safetensors")),
-        }
-    }
-
+impl GoldenCase {
     /// The model as this case's diffusion object builds it (a case may sample
     /// the checkpoint through another class).
     pub fn model(&self) -> CleanDiffuser {
@@ -74,7 +61,7 @@ pub fn run_cases(names: &[String]) {
     assert!(!names.is_empty());
     let mut failures = Vec::new();
     for name in names {
-        let case = CdCase::load(name);
+        let case = load_case(name);
         let m = case.model();
         let e = &case.expected;
         let call = &case.json["call"];

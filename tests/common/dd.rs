@@ -1,10 +1,8 @@
 //! Decision Diffuser golden cases (../shared/fixtures/decision_diffuser):
 //! the converted model and each case's inputs, expectations and tolerances.
 
-use super::{fixtures, gpu, max_abs_diff, read_floats};
+use super::{fixtures, gpu, max_abs_diff, GoldenCase};
 use scoreflow::dd::DecisionDiffuser;
-use scoreflow::weights::Tensor;
-use std::collections::HashMap;
 use std::path::PathBuf;
 
 pub fn dd_dir() -> PathBuf {
@@ -20,24 +18,14 @@ pub fn model(name: &str) -> DecisionDiffuser {
     DecisionDiffuser::from_file(gpu(), &file).unwrap_or_else(|e| panic!("load {name}: {e}"))
 }
 
-pub struct DdCase {
-    pub name: String,
-    pub json: serde_json::Value,
-    pub input: HashMap<String, Tensor>,
-    pub expected: HashMap<String, Tensor>,
+pub type DdCase = GoldenCase;
+
+/// The Decision Diffuser case `name`.
+pub fn load_case(name: &str) -> DdCase {
+    GoldenCase::load(&dd_dir(), name)
 }
 
-impl DdCase {
-    pub fn load(name: &str) -> Self {
-        let dir = dd_dir().join("cases").join(name);
-        DdCase {
-            name: name.into(),
-            json: serde_json::from_str(&std::fs::read_to_string(dir.join("case.json")).unwrap())
-                .unwrap(),
-            input: read_floats(&dir.join("input.safetensors")),
-            expected: read_floats(&dir.join("expected.safetensors")),
-        }
-    }
+impl GoldenCase {
     pub fn atol(&self, key: &str) -> f32 {
         self.json["suggested_atol"][key].as_f64().unwrap_or(1e-5) as f32
     }

@@ -81,6 +81,29 @@ pub fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
         .fold(0.0, f32::max)
 }
 
+/// One golden case of a CleanDiffuser or Decision Diffuser fixture folder:
+/// `ROOT/cases/NAME/` with case.json, input and expected safetensors.
+/// `cd::load_case` and `dd::load_case` load them; each module adds its own methods.
+pub struct GoldenCase {
+    pub name: String,
+    pub json: serde_json::Value,
+    pub input: HashMap<String, Tensor>,
+    pub expected: HashMap<String, Tensor>,
+}
+
+impl GoldenCase {
+    pub fn load(root: &Path, name: &str) -> Self {
+        let dir = root.join("cases").join(name);
+        GoldenCase {
+            name: name.into(),
+            json: serde_json::from_str(&std::fs::read_to_string(dir.join("case.json")).unwrap())
+                .unwrap(),
+            input: read_floats(&dir.join("input.safetensors")),
+            expected: read_floats(&dir.join("expected.safetensors")),
+        }
+    }
+}
+
 /// A unique scratch directory under the system temp dir.
 pub fn scratch(name: &str) -> PathBuf {
     static SWEEP: std::sync::Once = std::sync::Once::new();
