@@ -360,15 +360,7 @@ impl Model {
             }
             finite("step_noise", noise)?;
         }
-        // Upstream: lambda 1 is one conditional pass, 0 one unconditional
-        // pass, anything else both halves as one doubled batch.
-        let (passes, cond) = if res.guidance == 1.0 {
-            (1, true)
-        } else if res.guidance == 0.0 {
-            (1, false)
-        } else {
-            (2, true)
-        };
+        let (passes, cond) = guidance_passes(res.guidance);
 
         // The sampler's program; given noise occupies slots 1..=steps.
         let noise = match r.step_noise {
@@ -567,11 +559,7 @@ impl Model {
         let t = c.obs_seq_len;
         check_result_size(batch, t * c.action_dim)?;
         let guidance = self.meta.diffusion.guidance;
-        let passes = if guidance == 1.0 || guidance == 0.0 {
-            1
-        } else {
-            2
-        };
+        let (passes, _) = guidance_passes(guidance);
         let slots = 8u64;
         let rows = self.chunk_rows(t, passes, slots as u32).min(batch);
         let chunks = batch.div_ceil(rows);
@@ -735,6 +723,19 @@ fn rng(
 }
 
 /// A call's settings resolved against a model file's defaults `d`, checked.
+/// Network passes at CFG weight `guidance`, and whether the first is the
+/// conditional one. Upstream: lambda 1 is one conditional pass, 0 one
+/// unconditional pass, anything else both halves as one doubled batch.
+fn guidance_passes(guidance: f32) -> (usize, bool) {
+    if guidance == 1.0 {
+        (1, true)
+    } else if guidance == 0.0 {
+        (1, false)
+    } else {
+        (2, true)
+    }
+}
+
 pub fn resolve_settings(d: &crate::weights::DiffusionDefaults, s: &Settings) -> Result<Resolved> {
     // A bad value the call did not give is the model file's default.
     let from = |given: bool| {

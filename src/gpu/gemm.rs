@@ -464,12 +464,38 @@ impl Linear {
         epilogue: u32,
     ) -> Dispatch {
         let (n, k) = (self.n, self.k);
-        let plan = plan(caps, m, n, k);
-        let params = plan.params(m, n, k, k.div_ceil(4), n.div_ceil(4) * 4, epilogue);
-        let mut d = Dispatch::new(Kernel::Linear, bind_group, &params, plan.invocations(m, n));
-        d.variant = pipeline_key(&params);
-        d
+        dispatch(
+            caps,
+            bind_group,
+            m,
+            n,
+            k,
+            k.div_ceil(4),
+            n.div_ceil(4) * 4,
+            epilogue,
+        )
     }
+}
+
+/// The linear dispatch of `m` x `n` outputs over `k` through `bind_group`
+/// (X at `ldx4` vec4s a row, Y at `ldy` floats): the planned tile shape and
+/// its pipeline.
+#[allow(clippy::too_many_arguments)]
+pub fn dispatch(
+    caps: &GemmCaps,
+    bind_group: usize,
+    m: usize,
+    n: usize,
+    k: usize,
+    ldx4: usize,
+    ldy: usize,
+    epilogue: u32,
+) -> Dispatch {
+    let plan = plan(caps, m, n, k);
+    let params = plan.params(m, n, k, ldx4, ldy, epilogue);
+    let mut d = Dispatch::new(Kernel::Linear, bind_group, &params, plan.invocations(m, n));
+    d.variant = pipeline_key(&params);
+    d
 }
 
 pub fn plan(caps: &GemmCaps, m: usize, n: usize, k: usize) -> LinearPlan {

@@ -430,16 +430,11 @@ impl Gpu {
         let subgroups = features
             .contains(wgpu::Features::SUBGROUP)
             .then_some((info.subgroup_min_size, info.subgroup_max_size));
-        // GPU paths: the variants 32-lane subgroups qualify for, of those
-        // the adapter's own sizes allow (the kernels read the real size at
-        // run time).
-        let fit_as = subgroups
-            .filter(|_| gpu_paths)
-            .map(|_| (32, 32))
-            .or(subgroups);
+        // GPU paths: only the variants 32-lane subgroups qualify for too
+        // (the kernels read the real size at run time).
         let variants = kernels::VARIANTS
             .iter()
-            .filter(|v| v.fits(fit_as) && (!gpu_paths || v.fits(subgroups)))
+            .filter(|v| v.fits(subgroups) && (!gpu_paths || v.fits(Some((32, 32)))))
             .filter(|_| std::env::var_os("SCOREFLOW_NO_VARIANTS").is_none())
             .map(|v| (v, std::sync::OnceLock::new()))
             .collect();

@@ -1216,16 +1216,8 @@ impl Unet1d {
             ));
             bg += 1;
         }
-        let plan = gemm::plan(gemm_caps, rows, self.tb_width, k);
-        let params = plan.params(rows, self.tb_width, k, ld / 4, pad4(self.tb_width), 0);
-        let mut lin = Dispatch::new(
-            Kernel::Linear,
-            bg,
-            &params,
-            plan.invocations(rows, self.tb_width),
-        );
-        lin.variant = gemm::pipeline_key(&params);
-        out.push(lin);
+        let (n, ldy) = (self.tb_width, pad4(self.tb_width));
+        out.push(gemm::dispatch(gemm_caps, bg, rows, n, k, ld / 4, ldy, 0));
         let tb_ld = pad4(self.tb_width) as u32;
         let mut bg = bg + 1;
         for op in &self.ops {
@@ -1259,18 +1251,18 @@ impl Unet1d {
                             &im2col,
                             (m * ld / 4) as u64,
                         ));
-                        let plan = gemm::plan(gemm_caps, m, *co, kk);
-                        let params = plan.params(m, *co, kk, ld / 4, pad4(*co), 0);
-                        let mut lin = Dispatch::new(
-                            Kernel::Linear,
-                            gbg + 1,
-                            &params,
-                            plan.invocations(m, *co),
-                        );
-                        lin.variant = gemm::pipeline_key(&params);
-                        out.push(lin);
-                        // [rows, lout, co] (ld pad4(co)) -> the channels-first output.
                         let ldy = pad4(*co);
+                        out.push(gemm::dispatch(
+                            gemm_caps,
+                            gbg + 1,
+                            m,
+                            *co,
+                            kk,
+                            ld / 4,
+                            ldy,
+                            0,
+                        ));
+                        // [rows, lout, co] (ld pad4(co)) -> the channels-first output.
                         out.push(permute(
                             gbg + 2,
                             rows,
