@@ -468,7 +468,7 @@ impl Policy {
 
 /// The GPU-noise seed of a policy's `call`-th sample call (SplitMix64 of
 /// the two): distinct per call, reproducible from the policy's seed.
-fn call_seed(seed: u64, call: u64) -> u64 {
+pub fn call_seed(seed: u64, call: u64) -> u64 {
     let mut z = seed ^ call.wrapping_mul(0x9E37_79B9_7F4A_7C15);
     z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
     z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
