@@ -9,7 +9,7 @@
 # the GEMM families checked against f64 and timed, then `scoreflow bench`
 # and PyTorch CUDA side by side (kitchen, DDIM 3, guidance 1 and 1.25).
 # Everything lands in $OUT (at most 8 files come back): log.txt, bench.jsonl,
-# gemm.jsonl, side_by_side.md, side_by_side.jsonl. The steps' own timeouts
+# gemm.jsonl, side_by_side.md, side_by_side.jsonl, profile.jsonl. The steps' own timeouts
 # add up to more than one device call allows; the order puts the valuable
 # ones first, so a call cut short still returns them.
 # `quick` (also usable here, on lavapipe) shrinks batches and timings.
@@ -79,6 +79,13 @@ timeout 300 python3 benches/side_by_side.py --models kitchen --device "$device" 
     --batches "$batches" --guidances 1,1.25 --seconds "$secs" --rounds "$([ "$quick" = quick ] && echo 1 || echo 2)" \
     --results-dir "$OUT/side_by_side" | tee "$OUT/side_by_side.md"
 echo "rc=${PIPESTATUS[0]}"
+
+# Where a call's device time goes (timestamp queries, per kernel): at batch
+# 1 the small-M GEMM (tiled16x64: N/64 workgroups, a sequential K loop each)
+# and the ~140 dependent dispatches are the expected floor; at 4096 the tile.
+stamp "profile: kitchen, guidance 1.25, batch 1 and $([ "$quick" = quick ] && echo 64 || echo 4096)"
+timeout 120 target/release/scoreflow bench kitchen --batch "$([ "$quick" = quick ] && echo 1,64 || echo 1,4096)" \
+    --guidance 1.25 --sampler ddim --steps 3 --seconds 1 --min-iters 3 --profile | tee "$OUT/profile.jsonl"
 stamp done
 # Let tee flush log.txt before $OUT is collected.
 exec >&- 2>&-
