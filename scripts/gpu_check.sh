@@ -86,6 +86,7 @@ echo "rc=${PIPESTATUS[0]}"
 stamp "profile: kitchen, guidance 1.25, batch 1 and $([ "$quick" = quick ] && echo 64 || echo 4096)"
 timeout 120 target/release/scoreflow bench kitchen --batch "$([ "$quick" = quick ] && echo 1,64 || echo 1,4096)" \
     --guidance 1.25 --sampler ddim --steps 3 --seconds 1 --min-iters 3 --profile | tee "$OUT/profile.jsonl"
+echo "rc=${PIPESTATUS[0]}"
 stamp done
 # Let tee flush log.txt before $OUT is collected.
 exec >&- 2>&-

@@ -26,7 +26,8 @@ fn obs_at(tick: usize, env: usize, dim: usize) -> Vec<f32> {
 
 /// The loop as upstream runs it, one environment's window and queue at a
 /// time, sampling the due environments (in index order) in one call keyed
-/// as the policy keys its calls.
+/// as the policy keys its calls. The executed span is upstream's
+/// `actions[:, To-1 : To-1+Ta]` (position 0 for a single action).
 struct Reference {
     windows: Vec<VecDeque<Vec<f32>>>,
     queues: Vec<VecDeque<Vec<f32>>>,
@@ -37,19 +38,25 @@ impl Reference {
     fn step(
         &mut self,
         m: &CleanDiffuser,
-        c: Chunking,
+        (to, ta): (usize, usize),
         s: &ChunkSettings,
         obs: &[Vec<f32>],
     ) -> Vec<f32> {
         for (w, o) in self.windows.iter_mut().zip(obs) {
             if w.is_empty() {
                 // stack_last_n_obs: the first observation fills the window.
-                w.extend((0..c.obs_steps).map(|_| o.clone()));
+                w.extend((0..to).map(|_| o.clone()));
             } else {
                 w.pop_front();
                 w.push_back(o.clone());
             }
         }
+        let shape = m.cfg.backbone.sample_shape();
+        let first = if shape.len() == 2 && shape[0] > 1 {
+            to - 1
+        } else {
+            0
+        };
         let due: Vec<usize> = (0..obs.len())
             .filter(|&e| self.queues[e].is_empty())
             .collect();
@@ -72,7 +79,7 @@ impl Reference {
             let a = *m.cfg.backbone.sample_shape().last().unwrap();
             for (k, &e) in due.iter().enumerate() {
                 let horizon = &out.x0[k * per..(k + 1) * per];
-                self.queues[e] = (c.first_action..c.first_action + c.action_steps)
+                self.queues[e] = (first..first + ta)
                     .map(|j| horizon[j * a..(j + 1) * a].to_vec())
                     .collect();
             }
@@ -93,6 +100,11 @@ fn run_against_reference(
     let m = preset(name);
     let n_envs = 3;
     let chunking = Chunking::diffusion_policy(&m, obs_steps, action_steps);
+    let single = m.cfg.backbone.sample_shape().len() == 1;
+    assert_eq!(
+        chunking.first_action,
+        if single { 0 } else { obs_steps - 1 }
+    );
     let settings = ChunkSettings {
         steps: Some(2),
         seed: 9,
@@ -116,7 +128,7 @@ fn run_against_reference(
         let frames: Vec<Vec<f32>> = (0..n_envs).map(|e| obs_at(tick, e, dim)).collect();
         let flat: Vec<f32> = frames.concat();
         let got = policy.act(&flat).unwrap();
-        let want = reference.step(&m, chunking, &settings, &frames);
+        let want = reference.step(&m, (obs_steps, action_steps), &settings, &frames);
         assert_eq!(got, want, "{name}, tick {tick}");
         assert!(got.iter().all(|v| v.is_finite()));
         for e in 0..n_envs {
@@ -163,6 +175,16 @@ fn err(r: scoreflow::Result<impl Sized>) -> String {
 }
 
 #[test]
+fn dit_with_five_frames_pads_a_new_window() {
+    // The DiT's 10 condition values as 5 frames of 2, Ta = 3 from position
+    // 4: partial windows ([o0 x 4, o1], ...) are sampled after each reset.
+    // Env 1 is due at ticks 0, 3, 6, 9; env 0 (reset at 2) at 0, 2, 5, 8,
+    // 11; env 2 (reset at 7) at 0, 3, 6, 7, 10: one call per tick in the union.
+    let calls = run_against_reference("dp_pusht_dit", 5, 3, &[(2, 0), (7, 2)]);
+    assert_eq!(calls, 10);
+}
+
+#[test]
 fn errors_name_what_was_wrong_and_change_nothing() {
     let m = preset("dp_pusht_transformer");
     let ok = Chunking::diffusion_policy(&m, 2, 8);
@@ -171,45 +193,44 @@ fn errors_name_what_was_wrong_and_change_nothing() {
     assert!(err(new(0, ok)).contains("n_envs"));
     let e = err(new(2, Chunking { obs_steps: 3, ..ok }));
     assert!(e.contains("obs_steps") && e.contains("To = 2"), "{e}");
-    let e = err(new(
-        2,
-        Chunking {
-            action_steps: 10,
-            ..ok
-        },
-    ));
-    assert!(e.contains("action_steps") && e.contains("1..11"), "{e}");
-    assert!(err(new(
-        2,
-        Chunking {
-            action_steps: 0,
-            ..ok
-        }
-    ))
-    .contains("action_steps"));
-    let bad_steps = ChunkSettings {
+    let span = |first_action, action_steps| Chunking {
+        first_action,
+        action_steps,
+        ..ok
+    };
+    let e = err(new(2, span(1, 10)));
+    assert!(
+        e.contains("action_steps") && e.contains("1 to 9 actions from position 1"),
+        "{e}"
+    );
+    assert!(err(new(2, span(1, 0))).contains("action_steps"));
+    let e = err(new(2, span(10, 1)));
+    assert!(
+        e.contains("first_action") && e.contains("horizon of 10"),
+        "{e}"
+    );
+    let with = |settings| ChunkPolicy::new(m.clone(), 2, ok, settings);
+    let e = err(with(ChunkSettings {
         steps: Some(0),
         ..Default::default()
+    }));
+    assert!(e.contains("steps"), "{e}");
+    let e = err(with(ChunkSettings {
+        w_cfg: Some(f32::NAN),
+        ..Default::default()
+    }));
+    assert!(e.contains("w_cfg"), "{e}");
+    let other = |name: &str, to| {
+        let model = preset(name);
+        let c = Chunking::diffusion_policy(&model, to, 1);
+        err(ChunkPolicy::new(model, 1, c, s()))
     };
-    assert!(err(ChunkPolicy::new(m.clone(), 2, ok, bad_steps)).contains("steps"));
     // The DiT's condition is 10 values: 3 frames do not divide it.
-    let dit = preset("dp_pusht_dit");
-    let e = err(ChunkPolicy::new(
-        dit.clone(),
-        1,
-        Chunking::diffusion_policy(&dit, 3, 1),
-        s(),
-    ));
+    let e = other("dp_pusht_dit", 3);
     assert!(e.contains("divisor") && e.contains("10"), "{e}");
     // A planner's actions come from its inverse dynamics.
-    let dd = preset("dd_hopper");
-    let e = err(ChunkPolicy::new(
-        dd.clone(),
-        1,
-        Chunking::diffusion_policy(&dd, 1, 1),
-        s(),
-    ));
-    assert!(e.contains("planner"), "{e}");
+    assert!(other("dd_hopper", 1).contains("planner"));
+    assert!(other("diffuser_hopper", 1).contains("unconditional"));
 
     let settings = ChunkSettings {
         steps: Some(2),
@@ -219,24 +240,39 @@ fn errors_name_what_was_wrong_and_change_nothing() {
     let mut twin = ChunkPolicy::new(m.clone(), 2, ok, settings).unwrap();
     let dim = p.obs_dim();
     assert_eq!(dim, 5);
-    let good: Vec<f32> = [obs_at(0, 0, dim), obs_at(0, 1, dim)].concat();
-    assert_eq!(p.act(&good).unwrap(), twin.act(&good).unwrap());
-    let e = err(p.act(&good[..dim]));
+    let tick = |t: usize| [obs_at(t, 0, dim), obs_at(t, 1, dim)].concat();
+    assert_eq!(p.act(&tick(0)).unwrap(), twin.act(&tick(0)).unwrap());
+    let e = err(p.act(&tick(1)[..dim]));
     assert!(
         e.contains("obs") && e.contains("expected [n_envs=2, obs_dim=5] = 10"),
         "{e}"
     );
-    let mut nan = good.clone();
+    let mut nan = tick(1);
     nan[7] = f32::NAN;
     let e = err(p.act(&nan));
     assert!(e.contains("flat index 7"), "{e}");
     assert!(err(p.reset(2)).contains("below 2"));
     assert!(err(p.queued(5)).contains("below 2"));
     // The failed steps left the windows, queues and call count as they were.
-    assert_eq!(p.calls(), 1);
-    assert_eq!(p.queued(0).unwrap(), 7);
-    for tick in 1..10 {
-        let o: Vec<f32> = [obs_at(tick, 0, dim), obs_at(tick, 1, dim)].concat();
-        assert_eq!(p.act(&o).unwrap(), twin.act(&o).unwrap(), "tick {tick}");
+    assert_eq!((p.calls(), p.queued(0).unwrap()), (1, 7));
+    for t in 1..8 {
+        assert_eq!(
+            p.act(&tick(t)).unwrap(),
+            twin.act(&tick(t)).unwrap(),
+            "tick {t}"
+        );
+    }
+    // So does a sample call that fails (the queues ran out at tick 8).
+    assert_eq!(p.queued(0).unwrap(), 0);
+    p.settings.w_cfg = Some(f32::NAN);
+    assert!(err(p.act(&tick(8))).contains("w_cfg"));
+    p.settings.w_cfg = None;
+    assert_eq!((p.calls(), p.queued(1).unwrap()), (1, 0));
+    for t in 8..18 {
+        assert_eq!(
+            p.act(&tick(t)).unwrap(),
+            twin.act(&tick(t)).unwrap(),
+            "tick {t}"
+        );
     }
 }

@@ -5,8 +5,10 @@
 //! processes and checks every BESO case and every CleanDiffuser case
 //! against upstream there. At those widths the adapter gets the portable
 //! GEMM and LayerNorm's subgroup kernel (its `i += subgroup_size` strides
-//! and row-per-subgroup split), not the 8-lane-only variants. Elsewhere
-//! (another adapter, or GL via `SCOREFLOW_ADAPTER`) it says why and passes.
+//! and row-per-subgroup split), not the 8-lane-only variants. A width
+//! equal to the native one is left out. Elsewhere (another adapter, or GL
+//! via `SCOREFLOW_ADAPTER`) it says why on stderr and passes, unless
+//! `SCOREFLOW_REQUIRE_SUBGROUP_WIDTHS` is set (`.ci/run` sets it).
 
 mod common;
 use common::*;
@@ -16,6 +18,8 @@ use std::process::Command;
 
 const CHILD: &str = "SCOREFLOW_SUBGROUP_WIDTH_CHILD";
 const NAME: &str = "golden_cases_at_4_and_16_lane_subgroups";
+/// Set (by .ci/run): an adapter this test cannot use is a failure, not a skip.
+const REQUIRE: &str = "SCOREFLOW_REQUIRE_SUBGROUP_WIDTHS";
 
 #[test]
 fn golden_cases_at_4_and_16_lane_subgroups() {
@@ -34,11 +38,24 @@ fn golden_cases_at_4_and_16_lane_subgroups() {
         return;
     }
     let a = &gpu.adapter;
-    if !(a.name.contains("llvmpipe") && a.backend == "Vulkan") || gpu.subgroups != Some((8, 8)) {
-        println!("skipped: needs lavapipe with 8-lane subgroups, have {a}");
-        return;
-    }
-    for lanes in [16u32, 4] {
+    let native = match gpu.subgroups {
+        Some((w, max)) if w == max && a.name.contains("llvmpipe") && a.backend == "Vulkan" => w,
+        _ => {
+            let why = format!(
+                "needs lavapipe (Vulkan) with subgroups of a fixed size, have {a}, subgroups {:?}",
+                gpu.subgroups
+            );
+            // .ci/run sets this: there a skip is a failure.
+            assert!(
+                std::env::var_os(REQUIRE).is_none(),
+                "{REQUIRE} is set: {why}"
+            );
+            eprintln!("subgroup_width skipped: {why}");
+            return;
+        }
+    };
+    let mut checked = Vec::new();
+    for lanes in [16u32, 4].into_iter().filter(|&w| w != native) {
         let out = Command::new(std::env::current_exe().unwrap())
             .args(["--exact", NAME, "--nocapture", "--test-threads=1"])
             .env(CHILD, lanes.to_string())
@@ -55,5 +72,7 @@ fn golden_cases_at_4_and_16_lane_subgroups() {
             text.contains(&format!("checked at subgroups Some(({lanes}, {lanes}))")),
             "the {lanes}-lane child did not run the cases:\n{text}"
         );
+        checked.push(lanes);
     }
+    eprintln!("subgroup_width: golden cases passed at {checked:?} lanes (native {native})");
 }

@@ -5,16 +5,19 @@
 //! `first_action .. first_action + action_steps` of the sampled horizon
 //! (upstream `actions[:, To-1 : To-1+Ta]`) are queued, one executed per
 //! tick. All environments due at a tick share one sample call, however
-//! their resets are staggered. Values are in model space (upstream
-//! normalises observations and actions outside the model).
+//! their resets are staggered (an environment's GPU noise is keyed by its
+//! row in that call, so its draws depend on which others are due with it).
+//! Values are in model space (upstream normalises observations and actions
+//! outside the model).
 
 use super::{CdRequest, CleanDiffuser, Solver, StepSchedule};
+use crate::engine::MAX_GUIDANCE;
 use crate::error::{Error, Result};
-use std::collections::VecDeque;
 use std::sync::Arc;
 
 /// Sampling settings of a [`ChunkPolicy`]'s calls; `None` takes the model
 /// file's (or the config's temperature), as [`CdRequest`] does.
+/// `diffusion_x` has no file default: DiffusionBC's pipeline runs 8.
 #[derive(Clone, Debug, Default)]
 pub struct ChunkSettings {
     pub solver: Option<Solver>,
@@ -40,10 +43,10 @@ pub struct Chunking {
 
 impl Chunking {
     /// Upstream DiffusionPolicy's rule: `actions[To-1 : To-1+Ta]` of a
-    /// horizon; a single-action sample (PearceMlp, the MLPs) is executed as
-    /// it is.
+    /// horizon; a single action (PearceMlp, the MLPs, a horizon of 1) is
+    /// executed as it is.
     pub fn diffusion_policy(model: &CleanDiffuser, obs_steps: usize, action_steps: usize) -> Self {
-        let horizon = model.cfg.backbone.sample_shape().len() == 2;
+        let horizon = matches!(model.cfg.backbone.sample_shape()[..], [h, _] if h > 1);
         Chunking {
             obs_steps,
             first_action: if horizon {
@@ -56,13 +59,8 @@ impl Chunking {
     }
 }
 
-#[derive(Clone, Default)]
-struct Env {
-    /// The last To observations, oldest first (empty after a reset).
-    obs: VecDeque<Vec<f32>>,
-    /// Sampled actions not executed yet.
-    queue: VecDeque<Vec<f32>>,
-}
+/// Most values the windows and queues of one policy hold (1 GiB).
+pub const MAX_STATE: usize = 1 << 28;
 
 pub struct ChunkPolicy {
     model: Arc<CleanDiffuser>,
@@ -70,7 +68,15 @@ pub struct ChunkPolicy {
     chunking: Chunking,
     obs_dim: usize,
     action_dim: usize,
-    envs: Vec<Env>,
+    /// [n_envs, To, obs_dim]: each environment's last To observations,
+    /// oldest first.
+    windows: Vec<f32>,
+    /// Whether an environment's window holds observations (false after a reset).
+    started: Vec<bool>,
+    /// [n_envs, Ta, A]: each environment's sampled actions, of which
+    /// `next[e]..Ta` are not executed yet.
+    queues: Vec<f32>,
+    next: Vec<usize>,
     /// Sample calls made so far (each keys its GPU noise by its index).
     calls: u64,
 }
@@ -94,7 +100,6 @@ impl ChunkPolicy {
             ));
         }
         let bc = &model.cfg.backbone;
-        let to = chunking.obs_steps;
         if model.invdyn.is_some() || model.cfg.diffusion.fix_mask.is_some() {
             return Err(Error::input(
                 "model",
@@ -103,6 +108,15 @@ impl ChunkPolicy {
                  and `prior`",
             ));
         }
+        let cond = bc.cond_dim();
+        if cond == 0 {
+            return Err(Error::input(
+                "model",
+                "is unconditional: a ChunkPolicy conditions each sample on the environment's \
+                 last observations; call CleanDiffuser::sample",
+            ));
+        }
+        let to = chunking.obs_steps;
         if let Some((model_to, _)) = bc.condition_frames() {
             if model_to != to {
                 return Err(Error::option(
@@ -111,13 +125,12 @@ impl ChunkPolicy {
                 ));
             }
         }
-        let cond = bc.cond_dim();
-        if to == 0 || cond == 0 || !cond.is_multiple_of(to) {
+        if to == 0 || !cond.is_multiple_of(to) {
             return Err(Error::option(
                 "obs_steps",
                 format!(
                     "is {to}: expected a positive divisor of the model's condition size {cond} \
-                     (To observation frames; an unconditional model has none)"
+                     (To observation frames)"
                 ),
             ));
         }
@@ -133,18 +146,34 @@ impl ChunkPolicy {
             }
         };
         let (first, ta) = (chunking.first_action, chunking.action_steps);
-        if ta == 0 || first.saturating_add(ta) > horizon {
+        if first >= horizon {
+            return Err(Error::option(
+                "first_action",
+                format!("is {first}: expected a position below the model's horizon of {horizon}"),
+            ));
+        }
+        if ta == 0 || ta > horizon - first {
             return Err(Error::option(
                 "action_steps",
                 format!(
-                    "executes positions {first}..{} of each sample: expected at least one action \
-                     within the model's horizon of {horizon}",
-                    first.saturating_add(ta)
+                    "is {ta}: expected 1 to {} actions from position {first} of the model's \
+                     horizon of {horizon}",
+                    horizon - first
                 ),
             ));
         }
         // Bad settings fail here, not at the first step.
         let d = &model.meta.diffusion;
+        let w = settings.w_cfg.unwrap_or(d.guidance);
+        if !w.is_finite() || w.abs() > MAX_GUIDANCE {
+            return Err(Error::option(
+                "w_cfg",
+                format!(
+                    "{}: expected a finite number within +-{MAX_GUIDANCE}",
+                    crate::error::show(w)
+                ),
+            ));
+        }
         model.program(
             settings.solver.unwrap_or(model.default_solver),
             settings.steps.unwrap_or(d.steps),
@@ -156,13 +185,29 @@ impl ChunkPolicy {
             settings.diffusion_x,
             None,
         )?;
+        // Windows and queues are allocated up front: bound them.
+        let per_env = cond + ta * action_dim;
+        if n_envs.checked_mul(per_env).is_none_or(|v| v > MAX_STATE) {
+            return Err(Error::input(
+                "n_envs",
+                format!(
+                    "is {n_envs}: {per_env} values of window and queue each would pass \
+                     {MAX_STATE} in all; expected at most {} environments",
+                    MAX_STATE / per_env
+                ),
+            ));
+        }
+        let obs_dim = cond / to;
         Ok(ChunkPolicy {
-            obs_dim: cond / to,
+            windows: vec![0.0; n_envs * cond],
+            started: vec![false; n_envs],
+            queues: vec![0.0; n_envs * ta * action_dim],
+            next: vec![ta; n_envs],
+            obs_dim,
             action_dim,
             model,
             settings,
             chunking,
-            envs: vec![Env::default(); n_envs],
             calls: 0,
         })
     }
@@ -185,7 +230,7 @@ impl ChunkPolicy {
     }
 
     pub fn n_envs(&self) -> usize {
-        self.envs.len()
+        self.started.len()
     }
 
     /// Sample calls made so far.
@@ -195,33 +240,50 @@ impl ChunkPolicy {
 
     /// Actions environment `env` has queued (0: it is sampled at its next step).
     pub fn queued(&self, env: usize) -> Result<usize> {
-        Ok(self.env(env)?.queue.len())
+        self.check_env(env)?;
+        Ok(self.chunking.action_steps - self.next[env])
     }
 
     /// Starts environment `env` over: its observation window and queued
     /// actions are dropped (upstream resets the wrapper with the env).
     pub fn reset(&mut self, env: usize) -> Result<()> {
-        self.env(env)?;
-        self.envs[env] = Env::default();
+        self.check_env(env)?;
+        self.started[env] = false;
+        self.next[env] = self.chunking.action_steps;
         Ok(())
     }
 
-    fn env(&self, env: usize) -> Result<&Env> {
-        let n = self.envs.len();
-        self.envs.get(env).ok_or_else(|| {
-            Error::input(
+    fn check_env(&self, env: usize) -> Result<()> {
+        let n = self.n_envs();
+        if env >= n {
+            return Err(Error::input(
                 "env",
                 format!("is {env}: expected an environment index below {n}"),
-            )
-        })
+            ));
+        }
+        Ok(())
+    }
+
+    /// Environment `e`'s window after this tick's observation `frame`: a
+    /// window not yet started is `frame` To times (upstream's
+    /// `stack_last_n_obs` pads with the first observation), else the last
+    /// To - 1 frames, then `frame`.
+    fn window_with(&self, e: usize, frame: &[f32], out: &mut Vec<f32>) {
+        let w = self.chunking.obs_steps * self.obs_dim;
+        let window = &self.windows[e * w..(e + 1) * w];
+        if self.started[e] {
+            out.extend_from_slice(&window[self.obs_dim..]);
+            out.extend_from_slice(frame);
+        } else {
+            (0..self.chunking.obs_steps).for_each(|_| out.extend_from_slice(frame));
+        }
     }
 
     /// One action per environment ([n_envs, A]) from this tick's
-    /// observations ([n_envs, obs_dim]). A window not yet full (after a
-    /// reset) is padded with its first observation, as upstream's
-    /// `stack_last_n_obs`. An error leaves the policy as it was.
+    /// observations ([n_envs, obs_dim]). An error leaves the policy as it
+    /// was: the sample call comes before any change.
     pub fn act(&mut self, obs: &[f32]) -> Result<Vec<f32>> {
-        let (n, o, a) = (self.envs.len(), self.obs_dim, self.action_dim);
+        let (n, o, a) = (self.n_envs(), self.obs_dim, self.action_dim);
         if obs.len() != n * o {
             return Err(Error::input(
                 "obs",
@@ -233,26 +295,22 @@ impl ChunkPolicy {
             ));
         }
         crate::error::finite("obs", obs)?;
-        let to = self.chunking.obs_steps;
-        let mut envs = self.envs.clone();
-        for (e, env) in envs.iter_mut().enumerate() {
-            let frame = obs[e * o..(e + 1) * o].to_vec();
-            if env.obs.is_empty() {
-                env.obs.extend(std::iter::repeat_n(frame, to));
-            } else {
-                env.obs.pop_front();
-                env.obs.push_back(frame);
+        let (to, first, ta) = (
+            self.chunking.obs_steps,
+            self.chunking.first_action,
+            self.chunking.action_steps,
+        );
+        let frame = |e: usize| &obs[e * o..(e + 1) * o];
+        let due: Vec<usize> = (0..n).filter(|&e| self.next[e] == ta).collect();
+        let sampled = if due.is_empty() {
+            None
+        } else {
+            let mut condition = Vec::with_capacity(due.len() * to * o);
+            for &e in &due {
+                self.window_with(e, frame(e), &mut condition);
             }
-        }
-        let due: Vec<usize> = (0..n).filter(|&e| envs[e].queue.is_empty()).collect();
-        let mut calls = self.calls;
-        if !due.is_empty() {
-            let condition: Vec<f32> = due
-                .iter()
-                .flat_map(|&e| envs[e].obs.iter().flatten().copied())
-                .collect();
             let s = &self.settings;
-            let out = self.model.sample(&CdRequest {
+            Some(self.model.sample(&CdRequest {
                 condition: &condition,
                 n: due.len(),
                 solver: s.solver,
@@ -261,25 +319,39 @@ impl ChunkPolicy {
                 temperature: s.temperature,
                 w_cfg: s.w_cfg,
                 diffusion_x: s.diffusion_x,
-                seed: crate::policy::call_seed(s.seed, calls),
+                seed: crate::policy::call_seed(s.seed, self.calls),
                 ..Default::default()
-            })?;
-            calls += 1;
-            let per = self.model.cfg.backbone.per();
-            let (first, ta) = (self.chunking.first_action, self.chunking.action_steps);
-            for (k, &e) in due.iter().enumerate() {
-                let sample = &out.x0[k * per..(k + 1) * per];
-                envs[e].queue = (first..first + ta)
-                    .map(|j| sample[j * a..(j + 1) * a].to_vec())
-                    .collect();
+            })?)
+        };
+        // Nothing can fail from here on.
+        let w = to * o;
+        for e in 0..n {
+            let window = &mut self.windows[e * w..(e + 1) * w];
+            if self.started[e] {
+                window.copy_within(o.., 0);
+                window[w - o..].copy_from_slice(frame(e));
+            } else {
+                window
+                    .chunks_exact_mut(o)
+                    .for_each(|f| f.copy_from_slice(frame(e)));
+                self.started[e] = true;
             }
         }
-        let mut actions = Vec::with_capacity(n * a);
-        for env in &mut envs {
-            actions.extend(env.queue.pop_front().expect("sampled above"));
+        if let Some(out) = sampled {
+            let per = self.model.cfg.backbone.per();
+            for (k, &e) in due.iter().enumerate() {
+                let span = &out.x0[k * per + first * a..k * per + (first + ta) * a];
+                self.queues[e * ta * a..(e + 1) * ta * a].copy_from_slice(span);
+                self.next[e] = 0;
+            }
+            self.calls += 1;
         }
-        self.envs = envs;
-        self.calls = calls;
+        let mut actions = Vec::with_capacity(n * a);
+        for e in 0..n {
+            let at = (e * ta + self.next[e]) * a;
+            actions.extend_from_slice(&self.queues[at..at + a]);
+            self.next[e] += 1;
+        }
         Ok(actions)
     }
 }
