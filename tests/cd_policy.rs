@@ -1,8 +1,10 @@
 //! `ChunkPolicy`, DiffusionPolicy's receding-horizon loop (upstream
 //! MultiStepWrapper + `actions[:, To-1 : To-1+Ta]`), against the same loop
-//! written out with `CleanDiffuser::sample` calls: window padding after a
-//! reset, one shared call for the environments due at a tick, staggered
-//! resets, single-action models, and the errors.
+//! written out from upstream's rules with `CleanDiffuser::sample` calls,
+//! bit for bit: window padding after a reset (2 and 5 frames), one shared
+//! call for the environments due at a tick, staggered resets, a
+//! single-action model; and the errors, a failed sample call included,
+//! which leave the policy as it was.
 
 mod common;
 use common::*;
