@@ -158,6 +158,14 @@ fn dit_with_a_flattened_window() {
 }
 
 #[test]
+fn dit_with_one_frame_executes_the_whole_horizon() {
+    // To = 1 (one frame of 10), Ta = 10 from position 0: calls at ticks 0
+    // and 10 (all), 4 (env 1, reset).
+    let calls = run_against_reference("dp_pusht_dit", 1, 10, &[(4, 1)]);
+    assert_eq!(calls, 3);
+}
+
+#[test]
 fn single_action_model_samples_every_tick() {
     let m = preset("dbc_kitchen_pearce");
     let c = Chunking::diffusion_policy(&m, 2, 1);

@@ -60,6 +60,9 @@ fn golden_cases_at_4_and_16_lane_subgroups() {
             .args(["--exact", NAME, "--nocapture", "--test-threads=1"])
             .env(CHILD, lanes.to_string())
             .env("LP_NATIVE_VECTOR_WIDTH", (32 * lanes).to_string())
+            // The same adapter, with its variants (the child checks they are on).
+            .env("SCOREFLOW_ADAPTER", a.index.to_string())
+            .env_remove("SCOREFLOW_NO_VARIANTS")
             .output()
             .unwrap();
         let text = format!(

@@ -162,6 +162,18 @@ impl ChunkPolicy {
                 ),
             ));
         }
+        // Windows and queues are allocated up front: bound them.
+        let per_env = cond + ta * action_dim;
+        if n_envs.checked_mul(per_env).is_none_or(|v| v > MAX_STATE) {
+            return Err(Error::input(
+                "n_envs",
+                format!(
+                    "is {n_envs}: {per_env} values of window and queue each would pass \
+                     {MAX_STATE} in all; expected at most {} environments for this model",
+                    MAX_STATE / per_env
+                ),
+            ));
+        }
         // Bad settings fail here, not at the first step.
         let d = &model.meta.diffusion;
         let w = settings.w_cfg.unwrap_or(d.guidance);
@@ -185,18 +197,6 @@ impl ChunkPolicy {
             settings.diffusion_x,
             None,
         )?;
-        // Windows and queues are allocated up front: bound them.
-        let per_env = cond + ta * action_dim;
-        if n_envs.checked_mul(per_env).is_none_or(|v| v > MAX_STATE) {
-            return Err(Error::input(
-                "n_envs",
-                format!(
-                    "is {n_envs}: {per_env} values of window and queue each would pass \
-                     {MAX_STATE} in all; expected at most {} environments",
-                    MAX_STATE / per_env
-                ),
-            ));
-        }
         let obs_dim = cond / to;
         Ok(ChunkPolicy {
             windows: vec![0.0; n_envs * cond],
