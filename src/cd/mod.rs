@@ -1434,6 +1434,41 @@ impl CleanDiffuser {
         self.sample_rows(r, 0, call)
     }
 
+    /// A call's guidance and step program from its settings (the model
+    /// file's solver, steps, guidance and schedule and the config's
+    /// temperature where it gives none), each checked.
+    fn settings(&self, r: &CdRequest) -> Result<(f32, Coeffs, Steps)> {
+        let d = &self.meta.diffusion;
+        let w = r.w_cfg.unwrap_or(d.guidance);
+        if !w.is_finite() || w.abs() > MAX_GUIDANCE {
+            return Err(Error::option(
+                "w_cfg",
+                format!(
+                    "{}{}: expected a finite number within +-{MAX_GUIDANCE}",
+                    crate::error::show(w),
+                    if r.w_cfg.is_none() {
+                        " (the model file's default)"
+                    } else {
+                        ""
+                    }
+                ),
+            ));
+        }
+        let step_schedule = match r.step_schedule {
+            Some(s) => s,
+            None => StepSchedule::parse(&d.schedule)?,
+        };
+        let (coeffs, prog) = self.program(
+            r.solver.unwrap_or(self.default_solver),
+            r.steps.unwrap_or(d.steps),
+            step_schedule,
+            r.temperature.unwrap_or(self.cfg.temperature),
+            r.diffusion_x,
+            r.warm_start.map(|ws| ws.level),
+        )?;
+        Ok((w, coeffs, prog))
+    }
+
     /// [`Self::sample`] for samples `row0..row0 + r.n` of a larger call (the
     /// GPU noise is keyed by the row).
     fn sample_rows(&self, r: &CdRequest, row0: usize, call: u64) -> Result<CdOutput> {
@@ -1459,35 +1494,7 @@ impl CleanDiffuser {
             n * bc.cond_dim(),
             &format!("[n={n}, cond={}]", bc.cond_dim()),
         )?;
-        let d = &self.meta.diffusion;
-        let solver = r.solver.unwrap_or(self.default_solver);
-        let w = r.w_cfg.unwrap_or(d.guidance);
-        if !w.is_finite() || w.abs() > MAX_GUIDANCE {
-            return Err(Error::option(
-                "w_cfg",
-                format!(
-                    "{}{}: expected a finite number within +-{MAX_GUIDANCE}",
-                    crate::error::show(w),
-                    if r.w_cfg.is_none() {
-                        " (the model file's default)"
-                    } else {
-                        ""
-                    }
-                ),
-            ));
-        }
-        let step_schedule = match r.step_schedule {
-            Some(s) => s,
-            None => StepSchedule::parse(&d.schedule)?,
-        };
-        let (coeffs, prog) = self.program(
-            solver,
-            r.steps.unwrap_or(d.steps),
-            step_schedule,
-            r.temperature.unwrap_or(self.cfg.temperature),
-            r.diffusion_x,
-            r.warm_start.map(|ws| ws.level),
-        )?;
+        let (w, coeffs, prog) = self.settings(r)?;
         if let Some(ws) = r.warm_start {
             check_len("warm_start_reference", ws.reference, n * per, &shape)?;
         }

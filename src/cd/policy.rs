@@ -11,7 +11,6 @@
 //! outside the model).
 
 use super::{CdRequest, CleanDiffuser, Solver, StepSchedule};
-use crate::engine::MAX_GUIDANCE;
 use crate::error::{Error, Result};
 use std::sync::Arc;
 
@@ -28,6 +27,24 @@ pub struct ChunkSettings {
     pub diffusion_x: usize,
     /// Keys every call's GPU noise (with the call's index).
     pub seed: u64,
+}
+
+impl ChunkSettings {
+    /// The sample request of the policy's `call`-th call.
+    fn request<'a>(&self, condition: &'a [f32], n: usize, call: u64) -> CdRequest<'a> {
+        CdRequest {
+            condition,
+            n,
+            solver: self.solver,
+            steps: self.steps,
+            step_schedule: self.step_schedule,
+            temperature: self.temperature,
+            w_cfg: self.w_cfg,
+            diffusion_x: self.diffusion_x,
+            seed: crate::policy::call_seed(self.seed, call),
+            ..Default::default()
+        }
+    }
 }
 
 /// How a sample becomes actions.
@@ -175,28 +192,7 @@ impl ChunkPolicy {
             ));
         }
         // Bad settings fail here, not at the first step.
-        let d = &model.meta.diffusion;
-        let w = settings.w_cfg.unwrap_or(d.guidance);
-        if !w.is_finite() || w.abs() > MAX_GUIDANCE {
-            return Err(Error::option(
-                "w_cfg",
-                format!(
-                    "{}: expected a finite number within +-{MAX_GUIDANCE}",
-                    crate::error::show(w)
-                ),
-            ));
-        }
-        model.program(
-            settings.solver.unwrap_or(model.default_solver),
-            settings.steps.unwrap_or(d.steps),
-            match settings.step_schedule {
-                Some(s) => s,
-                None => StepSchedule::parse(&d.schedule)?,
-            },
-            settings.temperature.unwrap_or(model.cfg.temperature),
-            settings.diffusion_x,
-            None,
-        )?;
+        model.settings(&settings.request(&[], 1, 0))?;
         let obs_dim = cond / to;
         Ok(ChunkPolicy {
             windows: vec![0.0; n_envs * cond],
@@ -284,17 +280,7 @@ impl ChunkPolicy {
     /// was: the sample call comes before any change.
     pub fn act(&mut self, obs: &[f32]) -> Result<Vec<f32>> {
         let (n, o, a) = (self.n_envs(), self.obs_dim, self.action_dim);
-        if obs.len() != n * o {
-            return Err(Error::input(
-                "obs",
-                format!(
-                    "has {} values: expected [n_envs={n}, obs_dim={o}] = {}",
-                    obs.len(),
-                    n * o
-                ),
-            ));
-        }
-        crate::error::finite("obs", obs)?;
+        super::check_len("obs", obs, n * o, &format!("[n_envs={n}, obs_dim={o}]"))?;
         let (to, first, ta) = (
             self.chunking.obs_steps,
             self.chunking.first_action,
@@ -309,19 +295,8 @@ impl ChunkPolicy {
             for &e in &due {
                 self.window_with(e, frame(e), &mut condition);
             }
-            let s = &self.settings;
-            Some(self.model.sample(&CdRequest {
-                condition: &condition,
-                n: due.len(),
-                solver: s.solver,
-                steps: s.steps,
-                step_schedule: s.step_schedule,
-                temperature: s.temperature,
-                w_cfg: s.w_cfg,
-                diffusion_x: s.diffusion_x,
-                seed: crate::policy::call_seed(s.seed, self.calls),
-                ..Default::default()
-            })?)
+            let request = self.settings.request(&condition, due.len(), self.calls);
+            Some(self.model.sample(&request)?)
         };
         // Nothing can fail from here on.
         let w = to * o;
