@@ -29,12 +29,9 @@ fn gpu_kernel_paths_match_upstream() {
         assert!(gpu.has_variant(Kernel::LayerNorm, LAYERNORM_SUBGROUP_VEC4));
     }
 
-    let mut failures = beso_case_failures();
-    assert!(failures.is_empty(), "BESO cases above 1e-4: {failures:?}");
+    check_beso_and_cd_cases();
 
-    let names = cd::cd_cases("");
-    assert!(names.len() >= 40, "{} CleanDiffuser cases", names.len());
-    cd::run_cases(&names);
+    let mut failures = Vec::new();
 
     for name in [
         "tiny_sample_cfg_w1p2",

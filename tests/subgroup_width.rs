@@ -29,11 +29,7 @@ fn golden_cases_at_4_and_16_lane_subgroups() {
         let lanes: u32 = lanes.to_str().unwrap().parse().unwrap();
         assert_eq!(gpu.subgroups, Some((lanes, lanes)), "{}", gpu.adapter);
         assert!(gpu.has_variant(Kernel::LayerNorm, LAYERNORM_SUBGROUP_VEC4));
-        let failures = beso_case_failures();
-        assert!(failures.is_empty(), "BESO cases above 1e-4: {failures:?}");
-        let names = cd::cd_cases("");
-        assert!(names.len() >= 40, "{} CleanDiffuser cases", names.len());
-        cd::run_cases(&names);
+        check_beso_and_cd_cases();
         println!("checked at subgroups {:?}", gpu.subgroups);
         return;
     }

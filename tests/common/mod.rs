@@ -246,6 +246,17 @@ pub fn beso_case_failures() -> Vec<String> {
     failures
 }
 
+/// Every upstream BESO case (within 1e-4) and every CleanDiffuser case (at
+/// least 40, each at its own tolerance) through `gpu()`: what the tests of
+/// other kernel paths (GPU paths, subgroup widths) run.
+pub fn check_beso_and_cd_cases() {
+    let failures = beso_case_failures();
+    assert!(failures.is_empty(), "BESO cases above 1e-4: {failures:?}");
+    let names = cd::cd_cases("");
+    assert!(names.len() >= 40, "{} CleanDiffuser cases", names.len());
+    cd::run_cases(&names);
+}
+
 /// Heun on a 10-step Karras schedule over sigma 0.01 to 10: the diffusion
 /// defaults the tests' Gaussian-mixture models carry.
 pub fn mixture_defaults() -> scoreflow::weights::DiffusionDefaults {
