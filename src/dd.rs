@@ -771,15 +771,7 @@ impl DecisionDiffuser {
                 ),
             ));
         }
-        // w = 1 is the conditional pass alone, w = 0 the unconditional one
-        // (upstream runs both and combines; the results differ by rounding).
-        let (passes, cond) = if w == 1.0 {
-            (1, true)
-        } else if w == 0.0 {
-            (1, false)
-        } else {
-            (2, true)
-        };
+        let (passes, cond) = crate::engine::guidance_passes(w);
         let key = PlanKey {
             batch: b,
             passes,

@@ -722,11 +722,12 @@ fn rng(
     )
 }
 
-/// A call's settings resolved against a model file's defaults `d`, checked.
 /// Network passes at CFG weight `guidance`, and whether the first is the
-/// conditional one. Upstream: lambda 1 is one conditional pass, 0 one
-/// unconditional pass, anything else both halves as one doubled batch.
-fn guidance_passes(guidance: f32) -> (usize, bool) {
+/// conditional one: 1 is one conditional pass, 0 one unconditional pass,
+/// anything else both halves as one doubled batch (upstream BESO, Decision
+/// Diffuser and CleanDiffuser alike; where upstream runs both passes at 1
+/// or 0, the results differ by rounding only).
+pub(crate) fn guidance_passes(guidance: f32) -> (usize, bool) {
     if guidance == 1.0 {
         (1, true)
     } else if guidance == 0.0 {
@@ -736,6 +737,7 @@ fn guidance_passes(guidance: f32) -> (usize, bool) {
     }
 }
 
+/// A call's settings resolved against a model file's defaults `d`, checked.
 pub fn resolve_settings(d: &crate::weights::DiffusionDefaults, s: &Settings) -> Result<Resolved> {
     // A bad value the call did not give is the model file's default.
     let from = |given: bool| {

@@ -1589,14 +1589,7 @@ impl CleanDiffuser {
             }
         };
         let injected = r.init_noise.is_some();
-        // w = 1: the conditional pass alone; w = 0: the unconditional one.
-        let (passes, conditional) = if w == 1.0 {
-            (1, true)
-        } else if w == 0.0 {
-            (1, false)
-        } else {
-            (2, true)
-        };
+        let (passes, conditional) = crate::engine::guidance_passes(w);
         let key = PlanKey {
             n,
             passes,
