@@ -756,21 +756,8 @@ impl DecisionDiffuser {
                 "give both x_noise and step_noise, or neither (then both are drawn from the seed)",
             ));
         }
-        let w = r.guidance.unwrap_or(self.meta.diffusion.guidance);
-        if !w.is_finite() || w.abs() > MAX_GUIDANCE {
-            let default = if r.guidance.is_none() {
-                " (the model file's default)"
-            } else {
-                ""
-            };
-            return Err(Error::option(
-                "guidance",
-                format!(
-                    "{}{default}: expected a finite number within +-{MAX_GUIDANCE}",
-                    crate::error::show(w)
-                ),
-            ));
-        }
+        let w =
+            crate::engine::checked_guidance("guidance", r.guidance, self.meta.diffusion.guidance)?;
         let (passes, cond) = crate::engine::guidance_passes(w);
         let key = PlanKey {
             batch: b,

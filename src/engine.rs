@@ -737,6 +737,27 @@ pub(crate) fn guidance_passes(guidance: f32) -> (usize, bool) {
     }
 }
 
+/// The CFG weight a call gives, else the model file's `default`: finite and
+/// within +-[`MAX_GUIDANCE`], or an error on option `name` that says which.
+pub(crate) fn checked_guidance(name: &str, given: Option<f32>, default: f32) -> Result<f32> {
+    let w = given.unwrap_or(default);
+    if !w.is_finite() || w.abs() > MAX_GUIDANCE {
+        return Err(Error::option(
+            name,
+            format!(
+                "{}{}: expected a finite number within +-{MAX_GUIDANCE}",
+                crate::error::show(w),
+                if given.is_some() {
+                    ""
+                } else {
+                    " (the model file's default)"
+                }
+            ),
+        ));
+    }
+    Ok(w)
+}
+
 /// A call's settings resolved against a model file's defaults `d`, checked.
 pub fn resolve_settings(d: &crate::weights::DiffusionDefaults, s: &Settings) -> Result<Resolved> {
     // A bad value the call did not give is the model file's default.
@@ -793,17 +814,7 @@ pub fn resolve_settings(d: &crate::weights::DiffusionDefaults, s: &Settings) -> 
         ));
     }
     let rho = s.rho.unwrap_or(d.rho);
-    let guidance = s.guidance.unwrap_or(d.guidance);
-    if !guidance.is_finite() || guidance.abs() > MAX_GUIDANCE {
-        return Err(Error::option(
-            "guidance",
-            format!(
-                "{}{}: expected a finite number within +-{MAX_GUIDANCE}",
-                crate::error::show(guidance),
-                from(s.guidance.is_some())
-            ),
-        ));
-    }
+    let guidance = checked_guidance("guidance", s.guidance, d.guidance)?;
     let o = &s.options;
     for (name, v) in [
         ("s_churn", o.s_churn),

@@ -1439,21 +1439,7 @@ impl CleanDiffuser {
     /// temperature where it gives none), each checked.
     fn settings(&self, r: &CdRequest) -> Result<(f32, Coeffs, Steps)> {
         let d = &self.meta.diffusion;
-        let w = r.w_cfg.unwrap_or(d.guidance);
-        if !w.is_finite() || w.abs() > MAX_GUIDANCE {
-            return Err(Error::option(
-                "w_cfg",
-                format!(
-                    "{}{}: expected a finite number within +-{MAX_GUIDANCE}",
-                    crate::error::show(w),
-                    if r.w_cfg.is_none() {
-                        " (the model file's default)"
-                    } else {
-                        ""
-                    }
-                ),
-            ));
-        }
+        let w = crate::engine::checked_guidance("w_cfg", r.w_cfg, d.guidance)?;
         let step_schedule = match r.step_schedule {
             Some(s) => s,
             None => StepSchedule::parse(&d.schedule)?,
