@@ -359,7 +359,7 @@ fn main() {
         }
     }
     if families.contains(&LinearFamily::Tiled) {
-        for rows in [64, 16] {
+        for rows in [64, 16, 4] {
             all.push(LinearPlan {
                 family: LinearFamily::Tiled,
                 rows,

@@ -81,8 +81,9 @@ timeout 300 python3 benches/side_by_side.py --models kitchen --device "$device" 
 echo "rc=${PIPESTATUS[0]}"
 
 # Where a call's device time goes (timestamp queries, per kernel): at batch
-# 1 the small-M GEMM (tiled16x64: N/64 workgroups, a sequential K loop each)
-# and the ~140 dependent dispatches are the expected floor; at 4096 the tile.
+# 1 the small-M GEMM (tiled4x64: a sequential K loop per thread; the gemm
+# step above times it against tiled16x64) and the ~140 dependent dispatches
+# are the expected floor; at 4096 the tile.
 stamp "profile: kitchen, guidance 1.25, batch 1 and $([ "$quick" = quick ] && echo 64 || echo 4096)"
 timeout 120 target/release/scoreflow bench kitchen --batch "$([ "$quick" = quick ] && echo 1,64 || echo 1,4096)" \
     --guidance 1.25 --sampler ddim --steps 3 --seconds 1 --min-iters 3 --profile | tee "$OUT/profile.jsonl"

@@ -9,11 +9,13 @@
 // workgroup instead of once per thread, and each thread's block of outputs
 // reuses every workgroup-memory read several times. (On llvmpipe this is
 // the worst choice, see linear_sg8.wgsl.) rows = 64 for large M; rows = 16
-// gives 4x the workgroups when M is small (a batch-1 policy has M = 11).
+// gives 4x the workgroups when M is smaller, and rows = 4 (one column of 4
+// rows per thread, no tiles) 4x more again for the smallest (a batch-1
+// policy has M = 11).
 //
 // Summation order: every output is one fma chain over k = 0, 1, ...,
-// 4*k4-1 starting from 0, then + bias, then the epilogue: the same for both
-// tile heights, every M and linear_sg8.wgsl, so a row's result does not
+// 4*k4-1 starting from 0, then + bias, then the epilogue: the same for all
+// three tile heights, every M and linear_sg8.wgsl, so a row's result does not
 // depend on the batch size or on the tile the planner chose.
 
 
@@ -120,6 +122,43 @@ fn main(
         finish_tile(m0 + 4u * ty, 4u, n0 + 32u + 4u * tx);
         finish_tile(m0 + 32u + 4u * ty, 4u, n0 + 4u * tx);
         finish_tile(m0 + 32u + 4u * ty, 4u, n0 + 32u + 4u * tx);
+    } else if (p.rows == 4u) {
+        // Small M (a batch-1 policy): each thread one column of 4 rows, the
+        // whole K loop with no workgroup tile and no barrier, so 4x the
+        // workgroups of the 16-row tile and no thread waits for another's
+        // loads. The 4 X reads of a step are the same address across the
+        // workgroup (a broadcast); each thread walks its own W row.
+        let wr = min(n0 + t, p.n - 1u) * p.k4;
+        let last = p.m - 1u;
+        let xr = vec4<u32>(
+            min(m0, last),
+            min(m0 + 1u, last),
+            min(m0 + 2u, last),
+            min(m0 + 3u, last),
+        ) * p.ldx4;
+        var acc = vec4<f32>(0.0); // rows m0..m0+3 of this column
+        for (var kq = 0u; kq < p.k4; kq++) {
+            let wv = w[wr + kq];
+            let x0 = x[xr.x + kq];
+            let x1 = x[xr.y + kq];
+            let x2 = x[xr.z + kq];
+            let x3 = x[xr.w + kq];
+            acc = fma(vec4<f32>(x0.x, x1.x, x2.x, x3.x), vec4<f32>(wv.x), acc);
+            acc = fma(vec4<f32>(x0.y, x1.y, x2.y, x3.y), vec4<f32>(wv.y), acc);
+            acc = fma(vec4<f32>(x0.z, x1.z, x2.z, x3.z), vec4<f32>(wv.z), acc);
+            acc = fma(vec4<f32>(x0.w, x1.w, x2.w, x3.w), vec4<f32>(wv.w), acc);
+        }
+        // Through workgroup memory, so each thread stores 4 consecutive
+        // columns of one row (store_row's vec4, coalesced).
+        for (var i = 0u; i < 4u; i++) {
+            ws[i * 64u + t] = acc[i];
+        }
+        workgroupBarrier();
+        let i = t / 16u;
+        let c = 4u * (t % 16u);
+        let v = vec4<f32>(ws[i * 64u + c], ws[i * 64u + c + 1u], ws[i * 64u + c + 2u], ws[i * 64u + c + 3u]);
+        store_row(m0 + i, n0 + c, v + bias4(n0 + c));
+        finish_tile(m0 + i, 1u, n0 + c);
     } else {
         // 4 x 4 outputs per thread: rows 4ty.. (ty in 0..4), columns 4tx..
         // (tx in 0..16). Only the first 4 of each k's 16 xs vec4s are used.

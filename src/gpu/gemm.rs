@@ -84,18 +84,18 @@ impl LinearFamily {
     }
 
     /// The keys ([`pipeline_key`]: the `rows` of the plans they serve) of
-    /// the family's pipelines: Sg8 one per tile height, Tiled 64 and 16,
+    /// the family's pipelines: Sg8 one per tile height, Tiled 64, 16 and 4,
     /// Portable 4.
     pub fn keys(self) -> &'static [u32] {
         match self {
             LinearFamily::Sg8 => &SG8_ROWS,
-            LinearFamily::Tiled => &[64, 16],
+            LinearFamily::Tiled => &[64, 16, 4],
             LinearFamily::Portable => &[4],
         }
     }
 
-    /// The key whose pipeline serves plans with key `key`: Tiled's 64- and
-    /// 16-row plans share one (the tile height is a run-time parameter).
+    /// The key whose pipeline serves plans with key `key`: Tiled's plans
+    /// share one (the tile height is a run-time parameter).
     pub fn shared_key(self, key: u32) -> u32 {
         match self {
             LinearFamily::Tiled => 64,
@@ -205,7 +205,7 @@ pub fn sg8_source(rows: u32) -> String {
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub struct LinearPlan {
     pub family: LinearFamily,
-    /// Output rows per tile (Portable 4; Sg8 one of [`SG8_ROWS`]; Tiled 64 or 16).
+    /// Output rows per tile (Portable 4; Sg8 one of [`SG8_ROWS`]; Tiled 64, 16 or 4).
     pub rows: u32,
     /// Sg8: tiles (subgroups of 8 lanes) per 64-invocation workgroup, 1..=8.
     pub wg_tiles: u32,
@@ -512,11 +512,20 @@ pub fn plan(caps: &GemmCaps, m: usize, n: usize, k: usize) -> LinearPlan {
         },
         LinearFamily::Tiled => {
             // 64-row tiles leave most of a GPU idle at small M (a 128-SM
-            // part wants hundreds of workgroups); 16-row tiles give 4x more.
-            let big = m.div_ceil(64) * n.div_ceil(64);
+            // part wants hundreds of workgroups); 16-row tiles give 4x more,
+            // and below that the 4-row tile (no barriers) 4x more again:
+            // N = 360 at M = 11 is 6 workgroups of 16 rows, 18 of 4. The
+            // thresholds are reasoned, not yet timed on a GPU.
+            let tiles = |rows: u64| m.div_ceil(rows) * n.div_ceil(64);
             LinearPlan {
                 family: LinearFamily::Tiled,
-                rows: if big >= 256 { 64 } else { 16 },
+                rows: if tiles(64) >= 256 {
+                    64
+                } else if tiles(16) >= 128 {
+                    16
+                } else {
+                    4
+                },
                 wg_tiles: 0,
             }
         }
@@ -662,7 +671,7 @@ mod tests {
                             64.0 / p.wg_tiles as f64
                         }
                         LinearFamily::Tiled => {
-                            assert!(p.rows == 64 || p.rows == 16);
+                            assert!([64, 16, 4].contains(&p.rows));
                             64.0
                         }
                     };
@@ -686,6 +695,14 @@ mod tests {
         assert_eq!(plan(&c, 11, 360, 360).wg_tiles, 6);
         assert_eq!(plan(&c, 704, 1080, 360).rows, 64);
         assert_eq!(plan(&c, 1408, 360, 1440).rows, 64);
+        // A GPU: 4-row tiles at batch 1 with or without CFG, 16 from batch 64
+        // (M = 704), 64 once those fill 256 workgroups.
+        let g = caps(wgpu::DeviceType::DiscreteGpu, Some((32, 32)), 2);
+        assert_eq!(plan(&g, 11, 1080, 360).rows, 4);
+        assert_eq!(plan(&g, 22, 360, 1440).rows, 4);
+        assert_eq!(plan(&g, 704, 360, 1440).rows, 16);
+        assert_eq!(plan(&g, 704, 1440, 360).rows, 16);
+        assert_eq!(plan(&g, 45056, 360, 1440).rows, 64);
     }
 
     /// Runs `plan` once on the engine's device; returns Y.
@@ -817,7 +834,7 @@ mod tests {
                 wg_tiles: 3,
             });
         }
-        plans.extend([64, 16].map(|rows| LinearPlan {
+        plans.extend([64, 16, 4].map(|rows| LinearPlan {
             family: LinearFamily::Tiled,
             rows,
             wg_tiles: 0,
