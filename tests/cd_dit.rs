@@ -10,6 +10,7 @@ use scoreflow::cd::{CdRequest, CleanDiffuser};
 use scoreflow::weights::Tensor;
 use scoreflow::Error;
 use std::collections::BTreeMap;
+use std::path::Path;
 
 /// `name` converted into a scratch folder of its own per `user` (tests
 /// run in parallel, and a scratch folder is emptied when made).
@@ -69,6 +70,64 @@ fn cli_samples_a_decision_diffuser_dit_with_inpainting() {
             input["prior"].data[s * 40..s * 40 + 5]
         );
     }
+}
+
+/// `--schedule` names follow the process as upstream's do (a continuous
+/// process takes the `_continuous` forms and fails on the others), and
+/// `--output -` writes the same bytes to standard output.
+#[test]
+fn cli_step_schedules_follow_the_process_and_output_dash_is_stdout() {
+    let model = converted("dd_small", "schedules");
+    let dir = model.parent().unwrap().to_path_buf();
+    let case = fixtures().join("cleandiffuser/cases/dd_small_quad_ddim10_w1.2");
+    let input = case.join("input.safetensors");
+    let run = |schedule: &str, output: &Path| {
+        let mut cmd = scoreflow();
+        cmd.arg("sample").arg(&model).arg("--input").arg(&input);
+        cmd.arg("--output").arg(output);
+        cmd.args(["--sampler", "ddim", "--steps", "10", "--guidance", "1.2"]);
+        cmd.args(["--schedule", schedule]);
+        cmd
+    };
+    let res = dir.join("quad.safetensors");
+    run_ok(&mut run("quad_continuous", &res));
+    let got = read(&res);
+    let want = read_floats(&case.join("expected.safetensors"));
+    let err = max_abs_diff(&got["x0"].data, &want["x0"].data);
+    assert!(err < 1e-5, "{err:.2e}");
+    // The discrete family's name: refused, naming the ones that apply.
+    let other = dir.join("plain.safetensors");
+    let e = run_err(&mut run("quad", &other));
+    assert_has(
+        &e,
+        &["\"quad\"", "quad_continuous", "ContinuousDiffusionSDE"],
+    );
+    assert!(!other.exists());
+    // Standard output: the file's bytes.
+    let out = run("quad_continuous", Path::new("-")).output().unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert_eq!(out.stdout, std::fs::read(&res).unwrap());
+    assert!(!Path::new("-").exists());
+    // Where `-` is not an output `sample` can stream to: refused by name.
+    let e = run_err(
+        scoreflow()
+            .args(["synth", "block_push", "-o", "-"])
+            .current_dir(&dir),
+    );
+    assert_has(&e, &["--output", "sample --output"]);
+    assert!(!dir.join("-").exists());
+    // A batch size of 0 is named as the flag the user typed.
+    let e = run_err(
+        scoreflow()
+            .arg("bench")
+            .arg(&model)
+            .args(["--batch", "1,0"]),
+    );
+    assert_has(&e, &["--batch", "\"1,0\"", "1 or more"]);
 }
 
 #[test]

@@ -482,6 +482,22 @@ fn temperature_reaches_cleandiffuser_and_is_refused_elsewhere() {
         read(&out)["x0"].data.clone()
     };
     let default = x0(&[], "default");
+    // A discrete process takes the plain step schedule names only.
+    assert_eq!(x0(&["--schedule", "uniform"], "uniform"), default);
+    let e = run_err(&mut sample_cmd(
+        &model,
+        &input,
+        &dir.join("qc.safetensors"),
+        &["--schedule", "quad_continuous"],
+    ));
+    assert_has(
+        &e,
+        &[
+            "\"quad_continuous\"",
+            "quad, cat_cos",
+            "DiscreteDiffusionSDE",
+        ],
+    );
     // The pipeline's 0.5, given explicitly, is the default; 1.0 differs.
     assert_eq!(x0(&["--temperature", "0.5"], "t05"), default);
     assert_ne!(x0(&["--temperature", "1.0"], "t1"), default);

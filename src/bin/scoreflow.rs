@@ -169,7 +169,8 @@ enum Command {
         /// The input tensors (safetensors).
         #[arg(long)]
         input: PathBuf,
-        /// Where the results go (safetensors; replaces only an earlier output).
+        /// Where the results go (safetensors; replaces only an earlier
+        /// output; `-`: standard output, when that is not a terminal).
         #[arg(short, long)]
         output: PathBuf,
         #[command(flatten)]
@@ -297,6 +298,7 @@ fn run(cli: Cli) -> Result<()> {
             let inputs: Vec<&Path> = std::iter::once(checkpoint.as_path())
                 .chain(normalizer.as_deref())
                 .collect();
+            refuse_stdout(&output, "--output")?;
             refuse_overwrite(&output, &inputs)?;
             // A converter reads several files (state dict, configs, inverse
             // dynamics): none of those may be replaced.
@@ -345,6 +347,12 @@ fn run(cli: Cli) -> Result<()> {
                     ));
                 }
                 let batches = parse_list::<usize>("--batch", &batch)?;
+                if batches.contains(&0) {
+                    return Err(Error::option(
+                        "--batch",
+                        format!("{batch:?} holds a 0: expected batch sizes of 1 or more"),
+                    ));
+                }
                 let is_preset = scoreflow::model::beso_gpt::preset(&model).is_some()
                     || scoreflow::cd::presets::PRESETS.contains(&model.as_str());
                 if !is_preset && !Path::new(&model).exists() {
@@ -464,6 +472,7 @@ fn run(cli: Cli) -> Result<()> {
                     )
                 })?,
             };
+            refuse_stdout(&output, "--output")?;
             replaces_only_a_model(&output, "another file of yours?")?;
             scoreflow::weights::write_model(&output, &meta, &tensors)?;
             say!("wrote {}", output.display());
@@ -512,7 +521,7 @@ fn run(cli: Cli) -> Result<()> {
             );
             say!(
                 "CleanDiffuser step schedules (--schedule): uniform, quad, cat_cos, quad_cos \
-                 (and their _continuous forms)"
+                 for discrete-time processes, their _continuous forms for continuous-time ones"
             );
             Ok(())
         }
@@ -605,8 +614,19 @@ fn info(path: &Path, memory: bool) -> Result<()> {
 }
 
 fn sample(model_path: &Path, input: &Path, output: &Path, args: &SamplingArgs) -> Result<()> {
-    refuse_overwrite(output, &[input, model_path])?;
-    replaces_only_a_result(output)?;
+    if is_stdout(output) {
+        // Checked before sampling, so a mistaken run costs nothing.
+        if std::io::IsTerminal::is_terminal(&std::io::stdout()) {
+            return Err(Error::option(
+                "--output",
+                "`-` writes the safetensors bytes to standard output, which is a terminal \
+                 here: redirect it (`> out.safetensors`, a pipe) or name a file",
+            ));
+        }
+    } else {
+        refuse_overwrite(output, &[input, model_path])?;
+        replaces_only_a_result(output)?;
+    }
     let file = scoreflow::weights::ModelFile::open(model_path)?;
     if file.meta.architecture == scoreflow::dd::ARCHITECTURE {
         return sample_dd(&file, input, output, args);
@@ -882,11 +902,6 @@ fn sample_cd(
         .as_deref()
         .map(str::parse::<scoreflow::cd::sde::Solver>)
         .transpose()?;
-    let step_schedule = args
-        .schedule
-        .as_deref()
-        .map(scoreflow::cd::sde::StepSchedule::parse)
-        .transpose()?;
     // Upstream's legacy DDPM runs all T levels whatever the step count, and
     // its legacy EDM has no step schedule or Diffusion-X.
     let legacy = match cd.cfg.diffusion.class {
@@ -906,6 +921,12 @@ fn sample_cd(
             ),
         )?;
     }
+    // After the legacy refusal: those name --schedule as not theirs.
+    let step_schedule = args
+        .schedule
+        .as_deref()
+        .map(|name| scoreflow::cd::sde::StepSchedule::parse_for(name, cd.cfg.diffusion.class))
+        .transpose()?;
     let n = cond.shape[0];
     let backbone = &cd.cfg.backbone;
     let flat = vec![n, backbone.cond_dim()];
@@ -1365,10 +1386,36 @@ fn write_outputs(output: &Path, result: &BTreeMap<String, Tensor>) -> Result<()>
     // The marker that lets a later run replace this file (and no other).
     let meta = HashMap::from([(OUTPUT_MARK.to_string(), "sample".to_string())]);
     let bytes = safetensors_bytes(result, Some(meta))?;
+    if is_stdout(output) {
+        use std::io::Write as _;
+        let mut out = std::io::stdout().lock();
+        return (out.write_all(&bytes).and_then(|()| out.flush())).map_err(|source| Error::Write {
+            path: PathBuf::from("stdout"),
+            source,
+        });
+    }
     std::fs::write(output, bytes).map_err(|source| Error::Write {
         path: output.to_path_buf(),
         source,
     })
+}
+
+/// `-`: `sample --output -` writes to standard output.
+fn is_stdout(p: &Path) -> bool {
+    p.as_os_str() == "-"
+}
+
+/// Refuses `-` where a command writes a file and reports it on stdout:
+/// rather than a file named `-` appearing.
+fn refuse_stdout(p: &Path, flag: &str) -> Result<()> {
+    if is_stdout(p) {
+        return Err(Error::option(
+            flag,
+            "`-` (standard output) is taken by `sample --output` only; this command writes a \
+             file: name one",
+        ));
+    }
+    Ok(())
 }
 
 fn parse_list<T: std::str::FromStr>(name: &str, s: &str) -> Result<Vec<T>> {
@@ -1442,6 +1489,7 @@ fn demo(
     } else {
         Path::new("demo.svg")
     });
+    refuse_stdout(svg, "--svg")?;
     refuse_overwrite(svg, &[model])?;
     // The folder must exist, as for every other output (checked before the
     // run, not after it).

@@ -106,6 +106,17 @@ impl SdeClass {
             SdeClass::Ddpm => "DDPM",
         }
     }
+
+    /// Whether the process runs on continuous time (float t, the
+    /// `_continuous` step schedules) rather than T discrete levels.
+    pub fn continuous_time(self) -> bool {
+        match self {
+            SdeClass::ContinuousDiffusionSDE
+            | SdeClass::ContinuousRectifiedFlow
+            | SdeClass::Edm => true,
+            SdeClass::DiscreteDiffusionSDE | SdeClass::Ddpm => false,
+        }
+    }
 }
 
 /// Legacy `EDM`'s constructor arguments that inference uses.
@@ -448,7 +459,12 @@ impl CdConfig {
                 sigma_max: 0.0,
                 rho: 7.0,
                 sampler: sampler.into(),
-                schedule: "uniform".into(),
+                // Upstream's default `sample_step_schedule` for the class.
+                schedule: if self.diffusion.class.continuous_time() {
+                    "uniform_continuous".into()
+                } else {
+                    "uniform".into()
+                },
                 steps,
                 guidance,
             },

@@ -116,6 +116,33 @@ impl StepSchedule {
         }
     }
 
+    /// A name a caller gave for a model of process `class`: as upstream,
+    /// discrete-time processes take the plain names and continuous-time
+    /// ones the `_continuous` forms (upstream fails on the other family).
+    pub fn parse_for(s: &str, class: super::SdeClass) -> Result<Self> {
+        let schedule = Self::parse(s)?;
+        let continuous = class.continuous_time();
+        if s.ends_with("_continuous") != continuous {
+            let names = ["uniform", "quad", "cat_cos", "quad_cos"].map(|n| {
+                if continuous {
+                    format!("{n}_continuous")
+                } else {
+                    n.into()
+                }
+            });
+            return Err(Error::UnknownSchedule {
+                found: s.into(),
+                expected: format!(
+                    "{} (this model's process, {}, runs on {} time)",
+                    names.join(", "),
+                    class.name(),
+                    if continuous { "continuous" } else { "discrete" },
+                ),
+            });
+        }
+        Ok(schedule)
+    }
+
     /// The fractions u_i in [0, 1] (f32, torch's operation order).
     fn fractions(self, n: usize) -> Vec<f32> {
         let u = linspace(0.0, 1.0, n);

@@ -110,7 +110,8 @@ pub fn run_cases(names: &[String]) {
         // EDM's call has no schedule, temperature or solver default.
         let schedule = call["sample_step_schedule"]
             .as_str()
-            .map(|s| StepSchedule::parse(s).unwrap());
+            // parse_for: upstream's name fits the process's time family.
+            .map(|s| StepSchedule::parse_for(s, m.cfg.diffusion.class).unwrap());
         let warm = case.input.get("warm_start_reference").map(|r| WarmStart {
             reference: &r.data,
             level: call["warm_start_forward_level"].as_f64().unwrap(),
