@@ -21,21 +21,12 @@
 
 // K tile: 16 k values (4 vec4s). Workgroup arrays hold the tile transposed,
 // [k][row], so the inner loop reads a thread's 4 consecutive rows (or W
-// columns) as one aligned vec4. They are scalar arrays because loaders write
-// single elements: WGSL lets a write to one vec4 component access the whole
-// vector, which would race with the other three components' writers.
+// columns) as one vec4 load (not 4 scalar ones). Each loader transposes a
+// 4 x 4 block in registers so that it too writes whole vec4s (a write to
+// one component would access the whole vector, racing with the others).
 const BK: u32 = 16u;
-var<workgroup> xs: array<f32, 1024>; // BK x 64 rows, at k * 64 + row
-var<workgroup> ws: array<f32, 1024>; // BK x 64 columns
-
-// The 4 consecutive tile rows (or columns) 4j..4j+3 at tile k: j = k * 16 + row / 4.
-fn xs4(j: u32) -> vec4<f32> {
-    return vec4<f32>(xs[4u * j], xs[4u * j + 1u], xs[4u * j + 2u], xs[4u * j + 3u]);
-}
-
-fn ws4(j: u32) -> vec4<f32> {
-    return vec4<f32>(ws[4u * j], ws[4u * j + 1u], ws[4u * j + 2u], ws[4u * j + 3u]);
-}
+var<workgroup> xs: array<vec4<f32>, 256>; // BK x 16 row groups, at k * 16 + row / 4
+var<workgroup> ws: array<vec4<f32>, 256>; // BK x 16 column groups
 
 // One vec4 (4 k values) of a row of X or W, the row index already clamped
 // to a valid row; vec4s past the end of K read as zero.
@@ -47,21 +38,40 @@ fn ld_w(row: u32, kq: u32) -> vec4<f32> {
     return select(vec4<f32>(0.0), w[row * p.k4 + min(kq, p.k4 - 1u)], kq < p.k4);
 }
 
-// Stores the 4 k values v (k = 4q..4q+3 of the tile) of tile row r.
-fn put_x(r: u32, q: u32, v: vec4<f32>) {
-    let i = q * 256u + r;
-    xs[i] = v.x;
-    xs[i + 64u] = v.y;
-    xs[i + 128u] = v.z;
-    xs[i + 192u] = v.w;
+// The 4 x 4 block of rows (or columns) 4g..4g+3 by k = 4q..4q+3 of the tile,
+// from 4 rows' vec4s along k, stored as 4 vec4s along rows.
+fn block_t(v0: vec4<f32>, v1: vec4<f32>, v2: vec4<f32>, v3: vec4<f32>) -> mat4x4<f32> {
+    return transpose(mat4x4<f32>(v0, v1, v2, v3));
 }
 
-fn put_w(r: u32, q: u32, v: vec4<f32>) {
-    let i = q * 256u + r;
-    ws[i] = v.x;
-    ws[i + 64u] = v.y;
-    ws[i + 128u] = v.z;
-    ws[i + 192u] = v.w;
+// Loads tile rows 4g..4g+3 of X (from row m0, clamped at M) at vec4 kq of
+// K into k values 4q..4q+3 of xs.
+fn put_x(g: u32, q: u32, m0: u32, kq: u32) {
+    let r = m0 + 4u * g;
+    let last = p.m - 1u;
+    let b = block_t(
+        ld_x(min(r, last), kq),
+        ld_x(min(r + 1u, last), kq),
+        ld_x(min(r + 2u, last), kq),
+        ld_x(min(r + 3u, last), kq),
+    );
+    for (var c = 0u; c < 4u; c++) {
+        xs[(4u * q + c) * 16u + g] = b[c];
+    }
+}
+
+fn put_w(g: u32, q: u32, n0: u32, kq: u32) {
+    let r = n0 + 4u * g;
+    let last = p.n - 1u;
+    let b = block_t(
+        ld_w(min(r, last), kq),
+        ld_w(min(r + 1u, last), kq),
+        ld_w(min(r + 2u, last), kq),
+        ld_w(min(r + 3u, last), kq),
+    );
+    for (var c = 0u; c < 4u; c++) {
+        ws[(4u * q + c) * 16u + g] = b[c];
+    }
 }
 
 @compute @workgroup_size(64)
@@ -77,9 +87,9 @@ fn main(
         return;
     }
     let n0 = (tile % p.tiles_n) * 64u;
-    // Loader role: 4 threads read one row's 4 consecutive vec4s (coalesced),
-    // 16 rows per pass.
-    let lr = t / 4u;
+    // Loader role: one 4 x 4 block each; the 4 threads of a row group read
+    // its rows' 4 consecutive vec4s (64 contiguous bytes a row).
+    let lg = t / 4u;
     let lq = t % 4u;
     if (p.rows == 64u) {
         // 8 x 8 outputs per thread: rows 4ty.. and 32+4ty.., columns 4tx..
@@ -88,19 +98,16 @@ fn main(
         let tx = t % 8u;
         var acc: array<vec4<f32>, 16>; // row i (0..8) of the block, column half h, at 2i + h
         for (var k0 = 0u; k0 < p.k4; k0 += 4u) {
-            for (var i = 0u; i < 4u; i++) {
-                let r = lr + 16u * i;
-                put_x(r, lq, ld_x(min(m0 + r, p.m - 1u), k0 + lq));
-                put_w(r, lq, ld_w(min(n0 + r, p.n - 1u), k0 + lq));
-            }
+            put_x(lg, lq, m0, k0 + lq);
+            put_w(lg, lq, n0, k0 + lq);
             workgroupBarrier();
             // The last tile stops at K: zero-filled steps would turn a -0
             // sum into +0, unlike linear_sg8.wgsl.
             for (var kk = 0u; kk < min(BK, 4u * (p.k4 - k0)); kk++) {
-                let xa = xs4(kk * 16u + ty);
-                let xb = xs4(kk * 16u + 8u + ty);
-                let wa = ws4(kk * 16u + tx);
-                let wb = ws4(kk * 16u + 8u + tx);
+                let xa = xs[kk * 16u + ty];
+                let xb = xs[kk * 16u + 8u + ty];
+                let wa = ws[kk * 16u + tx];
+                let wb = ws[kk * 16u + 8u + tx];
                 for (var i = 0u; i < 4u; i++) {
                     acc[2u * i] = fma(vec4<f32>(xa[i]), wa, acc[2u * i]);
                     acc[2u * i + 1u] = fma(vec4<f32>(xa[i]), wb, acc[2u * i + 1u]);
@@ -150,33 +157,31 @@ fn main(
         }
         // Through workgroup memory, so each thread stores 4 consecutive
         // columns of one row (store_row's vec4, coalesced).
-        for (var i = 0u; i < 4u; i++) {
-            ws[i * 64u + t] = acc[i];
-        }
+        ws[t] = acc;
         workgroupBarrier();
         let i = t / 16u;
         let c = 4u * (t % 16u);
-        let v = vec4<f32>(ws[i * 64u + c], ws[i * 64u + c + 1u], ws[i * 64u + c + 2u], ws[i * 64u + c + 3u]);
+        let v = vec4<f32>(ws[c][i], ws[c + 1u][i], ws[c + 2u][i], ws[c + 3u][i]);
         store_row(m0 + i, n0 + c, v + bias4(n0 + c));
         finish_tile(m0 + i, 1u, n0 + c);
     } else {
         // 4 x 4 outputs per thread: rows 4ty.. (ty in 0..4), columns 4tx..
-        // (tx in 0..16). Only the first 4 of each k's 16 xs vec4s are used.
+        // (tx in 0..16). Only the first 4 of each k's 16 xs vec4s are used,
+        // so 16 threads load X.
         let ty = t / 16u;
         let tx = t % 16u;
         var acc: array<vec4<f32>, 4>;
         for (var k0 = 0u; k0 < p.k4; k0 += 4u) {
-            put_x(lr, lq, ld_x(min(m0 + lr, p.m - 1u), k0 + lq));
-            for (var i = 0u; i < 4u; i++) {
-                let r = lr + 16u * i;
-                put_w(r, lq, ld_w(min(n0 + r, p.n - 1u), k0 + lq));
+            if (lg < 4u) {
+                put_x(lg, lq, m0, k0 + lq);
             }
+            put_w(lg, lq, n0, k0 + lq);
             workgroupBarrier();
             // The last tile stops at K: zero-filled steps would turn a -0
             // sum into +0, unlike linear_sg8.wgsl.
             for (var kk = 0u; kk < min(BK, 4u * (p.k4 - k0)); kk++) {
-                let xa = xs4(kk * 16u + ty);
-                let wa = ws4(kk * 16u + tx);
+                let xa = xs[kk * 16u + ty];
+                let wa = ws[kk * 16u + tx];
                 for (var i = 0u; i < 4u; i++) {
                     acc[i] = fma(vec4<f32>(xa[i]), wa, acc[i]);
                 }
