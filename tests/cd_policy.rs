@@ -9,7 +9,7 @@
 mod common;
 use common::*;
 use scoreflow::cd::policy::{ChunkPolicy, ChunkSettings, Chunking};
-use scoreflow::{CdRequest, CleanDiffuser, Error};
+use scoreflow::{CdNormalizer, CdRequest, CleanDiffuser, Error};
 use std::collections::VecDeque;
 use std::sync::Arc;
 
@@ -285,4 +285,79 @@ fn errors_name_what_was_wrong_and_change_nothing() {
             "tick {t}"
         );
     }
+}
+
+/// With upstream's normalisers the policy takes observations and gives
+/// actions in environment units: the same actions as a model-space policy
+/// fed `(x - mean) / std` (a std of 0 taken as 1) and unnormalised by
+/// `(y + 1) / 2 * range + min` (upstream's formulas written out here), and
+/// a normalised observation past the model-space bound is refused by name.
+#[test]
+fn normalisers_map_environment_units_bitwise() {
+    let m = preset("dp_pusht_transformer");
+    let chunking = Chunking::diffusion_policy(&m, 2, 3);
+    let settings = ChunkSettings {
+        steps: Some(2),
+        seed: 5,
+        ..Default::default()
+    };
+    let mut plain = ChunkPolicy::new(m.clone(), 2, chunking, settings.clone()).unwrap();
+    let (o, a) = (plain.obs_dim(), plain.action_dim());
+    let mean: Vec<f32> = (0..o).map(|i| i as f32 * 3.0 - 10.0).collect();
+    let mut std: Vec<f32> = (0..o).map(|i| 0.5 + i as f32 * 0.25).collect();
+    std[1] = 0.0;
+    let (lo, hi): (Vec<f32>, Vec<f32>) = (0..a).map(|i| (-2.0 - i as f32, 5.0 + i as f32)).unzip();
+    let mut scaled = ChunkPolicy::new(m.clone(), 2, chunking, settings)
+        .unwrap()
+        .with_normalizers(
+            CdNormalizer::gaussian(mean.clone(), std.clone()).unwrap(),
+            CdNormalizer::min_max(lo.clone(), hi.clone()).unwrap(),
+        )
+        .unwrap();
+    for tick in 0..5 {
+        let env: Vec<f32> = (0..2)
+            .flat_map(|e| obs_at(tick, e, o))
+            .enumerate()
+            .map(|(i, v)| v * 40.0 + mean[i % o])
+            .collect();
+        let model_space: Vec<f32> = (env.iter().enumerate())
+            .map(|(i, &v)| {
+                let s = if std[i % o] == 0.0 { 1.0 } else { std[i % o] };
+                (v - mean[i % o]) / s
+            })
+            .collect();
+        let want: Vec<f32> = (plain.act(&model_space).unwrap().iter().enumerate())
+            .map(|(i, &y)| (y + 1.0) / 2.0 * (hi[i % a] - lo[i % a]) + lo[i % a])
+            .collect();
+        assert_eq!(scaled.act(&env).unwrap(), want, "tick {tick}");
+    }
+    // Dimensions must be the model's.
+    let e = err(
+        ChunkPolicy::new(m.clone(), 2, chunking, ChunkSettings::default())
+            .unwrap()
+            .with_normalizers(
+                CdNormalizer::Empty,
+                CdNormalizer::min_max(vec![0.0], vec![1.0]).unwrap(),
+            ),
+    );
+    assert_has(
+        &e,
+        &["action normalizer", "1 dimensions", &format!("model's {a}")],
+    );
+    // A value the std blows past the bound: refused, the policy unchanged.
+    let mut tiny = std.clone();
+    tiny[0] = 1e-30;
+    let mut p = ChunkPolicy::new(m, 1, chunking, ChunkSettings::default())
+        .unwrap()
+        .with_normalizers(
+            CdNormalizer::gaussian(mean.clone(), tiny).unwrap(),
+            CdNormalizer::Empty,
+        )
+        .unwrap();
+    let mut obs = mean.clone();
+    obs[0] += 1.0;
+    let e = err(p.act(&obs));
+    assert_has(&e, &["`obs`", "flat index 0", "once normalised"]);
+    assert_eq!((p.calls(), p.queued(0).unwrap()), (0, 0));
+    assert_eq!(p.act(&mean).unwrap().len(), a);
 }

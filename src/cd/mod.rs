@@ -14,6 +14,7 @@
 
 pub mod backbone;
 pub mod critic;
+pub mod normalizer;
 pub mod policy;
 pub mod presets;
 pub mod sde;

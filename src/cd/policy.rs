@@ -7,11 +7,13 @@
 //! tick. All environments due at a tick share one sample call, however
 //! their resets are staggered (an environment's GPU noise is keyed by its
 //! row in that call, so its draws depend on which others are due with it).
-//! Values are in model space (upstream normalises observations and actions
-//! outside the model).
+//! Values are in model space unless the policy is given upstream's dataset
+//! normalisers ([`ChunkPolicy::with_normalizers`]): upstream normalises
+//! observations and unnormalises actions outside the model.
 
+use super::normalizer::CdNormalizer;
 use super::{CdRequest, CleanDiffuser, Solver, StepSchedule};
-use crate::error::{Error, Result};
+use crate::error::{show, Error, Result, MAX_INPUT};
 use std::sync::Arc;
 
 /// Sampling settings of a [`ChunkPolicy`]'s calls; `None` takes the model
@@ -96,6 +98,9 @@ pub struct ChunkPolicy {
     next: Vec<usize>,
     /// Sample calls made so far (each keys its GPU noise by its index).
     calls: u64,
+    /// Environment units to model space and back (default: none).
+    obs_normalizer: CdNormalizer,
+    action_normalizer: CdNormalizer,
 }
 
 impl ChunkPolicy {
@@ -205,7 +210,31 @@ impl ChunkPolicy {
             settings,
             chunking,
             calls: 0,
+            obs_normalizer: CdNormalizer::Empty,
+            action_normalizer: CdNormalizer::Empty,
         })
+    }
+
+    /// The policy taking observations and giving actions in environment
+    /// units: `obs` (per observation frame) normalises each observation as
+    /// upstream's pipelines do before conditioning, and `action` (per
+    /// action) unnormalises each sampled action before it is executed.
+    /// [`CdNormalizer::Empty`] leaves that side in model space.
+    pub fn with_normalizers(mut self, obs: CdNormalizer, action: CdNormalizer) -> Result<Self> {
+        for (name, n, want) in [
+            ("obs normalizer", &obs, self.obs_dim),
+            ("action normalizer", &action, self.action_dim),
+        ] {
+            if let Some(d) = n.dim().filter(|&d| d != want) {
+                return Err(Error::option(
+                    name,
+                    format!("has {d} dimensions: expected the model's {want}"),
+                ));
+            }
+        }
+        self.obs_normalizer = obs;
+        self.action_normalizer = action;
+        Ok(self)
     }
 
     pub fn model(&self) -> &Arc<CleanDiffuser> {
@@ -276,11 +305,25 @@ impl ChunkPolicy {
     }
 
     /// One action per environment ([n_envs, A]) from this tick's
-    /// observations ([n_envs, obs_dim]). An error leaves the policy as it
-    /// was: the sample call comes before any change.
+    /// observations ([n_envs, obs_dim]), both in environment units when the
+    /// policy has normalisers. An error leaves the policy as it was: the
+    /// sample call comes before any change.
     pub fn act(&mut self, obs: &[f32]) -> Result<Vec<f32>> {
         let (n, o, a) = (self.n_envs(), self.obs_dim, self.action_dim);
         super::check_len("obs", obs, n * o, &format!("[n_envs={n}, obs_dim={o}]"))?;
+        let scaled = self.obs_normalizer.normalize(obs);
+        if let Some(i) = (scaled.iter()).position(|v| !v.is_finite() || v.abs() > MAX_INPUT) {
+            return Err(Error::input(
+                "obs",
+                format!(
+                    "value at flat index {i} ({}) becomes {} once normalised: expected \
+                     observations whose model-space form is within +-{MAX_INPUT:e}",
+                    show(obs[i]),
+                    show(scaled[i])
+                ),
+            ));
+        }
+        let obs = &scaled[..];
         let (to, first, ta) = (
             self.chunking.obs_steps,
             self.chunking.first_action,
@@ -327,6 +370,6 @@ impl ChunkPolicy {
             actions.extend_from_slice(&self.queues[at..at + a]);
             self.next[e] += 1;
         }
-        Ok(actions)
+        Ok(self.action_normalizer.unnormalize(&actions))
     }
 }
