@@ -361,3 +361,89 @@ fn normalisers_map_environment_units_bitwise() {
     assert_eq!((p.calls(), p.queued(0).unwrap()), (0, 0));
     assert_eq!(p.act(&mean).unwrap().len(), a);
 }
+
+/// IDQL's pipeline in the loop: each due environment's condition repeated
+/// `candidates` times in one call, the critic's pick executed. Against the
+/// same steps written out (one `sample` call keyed as the policy keys it,
+/// `Critic::select` with the policy's draws), bit for bit, over a reset.
+#[test]
+fn critic_ranks_the_candidates_of_an_idql_policy() {
+    use scoreflow::cd::critic::{Critic, CriticKind};
+    use scoreflow::cd::policy::ranking_uniforms;
+    let dir = fixtures().join("cleandiffuser/idql_small");
+    let (meta, tensors) =
+        scoreflow::convert::cd::convert_cleandiffuser(&dir, &Default::default()).unwrap();
+    let bytes = scoreflow::weights::model_bytes(&meta, &tensors).unwrap();
+    let file = scoreflow::weights::ModelFile::from_bytes("idql".into(), &bytes).unwrap();
+    let m = Arc::new(CleanDiffuser::from_file(gpu(), &file).unwrap());
+    let (cond, act) = (m.cfg.backbone.cond_dim(), m.cfg.backbone.per());
+    let critic =
+        Arc::new(Critic::open(dir.join("critic.safetensors"), CriticKind::Iql, cond, act).unwrap());
+    let chunking = Chunking::diffusion_policy(&m, 1, 1);
+    let settings = ChunkSettings {
+        seed: 3,
+        ..Default::default()
+    };
+    let (n_envs, candidates, temp) = (3, 5, 10.0);
+    let mut policy = ChunkPolicy::new(m.clone(), n_envs, chunking, settings.clone())
+        .unwrap()
+        .with_critic(critic.clone(), candidates, temp)
+        .unwrap();
+    let mut picked_other_than_first = false;
+    for tick in 0..4 {
+        if tick == 2 {
+            policy.reset(1).unwrap();
+        }
+        let obs: Vec<f32> = (0..n_envs).flat_map(|e| obs_at(tick, e, cond)).collect();
+        let got = policy.act(&obs).unwrap();
+        // Every environment is due every tick (one action per sample).
+        let repeated: Vec<f32> = (obs.chunks_exact(cond))
+            .flat_map(|c| std::iter::repeat_n(c, candidates).flatten().copied())
+            .collect();
+        let call = tick as u64;
+        let out = m
+            .sample(&CdRequest {
+                condition: &repeated,
+                n: n_envs * candidates,
+                seed: scoreflow::policy::call_seed(settings.seed, call),
+                ..Default::default()
+            })
+            .unwrap();
+        let uniform = ranking_uniforms(settings.seed, call, n_envs);
+        let sel = critic
+            .select(&obs, &out.x0, candidates, temp, &uniform)
+            .unwrap();
+        assert_eq!(got, sel.action, "tick {tick}");
+        picked_other_than_first |= sel.selected.iter().any(|&k| k != 0);
+    }
+    assert_eq!(policy.calls(), 4);
+    // The draws pick more than the first candidate, so the ranking is exercised.
+    assert!(picked_other_than_first);
+    // A horizon model, or a critic of other sizes, is refused by name.
+    let dp = preset("dp_pusht_transformer");
+    let e = err(ChunkPolicy::new(
+        dp.clone(),
+        1,
+        Chunking::diffusion_policy(&dp, 2, 8),
+        ChunkSettings::default(),
+    )
+    .unwrap()
+    .with_critic(critic.clone(), 4, 1.0));
+    assert_has(&e, &["single-action model"]);
+    let pearce = preset("dbc_kitchen_pearce");
+    let e = err(ChunkPolicy::new(
+        pearce.clone(),
+        1,
+        Chunking::diffusion_policy(&pearce, 2, 1),
+        ChunkSettings::default(),
+    )
+    .unwrap()
+    .with_critic(critic.clone(), 4, 1.0));
+    assert_has(&e, &["`critic`", &format!("obs of {cond}")]);
+    let e = err(
+        ChunkPolicy::new(m.clone(), 1, chunking, ChunkSettings::default())
+            .unwrap()
+            .with_critic(critic, 0, 1.0),
+    );
+    assert_has(&e, &["`candidates`", "is 0"]);
+}

@@ -11,6 +11,7 @@
 //! normalisers ([`ChunkPolicy::with_normalizers`]): upstream normalises
 //! observations and unnormalises actions outside the model.
 
+use super::critic::Critic;
 use super::normalizer::CdNormalizer;
 use super::{CdRequest, CleanDiffuser, Solver, StepSchedule};
 use crate::error::{show, Error, Result, MAX_INPUT};
@@ -101,7 +102,22 @@ pub struct ChunkPolicy {
     /// Environment units to model space and back (default: none).
     obs_normalizer: CdNormalizer,
     action_normalizer: CdNormalizer,
+    ranking: Option<Ranking>,
 }
+
+/// IDQL's and DQL's candidate ranking (their pipelines' inference): each
+/// due environment samples `candidates` actions from its repeated
+/// condition, and the critic picks one ([`Critic::select`]: softmax of the
+/// scores times `weight_temperature`, an inverse-CDF draw).
+#[derive(Clone)]
+struct Ranking {
+    critic: Arc<Critic>,
+    candidates: usize,
+    weight_temperature: f32,
+}
+
+/// Most candidates per environment [`ChunkPolicy::with_critic`] takes.
+pub const MAX_CANDIDATES: usize = 1 << 16;
 
 impl ChunkPolicy {
     /// A policy stepping `n_envs` environments. The model's condition must
@@ -212,7 +228,65 @@ impl ChunkPolicy {
             calls: 0,
             obs_normalizer: CdNormalizer::Empty,
             action_normalizer: CdNormalizer::Empty,
+            ranking: None,
         })
+    }
+
+    /// The policy ranking `candidates` sampled actions per due environment
+    /// with `critic` (IDQL's TwinQ + V or DQL's critic, on the model-space
+    /// condition and actions) and executing its pick, as upstream's IDQL and
+    /// DQL pipelines do (`num_candidates`, `weight_temperature`). Needs a
+    /// single-action model (one action per sample) and a critic of its
+    /// condition and action sizes. The pick's uniform draw comes from the
+    /// call's seed, so a run is reproducible; upstream's `multinomial`
+    /// draws from torch's generator instead.
+    pub fn with_critic(
+        mut self,
+        critic: Arc<Critic>,
+        candidates: usize,
+        weight_temperature: f32,
+    ) -> Result<Self> {
+        let bc = &self.model.cfg.backbone;
+        if !matches!(bc.sample_shape()[..], [_] | [1, _]) || self.chunking.action_steps != 1 {
+            return Err(Error::input(
+                "model",
+                format!(
+                    "has samples of shape {:?} with {} actions executed per sample: candidate \
+                     ranking needs a single-action model (IDQL, DQL, EDP) executing 1",
+                    bc.sample_shape(),
+                    self.chunking.action_steps
+                ),
+            ));
+        }
+        let cond = bc.cond_dim();
+        if (critic.obs_dim, critic.act_dim) != (cond, self.action_dim) {
+            return Err(Error::option(
+                "critic",
+                format!(
+                    "scores obs of {} and actions of {}: expected the model's condition of {cond} \
+                     and action of {}",
+                    critic.obs_dim, critic.act_dim, self.action_dim
+                ),
+            ));
+        }
+        if candidates == 0 || candidates > MAX_CANDIDATES {
+            return Err(Error::option(
+                "candidates",
+                format!("is {candidates}: expected 1 to {MAX_CANDIDATES}"),
+            ));
+        }
+        if !weight_temperature.is_finite() {
+            return Err(Error::option(
+                "weight_temperature",
+                format!("is {weight_temperature}: expected a finite number"),
+            ));
+        }
+        self.ranking = Some(Ranking {
+            critic,
+            candidates,
+            weight_temperature,
+        });
+        Ok(self)
     }
 
     /// The policy taking observations and giving actions in environment
@@ -304,6 +378,24 @@ impl ChunkPolicy {
         }
     }
 
+    /// The picked action of each of the `due` environments whose
+    /// conditions are `condition` ([due, cond]): their candidates sampled
+    /// in one call (environment k's at rows k N .. k N + N - 1).
+    fn ranked(&self, r: &Ranking, condition: &[f32], due: usize) -> Result<Vec<f32>> {
+        let n = r.candidates;
+        let cond = condition.len() / due;
+        let repeated: Vec<f32> = (condition.chunks_exact(cond))
+            .flat_map(|c| std::iter::repeat_n(c, n).flatten().copied())
+            .collect();
+        let request = self.settings.request(&repeated, due * n, self.calls);
+        let x0 = self.model.sample(&request)?.x0;
+        let uniform = ranking_uniforms(self.settings.seed, self.calls, due);
+        let pick = r
+            .critic
+            .select(condition, &x0, n, r.weight_temperature, &uniform)?;
+        Ok(pick.action)
+    }
+
     /// One action per environment ([n_envs, A]) from this tick's
     /// observations ([n_envs, obs_dim]), both in environment units when the
     /// policy has normalisers. An error leaves the policy as it was: the
@@ -338,8 +430,13 @@ impl ChunkPolicy {
             for &e in &due {
                 self.window_with(e, frame(e), &mut condition);
             }
-            let request = self.settings.request(&condition, due.len(), self.calls);
-            Some(self.model.sample(&request)?)
+            match &self.ranking {
+                None => {
+                    let request = self.settings.request(&condition, due.len(), self.calls);
+                    Some(self.model.sample(&request)?.x0)
+                }
+                Some(r) => Some(self.ranked(r, &condition, due.len())?),
+            }
         };
         // Nothing can fail from here on.
         let w = to * o;
@@ -355,10 +452,15 @@ impl ChunkPolicy {
                 self.started[e] = true;
             }
         }
-        if let Some(out) = sampled {
-            let per = self.model.cfg.backbone.per();
+        if let Some(x0) = sampled {
+            // Ranked: one picked action per due environment.
+            let per = if self.ranking.is_some() {
+                a
+            } else {
+                self.model.cfg.backbone.per()
+            };
             for (k, &e) in due.iter().enumerate() {
-                let span = &out.x0[k * per + first * a..k * per + (first + ta) * a];
+                let span = &x0[k * per + first * a..k * per + (first + ta) * a];
                 self.queues[e * ta * a..(e + 1) * ta * a].copy_from_slice(span);
                 self.next[e] = 0;
             }
@@ -372,4 +474,11 @@ impl ChunkPolicy {
         }
         Ok(self.action_normalizer.unnormalize(&actions))
     }
+}
+
+/// The uniform draws in [0, 1) that pick the candidates of a ranked
+/// policy's `call`-th call, one per due environment in index order.
+pub fn ranking_uniforms(seed: u64, call: u64, due: usize) -> Vec<f32> {
+    let mut stream = crate::policy::NoiseStream::new(crate::policy::call_seed(seed, call));
+    (0..due).map(|_| (stream.uniform() + 1.0) * 0.5).collect()
 }
