@@ -21,6 +21,7 @@ pub mod policy;
 pub mod sim;
 pub mod weights;
 
+pub use cd::critic::{Critic, CriticKind};
 pub use cd::normalizer::CdNormalizer;
 pub use cd::policy::{ChunkPolicy, ChunkSettings, Chunking};
 pub use cd::sde::{Solver, StepSchedule};
