@@ -133,7 +133,7 @@ impl DdConfig {
 }
 
 /// One planning call. Tensors are row-major f32 in the model's normalised space.
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, Default)]
 pub struct DdRequest<'a> {
     /// [B, O]: the current state, imposed at horizon position 0.
     pub cond_obs: &'a [f32],
@@ -395,7 +395,8 @@ impl DecisionDiffuser {
     }
 
     /// Keeps the buffers of at most `n` call shapes (default
-    /// [`crate::gpu::DEFAULT_PLANS`]), dropping the least recently used.
+    /// [`crate::gpu::DEFAULT_PLANS`]), dropping the least recently used; 0
+    /// counts as 1, since a call's own buffers stay until the next call.
     pub fn set_plan_capacity(&self, n: usize) {
         // GL: one API call at a time (Gpu::serial).
         let _serial = self.gpu.serial();
@@ -1107,5 +1108,14 @@ impl DecisionDiffuser {
             eps_uncond,
             activations: acts,
         })
+    }
+}
+
+impl std::fmt::Debug for DecisionDiffuser {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("DecisionDiffuser")
+            .field("architecture", &self.meta.architecture)
+            .field("cfg", &self.cfg)
+            .finish_non_exhaustive()
     }
 }

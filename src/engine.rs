@@ -57,7 +57,7 @@ pub struct Model {
 }
 
 /// Everything a sample call takes. Tensors are row-major f32 in model space.
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, Default)]
 pub struct SampleRequest<'a> {
     /// [B, t, S] with 1 <= t <= T (a shorter history at episode start).
     /// The history length t is `obs.len() / (batch * S)`, so `batch` must
@@ -224,7 +224,8 @@ impl Model {
     }
 
     /// Keeps the buffers of at most `n` call shapes (default
-    /// [`crate::gpu::DEFAULT_PLANS`]), dropping the least recently used.
+    /// [`crate::gpu::DEFAULT_PLANS`]), dropping the least recently used; 0
+    /// counts as 1, since a call's own buffers stay until the next call.
     pub fn set_plan_capacity(&self, n: usize) {
         // GL: one API call at a time (Gpu::serial).
         let _serial = self.gpu.serial();
@@ -535,7 +536,7 @@ impl Model {
             .zip(&plan.recorder.profile)
             .map(|(d, s)| (d.kernel, d.variant, *s))
             .collect();
-        let actions = self.normalizer.actions(&x0, r.batch, t);
+        let actions = self.normalizer.actions(&x0, r.batch, t)?;
         let mut stats = plan.recorder.stats;
         stats.evals = program.evaluations();
         stats.chunks = plan.chunks.len();
@@ -581,12 +582,15 @@ impl Model {
         }))
     }
 
-    /// Batch rows per chunk: the largest that keeps every binding in limits.
+    /// Batch rows per chunk: the largest that keeps every binding in limits
+    /// (a history `t` or `passes` of 0 counts as 1).
     pub fn chunk_rows(&self, t: usize, passes: usize, slots: u32) -> usize {
+        let (t, passes) = (t.max(1), passes.max(1) as u64);
         let limit = self.gpu.max_binding();
-        let per_net_row = self.net.bytes_per_row(t);
-        let per_state_row = (slots.max(8) as u64) * (t * self.net.dims().action_dim) as u64 * 4;
-        let rows = (limit / per_net_row / passes as u64).min(limit / per_state_row) as usize;
+        let per_net_row = self.net.bytes_per_row(t).max(1);
+        let per_state_row =
+            ((slots.max(8) as u64) * (t * self.net.dims().action_dim) as u64 * 4).max(1);
+        let rows = (limit / per_net_row / passes).min(limit / per_state_row) as usize;
         let rows = rows.max(1);
         self.max_chunk_rows.map_or(rows, |m| rows.min(m.max(1)))
     }
@@ -916,4 +920,14 @@ pub fn check_model_file(file: &ModelFile) -> Result<()> {
     };
     Normalizer::from_file(file, obs_dim, action_dim)?;
     Ok(())
+}
+
+impl std::fmt::Debug for Model {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Model")
+            .field("architecture", &self.meta.architecture)
+            .field("dims", &self.net.dims())
+            .field("cached_plans", &self.plans.len())
+            .finish_non_exhaustive()
+    }
 }

@@ -47,7 +47,7 @@ pub enum Error {
     AdapterNotFound { wanted: String, available: String },
     #[error("GPU device request failed: {0}")]
     Device(String),
-    #[error("too large for this device: {0}")]
+    #[error("too large: {0}")]
     TooLarge(String),
     #[error("GPU error during {during}: {reason}")]
     Gpu { during: String, reason: String },

@@ -285,13 +285,19 @@ pub fn cd_request(models: &[crate::cd::CleanDiffuser], data: &[u8]) -> bool {
     let init = vec(&mut r, n * per);
     let rows = r.byte() as usize % 8;
     let step_noise = vec(&mut r, rows * n * per);
+    // The legacy pipelines refuse what they would ignore (steps other than
+    // T, a step schedule; EDM a temperature): given only in broken requests.
+    let class = m.cfg.diffusion.class;
+    let legacy = matches!(class, crate::cd::SdeClass::Ddpm | crate::cd::SdeClass::Edm);
+    let given = !legacy || broken;
+    let temperature = (flags & 8 != 0).then(|| value(&mut r));
     let req = CdRequest {
         condition: &condition,
         n,
         solver: (flags & 4 != 0).then_some(solver),
-        steps: Some(steps),
-        step_schedule: Some(schedule),
-        temperature: (flags & 8 != 0).then(|| value(&mut r)),
+        steps: (given || class == crate::cd::SdeClass::Edm).then_some(steps),
+        step_schedule: given.then_some(schedule),
+        temperature: temperature.filter(|_| given || class == crate::cd::SdeClass::Ddpm),
         w_cfg: Some(if flags & 16 != 0 { value(&mut r) } else { w }),
         diffusion_x,
         warm_start: (flags & 2 != 0).then_some(WarmStart {

@@ -25,7 +25,8 @@ pub use cd::critic::{Critic, CriticKind};
 pub use cd::normalizer::CdNormalizer;
 pub use cd::policy::{ChunkPolicy, ChunkSettings, Chunking};
 pub use cd::sde::{Solver, StepSchedule};
-pub use cd::{CdOutput, CdRequest, CleanDiffuser};
+pub use cd::{CdOutput, CdRequest, CleanDiffuser, WarmStart};
+pub use dd::{DdOutput, DdRequest, DecisionDiffuser};
 pub use diffusion::samplers::SamplerOptions;
 pub use engine::{Model, SampleOutput, SampleRequest, Settings};
 pub use error::{Error, Result};
@@ -34,3 +35,5 @@ pub use glam;
 pub use gpu::{CallStats, Gpu};
 pub use model::Dims;
 pub use policy::Policy;
+/// The serde_json version of the public API (`ModelMeta::config`, memory reports).
+pub use serde_json;

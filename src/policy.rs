@@ -44,8 +44,8 @@ fn past_model_space(
             "value at flat index {} ({}) becomes {} once the normaliser scales it{}: expected \
              values whose model-space form is within +-{bound:e}",
             at + i,
-            given[i],
-            scaled[i],
+            crate::error::show(given[i]),
+            crate::error::show(scaled[i]),
             std.unwrap_or_default()
         ),
     ))
@@ -248,15 +248,24 @@ impl Normalizer {
     }
 
     /// The last window position of x0 [B, t, A], clipped and mapped out: [B, A].
-    pub fn actions(&self, x0: &[f32], batch: usize, t: usize) -> Vec<f32> {
+    pub fn actions(&self, x0: &[f32], batch: usize, t: usize) -> Result<Vec<f32>> {
         let n = self.action_dim;
+        if t == 0 || t.checked_mul(n).and_then(|tn| batch.checked_mul(tn)) != Some(x0.len()) {
+            return Err(Error::input(
+                "x0",
+                format!(
+                    "has {} values: expected [batch={batch}, t={t}, action_dim={n}] with t >= 1",
+                    x0.len()
+                ),
+            ));
+        }
         let mut last = Vec::with_capacity(batch * n);
         for b in 0..batch {
             let at = (b * t + t - 1) * n;
             last.extend_from_slice(&x0[at..at + n]);
         }
         self.clip(&mut last);
-        self.action_out(&last)
+        Ok(self.action_out(&last))
     }
 }
 
@@ -265,6 +274,7 @@ impl Normalizer {
 /// out, and one sample call per step for all environments, however their
 /// resets are staggered (the network is causal; otherwise one call per
 /// history length in use).
+#[derive(Clone)]
 pub struct Policy {
     model: std::sync::Arc<crate::engine::Model>,
     pub settings: crate::engine::Settings,
@@ -379,10 +389,34 @@ impl Policy {
                     name,
                     format!(
                         "value at flat index {i} is {}: expected finite numbers",
-                        v[i]
+                        crate::error::show(v[i])
                     ),
                 ));
             }
+        }
+        let sigma_max = self
+            .settings
+            .sigma_max
+            .unwrap_or(self.model.meta.diffusion.sigma_max);
+        // The draw enters the sampler as x_new * sigma_max: judged here, by
+        // the caller's name and index, not as the window the policy builds.
+        let bound = crate::error::MAX_INPUT;
+        // (A sigma_max that is itself bad is the settings' error, below.)
+        let past = |v: &f32| {
+            let x = v * sigma_max;
+            sigma_max.is_finite() && (!x.is_finite() || x.abs() > bound)
+        };
+        if let Some(i) = x_new.iter().position(past) {
+            return Err(Error::input(
+                "x_new",
+                format!(
+                    "value at flat index {i} ({}) becomes {} once scaled by sigma_max = {}: \
+                     expected standard-normal draws, within +-{bound:e} once scaled",
+                    crate::error::show(x_new[i]),
+                    crate::error::show(x_new[i] * sigma_max),
+                    crate::error::show(sigma_max)
+                ),
+            ));
         }
         // The step works on a copy of the histories, kept only if every
         // sample call succeeds: an error leaves the policy unchanged.
@@ -398,10 +432,6 @@ impl Policy {
         }
         let scaled_goal = norm.scale_goal(goal);
         past_model_space("goal", goal, &scaled_goal, 0, norm)?;
-        let sigma_max = self
-            .settings
-            .sigma_max
-            .unwrap_or(self.model.meta.diffusion.sigma_max);
         let mut out = vec![0.0; n * a];
         // One sample call per history length in use; with a causal network
         // (BESO's GPT) one call for all, at the longest: a shorter history
@@ -514,5 +544,16 @@ impl NoiseStream {
         let th = std::f64::consts::TAU * u2;
         self.spare = Some((r * th.sin()) as f32);
         (r * th.cos()) as f32
+    }
+}
+
+impl std::fmt::Debug for Policy {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Policy")
+            .field("model", &self.model)
+            .field("settings", &self.settings)
+            .field("n_envs", &self.envs.len())
+            .field("calls", &self.calls)
+            .finish_non_exhaustive()
     }
 }

@@ -138,10 +138,21 @@ impl Expected {
 }
 
 /// A parsed model file: metadata plus every tensor as f32.
+#[derive(Clone)]
 pub struct ModelFile {
     pub path: PathBuf,
     pub meta: ModelMeta,
     pub tensors: HashMap<String, Tensor>,
+}
+
+impl std::fmt::Debug for ModelFile {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ModelFile")
+            .field("path", &self.path)
+            .field("architecture", &self.meta.architecture)
+            .field("tensors", &self.tensors.len())
+            .finish_non_exhaustive()
+    }
 }
 
 /// The bytes of a file or pipe (`<(gen)` ends when its writer does). A

@@ -475,3 +475,42 @@ fn sigma_max_is_bounded() {
     };
     m.resolve(&s).unwrap();
 }
+
+/// The public helpers a caller may reach: a zero history or pass count, a
+/// short x0 and a policy draw that sigma_max scales past the bound are
+/// errors (or counted as 1) naming what the caller passed, not panics or
+/// the policy's internal window; a cloned policy steps as the original.
+#[test]
+fn helpers_and_policy_draws_fail_by_the_callers_names() {
+    let m = scoreflow::Model::from_file(gpu(), &fixture_model("tiny")).unwrap();
+    assert!(m.chunk_rows(3, 0, 8) >= 1 && m.chunk_rows(0, 1, 8) >= 1);
+    let a = m.dims().action_dim;
+    let why = bad_input(m.normalizer.actions(&[0.0; 2], 1, 3), "x0");
+    assert_has(&why, &["has 2 values", "t=3"]);
+    bad_input(m.normalizer.actions(&[], 1, 0), "x0");
+    assert_eq!(
+        m.normalizer.actions(&vec![0.5; 3 * a], 1, 3).unwrap().len(),
+        a
+    );
+    assert!(format!("{m:?}").contains("architecture"));
+
+    let model = std::sync::Arc::new(m);
+    let c = model.dims();
+    let mut p = scoreflow::Policy::new(model, 2, Default::default()).unwrap();
+    let obs = vec![0.1; 2 * c.obs_dim];
+    let goal = vec![0.2; 2 * c.goal_seq_len * c.obs_dim];
+    let mut x_new = vec![0.3; 2 * a];
+    p.act_with_noise(&obs, &goal, &x_new).unwrap();
+    let mut twin = p.clone();
+    assert_eq!(
+        p.act_with_noise(&obs, &goal, &x_new).unwrap(),
+        twin.act_with_noise(&obs, &goal, &x_new).unwrap()
+    );
+    x_new[a + 1] = 1e30;
+    let why = bad_input(p.act_with_noise(&obs, &goal, &x_new), "x_new");
+    assert_has(
+        &why,
+        &[&format!("flat index {}", a + 1), "(1e30)", "sigma_max"],
+    );
+    assert!(format!("{p:?}").contains("n_envs: 2"));
+}

@@ -360,3 +360,71 @@ fn bad_model_json_fix_masks_are_named() {
     let msg = convert_fails(&dir);
     assert!(msg.contains("give one"), "{msg}");
 }
+
+/// What a legacy pipeline would ignore is refused by name from the library
+/// too (the CLI refuses the same flags): legacy DDPM runs all T levels and
+/// has no step schedule; legacy EDM has no temperature, step schedule,
+/// warm start or Diffusion-X (each named alone).
+#[test]
+fn legacy_pipelines_refuse_what_they_would_ignore() {
+    use scoreflow::cd::sde::StepSchedule;
+    let ddpm = CleanDiffuser::open(gpu(), converted("dp_dit_small", "legacy")).unwrap();
+    let edm = CleanDiffuser::open(gpu(), converted("edm_dit_small", "legacy")).unwrap();
+    let t = ddpm.cfg.diffusion.diffusion_steps;
+    let run = |m: &CleanDiffuser, r: CdRequest| {
+        let cond = vec![0.1; m.cfg.backbone.cond_dim()];
+        m.sample(&CdRequest {
+            condition: &cond,
+            n: 1,
+            ..r
+        })
+    };
+    let named = |r: scoreflow::Result<scoreflow::CdOutput>, name: &str| match r {
+        Err(Error::BadOption { name: n, reason }) if n == name => reason,
+        Err(e) => panic!("expected `{name}` refused, got {e}"),
+        Ok(_) => panic!("expected `{name}` refused, got a result"),
+    };
+    let reason = named(
+        run(
+            &ddpm,
+            CdRequest {
+                steps: Some(t - 1),
+                ..Default::default()
+            },
+        ),
+        "steps",
+    );
+    assert_has(&reason, &[&format!("T = {t} levels"), &format!("give {t}")]);
+    // T itself is what it runs: accepted, equal to the default.
+    let given = run(
+        &ddpm,
+        CdRequest {
+            steps: Some(t),
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    assert_eq!(given.x0, run(&ddpm, CdRequest::default()).unwrap().x0);
+    let schedule = || CdRequest {
+        step_schedule: Some(StepSchedule::Quad),
+        ..Default::default()
+    };
+    assert_has(&named(run(&ddpm, schedule()), "step_schedule"), &["DDPM"]);
+    assert_has(
+        &named(run(&edm, schedule()), "step_schedule"),
+        &["EDM", "Karras"],
+    );
+    let temperature = CdRequest {
+        temperature: Some(0.5),
+        ..Default::default()
+    };
+    assert_has(
+        &named(run(&edm, temperature), "temperature"),
+        &["sigma_max"],
+    );
+    let x = CdRequest {
+        diffusion_x: 2,
+        ..Default::default()
+    };
+    assert_has(&named(run(&edm, x), "diffusion_x"), &["EDM"]);
+}

@@ -107,8 +107,10 @@ fn run_against_reference(
         chunking.first_action,
         if single { 0 } else { obs_steps - 1 }
     );
+    // Legacy DDPM runs all its levels and refuses another step count.
+    let legacy = m.cfg.diffusion.class == scoreflow::cd::SdeClass::Ddpm;
     let settings = ChunkSettings {
-        steps: Some(2),
+        steps: (!legacy).then_some(2),
         seed: 9,
         ..Default::default()
     };
@@ -242,10 +244,7 @@ fn errors_name_what_was_wrong_and_change_nothing() {
     assert!(other("dd_hopper", 1).contains("planner"));
     assert!(other("diffuser_hopper", 1).contains("unconditional"));
 
-    let settings = ChunkSettings {
-        steps: Some(2),
-        ..Default::default()
-    };
+    let settings = ChunkSettings::default();
     let mut p = ChunkPolicy::new(m.clone(), 2, ok, settings.clone()).unwrap();
     let mut twin = ChunkPolicy::new(m.clone(), 2, ok, settings).unwrap();
     let dim = p.obs_dim();
@@ -297,7 +296,6 @@ fn normalisers_map_environment_units_bitwise() {
     let m = preset("dp_pusht_transformer");
     let chunking = Chunking::diffusion_policy(&m, 2, 3);
     let settings = ChunkSettings {
-        steps: Some(2),
         seed: 5,
         ..Default::default()
     };
@@ -446,4 +444,11 @@ fn critic_ranks_the_candidates_of_an_idql_policy() {
             .with_critic(critic, 0, 1.0),
     );
     assert_has(&e, &["`candidates`", "is 0"]);
+    // IDQL's condition is one observation: a window of 2 is refused.
+    let two = Chunking {
+        obs_steps: 2,
+        ..chunking
+    };
+    let e = err(ChunkPolicy::new(m, 1, two, ChunkSettings::default()));
+    assert_has(&e, &["`obs_steps`", "To = 1"]);
 }

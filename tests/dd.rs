@@ -206,6 +206,43 @@ fn bad_configs_are_typed_errors() {
         }
         other => panic!("expected a checkpoint error, got {:?}", other.err()),
     }
+    // config.json that is not the sections' object, a section of another
+    // type, a misnamed section and an impossible dropout: each named, where
+    // they were read as no config at all.
+    for (text, want) in [
+        ("[1, 2]", "is an array: expected a JSON object"),
+        ("null", "is null: expected a JSON object"),
+        (
+            r#"{"Config": 5}"#,
+            "`Config` is a number: expected an object",
+        ),
+        (
+            r#"{"model_kwargs_eval": [1]}"#,
+            "`model_kwargs_eval` is an array",
+        ),
+        (
+            r#"{"diffusion_kwargs": {"condition_guidance_w": 3}}"#,
+            "`diffusion_kwargs` is not a section scoreflow reads",
+        ),
+        (r#"{"Confg": {}}"#, "`Confg` is not a section"),
+        (
+            r#"{"model_kwargs_eval": {"condition_dropout": 2.0}}"#,
+            "`model_kwargs_eval.condition_dropout` is 2: expected a probability",
+        ),
+    ] {
+        std::fs::write(dir.join("config.json"), text).unwrap();
+        match scoreflow::convert::convert_dd(&dir, &Default::default()) {
+            Err(Error::Checkpoint { reason, .. }) => assert!(reason.contains(want), "{reason}"),
+            other => panic!("{text}: expected a checkpoint error, got {:?}", other.err()),
+        }
+    }
+    // Other top-level notes (the fixtures' provenance) are left alone.
+    std::fs::write(
+        dir.join("config.json"),
+        r#"{"dataset": "x", "upstream": {}}"#,
+    )
+    .unwrap();
+    scoreflow::convert::convert_dd(&dir, &Default::default()).unwrap();
     // The k-diffusion engine refuses a DD file with a pointer to the right type.
     match scoreflow::Model::from_file(gpu(), &file_of(&meta, &tensors)) {
         Err(Error::BadMetadata { reason, .. }) => assert!(reason.contains("DecisionDiffuser")),

@@ -190,9 +190,7 @@ fn gl_backend_smoke() {
 
 #[test]
 fn adapter_selection_errors_name_the_choices() {
-    let e = scoreflow::Gpu::with_adapter(Some("no-such-gpu-xyz"))
-        .err()
-        .expect("no such adapter");
+    let e = scoreflow::Gpu::with_adapter(Some("no-such-gpu-xyz")).expect_err("no such adapter");
     let m = e.to_string();
     assert!(
         m.contains("no-such-gpu-xyz") && m.contains("available"),

@@ -118,9 +118,7 @@ fn a_lowered_binding_limit_splits_batches_with_identical_results() {
 #[test]
 fn a_model_too_large_for_the_device_is_a_clear_error() {
     let gpu = Gpu::with_options(adapter().as_deref(), Some(16 * 1024)).unwrap();
-    let e = Model::from_file(gpu, &fixture_model("tiny"))
-        .err()
-        .expect("too large");
+    let e = Model::from_file(gpu, &fixture_model("tiny")).expect_err("too large");
     let m = e.to_string();
     assert!(
         matches!(e, Error::TooLarge(_)) && m.contains("tensor") && m.contains("bytes"),

@@ -250,9 +250,15 @@ impl BackboneConfig {
 
     /// `(To, obs_dim)` where one sample's condition is a window of
     /// observation frames (ChiUNet1d, PearceMlp, ChiTransformer), which may
-    /// come as `[To, obs_dim]` rather than flat.
+    /// come as `[To, obs_dim]` rather than flat; IDQL's and DQL's MLPs see
+    /// one observation (`IdentityCondition`), a window of 1 (DVInvMlp's
+    /// [obs, next obs] is no window).
     pub fn condition_frames(&self) -> Option<(usize, usize)> {
+        use crate::model::cd_mlp::MlpKind;
         match self {
+            BackboneConfig::Mlp(c) if c.obs_dim > 0 && c.class != MlpKind::DvInv => {
+                Some((1, c.obs_dim))
+            }
             BackboneConfig::Chi(c) => Some((c.to, c.obs_dim)),
             BackboneConfig::Pearce(c) => Some((c.to, c.obs_dim)),
             BackboneConfig::ChiT(c) => Some((c.to, c.obs_dim)),
@@ -510,7 +516,8 @@ pub struct CdRequest<'a> {
     /// Defaults: the file's sampler, steps and guidance, the config's temperature.
     pub solver: Option<Solver>,
     pub steps: Option<usize>,
-    /// `sample_step_schedule` (default uniform).
+    /// `sample_step_schedule` (default: the model file's; refused by the
+    /// legacy DDPM and EDM processes, which have none).
     pub step_schedule: Option<StepSchedule>,
     pub temperature: Option<f32>,
     pub w_cfg: Option<f32>,
@@ -533,7 +540,9 @@ pub struct CdRequest<'a> {
 
 #[derive(Clone, Debug)]
 pub struct CdOutput {
-    /// [n, per]: the samples (after the final clamp).
+    /// [n, per]: the samples, after the final clamp to x_min/x_max where
+    /// the process has one (legacy DDPM has none, as upstream: its samples
+    /// may pass the bounds by rounding).
     pub x0: Vec<f32>,
     /// The step schedule used (`sample_step_schedule`): discrete levels
     /// (zeros for a continuous process) and the times the network saw.
@@ -706,6 +715,18 @@ impl CleanDiffuser {
         Self::from_file(gpu, &ModelFile::open(path)?)
     }
 
+    /// The shape of one sample (`CdOutput::x0` is [n, ..this]): `[act]`,
+    /// `[horizon, in]` or `[horizon, act]`.
+    pub fn sample_shape(&self) -> Vec<usize> {
+        self.cfg.backbone.sample_shape()
+    }
+
+    /// Values of one sample's condition (`CdRequest::condition` is [n,
+    /// this]; 0 for an unconditional model).
+    pub fn cond_dim(&self) -> usize {
+        self.cfg.backbone.cond_dim()
+    }
+
     /// Every check loading `file` makes before the device: architecture,
     /// config, call defaults and tensors.
     pub fn check_file(file: &ModelFile) -> Result<CdConfig> {
@@ -848,7 +869,8 @@ impl CleanDiffuser {
     }
 
     /// Keeps the buffers of at most `n` call shapes (default
-    /// [`crate::gpu::DEFAULT_PLANS`]), dropping the least recently used.
+    /// [`crate::gpu::DEFAULT_PLANS`]), dropping the least recently used; 0
+    /// counts as 1, since a call's own buffers stay until the next call.
     pub fn set_plan_capacity(&self, n: usize) {
         // GL: one API call at a time (Gpu::serial).
         let _serial = self.gpu.serial();
@@ -1245,6 +1267,48 @@ impl CleanDiffuser {
         Ok(joined.expect("n >= 1 gives a part"))
     }
 
+    /// Refuses what a legacy pipeline would ignore, rather than a call
+    /// silently running without it (the CLI refuses the same flags).
+    fn refuse_unused(&self, r: &CdRequest) -> Result<()> {
+        let t = self.cfg.diffusion.diffusion_steps;
+        match self.cfg.diffusion.class {
+            SdeClass::Ddpm => {
+                if let Some(steps) = r.steps.filter(|&s| s != t) {
+                    return Err(Error::option(
+                        "steps",
+                        format!(
+                            "{steps}: a legacy DDPM model runs all its T = {t} levels (upstream \
+                             warns and uses T); leave steps unset or give {t}"
+                        ),
+                    ));
+                }
+                if r.step_schedule.is_some() {
+                    return Err(Error::option(
+                        "step_schedule",
+                        "legacy DDPM sampling runs every level; it has no step schedule",
+                    ));
+                }
+            }
+            SdeClass::Edm => {
+                if r.temperature.is_some() {
+                    return Err(Error::option(
+                        "temperature",
+                        "legacy EDM sampling starts from noise at sigma_max; it has no temperature",
+                    ));
+                }
+                if r.step_schedule.is_some() {
+                    return Err(Error::option(
+                        "step_schedule",
+                        "legacy EDM sampling steps through its Karras sigmas; it has no step \
+                         schedule",
+                    ));
+                }
+            }
+            _ => {}
+        }
+        Ok(())
+    }
+
     /// The step schedule, coefficients and start of a call.
     pub fn program(
         &self,
@@ -1326,11 +1390,11 @@ impl CleanDiffuser {
         }
         if class == SdeClass::Edm {
             // Legacy EDM: no temperature, warm start, Diffusion-X or step schedule.
-            if warm_level.is_some() || diffusion_x > 0 {
-                return Err(Error::option(
-                    "warm_start / diffusion_x",
-                    "legacy EDM sampling has neither",
-                ));
+            if warm_level.is_some() {
+                return Err(Error::option("warm_start", "legacy EDM sampling has none"));
+            }
+            if diffusion_x > 0 {
+                return Err(Error::option("diffusion_x", "legacy EDM sampling has none"));
             }
             let e = self.cfg.diffusion.edm.expect("validated");
             let sigmas = sde::edm_sigmas(steps, e.sigma_min, e.sigma_max, e.rho);
@@ -1457,6 +1521,7 @@ impl CleanDiffuser {
     fn settings(&self, r: &CdRequest) -> Result<(f32, Coeffs, Steps)> {
         let d = &self.meta.diffusion;
         let w = crate::engine::checked_guidance("w_cfg", r.w_cfg, d.guidance)?;
+        self.refuse_unused(r)?;
         let step_schedule = match r.step_schedule {
             Some(s) => s,
             None => StepSchedule::parse(&d.schedule)?,
@@ -1895,5 +1960,14 @@ impl CleanDiffuser {
             stats,
             profile,
         })
+    }
+}
+
+impl std::fmt::Debug for CleanDiffuser {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("CleanDiffuser")
+            .field("architecture", &self.meta.architecture)
+            .field("cfg", &self.cfg)
+            .finish_non_exhaustive()
     }
 }

@@ -82,6 +82,7 @@ impl Chunking {
 /// Most values the windows and queues of one policy hold (1 GiB).
 pub const MAX_STATE: usize = 1 << 28;
 
+#[derive(Clone)]
 pub struct ChunkPolicy {
     model: Arc<CleanDiffuser>,
     pub settings: ChunkSettings,
@@ -481,4 +482,17 @@ impl ChunkPolicy {
 pub fn ranking_uniforms(seed: u64, call: u64, due: usize) -> Vec<f32> {
     let mut stream = crate::policy::NoiseStream::new(crate::policy::call_seed(seed, call));
     (0..due).map(|_| (stream.uniform() + 1.0) * 0.5).collect()
+}
+
+impl std::fmt::Debug for ChunkPolicy {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ChunkPolicy")
+            .field("model", &self.model)
+            .field("settings", &self.settings)
+            .field("chunking", &self.chunking)
+            .field("n_envs", &self.n_envs())
+            .field("calls", &self.calls)
+            .field("ranked", &self.ranking.is_some())
+            .finish_non_exhaustive()
+    }
 }

@@ -250,6 +250,21 @@ impl Solver {
     }
 }
 
+impl std::fmt::Display for Solver {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// Either family's names ([`StepSchedule::parse`]; a model's own process
+/// is checked by [`StepSchedule::parse_for`]).
+impl FromStr for StepSchedule {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
+        StepSchedule::parse(s)
+    }
+}
+
 impl FromStr for Solver {
     type Err = Error;
     fn from_str(s: &str) -> Result<Self> {

@@ -167,6 +167,65 @@ fn config_f32<'k>(
     Ok(values.into_iter().next())
 }
 
+/// The sections of config.json scoreflow reads.
+const SECTIONS: [&str; 5] = [
+    "model_kwargs_eval",
+    "model_kwargs_train",
+    "diffusion_kwargs_eval",
+    "diffusion_kwargs_train",
+    "Config",
+];
+
+/// config.json is an object whose known sections are objects; a name that
+/// looks like a section but is none (`diffusion_kwargs`, `Confg`) is an
+/// error rather than settings silently dropped. Other top-level entries
+/// (the fixtures' provenance notes) are left alone.
+fn check_config_layout(config: &Value, path: &Path) -> Result<()> {
+    let Some(top) = config.as_object() else {
+        return Err(fail(
+            path,
+            format!(
+                "is {}: expected a JSON object with the sections {}",
+                kind_of(config),
+                SECTIONS.join(", ")
+            ),
+        ));
+    };
+    for (k, v) in top {
+        let known = SECTIONS.contains(&k.as_str());
+        if known && !v.is_object() && !v.is_null() {
+            return Err(fail(
+                path,
+                format!("`{k}` is {}: expected an object of arguments", kind_of(v)),
+            ));
+        }
+        let lower = k.to_ascii_lowercase();
+        if !known && (lower.contains("kwargs") || lower.starts_with("conf")) {
+            return Err(fail(
+                path,
+                format!(
+                    "`{k}` is not a section scoreflow reads: expected {} (its settings would be \
+                     ignored)",
+                    SECTIONS.join(", ")
+                ),
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// A JSON value's kind, for messages.
+fn kind_of(v: &Value) -> &'static str {
+    match v {
+        Value::Null => "null",
+        Value::Bool(_) => "a boolean",
+        Value::Number(_) => "a number",
+        Value::String(_) => "a string",
+        Value::Array(_) => "an array",
+        Value::Object(_) => "an object",
+    }
+}
+
 /// Converts a Decision Diffuser checkpoint into model metadata and tensors.
 pub fn convert_dd(
     path: &Path,
@@ -183,6 +242,9 @@ pub fn convert_dd(
     } else {
         None
     };
+    if let Some(c) = &config {
+        check_config_layout(c, &config_path)?;
+    }
     let mut tensors = read_dd_state_dict(&ckpt)?;
     let shape = |name: &str| -> Result<Vec<usize>> {
         tensors.get(name).map(|t| t.shape.clone()).ok_or_else(|| {
@@ -313,6 +375,29 @@ pub fn convert_dd(
                 ),
             ));
         }
+    }
+    // Training-only, but upstream builds Bernoulli(1 - p) from it: a value
+    // outside [0, 1] is a model upstream could not have constructed.
+    let keys: Vec<String> = SECTIONS
+        .iter()
+        .map(|section| format!("{section}.condition_dropout"))
+        .collect();
+    let keys: Vec<&str> = keys.iter().map(String::as_str).collect();
+    let dropouts = typed(
+        config.as_ref(),
+        &config_path,
+        &keys,
+        Value::as_f64,
+        "a number",
+    )?;
+    if let Some((k, p)) = dropouts
+        .into_iter()
+        .find(|&(_, p)| !(0.0..=1.0).contains(&p))
+    {
+        return Err(fail(
+            &config_path,
+            format!("`{k}` is {p}: expected a probability in [0, 1] (upstream's Bernoulli)"),
+        ));
     }
     // Switches of upstream's model and diffusion that change inference: only
     // the released models' settings are implemented, so another is an error

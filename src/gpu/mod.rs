@@ -724,6 +724,17 @@ pub fn grid(invocations: u64, max_dim: u32) -> (u32, u32) {
     (x as u32, y as u32)
 }
 
+// Debug for apps that derive it on structs holding a device: what it is,
+// not its wgpu handles.
+impl std::fmt::Debug for Gpu {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Gpu")
+            .field("adapter", &self.adapter.to_string())
+            .field("subgroups", &self.subgroups)
+            .finish_non_exhaustive()
+    }
+}
+
 #[cfg(test)]
 mod serial_tests {
     use super::Serial;
