@@ -394,6 +394,9 @@ impl Policy {
                 ));
             }
         }
+        // Bad settings first (a public field the caller may have edited),
+        // so a bad sigma_max is not blamed on the draws it scales.
+        self.model.resolve(&self.settings)?;
         let sigma_max = self
             .settings
             .sigma_max
@@ -401,10 +404,9 @@ impl Policy {
         // The draw enters the sampler as x_new * sigma_max: judged here, by
         // the caller's name and index, not as the window the policy builds.
         let bound = crate::error::MAX_INPUT;
-        // (A sigma_max that is itself bad is the settings' error, below.)
         let past = |v: &f32| {
             let x = v * sigma_max;
-            sigma_max.is_finite() && (!x.is_finite() || x.abs() > bound)
+            !x.is_finite() || x.abs() > bound
         };
         if let Some(i) = x_new.iter().position(past) {
             return Err(Error::input(

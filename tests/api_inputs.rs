@@ -513,4 +513,10 @@ fn helpers_and_policy_draws_fail_by_the_callers_names() {
         &[&format!("flat index {}", a + 1), "(1e30)", "sigma_max"],
     );
     assert!(format!("{p:?}").contains("n_envs: 2"));
+    // A sigma_max past its own bound is the setting's error, not the draw's.
+    p.settings.sigma_max = Some(1e9);
+    match p.act(&obs, &goal) {
+        Err(Error::BadOption { name, .. }) => assert_eq!(name, "sigma_max"),
+        other => panic!("expected sigma_max refused, got {:?}", other.err()),
+    }
 }

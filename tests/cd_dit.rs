@@ -363,8 +363,8 @@ fn bad_model_json_fix_masks_are_named() {
 
 /// What a legacy pipeline would ignore is refused by name from the library
 /// too (the CLI refuses the same flags): legacy DDPM runs all T levels and
-/// has no step schedule; legacy EDM has no temperature, step schedule,
-/// warm start or Diffusion-X (each named alone).
+/// has no step schedule; legacy EDM has no temperature, step schedule or
+/// warm start.
 #[test]
 fn legacy_pipelines_refuse_what_they_would_ignore() {
     use scoreflow::cd::sde::StepSchedule;
@@ -422,9 +422,44 @@ fn legacy_pipelines_refuse_what_they_would_ignore() {
         &named(run(&edm, temperature), "temperature"),
         &["sigma_max"],
     );
+    // Diffusion-X is upstream's sample_x: extra Euler steps at the last level.
     let x = CdRequest {
         diffusion_x: 2,
         ..Default::default()
     };
-    assert_has(&named(run(&edm, x), "diffusion_x"), &["EDM"]);
+    let plain = run(&edm, CdRequest::default()).unwrap().x0;
+    assert_ne!(run(&edm, x).unwrap().x0, plain);
+}
+
+/// Legacy EDM's Diffusion-X is upstream's `sample_x`: `extra_sample_steps`
+/// more Euler steps at the last level. Against upstream's own runs on the
+/// edm_dit_small fixture (`scripts/edm_sample_x_golden.py`, Euler and Heun).
+#[test]
+fn legacy_edm_diffusion_x_matches_upstream_sample_x() {
+    let m = CleanDiffuser::open(gpu(), converted("edm_dit_small", "sample_x")).unwrap();
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/edm_sample_x");
+    let cases: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("cases.json")).unwrap()).unwrap();
+    let cases = cases.as_array().unwrap();
+    assert_eq!(cases.len(), 3);
+    for case in cases {
+        let name = case["name"].as_str().unwrap();
+        let t = read(&dir.join(format!("{name}.safetensors")));
+        let n = t["x0"].shape[0];
+        let out = m
+            .sample(&CdRequest {
+                condition: &t["condition"].data,
+                n,
+                solver: Some(case["solver"].as_str().unwrap().parse().unwrap()),
+                steps: Some(case["steps"].as_u64().unwrap() as usize),
+                w_cfg: Some(0.0),
+                diffusion_x: case["extra_sample_steps"].as_u64().unwrap() as usize,
+                init_noise: Some(&t["init_noise"].data),
+                ..Default::default()
+            })
+            .unwrap();
+        let err = max_abs_diff(&out.x0, &t["x0"].data);
+        println!("{name}: x0 max abs {err:.2e}");
+        assert!(err < 1e-5, "{name}: {err:.2e}");
+    }
 }

@@ -1075,4 +1075,28 @@ fn info_shows_no_step_schedule_for_legacy_pipelines() {
             "{fixture}: {info}"
         );
     }
+    // The name `--schedule` takes for the process, also for a file that
+    // recorded the plain name for a continuous-time model (as files did
+    // before the two families were told apart).
+    let dd = dir.join("dd_small.safetensors");
+    convert_cli(
+        "cleandiffuser",
+        &fixtures().join("cleandiffuser/dd_small"),
+        &dd,
+    );
+    let mut file = scoreflow::weights::ModelFile::open(&dd).unwrap();
+    assert_eq!(file.meta.diffusion.schedule, "uniform_continuous");
+    file.meta.diffusion.schedule = "uniform".into();
+    let tensors: std::collections::BTreeMap<_, _> = file.tensors.clone().into_iter().collect();
+    let old = dir.join("dd_old.safetensors");
+    scoreflow::weights::write_model(&old, &file.meta, &tensors).unwrap();
+    for (model, want) in [(&dd, "uniform_continuous"), (&old, "uniform_continuous")] {
+        let info: serde_json::Value =
+            serde_json::from_str(&run_ok(scoreflow().arg("info").arg(model))).unwrap();
+        assert_eq!(info["diffusion"]["schedule"], want, "{}", model.display());
+    }
+    let idql = dir.join("idql_small.safetensors");
+    let info: serde_json::Value =
+        serde_json::from_str(&run_ok(scoreflow().arg("info").arg(&idql))).unwrap();
+    assert_eq!(info["diffusion"]["schedule"], "uniform");
 }

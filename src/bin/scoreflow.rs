@@ -562,6 +562,12 @@ fn info(path: &Path, memory: bool) -> Result<()> {
         let class = cfg.map(|c| c.diffusion.class);
         if matches!(class, Some(SdeClass::Ddpm | SdeClass::Edm)) {
             d.as_object_mut().map(|o| o.remove("schedule"));
+        } else if let Some(class) = class {
+            // The name `--schedule` takes for this process (files written
+            // before the families were told apart record "uniform").
+            if let Ok(s) = scoreflow::cd::sde::StepSchedule::parse(&m.diffusion.schedule) {
+                d["schedule"] = s.name_for(class).into();
+            }
         }
         d
     } else {
@@ -906,9 +912,15 @@ fn sample_cd(
     // its legacy EDM has no step schedule or Diffusion-X.
     let legacy = match cd.cfg.diffusion.class {
         scoreflow::cd::SdeClass::Ddpm => {
-            Some(("DDPM", &["--sampler", "--extra-steps", "--temperature"][..]))
+            // --steps: T only (the library names any other).
+            Some((
+                "DDPM",
+                &["--sampler", "--steps", "--extra-steps", "--temperature"][..],
+            ))
         }
-        scoreflow::cd::SdeClass::Edm => Some(("EDM", &["--sampler", "--steps"][..])),
+        scoreflow::cd::SdeClass::Edm => {
+            Some(("EDM", &["--sampler", "--steps", "--extra-steps"][..]))
+        }
         _ => None,
     };
     if let Some((class, used)) = legacy {

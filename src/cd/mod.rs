@@ -1389,12 +1389,9 @@ impl CleanDiffuser {
             return Ok((c, p));
         }
         if class == SdeClass::Edm {
-            // Legacy EDM: no temperature, warm start, Diffusion-X or step schedule.
+            // Legacy EDM: no temperature, warm start or step schedule.
             if warm_level.is_some() {
                 return Err(Error::option("warm_start", "legacy EDM sampling has none"));
-            }
-            if diffusion_x > 0 {
-                return Err(Error::option("diffusion_x", "legacy EDM sampling has none"));
             }
             let e = self.cfg.diffusion.edm.expect("validated");
             let sigmas = sde::edm_sigmas(steps, e.sigma_min, e.sigma_max, e.rho);
@@ -1403,7 +1400,8 @@ impl CleanDiffuser {
                 ref_coef: None,
                 noise: sigmas[0],
             });
-            sde::edm(&mut p, &sigmas, solver == Solver::Heun);
+            // Diffusion-X is `sample_x`'s extra Euler steps at the last level.
+            sde::edm(&mut p, &sigmas, solver == Solver::Heun, diffusion_x);
             return Ok((Coeffs::flow(&sigmas), p));
         }
         let mut p = Steps::default();

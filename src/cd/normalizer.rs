@@ -3,7 +3,9 @@
 //! out of every checkpoint and recomputes them from the data set at start;
 //! export their statistics (`normalizer.mean`, `.std`, `.min`, `.max`) with
 //! the weights and build them here. Arithmetic is float32 in upstream's
-//! (NumPy's) order, so results match it bitwise.
+//! (NumPy's) order, so results match it bitwise on float32 data (upstream's
+//! pipelines normalise gym's float64 observations in float64: about 1 ulp
+//! apart once cast).
 
 use crate::error::{show, Error, Result};
 

@@ -143,6 +143,21 @@ impl StepSchedule {
         Ok(schedule)
     }
 
+    /// Upstream's name of this schedule for a model of process `class`.
+    pub fn name_for(self, class: super::SdeClass) -> String {
+        let base = match self {
+            StepSchedule::Uniform => "uniform",
+            StepSchedule::Quad => "quad",
+            StepSchedule::CatCos => "cat_cos",
+            StepSchedule::QuadCos => "quad_cos",
+        };
+        if class.continuous_time() {
+            format!("{base}_continuous")
+        } else {
+            base.into()
+        }
+    }
+
     /// The fractions u_i in [0, 1] (f32, torch's operation order).
     fn fractions(self, n: usize) -> Vec<f32> {
         let u = linspace(0.0, 1.0, n);
@@ -561,8 +576,9 @@ pub fn edm_sigmas(n: usize, sigma_min: f64, sigma_max: f64, rho: f64) -> Vec<f32
 /// Legacy `EDM.sample` with `euler` or `heun`: for i = 0..N-1, an Euler step
 /// from sigma_i to sigma_{i+1}; Heun corrects it with a second evaluation at
 /// sigma_{i+1} except on the last step (and where sigma_{i+1} <= 0.005).
-/// The network's time is `c_noise = ln(sigma) / 4`.
-pub fn edm(p: &mut Steps, sigmas: &[f32], heun: bool) {
+/// The network's time is `c_noise = ln(sigma) / 4`. `extra`: `sample_x`'s
+/// extra_sample_steps (Diffusion-X).
+pub fn edm(p: &mut Steps, sigmas: &[f32], heun: bool, extra: usize) {
     let n = sigmas.len() - 1;
     let c_noise = |s: f32| NetTime::Float(0.25 * crate::diffusion::coeffs::ln_cr(s));
     for i in 0..n {
@@ -586,6 +602,16 @@ pub fn edm(p: &mut Steps, sigmas: &[f32], heun: bool) {
                 stage: EdmStage::Correct,
             });
         }
+    }
+    // `sample_x`'s extra_sample_steps: the last Euler step again, from the
+    // last level's sigma over the same delta (never Heun).
+    for _ in 0..extra {
+        p.ops.push(Op::Edm {
+            time: c_noise(sigmas[n - 1]),
+            sigma: sigmas[n - 1],
+            delta: sigmas[n - 1] - sigmas[n],
+            stage: EdmStage::Euler,
+        });
     }
 }
 

@@ -1070,9 +1070,10 @@ pub fn convert_cleandiffuser(
             dir.display()
         )),
     );
-    // Legacy EDM has no step schedule.
+    // Legacy EDM has no step schedule; the name follows the process's
+    // time family (a discrete one takes "quad").
     if diffuserlite && sde_class != SdeClass::Edm {
-        meta.diffusion.schedule = "quad_continuous".into();
+        meta.diffusion.schedule = crate::cd::sde::StepSchedule::Quad.name_for(sde_class);
     }
     let all = read_weights(dir)?;
     let expected = cfg.expected_tensors();

@@ -857,100 +857,104 @@ mod tests {
                 })
                 .collect()
         };
-        let (m, n, k) = (37usize, 70usize, 45usize);
-        let (k4, ldy) = (k.div_ceil(4), n.next_multiple_of(4));
-        let mut x = vec![0.0; m * k4 * 4];
-        let mut w = vec![0.0; n * k4 * 4];
-        let xv = vals(1, m * k);
-        let wv = vals(2, n * k);
-        for r in 0..m {
-            x[r * k4 * 4..r * k4 * 4 + k].copy_from_slice(&xv[r * k..(r + 1) * k]);
-        }
-        for r in 0..n {
-            w[r * k4 * 4..r * k4 * 4 + k].copy_from_slice(&wv[r * k..(r + 1) * k]);
-        }
-        let b = vals(3, n);
-        let y0 = vals(4, m * ldy);
-        let erf = |v: f64| {
-            // Abramowitz-Stegun 7.1.26 is too coarse; integrate instead.
-            let steps = 2000;
-            let h = v / steps as f64;
-            let f = |t: f64| (-t * t).exp();
-            let mut s = f(0.0) + f(v);
-            for i in 1..steps {
-                s += f(i as f64 * h) * if i % 2 == 1 { 4.0 } else { 2.0 };
+        // Odd N (element stores), N a multiple of 4 (whole-vec4 stores), K
+        // past a whole 16-k tile (the partial last tile and the zero-filled
+        // loads beyond K).
+        for (m, n, k) in [(37usize, 70usize, 45usize), (37, 72, 50), (13, 128, 61)] {
+            let (k4, ldy) = (k.div_ceil(4), n.next_multiple_of(4));
+            let mut x = vec![0.0; m * k4 * 4];
+            let mut w = vec![0.0; n * k4 * 4];
+            let xv = vals(1, m * k);
+            let wv = vals(2, n * k);
+            for r in 0..m {
+                x[r * k4 * 4..r * k4 * 4 + k].copy_from_slice(&xv[r * k..(r + 1) * k]);
             }
-            s * h / 3.0 * 2.0 / std::f64::consts::PI.sqrt()
-        };
-        let mut first: Option<Vec<f32>> = None;
-        for plan in &plans {
-            for epilogue in 0..5 {
-                let y = run(
-                    &gpu,
-                    pipeline(plan),
-                    plan,
-                    (m, n, k),
-                    &x,
-                    &w,
-                    &b,
-                    &y0,
-                    epilogue,
-                );
-                for r in 0..m {
-                    for c in 0..ldy {
-                        let got = y[r * ldy + c];
-                        if c >= n {
-                            assert_eq!(
-                                got.to_bits(),
-                                y0[r * ldy + c].to_bits(),
-                                "padding {plan:?}"
-                            );
-                            continue;
-                        }
-                        let mut s = b[c] as f64;
-                        for i in 0..k {
-                            s += x[r * k4 * 4 + i] as f64 * w[c * k4 * 4 + i] as f64;
-                        }
-                        let want = match epilogue {
-                            1 => 0.5 * s * (1.0 + erf(s / std::f64::consts::SQRT_2)),
-                            2 => y0[r * ldy + c] as f64 + s,
-                            3 => s * (s.exp().ln_1p()).tanh(),
-                            4 => s / (1.0 + (-s).exp()),
-                            _ => s,
-                        };
-                        assert!(
-                            (got as f64 - want).abs() < 2e-6 * (1.0 + want.abs()),
-                            "{plan:?} e{epilogue} ({r},{c}): {got} vs {want}"
-                        );
-                    }
+            for r in 0..n {
+                w[r * k4 * 4..r * k4 * 4 + k].copy_from_slice(&wv[r * k..(r + 1) * k]);
+            }
+            let b = vals(3, n);
+            let y0 = vals(4, m * ldy);
+            let erf = |v: f64| {
+                // Abramowitz-Stegun 7.1.26 is too coarse; integrate instead.
+                let steps = 2000;
+                let h = v / steps as f64;
+                let f = |t: f64| (-t * t).exp();
+                let mut s = f(0.0) + f(v);
+                for i in 1..steps {
+                    s += f(i as f64 * h) * if i % 2 == 1 { 4.0 } else { 2.0 };
                 }
-                if epilogue == 0 {
-                    // Rows 0..11 alone (M = 11) match the M = 37 run bitwise.
-                    let small = run(
+                s * h / 3.0 * 2.0 / std::f64::consts::PI.sqrt()
+            };
+            let mut first: Option<Vec<f32>> = None;
+            for plan in &plans {
+                for epilogue in 0..5 {
+                    let y = run(
                         &gpu,
                         pipeline(plan),
                         plan,
-                        (11, n, k),
-                        &x[..11 * k4 * 4],
+                        (m, n, k),
+                        &x,
                         &w,
                         &b,
-                        &y0[..11 * ldy],
-                        0,
+                        &y0,
+                        epilogue,
                     );
-                    assert!(
-                        small
-                            .iter()
-                            .zip(&y)
-                            .all(|(a, b)| a.to_bits() == b.to_bits()),
-                        "{plan:?}: M changes row results"
-                    );
-                    match &first {
-                        None => first = Some(y),
-                        Some(y1) => assert!(
-                            plan.family == LinearFamily::Portable
-                                || y1.iter().zip(&y).all(|(a, b)| a.to_bits() == b.to_bits()),
-                            "{plan:?}: tile shape changes results"
-                        ),
+                    for r in 0..m {
+                        for c in 0..ldy {
+                            let got = y[r * ldy + c];
+                            if c >= n {
+                                assert_eq!(
+                                    got.to_bits(),
+                                    y0[r * ldy + c].to_bits(),
+                                    "padding {plan:?}"
+                                );
+                                continue;
+                            }
+                            let mut s = b[c] as f64;
+                            for i in 0..k {
+                                s += x[r * k4 * 4 + i] as f64 * w[c * k4 * 4 + i] as f64;
+                            }
+                            let want = match epilogue {
+                                1 => 0.5 * s * (1.0 + erf(s / std::f64::consts::SQRT_2)),
+                                2 => y0[r * ldy + c] as f64 + s,
+                                3 => s * (s.exp().ln_1p()).tanh(),
+                                4 => s / (1.0 + (-s).exp()),
+                                _ => s,
+                            };
+                            assert!(
+                                (got as f64 - want).abs() < 2e-6 * (1.0 + want.abs()),
+                                "{plan:?} e{epilogue} ({r},{c}): {got} vs {want}"
+                            );
+                        }
+                    }
+                    if epilogue == 0 {
+                        // Rows 0..11 alone (M = 11) match the M = 37 run bitwise.
+                        let small = run(
+                            &gpu,
+                            pipeline(plan),
+                            plan,
+                            (11, n, k),
+                            &x[..11 * k4 * 4],
+                            &w,
+                            &b,
+                            &y0[..11 * ldy],
+                            0,
+                        );
+                        assert!(
+                            small
+                                .iter()
+                                .zip(&y)
+                                .all(|(a, b)| a.to_bits() == b.to_bits()),
+                            "{plan:?}: M changes row results"
+                        );
+                        match &first {
+                            None => first = Some(y),
+                            Some(y1) => assert!(
+                                plan.family == LinearFamily::Portable
+                                    || y1.iter().zip(&y).all(|(a, b)| a.to_bits() == b.to_bits()),
+                                "{plan:?}: tile shape changes results"
+                            ),
+                        }
                     }
                 }
             }
