@@ -144,6 +144,113 @@ impl CdNormalizer {
     }
 }
 
+impl CdNormalizer {
+    /// The normaliser of `side` (e.g. `obs` or `action`) in a statistics
+    /// file: JSON (`{"obs_mean": [...], "obs_std": [...], "action_min":
+    /// [...], "action_max": [...]}`) or safetensors of 1-D tensors, names
+    /// optionally prefixed `normalizer.`. `{side}_mean` + `_std` is a
+    /// Gaussian, `_min` + `_max` a min-max; neither is [`Self::Empty`]
+    /// (upstream's D4RL pipelines leave actions as they are).
+    pub fn from_file(path: impl AsRef<std::path::Path>, side: &str) -> Result<Self> {
+        let path = path.as_ref();
+        let bad = |reason: String| Error::Checkpoint {
+            path: path.to_path_buf(),
+            reason,
+        };
+        let bytes = crate::weights::read_file(path)?;
+        let json = path
+            .extension()
+            .is_some_and(|e| e.eq_ignore_ascii_case("json"))
+            || bytes.iter().find(|b| !b.is_ascii_whitespace()) == Some(&b'{');
+        let mut stats = std::collections::BTreeMap::new();
+        if json {
+            let v: serde_json::Value =
+                serde_json::from_slice(&bytes).map_err(|e| bad(format!("not valid JSON: {e}")))?;
+            let obj = v.as_object().ok_or_else(|| {
+                bad("expected a JSON object of statistics (obs_mean: [...], ...)".into())
+            })?;
+            for (k, v) in obj {
+                let nums = v.as_array().and_then(|a| {
+                    a.iter()
+                        .map(|x| x.as_f64().map(|x| x as f32))
+                        .collect::<Option<Vec<f32>>>()
+                });
+                match nums {
+                    Some(n) => {
+                        stats.insert(k.clone(), n);
+                    }
+                    None if Self::names(side)
+                        .iter()
+                        .any(|n| n == k.trim_start_matches("normalizer.")) =>
+                    {
+                        return Err(bad(format!("`{k}` is {v}: expected a list of numbers")));
+                    }
+                    None => {}
+                }
+            }
+        } else {
+            let (t, _) = crate::weights::read_safetensors(path, &bytes)?;
+            stats.extend(t.into_iter().map(|(k, v)| (k, v.data)));
+        }
+        Self::from_stats(side, &stats).map_err(|e| match e {
+            Error::BadOption { name, reason } => bad(format!("`{name}` {reason}")),
+            other => other,
+        })
+    }
+
+    fn names(side: &str) -> [String; 4] {
+        ["mean", "std", "min", "max"].map(|s| format!("{side}_{s}"))
+    }
+
+    /// [`Self::from_file`]'s rule on statistics already read (names as there).
+    pub fn from_stats(
+        side: &str,
+        stats: &std::collections::BTreeMap<String, Vec<f32>>,
+    ) -> Result<Self> {
+        let get = |name: &str| {
+            (stats.get(name))
+                .or_else(|| stats.get(&format!("normalizer.{name}")))
+                .cloned()
+        };
+        let [mean, std, min, max] = Self::names(side).map(|n| get(&n));
+        let both = |a: &Option<Vec<f32>>, b: &Option<Vec<f32>>| a.is_some() && b.is_some();
+        let named = |n: &str| format!("{side}_{n}");
+        match (both(&mean, &std), both(&min, &max)) {
+            (true, true) => Err(Error::option(
+                &named("mean"),
+                format!("and {side}_min are both given: expected one normaliser kind per side"),
+            )),
+            (true, false) => {
+                CdNormalizer::gaussian(mean.unwrap(), std.unwrap()).map_err(|e| sided(side, e))
+            }
+            (false, true) => {
+                CdNormalizer::min_max(min.unwrap(), max.unwrap()).map_err(|e| sided(side, e))
+            }
+            (false, false) => match [("mean", &mean), ("std", &std), ("min", &min), ("max", &max)]
+                .iter()
+                .find(|(_, v)| v.is_some())
+            {
+                Some((n, _)) => Err(Error::option(
+                    &named(n),
+                    format!(
+                        "is given without its pair: expected {side}_mean with {side}_std, or \
+                         {side}_min with {side}_max"
+                    ),
+                )),
+                None => Ok(CdNormalizer::Empty),
+            },
+        }
+    }
+}
+
+/// A constructor's error on statistic `mean` (...) renamed `{side}_mean`.
+fn sided(side: &str, e: Error) -> Error {
+    match e {
+        Error::BadOption { name, reason } => Error::option(&format!("{side}_{name}"), reason),
+        other => other,
+    }
+}
+
 /// `MinMaxNormalizer`'s range (0 taken as 1) and mask (0 where max == min).
 fn range_mask(min: f32, max: f32) -> (f32, f32) {
     let range = max - min;
@@ -233,5 +340,55 @@ mod tests {
         let e = CdNormalizer::min_max(vec![-3e38], vec![3e38]).unwrap_err();
         assert!(e.to_string().contains("finite range"), "{e}");
         assert!(CdNormalizer::min_max(vec![], vec![]).is_err());
+    }
+
+    #[test]
+    fn statistics_files_pick_each_sides_kind() {
+        let dir = std::env::temp_dir().join(format!("scoreflow-cdnorm-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("stats.json");
+        std::fs::write(
+            &path,
+            r#"{"obs_mean": [1, 2], "obs_std": [0.5, 0], "action_min": [-1], "action_max": [3],
+                "note": "exported from the pipeline"}"#,
+        )
+        .unwrap();
+        let obs = CdNormalizer::from_file(&path, "obs").unwrap();
+        assert_eq!(
+            obs,
+            CdNormalizer::gaussian(vec![1.0, 2.0], vec![0.5, 0.0]).unwrap()
+        );
+        let act = CdNormalizer::from_file(&path, "action").unwrap();
+        assert_eq!(act, CdNormalizer::min_max(vec![-1.0], vec![3.0]).unwrap());
+        assert_eq!(
+            CdNormalizer::from_file(&path, "goal").unwrap(),
+            CdNormalizer::Empty
+        );
+        for (text, want) in [
+            (
+                r#"{"obs_mean": [1]}"#,
+                "`obs_mean` is given without its pair",
+            ),
+            (
+                r#"{"obs_mean": [1], "obs_std": [1], "obs_min": [0], "obs_max": [1]}"#,
+                "both given",
+            ),
+            (
+                r#"{"obs_min": [2], "obs_max": [1]}"#,
+                "`obs_min` [0] is 2 against max 1",
+            ),
+            (
+                r#"{"obs_mean": "x", "obs_std": [1]}"#,
+                "expected a list of numbers",
+            ),
+            ("[1]", "expected a JSON object"),
+        ] {
+            std::fs::write(&path, text).unwrap();
+            let e = CdNormalizer::from_file(&path, "obs")
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains(want) && e.contains("stats.json"), "{text}: {e}");
+        }
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 }
