@@ -148,7 +148,8 @@ fn unsupported_configurations_are_typed_errors() {
 #[test]
 fn requests_cfg_and_repeats() {
     let dir = scratch("cd-chiunet-api");
-    let m = CleanDiffuser::open(gpu(), converted(&dir)).unwrap();
+    // A device of its own: the allocation counter below sees no other test.
+    let m = CleanDiffuser::open(scoreflow::Gpu::new().unwrap(), converted(&dir)).unwrap();
     let cond: Vec<f32> = (0..12).map(|i| (i as f32 * 0.7).sin()).collect();
     let ok = CdRequest {
         condition: &cond,

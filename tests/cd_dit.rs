@@ -132,8 +132,11 @@ fn cli_step_schedules_follow_the_process_and_output_dash_is_stdout() {
 
 #[test]
 fn mismatched_solvers_and_inputs_are_typed_errors() {
-    let dd = CleanDiffuser::open(gpu(), converted("dd_small", "errors")).unwrap();
-    let rf = CleanDiffuser::open(gpu(), converted("rf_dit_small", "errors")).unwrap();
+    // A device of its own: its allocation counter below must not see the
+    // buffers of tests running beside it on the shared one.
+    let own = scoreflow::Gpu::new().unwrap();
+    let dd = CleanDiffuser::open(own.clone(), converted("dd_small", "errors")).unwrap();
+    let rf = CleanDiffuser::open(own, converted("rf_dit_small", "errors")).unwrap();
     let cond = [0.8f32; 2];
     let ok = CdRequest {
         condition: &cond,

@@ -73,7 +73,8 @@ fn a_jannerunet_folder_converts_and_samples() {
     );
     let info = run_ok(scoreflow().arg("info").arg(&model));
     assert!(info.contains("cd_jannerunet1d"), "{info}");
-    let m = CleanDiffuser::open(gpu(), &model).unwrap();
+    // A device of its own: the allocation counter below sees no other test.
+    let m = CleanDiffuser::open(scoreflow::Gpu::new().unwrap(), &model).unwrap();
     // The planners' default: DDIM, 20 steps.
     assert_eq!(m.meta.diffusion.sampler, "ddim");
     assert_eq!(m.meta.diffusion.steps, 20);
