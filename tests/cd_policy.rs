@@ -452,3 +452,74 @@ fn critic_ranks_the_candidates_of_an_idql_policy() {
     let e = err(ChunkPolicy::new(m, 1, two, ChunkSettings::default()));
     assert_has(&e, &["`obs_steps`", "To = 1"]);
 }
+
+/// `convert cleandiffuser --normalizer stats.json` carries the pipeline's
+/// normalisers in the model file, and a ChunkPolicy on that file applies
+/// them by default: the same actions as the plain file's policy given the
+/// same normalisers by hand. Widths that are not the model's, a planner
+/// and a file with no statistics are refused by convert.
+#[test]
+fn a_model_file_carries_its_normalisers() {
+    let dir = scratch("cd-policy-normalizer-file");
+    let src = fixtures().join("cleandiffuser/idql_small");
+    let stats = dir.join("stats.json");
+    // idql_small: obs 4 -> act 2.
+    std::fs::write(
+        &stats,
+        r#"{"obs_mean": [0.5, -1, 2, 0], "obs_std": [2, 0.5, 1, 0],
+            "action_min": [-2, 0], "action_max": [2, 5]}"#,
+    )
+    .unwrap();
+    let convert = |src: &std::path::Path, out: &std::path::Path, stats: &std::path::Path| {
+        let mut cmd = scoreflow();
+        cmd.args(["convert", "cleandiffuser"])
+            .arg(src)
+            .arg("-o")
+            .arg(out);
+        cmd.arg("--normalizer").arg(stats);
+        cmd
+    };
+    let with = dir.join("with.safetensors");
+    run_ok(&mut convert(&src, &with, &stats));
+    let plain = dir.join("plain.safetensors");
+    convert_cli("cleandiffuser", &src, &plain);
+    let m = Arc::new(CleanDiffuser::open(gpu(), &with).unwrap());
+    let obs_n = CdNormalizer::from_file(&stats, "obs").unwrap();
+    let act_n = CdNormalizer::from_file(&stats, "action").unwrap();
+    assert_eq!((&m.obs_normalizer, &m.action_normalizer), (&obs_n, &act_n));
+    let p = Arc::new(CleanDiffuser::open(gpu(), &plain).unwrap());
+    assert_eq!(p.obs_normalizer, CdNormalizer::Empty);
+    let chunking = Chunking::diffusion_policy(&m, 1, 1);
+    let mut a = ChunkPolicy::new(m, 2, chunking, ChunkSettings::default()).unwrap();
+    let mut b = ChunkPolicy::new(p, 2, chunking, ChunkSettings::default())
+        .unwrap()
+        .with_normalizers(obs_n, act_n)
+        .unwrap();
+    for tick in 0..3 {
+        let obs: Vec<f32> = (0..2).flat_map(|e| obs_at(tick, e, 4)).collect();
+        assert_eq!(a.act(&obs).unwrap(), b.act(&obs).unwrap(), "tick {tick}");
+    }
+    for (text, want) in [
+        (
+            r#"{"obs_mean": [0, 0, 0], "obs_std": [1, 1, 1]}"#,
+            "normalizer.obs_* has 3 values per row: expected the model's 4",
+        ),
+        (r#"{"dataset": "hopper"}"#, "has no obs_mean/obs_std"),
+    ] {
+        std::fs::write(&stats, text).unwrap();
+        let e = run_err(&mut convert(&src, &dir.join("bad.safetensors"), &stats));
+        assert!(e.contains(want), "{e}");
+        assert!(!dir.join("bad.safetensors").exists());
+    }
+    std::fs::write(
+        &stats,
+        r#"{"obs_mean": [0, 0, 0, 0, 0], "obs_std": [1, 1, 1, 1, 1]}"#,
+    )
+    .unwrap();
+    let e = run_err(&mut convert(
+        &fixtures().join("cleandiffuser/dd_small"),
+        &dir.join("planner.safetensors"),
+        &stats,
+    ));
+    assert!(e.contains("planner"), "{e}");
+}

@@ -30,6 +30,7 @@ use crate::model::janner_unet::JannerUnet1dConfig;
 use crate::model::pearce_mlp::PearceMlpConfig;
 use crate::weights::{Expected, ModelFile, ModelMeta};
 use backbone::{Io, Net, Stage};
+use normalizer::CdNormalizer;
 use sde::{Coeffs, EdmStage, NetTime, NoiseSchedule, Op, Solver, StepSchedule, Steps};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
@@ -679,6 +680,10 @@ pub struct CleanDiffuser {
     default_solver: Solver,
     temb: wgpu::Buffer,
     pub invdyn: Option<InvDyn>,
+    /// The dataset normalisers the file carries (`convert --normalizer`;
+    /// `Empty` where it has none): [`policy::ChunkPolicy`] applies them.
+    pub obs_normalizer: CdNormalizer,
+    pub action_normalizer: CdNormalizer,
     gemm: GemmCaps,
     /// Time every dispatch of later calls (`CdOutput::profile`).
     profiling: std::sync::atomic::AtomicBool,
@@ -765,8 +770,63 @@ impl CleanDiffuser {
             )));
         }
         StepSchedule::parse(&d.schedule).map_err(|e| bad(format!("default schedule: {e}")))?;
-        file.check(&cfg.expected_tensors())?;
+        // Normaliser tensors are optional and checked as statistics below.
+        let mut expected = cfg.expected_tensors();
+        expected.extend(
+            (file.tensors.iter())
+                .filter(|(k, t)| CdNormalizer::is_tensor_name(k) && t.shape.len() == 1)
+                .map(|(k, t)| Expected {
+                    required: false,
+                    ..Expected::required(k.clone(), &t.shape)
+                }),
+        );
+        file.check(&expected)?;
+        Self::file_normalizers(file, &cfg)?;
         Ok(cfg)
+    }
+
+    /// The file's (obs, action) normalisers, each pair complete and each
+    /// width the model's where the config fixes it (the action; the
+    /// observation frame of a windowed condition).
+    fn file_normalizers(file: &ModelFile, cfg: &CdConfig) -> Result<(CdNormalizer, CdNormalizer)> {
+        let bad = |reason: String| Error::BadMetadata {
+            path: file.path.clone(),
+            reason,
+        };
+        let stats: std::collections::BTreeMap<String, Vec<f32>> = (file.tensors.iter())
+            .filter(|(k, _)| CdNormalizer::is_tensor_name(k))
+            .map(|(k, t)| (k.clone(), t.data.clone()))
+            .collect();
+        let side = |name: &str| {
+            CdNormalizer::from_stats(name, &stats).map_err(|e| bad(format!("normalizer: {e}")))
+        };
+        let (obs, action) = (side("obs")?, side("action")?);
+        let planner = cfg.invdyn.is_some() || cfg.diffusion.fix_mask.is_some();
+        if planner && (obs.dim().is_some() || action.dim().is_some()) {
+            return Err(bad(
+                "normalizer.* on a planner (inverse dynamics or a fix_mask prior), whose samples \
+                 are states: the normalisers serve ChunkPolicy, which takes action models"
+                    .into(),
+            ));
+        }
+        let widths = [
+            ("obs", &obs, cfg.backbone.condition_frames().map(|f| f.1)),
+            (
+                "action",
+                &action,
+                cfg.backbone.sample_shape().last().copied(),
+            ),
+        ];
+        for (name, n, want) in widths {
+            if let (Some(d), Some(w)) = (n.dim(), want) {
+                if d != w {
+                    return Err(bad(format!(
+                        "normalizer.{name}_* has {d} values per row: expected the model's {w}"
+                    )));
+                }
+            }
+        }
+        Ok((obs, action))
     }
 
     pub fn from_file(gpu: Arc<Gpu>, file: &ModelFile) -> Result<Self> {
@@ -776,6 +836,7 @@ impl CleanDiffuser {
         gpu.check_alive("loading a model")?;
         let bytes_before = gpu.created.bytes();
         let cfg = Self::check_file(file)?;
+        let (obs_normalizer, action_normalizer) = Self::file_normalizers(file, &cfg)?;
         let default_solver: Solver = file.meta.diffusion.sampler.parse()?;
         let schedule: NoiseSchedule = cfg.diffusion.noise_schedule.parse()?;
         let (_, alpha_table, sigma_table) = sde::tables(schedule, cfg.diffusion.diffusion_steps);
@@ -796,6 +857,8 @@ impl CleanDiffuser {
             _turn_give: crate::gpu::DropTurn::Give(gpu.clone()),
             profiling: Default::default(),
             invdyn,
+            obs_normalizer,
+            action_normalizer,
             gemm: GemmCaps::of(&gpu),
             gpu,
             meta: file.meta.clone(),

@@ -243,6 +243,34 @@ impl CdNormalizer {
     }
 }
 
+/// The two sides a CleanDiffuser model file may carry, as tensors
+/// `normalizer.{side}_{mean,std,min,max}`.
+pub const SIDES: [&str; 2] = ["obs", "action"];
+
+impl CdNormalizer {
+    /// This normaliser of `side` as model-file tensors (none for `Empty`).
+    pub fn tensors(&self, side: &str) -> Vec<(String, Vec<f32>)> {
+        let (a, b, x, y) = match self {
+            CdNormalizer::Empty => return Vec::new(),
+            CdNormalizer::Gaussian { mean, std } => ("mean", "std", mean, std),
+            CdNormalizer::MinMax { min, max } => ("min", "max", min, max),
+        };
+        vec![
+            (format!("normalizer.{side}_{a}"), x.clone()),
+            (format!("normalizer.{side}_{b}"), y.clone()),
+        ]
+    }
+
+    /// Whether `name` is one of the tensors [`Self::tensors`] writes.
+    pub fn is_tensor_name(name: &str) -> bool {
+        name.strip_prefix("normalizer.").is_some_and(|short| {
+            SIDES
+                .iter()
+                .any(|side| Self::names(side).iter().any(|n| n == short))
+        })
+    }
+}
+
 /// A constructor's error on statistic `mean` (...) renamed `{side}_mean`.
 fn sided(side: &str, e: Error) -> Error {
     match e {

@@ -216,6 +216,21 @@ impl ChunkPolicy {
         // Bad settings fail here, not at the first step.
         model.settings(&settings.request(&[], 1, 0))?;
         let obs_dim = cond / to;
+        // The file's normalisers (if any) are the default; the observation
+        // frame width is known only now for a flattened window.
+        if let Some(d) = model.obs_normalizer.dim().filter(|&d| d != obs_dim) {
+            return Err(Error::option(
+                "obs_steps",
+                format!(
+                    "is {to}: frames of {obs_dim} values, but the model file's normalizer.obs_* \
+                     has {d} per frame"
+                ),
+            ));
+        }
+        let (obs_normalizer, action_normalizer) = (
+            model.obs_normalizer.clone(),
+            model.action_normalizer.clone(),
+        );
         Ok(ChunkPolicy {
             windows: vec![0.0; n_envs * cond],
             started: vec![false; n_envs],
@@ -227,8 +242,8 @@ impl ChunkPolicy {
             settings,
             chunking,
             calls: 0,
-            obs_normalizer: CdNormalizer::Empty,
-            action_normalizer: CdNormalizer::Empty,
+            obs_normalizer,
+            action_normalizer,
             ranking: None,
         })
     }
@@ -294,7 +309,8 @@ impl ChunkPolicy {
     /// units: `obs` (per observation frame) normalises each observation as
     /// upstream's pipelines do before conditioning, and `action` (per
     /// action) unnormalises each sampled action before it is executed.
-    /// [`CdNormalizer::Empty`] leaves that side in model space.
+    /// [`CdNormalizer::Empty`] leaves that side in model space. The
+    /// default is the model file's (`convert --normalizer`), else Empty.
     pub fn with_normalizers(mut self, obs: CdNormalizer, action: CdNormalizer) -> Result<Self> {
         for (name, n, want) in [
             ("obs normalizer", &obs, self.obs_dim),

@@ -40,15 +40,38 @@ pub fn convert_main(
             convert_dd(dir, &dd::DdOverrides::default())?
         }
         "cleandiffuser" => {
-            if let Some(n) = normalizer {
-                return Err(Error::Checkpoint {
-                    path: n.to_path_buf(),
-                    reason: "cleandiffuser models take no normaliser file (upstream recomputes \
-                             its normalisers from the data set; inputs are in model space)"
-                        .into(),
-                });
+            let (meta, mut tensors) = convert_cleandiffuser(dir, &cd::CdOverrides::default())?;
+            if let Some(path) = normalizer {
+                // Upstream recomputes its normalisers from the data set at
+                // start: their exported statistics ride along in the file.
+                let sides = crate::cd::normalizer::SIDES
+                    .map(|side| crate::cd::normalizer::CdNormalizer::from_file(path, side));
+                let [obs, action] = sides;
+                let (obs, action) = (obs?, action?);
+                if obs.dim().is_none() && action.dim().is_none() {
+                    return Err(Error::Checkpoint {
+                        path: path.to_path_buf(),
+                        reason: "has no obs_mean/obs_std, obs_min/obs_max or the action_ \
+                                 equivalents: expected a CleanDiffuser pipeline's normaliser \
+                                 statistics"
+                            .into(),
+                    });
+                }
+                for (side, n) in [("obs", &obs), ("action", &action)] {
+                    for (name, data) in n.tensors(side) {
+                        let shape = vec![data.len()];
+                        tensors.insert(name, crate::weights::Tensor { shape, data });
+                    }
+                }
+                // The widths against the model, as loading will check them.
+                let file = crate::weights::ModelFile {
+                    path: path.to_path_buf(),
+                    meta: meta.clone(),
+                    tensors: tensors.clone().into_iter().collect(),
+                };
+                crate::cd::CleanDiffuser::check_file(&file)?;
             }
-            convert_cleandiffuser(dir, &cd::CdOverrides::default())?
+            (meta, tensors)
         }
         _ => {
             return Err(Error::Checkpoint {
