@@ -483,6 +483,12 @@ fn a_model_file_carries_its_normalisers() {
     run_ok(&mut convert(&src, &with, &stats));
     let plain = dir.join("plain.safetensors");
     convert_cli("cleandiffuser", &src, &plain);
+    let info: serde_json::Value =
+        serde_json::from_str(&run_ok(scoreflow().arg("info").arg(&with))).unwrap();
+    assert_eq!(
+        info["normalizer"],
+        serde_json::json!({"obs": "gaussian (4 dims)", "action": "min_max (2 dims)"})
+    );
     let m = Arc::new(CleanDiffuser::open(gpu(), &with).unwrap());
     let obs_n = CdNormalizer::from_file(&stats, "obs").unwrap();
     let act_n = CdNormalizer::from_file(&stats, "action").unwrap();

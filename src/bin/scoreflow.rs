@@ -582,6 +582,24 @@ fn info(path: &Path, memory: bool) -> Result<()> {
         "normalizer": m.normalizer,
         "source": m.source,
     });
+    if scoreflow::cd::ARCHITECTURES.contains(&m.architecture.as_str()) {
+        // CleanDiffuser files carry their dataset normalisers as tensors
+        // (convert --normalizer), not BESO's scaler kind.
+        let stats: BTreeMap<String, Vec<f32>> = (file.tensors.iter())
+            .filter(|(k, _)| k.starts_with("normalizer."))
+            .map(|(k, t)| (k.clone(), t.data.clone()))
+            .collect();
+        let describe = |side: &str| -> serde_json::Value {
+            use scoreflow::CdNormalizer as N;
+            match N::from_stats(side, &stats) {
+                Ok(N::Gaussian { mean, .. }) => format!("gaussian ({} dims)", mean.len()).into(),
+                Ok(N::MinMax { min, .. }) => format!("min_max ({} dims)", min.len()).into(),
+                _ => "none".into(),
+            }
+        };
+        info["normalizer"] =
+            serde_json::json!({"obs": describe("obs"), "action": describe("action")});
+    }
     f32_digits(&mut info);
     // With --memory every line is one JSON object.
     if memory {
