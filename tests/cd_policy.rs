@@ -507,8 +507,12 @@ fn a_model_file_carries_its_normalisers() {
     }
     for (text, want) in [
         (
+            r#"{"action_min": [0, 0, 0], "action_max": [1, 1, 1]}"#,
+            "normalizer.action_* has 3 values per row: expected the model's 2",
+        ),
+        (
             r#"{"obs_mean": [0, 0, 0], "obs_std": [1, 1, 1]}"#,
-            "normalizer.obs_* has 3 values per row: expected the model's 4",
+            "has 3 values: expected model.json's obs_dim = 4",
         ),
         (r#"{"dataset": "hopper"}"#, "has no obs_mean/obs_std"),
     ] {
@@ -528,4 +532,16 @@ fn a_model_file_carries_its_normalisers() {
         &stats,
     ));
     assert!(e.contains("planner"), "{e}");
+    // A flattened window (dp_dit_small: To 2 x obs 4 as one condition of 8):
+    // the frame width is model.json's obs_dim, and the error names the file.
+    std::fs::write(&stats, r#"{"obs_mean": [0, 0, 0], "obs_std": [1, 1, 1]}"#).unwrap();
+    let e = run_err(&mut convert(
+        &fixtures().join("cleandiffuser/dp_dit_small"),
+        &dir.join("dit.safetensors"),
+        &stats,
+    ));
+    assert!(
+        e.contains("model.json's obs_dim = 4") && e.contains("stats.json"),
+        "{e}"
+    );
 }

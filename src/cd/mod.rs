@@ -771,6 +771,14 @@ impl CleanDiffuser {
         }
         StepSchedule::parse(&d.schedule).map_err(|e| bad(format!("default schedule: {e}")))?;
         // Normaliser tensors are optional and checked as statistics below.
+        if let Some((k, t)) = (file.tensors.iter())
+            .find(|(k, t)| CdNormalizer::is_tensor_name(k) && t.shape.len() != 1)
+        {
+            return Err(bad(format!(
+                "tensor `{k}` has shape {:?}: a normaliser statistic is 1-D",
+                t.shape
+            )));
+        }
         let mut expected = cfg.expected_tensors();
         expected.extend(
             (file.tensors.iter())
@@ -825,6 +833,13 @@ impl CleanDiffuser {
                     )));
                 }
             }
+        }
+        let cond = cfg.backbone.cond_dim();
+        if let Some(d) = obs.dim().filter(|&d| cond == 0 || !cond.is_multiple_of(d)) {
+            return Err(bad(format!(
+                "normalizer.obs_* has {d} values per frame: expected a width that divides the \
+                 model's condition of {cond} (To frames)"
+            )));
         }
         Ok((obs, action))
     }

@@ -158,39 +158,80 @@ impl CdNormalizer {
             reason,
         };
         let bytes = crate::weights::read_file(path)?;
-        let json = path
-            .extension()
-            .is_some_and(|e| e.eq_ignore_ascii_case("json"))
-            || bytes.iter().find(|b| !b.is_ascii_whitespace()) == Some(&b'{');
+        // By extension, else by content: a safetensors header length can
+        // begin with the byte `{`, so safetensors is tried before JSON.
+        let by_ext = path.extension().map(|e| e.eq_ignore_ascii_case("json"));
+        let tensors = match by_ext {
+            Some(true) => None,
+            _ => match crate::weights::read_safetensors(path, &bytes) {
+                Ok((t, _)) => Some(t),
+                Err(e) if by_ext == Some(false) || !bytes.trim_ascii_start().starts_with(b"{") => {
+                    return Err(e)
+                }
+                Err(_) => None,
+            },
+        };
         let mut stats = std::collections::BTreeMap::new();
-        if json {
-            let v: serde_json::Value =
-                serde_json::from_slice(&bytes).map_err(|e| bad(format!("not valid JSON: {e}")))?;
-            let obj = v.as_object().ok_or_else(|| {
-                bad("expected a JSON object of statistics (obs_mean: [...], ...)".into())
-            })?;
-            for (k, v) in obj {
-                let nums = v.as_array().and_then(|a| {
-                    a.iter()
-                        .map(|x| x.as_f64().map(|x| x as f32))
-                        .collect::<Option<Vec<f32>>>()
-                });
-                match nums {
-                    Some(n) => {
-                        stats.insert(k.clone(), n);
+        let mut put = |k: &str, data: Vec<f32>| -> Result<()> {
+            let short = k.trim_start_matches("normalizer.");
+            if stats.insert(short.to_string(), data).is_some() {
+                return Err(bad(format!(
+                    "`{short}` is given twice (with and without the `normalizer.` prefix)"
+                )));
+            }
+            Ok(())
+        };
+        match tensors {
+            Some(t) => {
+                for (k, v) in t {
+                    if v.shape.len() != 1 {
+                        return Err(bad(format!(
+                            "`{k}` has shape {:?}: expected a 1-D tensor (one value per \
+                             dimension)",
+                            v.shape
+                        )));
                     }
-                    None if Self::names(side)
-                        .iter()
-                        .any(|n| n == k.trim_start_matches("normalizer.")) =>
-                    {
-                        return Err(bad(format!("`{k}` is {v}: expected a list of numbers")));
-                    }
-                    None => {}
+                    put(&k, v.data)?;
                 }
             }
-        } else {
-            let (t, _) = crate::weights::read_safetensors(path, &bytes)?;
-            stats.extend(t.into_iter().map(|(k, v)| (k, v.data)));
+            None => {
+                let v: serde_json::Value = serde_json::from_slice(&bytes)
+                    .map_err(|e| bad(format!("not valid JSON: {e}")))?;
+                let obj = v.as_object().ok_or_else(|| {
+                    bad("expected a JSON object of statistics (obs_mean: [...], ...)".into())
+                })?;
+                for (k, v) in obj {
+                    let nums = v
+                        .as_array()
+                        .and_then(|a| a.iter().map(|x| x.as_f64()).collect::<Option<Vec<f64>>>());
+                    match nums {
+                        Some(n) => {
+                            if let Some(x) = n.iter().find(|x| x.abs() > f32::MAX as f64) {
+                                return Err(bad(format!(
+                                    "`{k}` holds {x:e}: expected values within float32 range"
+                                )));
+                            }
+                            put(k, n.iter().map(|&x| x as f32).collect())?;
+                        }
+                        None if is_stat_name(k) => {
+                            return Err(bad(format!("`{k}` is {v}: expected a list of numbers")));
+                        }
+                        None => {}
+                    }
+                }
+            }
+        }
+        // A statistic of a side no model has (`observation_mean`) is a typo,
+        // not a note to skip.
+        if let Some(k) = stats.keys().find(|k| {
+            is_stat_name(k)
+                && !SIDES
+                    .iter()
+                    .any(|side| Self::names(side).iter().any(|n| n == *k))
+        }) {
+            return Err(bad(format!(
+                "`{k}`: expected statistics named obs_ or action_ + mean, std, min or max"
+            )));
         }
         Self::from_stats(side, &stats).map_err(|e| match e {
             Error::BadOption { name, reason } => bad(format!("`{name}` {reason}")),
@@ -269,6 +310,14 @@ impl CdNormalizer {
                 .any(|side| Self::names(side).iter().any(|n| n == short))
         })
     }
+}
+
+/// Whether `name` reads as a statistic (`*_mean`, `_std`, `_min`, `_max`).
+fn is_stat_name(name: &str) -> bool {
+    let short = name.trim_start_matches("normalizer.");
+    ["_mean", "_std", "_min", "_max"]
+        .iter()
+        .any(|s| short.ends_with(s) && short.len() > s.len())
 }
 
 /// A constructor's error on statistic `mean` (...) renamed `{side}_mean`.
@@ -410,6 +459,15 @@ mod tests {
                 "expected a list of numbers",
             ),
             ("[1]", "expected a JSON object"),
+            (
+                r#"{"observation_mean": [1], "observation_std": [1]}"#,
+                "`observation_mean`: expected statistics named obs_ or action_",
+            ),
+            (
+                r#"{"obs_min": [0], "normalizer.obs_min": [1], "obs_max": [2]}"#,
+                "`obs_min` is given twice",
+            ),
+            (r#"{"obs_min": [0], "obs_max": [1e39]}"#, "holds 1e39"),
         ] {
             std::fs::write(&path, text).unwrap();
             let e = CdNormalizer::from_file(&path, "obs")
@@ -417,6 +475,37 @@ mod tests {
                 .to_string();
             assert!(e.contains(want) && e.contains("stats.json"), "{text}: {e}");
         }
+        // safetensors whose header length begins with the byte `{` (123):
+        // read as safetensors, not JSON; a 2-D statistic is refused.
+        let st = |shape: &str| {
+            let mut header = format!(
+                r#"{{"obs_min":{{"dtype":"F32","shape":{shape},"data_offsets":[0,8]}},"obs_max":{{"dtype":"F32","shape":[2],"data_offsets":[8,16]}}}}"#
+            );
+            assert!(header.len() <= 123);
+            header.push_str(&" ".repeat(123 - header.len()));
+            let mut bytes = (header.len() as u64).to_le_bytes().to_vec();
+            bytes.extend(header.as_bytes());
+            for v in [0.0f32, 1.0, 2.0, 3.0] {
+                bytes.extend(v.to_le_bytes());
+            }
+            bytes
+        };
+        let stp = dir.join("stats.st");
+        std::fs::write(&stp, st("[2]")).unwrap();
+        assert_eq!(std::fs::read(&stp).unwrap()[0], b'{');
+        let n = CdNormalizer::from_file(&stp, "obs").unwrap();
+        assert_eq!(
+            n,
+            CdNormalizer::min_max(vec![0.0, 1.0], vec![2.0, 3.0]).unwrap()
+        );
+        std::fs::write(&stp, st("[1,2]")).unwrap();
+        let e = CdNormalizer::from_file(&stp, "obs")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("`obs_min` has shape [1, 2]: expected a 1-D tensor"),
+            "{e}"
+        );
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -7,9 +7,10 @@
 //! tick. All environments due at a tick share one sample call, however
 //! their resets are staggered (an environment's GPU noise is keyed by its
 //! row in that call, so its draws depend on which others are due with it).
-//! Values are in model space unless the policy is given upstream's dataset
-//! normalisers ([`ChunkPolicy::with_normalizers`]): upstream normalises
-//! observations and unnormalises actions outside the model.
+//! Values are in environment units where the policy has upstream's dataset
+//! normalisers (the model file's, from `convert --normalizer`, or
+//! [`ChunkPolicy::with_normalizers`]), else in model space: upstream
+//! normalises observations and unnormalises actions outside the model.
 
 use super::critic::Critic;
 use super::normalizer::CdNormalizer;

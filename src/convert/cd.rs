@@ -841,6 +841,14 @@ pub fn convert_cleandiffuser(
         (a, b) => a.or(b),
     };
     let has_bounds = mj.get("bounds").is_some_and(|b| !b.is_null());
+    if has_bounds && sde_class == SdeClass::Edm {
+        // The file would record a clip that sampling never applies.
+        return Err(bad(
+            "`bounds` on a legacy EDM model: its sampling has no x_min/x_max clip (upstream's \
+             EDM takes none); remove bounds"
+                .into(),
+        ));
+    }
     if kw_bounds.is_some() && has_bounds {
         return Err(bad(
             "both `bounds` and diffusion.kwargs.x_min/x_max are given: give one".into(),

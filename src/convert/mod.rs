@@ -63,13 +63,32 @@ pub fn convert_main(
                         tensors.insert(name, crate::weights::Tensor { shape, data });
                     }
                 }
+                let stats_error = |reason: String| Error::Checkpoint {
+                    path: path.to_path_buf(),
+                    reason,
+                };
+                // A flattened observation window (DiT1d, the MLPs' condition
+                // nets) leaves the frame width to model.json's `obs_dim`.
+                let text = crate::weights::read_text(&dir.join("model.json"))?;
+                let mj: serde_json::Value = serde_json::from_str(&text).unwrap_or_default();
+                if let (Some(d), Some(want)) = (obs.dim(), mj["obs_dim"].as_u64()) {
+                    if d as u64 != want {
+                        return Err(stats_error(format!(
+                            "normalizer obs_* has {d} values: expected model.json's obs_dim = \
+                             {want}"
+                        )));
+                    }
+                }
                 // The widths against the model, as loading will check them.
                 let file = crate::weights::ModelFile {
                     path: path.to_path_buf(),
                     meta: meta.clone(),
                     tensors: tensors.clone().into_iter().collect(),
                 };
-                crate::cd::CleanDiffuser::check_file(&file)?;
+                crate::cd::CleanDiffuser::check_file(&file).map_err(|e| match e {
+                    Error::BadMetadata { reason, .. } => stats_error(reason),
+                    other => other,
+                })?;
             }
             (meta, tensors)
         }
