@@ -117,8 +117,19 @@ fn converter_rejects_bad_configs() {
                 // EDM's own kwargs: the SDE's predict_noise etc. are not its arguments.
                 j["diffusion"]["class"] = "EDM".into();
                 j["diffusion"]["kwargs"] = serde_json::json!({"ema_rate": 0.995});
+                j["bounds"] = serde_json::Value::Null;
             }),
             "DVInvMlp embed integer steps",
+        ),
+        (
+            "cd-edm-bounds",
+            Box::new(|j| {
+                // A clip the EDM sampler would never apply.
+                j["diffusion"]["class"] = "EDM".into();
+                j["diffusion"]["kwargs"] = serde_json::json!({"ema_rate": 0.995});
+                j["bounds"] = serde_json::json!({"value": 1.0});
+            }),
+            "`bounds` on a legacy EDM model",
         ),
         (
             "cd-sched",
