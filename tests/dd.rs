@@ -210,7 +210,7 @@ fn bad_configs_are_typed_errors() {
     // type, a misnamed section and an impossible dropout: each named, where
     // they were read as no config at all.
     for (text, want) in [
-        ("[1, 2]", "is an array: expected a JSON object"),
+        ("[1, 2]", "is a list: expected a JSON object"),
         ("null", "is null: expected a JSON object"),
         (
             r#"{"Config": 5}"#,
@@ -218,7 +218,7 @@ fn bad_configs_are_typed_errors() {
         ),
         (
             r#"{"model_kwargs_eval": [1]}"#,
-            "`model_kwargs_eval` is an array",
+            "`model_kwargs_eval` is a list",
         ),
         (
             r#"{"diffusion_kwargs": {"condition_guidance_w": 3}}"#,

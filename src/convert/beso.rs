@@ -689,7 +689,7 @@ fn json_stats(
                 problems.push(format!(
                     "`kind` is {}: expected a string (the scaler's name; the config decides \
                      the kind)",
-                    json_kind(val)
+                    super::json_kind(val)
                 ));
             }
             continue;
@@ -702,7 +702,7 @@ fn json_stats(
         let Some(list) = val.as_array() else {
             problems.push(format!(
                 "`{name}` is {}: expected a list of numbers",
-                json_kind(val)
+                super::json_kind(val)
             ));
             continue;
         };
@@ -714,7 +714,7 @@ fn json_stats(
             .filter(|&i| nums[i].is_some_and(|f| (f as f32).is_infinite()))
             .collect();
         let n1 = at_indices(name, &not_numbers, |i| {
-            format!("is {}: expected a number", json_kind(&list[i]))
+            format!("is {}: expected a number", super::json_kind(&list[i]))
         });
         let n2 = at_indices(name, &too_big, |i| {
             format!(
@@ -732,17 +732,6 @@ fn json_stats(
         problems.extend(n1.into_iter().chain(n2));
     }
     Ok(out)
-}
-
-fn json_kind(v: &serde_json::Value) -> &'static str {
-    match v {
-        serde_json::Value::Null => "null",
-        serde_json::Value::Bool(_) => "a boolean",
-        serde_json::Value::Number(_) => "a number",
-        serde_json::Value::String(_) => "a string",
-        serde_json::Value::Array(_) => "a list",
-        serde_json::Value::Object(_) => "an object",
-    }
 }
 
 /// Reads normaliser statistics (JSON or safetensors), checked against the

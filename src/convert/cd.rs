@@ -247,7 +247,7 @@ pub fn convert_cleandiffuser(
     if !mj.is_object() {
         return Err(bad(format!(
             "model.json is {}: expected a JSON object",
-            json_kind(&mj)
+            super::json_kind(&mj)
         )));
     }
     // The class entries and their kwargs are objects when present.
@@ -1146,16 +1146,4 @@ fn invdyn_weights(dir: &Path) -> Result<PathBuf> {
                 ),
             )
         })
-}
-
-/// A JSON value's type, for error messages.
-fn json_kind(v: &Value) -> &'static str {
-    match v {
-        Value::Null => "null",
-        Value::Bool(_) => "a boolean",
-        Value::Number(_) => "a number",
-        Value::String(_) => "a string",
-        Value::Array(_) => "a list",
-        Value::Object(_) => "an object",
-    }
 }

@@ -186,7 +186,7 @@ fn check_config_layout(config: &Value, path: &Path) -> Result<()> {
             path,
             format!(
                 "is {}: expected a JSON object with the sections {}",
-                kind_of(config),
+                super::json_kind(config),
                 SECTIONS.join(", ")
             ),
         ));
@@ -196,7 +196,10 @@ fn check_config_layout(config: &Value, path: &Path) -> Result<()> {
         if known && !v.is_object() && !v.is_null() {
             return Err(fail(
                 path,
-                format!("`{k}` is {}: expected an object of arguments", kind_of(v)),
+                format!(
+                    "`{k}` is {}: expected an object of arguments",
+                    super::json_kind(v)
+                ),
             ));
         }
         let lower = k.to_ascii_lowercase();
@@ -212,18 +215,6 @@ fn check_config_layout(config: &Value, path: &Path) -> Result<()> {
         }
     }
     Ok(())
-}
-
-/// A JSON value's kind, for messages.
-fn kind_of(v: &Value) -> &'static str {
-    match v {
-        Value::Null => "null",
-        Value::Bool(_) => "a boolean",
-        Value::Number(_) => "a number",
-        Value::String(_) => "a string",
-        Value::Array(_) => "an array",
-        Value::Object(_) => "an object",
-    }
 }
 
 /// Converts a Decision Diffuser checkpoint into model metadata and tensors.

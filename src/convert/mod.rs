@@ -15,6 +15,19 @@ pub use pickle::read_state_dict;
 use crate::error::{Error, Result};
 use std::path::Path;
 
+/// A JSON value's type, for the converters' error messages.
+pub(crate) fn json_kind(v: &serde_json::Value) -> &'static str {
+    use serde_json::Value;
+    match v {
+        Value::Null => "null",
+        Value::Bool(_) => "a boolean",
+        Value::Number(_) => "a number",
+        Value::String(_) => "a string",
+        Value::Array(_) => "a list",
+        Value::Object(_) => "an object",
+    }
+}
+
 /// Checkpoint kinds `convert_main` understands.
 pub const SUPPORTED_KINDS: &[&str] = &["beso", "dd", "cleandiffuser"];
 
