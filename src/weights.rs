@@ -333,6 +333,30 @@ impl ModelFile {
 
 /// Reads every tensor of a safetensors buffer as f32 (f16, bf16 and f64 are
 /// widened or rounded), with the raw `__metadata__` map.
+/// A statistics file (a normaliser export): JSON text, or safetensors.
+pub enum StatsFile {
+    Json(Vec<u8>),
+    Tensors(HashMap<String, Tensor>),
+}
+
+/// Reads `path` as a statistics file: `.json` is JSON; anything else is
+/// read as safetensors first (its 8-byte header length can begin with the
+/// byte `{`), and as JSON where that fails and the text starts with `{`.
+pub fn read_stats_file(path: &Path) -> Result<StatsFile> {
+    let bytes = read_file(path)?;
+    if path
+        .extension()
+        .is_some_and(|e| e.eq_ignore_ascii_case("json"))
+    {
+        return Ok(StatsFile::Json(bytes));
+    }
+    match read_safetensors(path, &bytes) {
+        Ok((t, _)) => Ok(StatsFile::Tensors(t)),
+        Err(_) if bytes.trim_ascii_start().starts_with(b"{") => Ok(StatsFile::Json(bytes)),
+        Err(e) => Err(e),
+    }
+}
+
 pub fn read_safetensors(
     path: &Path,
     bytes: &[u8],

@@ -157,20 +157,6 @@ impl CdNormalizer {
             path: path.to_path_buf(),
             reason,
         };
-        let bytes = crate::weights::read_file(path)?;
-        // By extension, else by content: a safetensors header length can
-        // begin with the byte `{`, so safetensors is tried before JSON.
-        let by_ext = path.extension().map(|e| e.eq_ignore_ascii_case("json"));
-        let tensors = match by_ext {
-            Some(true) => None,
-            _ => match crate::weights::read_safetensors(path, &bytes) {
-                Ok((t, _)) => Some(t),
-                Err(e) if by_ext == Some(false) || !bytes.trim_ascii_start().starts_with(b"{") => {
-                    return Err(e)
-                }
-                Err(_) => None,
-            },
-        };
         let mut stats = std::collections::BTreeMap::new();
         let mut put = |k: &str, data: Vec<f32>| -> Result<()> {
             let short = k.trim_start_matches("normalizer.");
@@ -181,8 +167,8 @@ impl CdNormalizer {
             }
             Ok(())
         };
-        match tensors {
-            Some(t) => {
+        match crate::weights::read_stats_file(path)? {
+            crate::weights::StatsFile::Tensors(t) => {
                 for (k, v) in t {
                     if v.shape.len() != 1 {
                         return Err(bad(format!(
@@ -194,7 +180,7 @@ impl CdNormalizer {
                     put(&k, v.data)?;
                 }
             }
-            None => {
+            crate::weights::StatsFile::Json(bytes) => {
                 let v: serde_json::Value = serde_json::from_slice(&bytes)
                     .map_err(|e| bad(format!("not valid JSON: {e}")))?;
                 let obj = v.as_object().ok_or_else(|| {

@@ -23,8 +23,8 @@ use super::pickle::read_state_dict;
 use crate::error::{Error, Result};
 use crate::model::beso_gpt::{BesoGptConfig, MAX_TOKENS};
 use crate::weights::{
-    read_safetensors, required_stats, DiffusionDefaults, Expected, ModelFile, ModelMeta,
-    NormalizerMeta, Tensor, FORMAT_VERSION,
+    required_stats, DiffusionDefaults, Expected, ModelFile, ModelMeta, NormalizerMeta, Tensor,
+    FORMAT_VERSION,
 };
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::path::{Path, PathBuf};
@@ -742,19 +742,14 @@ fn read_normalizer(
     kind: &str,
     kind_from: &str,
 ) -> Result<BTreeMap<String, Vec<f32>>> {
-    let bytes = crate::weights::read_file(path)?;
-    let is_json = path
-        .extension()
-        .is_some_and(|e| e.eq_ignore_ascii_case("json"))
-        || bytes.iter().find(|b| !b.is_ascii_whitespace()) == Some(&b'{');
     let mut problems = Vec::new();
-    let raw: Vec<(String, Vec<f32>)> = if is_json {
-        json_stats(path, &bytes, gpt, &mut problems)?
-    } else {
-        let (t, _) = read_safetensors(path, &bytes)?;
-        let mut v: Vec<_> = t.into_iter().map(|(k, v)| (k, v.data)).collect();
-        v.sort_by(|a, b| a.0.cmp(&b.0));
-        v
+    let raw: Vec<(String, Vec<f32>)> = match crate::weights::read_stats_file(path)? {
+        crate::weights::StatsFile::Json(bytes) => json_stats(path, &bytes, gpt, &mut problems)?,
+        crate::weights::StatsFile::Tensors(t) => {
+            let mut v: Vec<_> = t.into_iter().map(|(k, v)| (k, v.data)).collect();
+            v.sort_by(|a, b| a.0.cmp(&b.0));
+            v
+        }
     };
     let mut stats = BTreeMap::new();
     for (name, data) in raw {
