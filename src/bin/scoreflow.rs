@@ -585,20 +585,17 @@ fn info(path: &Path, memory: bool) -> Result<()> {
     if scoreflow::cd::ARCHITECTURES.contains(&m.architecture.as_str()) {
         // CleanDiffuser files carry their dataset normalisers as tensors
         // (convert --normalizer), not BESO's scaler kind.
-        let stats: BTreeMap<String, Vec<f32>> = (file.tensors.iter())
-            .filter(|(k, _)| k.starts_with("normalizer."))
-            .map(|(k, t)| (k.clone(), t.data.clone()))
-            .collect();
-        let describe = |side: &str| -> serde_json::Value {
+        let (obs, action) = scoreflow::cd::CleanDiffuser::file_normalizers(&file)?;
+        let describe = |n: &scoreflow::CdNormalizer| -> serde_json::Value {
             use scoreflow::CdNormalizer as N;
-            match N::from_stats(side, &stats) {
-                Ok(N::Gaussian { mean, .. }) => format!("gaussian ({} dims)", mean.len()).into(),
-                Ok(N::MinMax { min, .. }) => format!("min_max ({} dims)", min.len()).into(),
-                _ => "none".into(),
+            match n {
+                N::Gaussian { mean, .. } => format!("gaussian ({} dims)", mean.len()).into(),
+                N::MinMax { min, .. } => format!("min_max ({} dims)", min.len()).into(),
+                N::Empty => "none".into(),
             }
         };
         info["normalizer"] =
-            serde_json::json!({"obs": describe("obs"), "action": describe("action")});
+            serde_json::json!({"obs": describe(&obs), "action": describe(&action)});
     }
     f32_digits(&mut info);
     // With --memory every line is one JSON object.

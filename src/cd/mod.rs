@@ -255,7 +255,6 @@ impl BackboneConfig {
     /// one observation (`IdentityCondition`), a window of 1 (DVInvMlp's
     /// [obs, next obs] is no window).
     pub fn condition_frames(&self) -> Option<(usize, usize)> {
-        use crate::model::cd_mlp::MlpKind;
         match self {
             BackboneConfig::Mlp(c) if c.obs_dim > 0 && c.class != MlpKind::DvInv => {
                 Some((1, c.obs_dim))
@@ -735,6 +734,17 @@ impl CleanDiffuser {
     /// Every check loading `file` makes before the device: architecture,
     /// config, call defaults and tensors.
     pub fn check_file(file: &ModelFile) -> Result<CdConfig> {
+        Self::checked(file).map(|(cfg, _)| cfg)
+    }
+
+    /// The (obs, action) normalisers `file` carries, checked as loading
+    /// checks them (`Empty` where it has none).
+    pub fn file_normalizers(file: &ModelFile) -> Result<(CdNormalizer, CdNormalizer)> {
+        Self::checked(file).map(|(_, n)| n)
+    }
+
+    /// [`Self::check_file`], with the normalisers it reads.
+    fn checked(file: &ModelFile) -> Result<(CdConfig, (CdNormalizer, CdNormalizer))> {
         let bad = |reason: String| Error::BadMetadata {
             path: file.path.clone(),
             reason,
@@ -782,21 +792,21 @@ impl CleanDiffuser {
         let mut expected = cfg.expected_tensors();
         expected.extend(
             (file.tensors.iter())
-                .filter(|(k, t)| CdNormalizer::is_tensor_name(k) && t.shape.len() == 1)
+                .filter(|(k, _)| CdNormalizer::is_tensor_name(k))
                 .map(|(k, t)| Expected {
                     required: false,
                     ..Expected::required(k.clone(), &t.shape)
                 }),
         );
         file.check(&expected)?;
-        Self::file_normalizers(file, &cfg)?;
-        Ok(cfg)
+        let normalizers = Self::normalizers_of(file, &cfg)?;
+        Ok((cfg, normalizers))
     }
 
     /// The file's (obs, action) normalisers, each pair complete and each
     /// width the model's where the config fixes it (the action; the
     /// observation frame of a windowed condition).
-    fn file_normalizers(file: &ModelFile, cfg: &CdConfig) -> Result<(CdNormalizer, CdNormalizer)> {
+    fn normalizers_of(file: &ModelFile, cfg: &CdConfig) -> Result<(CdNormalizer, CdNormalizer)> {
         let bad = |reason: String| Error::BadMetadata {
             path: file.path.clone(),
             reason,
@@ -850,8 +860,7 @@ impl CleanDiffuser {
         let _serial = serial_gpu.serial();
         gpu.check_alive("loading a model")?;
         let bytes_before = gpu.created.bytes();
-        let cfg = Self::check_file(file)?;
-        let (obs_normalizer, action_normalizer) = Self::file_normalizers(file, &cfg)?;
+        let (cfg, (obs_normalizer, action_normalizer)) = Self::checked(file)?;
         let default_solver: Solver = file.meta.diffusion.sampler.parse()?;
         let schedule: NoiseSchedule = cfg.diffusion.noise_schedule.parse()?;
         let (_, alpha_table, sigma_table) = sde::tables(schedule, cfg.diffusion.diffusion_steps);
