@@ -261,12 +261,7 @@ pub fn cd_request(models: &[crate::cd::CleanDiffuser], data: &[u8]) -> bool {
     let condition = vec(&mut r, n * cd);
     let solver = Solver::ALL[r.byte() as usize % Solver::ALL.len()];
     let steps = r.byte() as usize % 5 + usize::from(!broken);
-    let schedule = [
-        StepSchedule::Uniform,
-        StepSchedule::Quad,
-        StepSchedule::CatCos,
-        StepSchedule::QuadCos,
-    ][r.byte() as usize % 4];
+    let schedule = StepSchedule::ALL[r.byte() as usize % StepSchedule::ALL.len()];
     let w = [1.0, 0.0, 1.5, -0.5][r.byte() as usize % 4];
     let diffusion_x = if flags & 1 != 0 {
         r.byte() as usize % 3

@@ -101,19 +101,33 @@ pub enum StepSchedule {
 }
 
 impl StepSchedule {
+    pub const ALL: [StepSchedule; 4] = [
+        StepSchedule::Uniform,
+        StepSchedule::Quad,
+        StepSchedule::CatCos,
+        StepSchedule::QuadCos,
+    ];
+
+    /// Upstream's name without the `_continuous` suffix.
+    fn base_name(self) -> &'static str {
+        match self {
+            StepSchedule::Uniform => "uniform",
+            StepSchedule::Quad => "quad",
+            StepSchedule::CatCos => "cat_cos",
+            StepSchedule::QuadCos => "quad_cos",
+        }
+    }
+
     /// Upstream's name, with or without the `_continuous` suffix (the
     /// process decides which family applies).
     pub fn parse(s: &str) -> Result<Self> {
-        match s.strip_suffix("_continuous").unwrap_or(s) {
-            "uniform" => Ok(StepSchedule::Uniform),
-            "quad" => Ok(StepSchedule::Quad),
-            "cat_cos" => Ok(StepSchedule::CatCos),
-            "quad_cos" => Ok(StepSchedule::QuadCos),
-            _ => Err(Error::UnknownSchedule {
+        let base = s.strip_suffix("_continuous").unwrap_or(s);
+        (Self::ALL.into_iter())
+            .find(|k| k.base_name() == base)
+            .ok_or_else(|| Error::UnknownSchedule {
                 found: s.into(),
                 expected: "uniform, quad, cat_cos, quad_cos (each also with _continuous)".into(),
-            }),
-        }
+            })
     }
 
     /// A name a caller gave for a model of process `class`: as upstream,
@@ -123,13 +137,7 @@ impl StepSchedule {
         let schedule = Self::parse(s)?;
         let continuous = class.continuous_time();
         if s.ends_with("_continuous") != continuous {
-            let names = ["uniform", "quad", "cat_cos", "quad_cos"].map(|n| {
-                if continuous {
-                    format!("{n}_continuous")
-                } else {
-                    n.into()
-                }
-            });
+            let names = Self::ALL.map(|k| k.name_for(class));
             return Err(Error::UnknownSchedule {
                 found: s.into(),
                 expected: format!(
@@ -145,16 +153,10 @@ impl StepSchedule {
 
     /// Upstream's name of this schedule for a model of process `class`.
     pub fn name_for(self, class: super::SdeClass) -> String {
-        let base = match self {
-            StepSchedule::Uniform => "uniform",
-            StepSchedule::Quad => "quad",
-            StepSchedule::CatCos => "cat_cos",
-            StepSchedule::QuadCos => "quad_cos",
-        };
         if class.continuous_time() {
-            format!("{base}_continuous")
+            format!("{}_continuous", self.base_name())
         } else {
-            base.into()
+            self.base_name().into()
         }
     }
 
