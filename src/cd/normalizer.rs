@@ -209,12 +209,10 @@ impl CdNormalizer {
         }
         // A statistic of a side no model has (`observation_mean`) is a typo,
         // not a note to skip.
-        if let Some(k) = stats.keys().find(|k| {
-            is_stat_name(k)
-                && !SIDES
-                    .iter()
-                    .any(|side| Self::names(side).iter().any(|n| n == *k))
-        }) {
+        if let Some(k) = stats
+            .keys()
+            .find(|k| is_stat_name(k) && !Self::is_known_stat(k))
+        {
             return Err(bad(format!(
                 "`{k}`: expected statistics named obs_ or action_ + mean, std, min or max"
             )));
@@ -290,11 +288,16 @@ impl CdNormalizer {
 
     /// Whether `name` is one of the tensors [`Self::tensors`] writes.
     pub fn is_tensor_name(name: &str) -> bool {
-        name.strip_prefix("normalizer.").is_some_and(|short| {
-            SIDES
-                .iter()
-                .any(|side| Self::names(side).iter().any(|n| n == short))
-        })
+        name.strip_prefix("normalizer.")
+            .is_some_and(Self::is_known_stat)
+    }
+
+    /// Whether `short` (no `normalizer.` prefix) is a statistic of one of
+    /// [`SIDES`].
+    fn is_known_stat(short: &str) -> bool {
+        SIDES
+            .iter()
+            .any(|side| Self::names(side).iter().any(|n| n == short))
     }
 }
 
