@@ -301,10 +301,16 @@ impl Model {
         }
         let goal_len = times(b, c.goal_seq_len * c.obs_dim)?;
         if r.goal.len() != goal_len {
+            let why = if c.goal_seq_len == 0 {
+                " (the model has no goal tokens, G = 0: goal conditioning off or a goal \
+                 window of 0; pass an empty goal)"
+            } else {
+                ""
+            };
             return Err(Error::input(
                 "goal",
                 format!(
-                    "has {} values: expected [B={b}, G={}, S={}] = {goal_len}",
+                    "has {} values: expected [B={b}, G={}, S={}] = {goal_len}{why}",
                     r.goal.len(),
                     c.goal_seq_len,
                     c.obs_dim

@@ -1100,3 +1100,69 @@ fn info_shows_no_step_schedule_for_legacy_pipelines() {
         serde_json::from_str(&run_ok(scoreflow().arg("info").arg(&idql))).unwrap();
     assert_eq!(info["diffusion"]["schedule"], "uniform");
 }
+
+#[test]
+fn a_model_without_goal_tokens_ignores_upstreams_goal_aloud() {
+    // Upstream's DiffusionGPT without goal conditioning still takes the
+    // workspace's [B, G, S] goal and ignores it; sample does the same and
+    // says so, with results equal to those without a goal.
+    let dir = scratch("cli-no-goal");
+    let cfg = scoreflow::model::beso_gpt::BesoGptConfig {
+        obs_dim: 5,
+        action_dim: 2,
+        embed_dim: 24,
+        n_layers: 1,
+        n_heads: 2,
+        obs_seq_len: 3,
+        goal_seq_len: 0,
+        linear_output: true,
+    };
+    let (meta, tensors) = scoreflow::model::beso_gpt::random_model(&cfg, 3);
+    let model = dir.join("g0.safetensors");
+    scoreflow::weights::write_model(&model, &meta, &tensors).unwrap();
+    let obs: Vec<f32> = (0..2 * 3 * 5).map(|i| (i as f32 * 0.37).sin()).collect();
+    let x_init = vec![0.5; 2 * 3 * 2];
+    let (plain, with_goal) = (dir.join("plain.safetensors"), dir.join("goal.safetensors"));
+    write_input(
+        &plain,
+        &[
+            ("obs", vec![2, 3, 5], obs.clone()),
+            ("x_init", vec![2, 3, 2], x_init.clone()),
+        ],
+    );
+    write_input(
+        &with_goal,
+        &[
+            ("obs", vec![2, 3, 5], obs.clone()),
+            ("goal", vec![2, 2, 5], vec![0.7; 20]),
+            ("x_init", vec![2, 3, 2], x_init.clone()),
+        ],
+    );
+    let (out_plain, out_goal) = (dir.join("o1.safetensors"), dir.join("o2.safetensors"));
+    run_ok(&mut sample_cmd(&model, &plain, &out_plain, &[]));
+    let mut cmd = sample_cmd(&model, &with_goal, &out_goal, &[]);
+    let out = cmd.output().unwrap();
+    assert!(out.status.success(), "{out:?}");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        stderr.contains("no goal tokens") && stderr.contains("ignored"),
+        "{stderr}"
+    );
+    assert_eq!(read(&out_plain)["x0"].data, read(&out_goal)["x0"].data);
+    // A goal of the wrong width is still refused, by name.
+    let bad = dir.join("bad.safetensors");
+    write_input(
+        &bad,
+        &[
+            ("obs", vec![2, 3, 5], obs),
+            ("goal", vec![2, 2, 4], vec![0.7; 16]),
+        ],
+    );
+    let e = run_err(&mut sample_cmd(
+        &model,
+        &bad,
+        &dir.join("o3.safetensors"),
+        &[],
+    ));
+    assert!(e.contains("goal"), "{e}");
+}

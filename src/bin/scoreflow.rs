@@ -691,6 +691,22 @@ fn sample(model_path: &Path, input: &Path, output: &Path, args: &SamplingArgs) -
     };
     let goal = match tensors.get("goal") {
         None if c.goal_seq_len == 0 => &no_goal,
+        // Upstream's DiffusionGPT without goal conditioning still takes
+        // the workspace's [B, G, S] goal and ignores it: so do we, aloud.
+        Some(g)
+            if c.goal_seq_len == 0
+                && g.shape.len() == 3
+                && g.shape[0] == batch
+                && g.shape[1] > 0
+                && g.shape[2] == c.obs_dim =>
+        {
+            eprintln!(
+                "warning: the model has no goal tokens (G = 0: goal conditioning off, or a goal window of 0); \
+                 goal {:?} is ignored, as upstream's DiffusionGPT ignores it",
+                g.shape
+            );
+            &no_goal
+        }
         _ => input_tensor(&tensors, input, "goal")?,
     };
     expect_shape(
