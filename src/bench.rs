@@ -14,7 +14,7 @@ pub struct BenchSetting {
 }
 
 /// Times `model.sample` for one setting after `warmup` calls: at least
-/// `min_iters` calls and until `min_seconds` have passed (at most `max_iters`).
+/// `min_iters` calls, and until `min_seconds` have passed unless that would pass `max_iters`.
 pub fn bench(
     model: &Model,
     model_name: &str,
@@ -56,10 +56,14 @@ struct Times {
     /// Process CPU seconds per call, the mean over the timed calls (all
     /// threads, llvmpipe's included; /proc's 10 ms ticks), where the
     /// platform reports it: on a shared machine the wall clock also counts
-    /// time other jobs took from us, this does not.
+    /// time other jobs took from us, this does not. None where the timed
+    /// calls used under 0.1 s of CPU in all.
     cpu: Option<f64>,
     iters: usize,
 }
+
+/// The resolution of [`process_cpu_seconds`] (USER_HZ ticks).
+const CPU_RESOLUTION_S: f64 = 0.01;
 
 /// CPU seconds this process has used (user + system, all threads), from
 /// /proc on Linux; None elsewhere.
@@ -71,8 +75,8 @@ pub fn process_cpu_seconds() -> Option<f64> {
 }
 
 /// Runs `call` once plus `warmup - 1` more, then times it: at least
-/// `min_iters` calls and until `min_seconds` have passed (at most
-/// `max_iters`). Returns the last call's output.
+/// `min_iters` calls, and until `min_seconds` have passed unless that
+/// would pass `max_iters`. Returns the last call's output.
 fn time_calls<T>(
     warmup: usize,
     min_iters: usize,
@@ -87,22 +91,32 @@ fn time_calls<T>(
     let mut times = Vec::new();
     let start = Instant::now();
     let cpu0 = process_cpu_seconds();
-    while times.len() < max_iters
-        && (times.len() < min_iters || start.elapsed().as_secs_f64() < min_seconds)
+    while times.len() < min_iters
+        || (times.len() < max_iters && start.elapsed().as_secs_f64() < min_seconds)
     {
         let t0 = Instant::now();
         out = call()?;
         times.push(t0.elapsed().as_secs_f64());
     }
-    let cpu = cpu0
-        .zip(process_cpu_seconds())
+    // /proc counts in 10 ms ticks: under 10 of them the mean would be off
+    // by over 10% (or read 0), so there is no figure.
+    let cpu = (cpu0.zip(process_cpu_seconds()))
+        .filter(|(a, b)| b - a >= CPU_RESOLUTION_S * 10.0)
         .map(|(a, b)| (b - a) / times.len() as f64);
     times.sort_by(|a, b| a.partial_cmp(b).unwrap());
     let p99 = times[((times.len() as f64 * 0.99).ceil() as usize).clamp(1, times.len()) - 1];
+    let mid = times.len() / 2;
+    // The middle value, or the mean of the two middle ones (as Python's
+    // statistics.median, which the PyTorch baseline uses).
+    let median = if times.len() % 2 == 1 {
+        times[mid]
+    } else {
+        0.5 * (times[mid - 1] + times[mid])
+    };
     Ok((
         out,
         Times {
-            median: times[times.len() / 2],
+            median,
             p99,
             min: times[0],
             cpu,
@@ -410,7 +424,9 @@ pub fn bench_cd(
         ),
         &times,
         &st,
-        st.evals,
+        // A call split into parts reports one part's evaluations and all
+        // parts' dispatches (as BESO's chunks).
+        st.evals * st.chunks.max(1),
         // Residual blocks of IDQLMlp (0 for DQLMlp's plain MLP), DiT's
         // depth, ChiUNet's residual blocks (4 per level), PearceMlp's FCs.
         match &cd.cfg.backbone {

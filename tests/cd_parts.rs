@@ -253,3 +253,23 @@ fn a_cancel_between_parts_ends_the_call() {
     );
     close(&parts.sample(&r).unwrap().x0, &whole.x0, "after the cancel");
 }
+
+#[test]
+fn bench_counts_dispatches_per_evaluation_across_parts() {
+    // A call split into parts runs the same network: its bench line's
+    // dispatches per evaluation must equal the whole call's.
+    let n = 40;
+    let (whole, parts, _) = whole_and_cramped("idql_small", n);
+    let run = scoreflow::bench::CdRun::default();
+    let line = |cd: &CleanDiffuser| {
+        scoreflow::bench::bench_cd(cd, "idql_small", n, 2.5, run, 1, 1, 1, 0.0).unwrap()
+    };
+    let (a, b) = (line(&whole), line(&parts));
+    assert_eq!(a["chunks"], 1, "{a}");
+    assert!(b["chunks"].as_u64().unwrap() > 1, "{b}");
+    assert_eq!(
+        a["dispatches_per_eval"], b["dispatches_per_eval"],
+        "{a}\n{b}"
+    );
+    assert_eq!(a["evals_per_call"], b["evals_per_call"], "{a}\n{b}");
+}

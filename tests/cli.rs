@@ -1166,3 +1166,45 @@ fn a_model_without_goal_tokens_ignores_upstreams_goal_aloud() {
     ));
     assert!(e.contains("goal"), "{e}");
 }
+
+#[test]
+fn bench_runs_min_iters_refuses_repeats_and_names_its_flags() {
+    let dir = scratch("cli_bench_flags");
+    let tiny = convert(&dir, "tiny");
+    // --min-iters past the 1000-call cap of --seconds is honoured.
+    let rows = bench_rows(
+        &tiny,
+        &["--batch", "1", "--min-iters", "1003", "--seconds", "0"],
+    );
+    assert_eq!(rows[0]["iters"], 1003, "{:?}", rows[0]);
+    // So few calls use under 0.1 s of CPU: no cpu figure rather than 0.
+    let rows = bench_rows(
+        &tiny,
+        &["--batch", "1", "--min-iters", "1", "--seconds", "0"],
+    );
+    let cpu = &rows[0]["cpu_s_per_call"];
+    assert!(cpu.is_null() || cpu.as_f64().unwrap() > 0.0, "{cpu}");
+    let bench = |extra: &[&str]| {
+        let mut c = scoreflow();
+        c.arg("bench").arg(&tiny).args(extra);
+        run_err(&mut c)
+    };
+    let e = bench(&["--batch", "1,2,1"]);
+    assert!(e.contains("--batch") && e.contains("twice"), "{e}");
+    let e = bench(&["--guidance", "1.25,1.25"]);
+    assert!(e.contains("--guidance") && e.contains("twice"), "{e}");
+    let e = bench(&["--sampler", "foo"]);
+    assert!(
+        e.contains("--sampler") && e.contains("unknown sampler"),
+        "{e}"
+    );
+    // Decision Diffuser models have no kernel profile: refused by name.
+    let dd = dir.join("dd.safetensors");
+    convert_cli("dd", &fixtures().join("decision_diffuser/tiny"), &dd);
+    let mut c = scoreflow();
+    c.arg("bench")
+        .arg(&dd)
+        .args(["--profile", "--min-iters", "1", "--seconds", "0"]);
+    let e = run_err(&mut c);
+    assert!(e.contains("--profile"), "{e}");
+}

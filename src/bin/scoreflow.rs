@@ -215,7 +215,8 @@ enum Command {
         /// Measured calls: at least this many (1 or more)...
         #[arg(long, default_value_t = 5, allow_negative_numbers = true)]
         min_iters: usize,
-        /// ...and until this many seconds have passed (at most 1000 calls).
+        /// ...and until this many seconds have passed (then at most 1000
+        /// calls, or --min-iters where that is more).
         #[arg(long, default_value_t = 2.0, allow_negative_numbers = true)]
         seconds: f64,
         /// Also time each kernel on the device (timestamp queries): adds
@@ -347,6 +348,7 @@ fn run(cli: Cli) -> Result<()> {
                     ));
                 }
                 let batches = parse_list::<usize>("--batch", &batch)?;
+                no_repeats("--batch", &batch, &batches)?;
                 if batches.contains(&0) {
                     return Err(Error::option(
                         "--batch",
@@ -380,7 +382,11 @@ fn run(cli: Cli) -> Result<()> {
                     None => scoreflow::weights::ModelFile::open(&model)?,
                 };
                 let guidances = match &guidance {
-                    Some(g) => parse_list::<f32>("--guidance", g)?,
+                    Some(g) => {
+                        let values = parse_list::<f32>("--guidance", g)?;
+                        no_repeats("--guidance", g, &values)?;
+                        values
+                    }
                     None => vec![file.meta.diffusion.guidance],
                 };
                 let settings =
@@ -399,6 +405,13 @@ fn run(cli: Cli) -> Result<()> {
                             name,
                             "is not used by a Decision Diffuser model, which always runs its \
                              N-step DDPM chain: leave it out",
+                        ));
+                    }
+                    if profile {
+                        return Err(scoreflow::Error::option(
+                            "--profile",
+                            "per-kernel device times are not implemented for Decision Diffuser \
+                             models: leave it out",
                         ));
                     }
                     let dd = scoreflow::dd::DecisionDiffuser::from_file(gpu, &file)?;
@@ -1382,6 +1395,7 @@ fn as_bench_flags(e: Error) -> Error {
         {
             as_flags(e)
         }
+        Error::UnknownSampler { .. } => as_flags(e),
         e => e,
     }
 }
@@ -1389,6 +1403,15 @@ fn as_bench_flags(e: Error) -> Error {
 /// A library error with its option named by the CLI flag that sets it.
 fn as_flags(e: Error) -> Error {
     match e {
+        // Named by the flag that gave it, like every other bad option.
+        Error::UnknownSampler { found, expected } => Error::BadOption {
+            name: "--sampler".into(),
+            reason: format!("unknown sampler {found:?}: expected one of {expected}"),
+        },
+        Error::UnknownSchedule { found, expected } => Error::BadOption {
+            name: "--schedule".into(),
+            reason: format!("unknown schedule {found:?}: expected one of {expected}"),
+        },
         Error::BadOption { name, reason } if !flag(&name).is_empty() => Error::BadOption {
             name: flag(&name).to_string(),
             reason,
@@ -1457,6 +1480,20 @@ fn refuse_stdout(p: &Path, flag: &str) -> Result<()> {
             "`-` (standard output) is taken by `sample --output` only; this command writes a \
              file: name one",
         ));
+    }
+    Ok(())
+}
+
+/// Refuses a list that names one value twice (bench would time it twice,
+/// and scripts keyed by setting would keep one of the two lines).
+fn no_repeats<T: PartialEq + std::fmt::Display>(name: &str, s: &str, values: &[T]) -> Result<()> {
+    for (i, v) in values.iter().enumerate() {
+        if values[..i].contains(v) {
+            return Err(Error::option(
+                name,
+                format!("{s:?} lists {v} twice: expected each value once"),
+            ));
+        }
     }
     Ok(())
 }
