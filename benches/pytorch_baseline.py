@@ -44,10 +44,16 @@ import sys
 import time
 from pathlib import Path
 
-# On a loaded host (more runnable threads than cores) OpenMP's default spin-wait
-# barrier makes 2 threads 10-40x slower than 1 (a descheduled thread stalls the
-# other at every barrier). Passive waiting avoids that; set before torch loads.
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+# --wait passive: on a loaded host (more runnable threads than cores) OpenMP's
+# spin-waiting barrier makes 2 threads 10-40x slower than 1 (a descheduled
+# thread stalls the other at every barrier); passive waiting avoids that, but
+# on a quiet host it makes batch 1 about 2.8x slower (12.7 against 35.5 ms for
+# kitchen, 2026-12-14). The default is each framework's own setting, what a
+# user gets. Read before torch loads, as OpenMP reads it once.
+WAIT = "passive" if "--wait=passive" in sys.argv or any(
+    a == "--wait" and sys.argv[i + 1:i + 2] == ["passive"] for i, a in enumerate(sys.argv)) else "default"
+if WAIT == "passive":
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import torch
 
@@ -162,8 +168,9 @@ def onnx_session(model, cfg, path, threads):
     so = ort.SessionOptions()
     so.intra_op_num_threads = threads
     so.inter_op_num_threads = 1
-    # no spin-waiting between ops (as OMP_WAIT_POLICY=PASSIVE for torch): the host is shared
-    so.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    if WAIT == "passive":
+        # no spin-waiting between ops, as OMP_WAIT_POLICY=PASSIVE for torch
+        so.add_session_config_entry("session.intra_op.allow_spinning", "0")
     sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
     # check against eager
     with torch.inference_mode():
@@ -234,14 +241,30 @@ def main():
     ap.add_argument("--out", default=None)
     ap.add_argument("--append", action="store_true")
     ap.add_argument("--table", nargs="+", metavar="JSONL", help="print a markdown table of result files and exit")
+    ap.add_argument("--wait", choices=["default", "passive"], default="default",
+                    help="thread waiting between ops: the frameworks' own (default), or passive "
+                         "(OMP_WAIT_POLICY=PASSIVE, no ORT spinning) for a loaded host")
     args = ap.parse_args()
+    try:
+        batches = [int(b) for b in args.batches.split(",")]
+        guidances = [float(g) for g in args.guidances.split(",")]
+    except ValueError as e:
+        ap.error(f"--batches/--guidances: {e}")
+    if any(b < 1 for b in batches):
+        ap.error(f"--batches {args.batches}: expected batch sizes of 1 or more")
+    unknown = [m for m in args.models.split(",") if m not in SIZES]
+    if unknown:
+        ap.error(f"--models: unknown {', '.join(unknown)}; expected some of {', '.join(SIZES)}")
+    if args.threads < 1 or args.min_reps < 1 or args.max_reps < args.min_reps or args.warmup < 0:
+        ap.error("expected --threads >= 1, 1 <= --min-reps <= --max-reps and --warmup >= 0")
     if args.table:
         print(table(args.table), end="")
         return
     if args.onnx_only:
         args.onnx = True
     if args.quick:
-        args.min_reps, args.min_seconds, args.warmup = 3, 0.5, 1
+        # A smoke run: fewer calls, unless asked for more.
+        args.min_reps, args.min_seconds, args.warmup = min(args.min_reps, 3), min(args.min_seconds, 0.5), min(args.warmup, 1)
 
     device = torch.device(args.device)
     if device.type == "cuda":
@@ -270,9 +293,7 @@ def main():
         fh.flush()
 
     sigmas = beso.exponential_sigmas(STEPS, SIGMA_MIN, SIGMA_MAX)
-    batches = [int(b) for b in args.batches.split(",")]
-    guidances = [float(g) for g in args.guidances.split(",")]
-    common = dict(threads=torch.get_num_threads(), torch_version=torch.__version__, device=dev_name,
+    common = dict(wait=WAIT, threads=torch.get_num_threads(), torch_version=torch.__version__, device=dev_name,
                   cpu_count=os.cpu_count(), steps=STEPS, sampler="ddim", schedule="exponential",
                   sigma_min=SIGMA_MIN, sigma_max=SIGMA_MAX,
                   omp_wait_policy=os.environ.get("OMP_WAIT_POLICY"))
@@ -294,13 +315,21 @@ def main():
             st, go, x = make_inputs(cfg, batch, device)
             for g, mode in modes:
                 with torch.inference_mode():
-                    fn = lambda: sample_ddim(model, st, x, go, sig_dev, g, mode)
+                    # As a scoreflow call: the inputs go to the device, the
+                    # initial noise is drawn there, the result comes back.
+                    host = (st.cpu(), go.cpu())
+
+                    def fn():
+                        s_d, g_d = (t.to(device) for t in host)
+                        x0 = torch.randn(x.shape, device=device) * SIGMA_MAX
+                        return sample_ddim(model, s_d, x0, g_d, sig_dev, g, mode).cpu()
                     la0 = loadavg()
                     times = time_calls(fn, sync, args.min_reps, args.min_seconds, args.max_reps,
                                        args.warmup if batch < 256 else min(args.warmup, 1))
                     la1 = loadavg()
                 med = statistics.median(times)
-                passes = STEPS * (1 if mode == "none" else 2)
+                # Network forwards per call (a doubled batch is one of 2B rows).
+                passes = STEPS * (2 if mode == "two_pass" and g != 0 else 1)
                 emit(dict(framework=framework, model=name, batch=batch, guidance=g, cfg_mode=mode,
                           median_s=med, p99_s=p99(times), actions_per_s=batch / med, min_s=min(times),
                           cpu_s_median=statistics.median(time_calls.last_cpu), reps=len(times),
@@ -330,7 +359,7 @@ def main():
                     emit(dict(framework="onnxruntime-cpu", model=name, batch=batch, guidance=g, cfg_mode=mode,
                               median_s=med, p99_s=p99(times), actions_per_s=batch / med, min_s=min(times),
                           cpu_s_median=statistics.median(time_calls.last_cpu), reps=len(times),
-                              net_passes_per_call=STEPS * (1 if mode == "none" else 2),
+                              net_passes_per_call=STEPS * (2 if mode == "two_pass" and g != 0 else 1),
                               rows_per_pass=batch * (2 if mode == "doubled_batch" else 1),
                               loadavg_1m_before=la0, loadavg_1m_after=la1, onnxruntime_version=ort_version,
                               onnx_vs_eager_max_abs=err, **{**common, "torch_version": torch.__version__}))

@@ -6,9 +6,17 @@ model sizes, batch sizes and settings, back to back in one run, with ratios.
 
 scoreflow runs `target/release/scoreflow bench` (build it first with
 `cargo build --release`); PyTorch runs benches/pytorch_baseline.py (eager,
-upstream BESO's two-pass CFG). Prints a markdown table; the raw JSON lines
-go to benches/results/side_by_side.jsonl (--results-dir DIR: DIR/side_by_side.jsonl,
-so a scratch run leaves the recorded results alone).
+upstream BESO's two-pass CFG, and the same CFG as one doubled batch, as
+scoreflow runs it). Prints a markdown table and writes it, headed by the
+command, date and versions, to benches/results/side_by_side_TAG.md, with the
+raw JSON lines in side_by_side_TAG.jsonl (TAG: --tag, default the UTC time;
+--results-dir DIR elsewhere). Earlier results are never replaced.
+
+Both sides get the same thread count (--threads, default 2): LP_NUM_THREADS
+for lavapipe, torch.set_num_threads and ONNX Runtime's intra-op threads.
+--wait passive makes the peers wait passively between ops (for a loaded
+host, where spinning threads collapse; on a quiet one it slows PyTorch's
+batch 1 about 2.8x, so it is not the default).
 
 With --rounds N the two sides alternate N times (scoreflow, peer, scoreflow,
 peer, ...). On a shared machine the speed available to a process drifts by
@@ -17,14 +25,14 @@ table then gives each side's median over the rounds and the median, min and
 max of the per-round ratios (each ratio from one scoreflow run and the peer
 run right after it).
 """
-import argparse, json, os, statistics, subprocess, sys
+import argparse, json, os, statistics, subprocess, sys, time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
 
 
-def run_lines(cmd):
-    out = subprocess.run(cmd, cwd=ROOT, check=True, capture_output=True, text=True).stdout
+def run_lines(cmd, env=None):
+    out = subprocess.run(cmd, cwd=ROOT, check=True, capture_output=True, text=True, env=env).stdout
     return [json.loads(l) for l in out.splitlines() if l.startswith("{")]
 
 
@@ -49,24 +57,36 @@ def main():
     ap.add_argument("--seconds", default="2")
     ap.add_argument("--rounds", type=int, default=1, help="alternate the two sides this many times")
     ap.add_argument("--results-dir", default=os.path.join(HERE, "results"),
-                    help="where the JSON lines go (default benches/results)")
+                    help="where the results go (default benches/results)")
+    ap.add_argument("--tag", default=time.strftime("%Y%m%dT%H%M%SZ", time.gmtime()),
+                    help="names the result files (default: the UTC time)")
+    ap.add_argument("--threads", type=int, default=2, help="threads for every side (default 2)")
+    ap.add_argument("--wait", choices=["default", "passive"], default="default",
+                    help="the peers' thread waiting (see pytorch_baseline.py --wait)")
     a = ap.parse_args()
-    if a.rounds < 1:
-        ap.error("--rounds must be at least 1")
+    if a.rounds < 1 or a.threads < 1:
+        ap.error("--rounds and --threads must be at least 1")
+    if not all(c.isalnum() or c in "-_." for c in a.tag):
+        ap.error("--tag: letters, digits, '-', '_' and '.' only")
+    os.makedirs(a.results_dir, exist_ok=True)
+    stem = os.path.join(a.results_dir, f"side_by_side_{a.tag}")
+    if os.path.exists(stem + ".jsonl") or os.path.exists(stem + ".md"):
+        ap.error(f"--tag {a.tag}: {stem}.jsonl or .md exists; pick another tag")
     rows = []
-    peer_file = lambda model: os.path.join(a.results_dir, f"side_by_side_{a.device}_{model}.peer.jsonl")
-    # Each round appends to the peer files: start them empty.
-    for model in a.models.split(","):
-        if os.path.exists(peer_file(model)):
-            os.remove(peer_file(model))
+    peer_file = lambda model: f"{stem}_{a.device}_{model}.peer.jsonl"
+    env = dict(os.environ, LP_NUM_THREADS=str(a.threads))
     for rnd in range(a.rounds):
         for model in a.models.split(","):
             before = load1()
             ours = run_lines([os.path.join(ROOT, "target/release/scoreflow"), "bench", model,
-                              "--batch", a.batches, "--guidance", a.guidances, "--seconds", a.seconds])
+                              "--batch", a.batches, "--guidance", a.guidances, "--seconds", a.seconds],
+                             env)
+            for r in ours:
+                r["lp_num_threads"] = a.threads
             cmd = [sys.executable, os.path.join(HERE, "pytorch_baseline.py"), "--device", a.device,
                    "--models", model, "--batches", a.batches, "--guidances", a.guidances,
-                   "--min-seconds", a.seconds, "--out", peer_file(model), "--append"]
+                   "--min-seconds", a.seconds, "--out", peer_file(model), "--append",
+                   "--threads", str(a.threads), "--wait", a.wait]
             if a.onnx:
                 cmd.append("--onnx")
             peers = run_lines(cmd)
@@ -74,8 +94,7 @@ def main():
                 r["round"] = rnd
                 r["load1_round_start"] = before
             rows += ours + peers
-    os.makedirs(a.results_dir, exist_ok=True)
-    with open(os.path.join(a.results_dir, "side_by_side.jsonl"), "w") as f:
+    with open(stem + ".jsonl", "w") as f:
         for r in rows:
             f.write(json.dumps(r) + "\n")
     ours = {}
@@ -83,7 +102,16 @@ def main():
         if "adapter" in r:
             ours[(r["round"], r["model"], r["batch"], float(r["guidance"]))] = r
     adapter = next(iter(ours.values()))["adapter"] if ours else "?"
-    print(f"adapter: {adapter}; rounds: {a.rounds}\n")
+    peer = next((r for r in rows if "framework" in r), {})
+    out = []
+    say = lambda line="": (print(line), out.append(line))
+    say(f"`python3 benches/side_by_side.py {' '.join(sys.argv[1:])}`")
+    say()
+    say(f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; adapter: {adapter}; rounds: {a.rounds}; "
+        f"threads: {a.threads}; peer wait: {a.wait}; torch {peer.get('torch_version', '?')}; "
+        f"onnxruntime {next((r['onnxruntime_version'] for r in rows if 'onnxruntime_version' in r), '-')}; "
+        f"raw lines: {os.path.basename(stem)}.jsonl")
+    say()
     # (model, batch, guidance, peer) -> [(peer median, our median)] over rounds
     pairs = {}
     for r in rows:
@@ -93,17 +121,19 @@ def main():
         s = ours.get((r["round"],) + key)
         if s is not None:
             pairs.setdefault(key + (peer_name(r),), []).append((r["median_s"], s["median_s"], s["batch"]))
-    print("| model | batch | guidance | peer | peer median s | scoreflow median s | speed-up"
-          + (" (median of rounds) | min | max" if a.rounds > 1 else "")
-          + " | peer actions/s | scoreflow actions/s |")
-    print("|---|---|---|---|---|---|---|" + ("---|---|" if a.rounds > 1 else "") + "---|---|")
+    say("| model | batch | guidance | peer | peer median s | scoreflow median s | speed-up"
+        + (" (median of rounds) | min | max" if a.rounds > 1 else "")
+        + " | peer actions/s | scoreflow actions/s |")
+    say("|---|---|---|---|---|---|---|" + ("---|---|" if a.rounds > 1 else "") + "---|---|")
     for (model, batch, g, peer), ps in pairs.items():
         pm = statistics.median(p for p, _, _ in ps)
         sm = statistics.median(s for _, s, _ in ps)
         ratios = [p / s for p, s, _ in ps]
         extra = f" | {min(ratios):.2f}x | {max(ratios):.2f}x" if a.rounds > 1 else ""
-        print(f"| {model} | {batch} | {g:g} | {peer} | {pm:.4f} | {sm:.4f} | "
-              f"{statistics.median(ratios):.2f}x{extra} | {batch / pm:.1f} | {batch / sm:.1f} |")
+        say(f"| {model} | {batch} | {g:g} | {peer} | {pm:.4f} | {sm:.4f} | "
+            f"{statistics.median(ratios):.2f}x{extra} | {batch / pm:.1f} | {batch / sm:.1f} |")
+    with open(stem + ".md", "w") as f:
+        f.write("\n".join(out) + "\n")
 
 
 if __name__ == "__main__":
