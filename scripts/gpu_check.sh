@@ -9,7 +9,8 @@
 # the GEMM families checked against f64 and timed, then `scoreflow bench`
 # and PyTorch CUDA side by side (kitchen, DDIM 3, guidance 1 and 1.25).
 # Everything lands in $OUT (at most 8 files come back): log.txt, bench.jsonl,
-# gemm.jsonl, side_by_side.md, side_by_side.jsonl, profile.jsonl. The steps' own timeouts
+# gemm.jsonl, side_by_side.md, side_by_side/ (side_by_side_gpu.jsonl, .md and the peer
+# lines), profile.jsonl. The steps' own timeouts
 # add up to more than one device call allows; the order puts the valuable
 # ones first, so a call cut short still returns them.
 # `quick` (also usable here, on lavapipe) shrinks batches and timings.
@@ -77,7 +78,7 @@ python3 -c 'import torch,sys; sys.exit(0 if torch.cuda.is_available() else 1)' 2
 # Into $OUT only: the recorded results under benches/results stay as they are.
 timeout 300 python3 benches/side_by_side.py --models kitchen --device "$device" \
     --batches "$batches" --guidances 1,1.25 --seconds "$secs" --rounds "$([ "$quick" = quick ] && echo 1 || echo 2)" \
-    --results-dir "$OUT/side_by_side" | tee "$OUT/side_by_side.md"
+    --results-dir "$OUT/side_by_side" --tag gpu | tee "$OUT/side_by_side.md"
 echo "rc=${PIPESTATUS[0]}"
 
 # Where a call's device time goes (timestamp queries, per kernel): at batch
