@@ -22,7 +22,9 @@ Output: one JSON object per line, on stdout and into --out (default
 benches/results/pytorch_cpu.jsonl, or pytorch_cuda.jsonl for --device cuda).
 Fields: framework, model, batch, guidance, cfg_mode, median_s, p99_s, min_s,
 actions_per_s (= batch / median_s: one action per environment per sample
-call), threads, torch_version, plus reps, net_passes_per_call, device,
+call), threads, torch_version, wait (default, passive, or the inherited
+OMP_WAIT_POLICY) and omp_wait_policy, plus reps, net_passes_per_call
+(forwards per call) and rows_per_pass, device,
 loadavg_1m before and after the measurement, the host's cpu count, and
 cpu_s_median (process CPU seconds per call, all threads: less sensitive to
 other load on the host than wall time).
@@ -50,10 +52,14 @@ from pathlib import Path
 # on a quiet host it makes batch 1 about 2.8x slower (12.7 against 35.5 ms for
 # kitchen, 2026-12-14). The default is each framework's own setting, what a
 # user gets. Read before torch loads, as OpenMP reads it once.
-WAIT = "passive" if "--wait=passive" in sys.argv or any(
-    a == "--wait" and sys.argv[i + 1:i + 2] == ["passive"] for i, a in enumerate(sys.argv)) else "default"
+_pre = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
+_pre.add_argument("--wait", choices=["default", "passive"], default="default")
+WAIT = _pre.parse_known_args()[0].wait
 if WAIT == "passive":
-    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    os.environ["OMP_WAIT_POLICY"] = "PASSIVE"
+elif "OMP_WAIT_POLICY" in os.environ:
+    # Not the frameworks' own then: say so in every line.
+    WAIT = f"env OMP_WAIT_POLICY={os.environ['OMP_WAIT_POLICY']}"
 
 import torch
 
@@ -168,7 +174,7 @@ def onnx_session(model, cfg, path, threads):
     so = ort.SessionOptions()
     so.intra_op_num_threads = threads
     so.inter_op_num_threads = 1
-    if WAIT == "passive":
+    if WAIT != "default":
         # no spin-waiting between ops, as OMP_WAIT_POLICY=PASSIVE for torch
         so.add_session_config_entry("session.intra_op.allow_spinning", "0")
     sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
@@ -225,7 +231,8 @@ def table(paths):
 # --------------------------------------------------------------------------- main
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
+                                 allow_abbrev=False)
     ap.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
     ap.add_argument("--threads", type=int, default=2, help="torch.set_num_threads while timing (CPU)")
     ap.add_argument("--models", default="kitchen,block_push")
@@ -350,7 +357,9 @@ def main():
             for batch in batches:
                 st, go, x = (t.cpu().numpy() for t in make_inputs(cfg, batch, "cpu"))
                 for g, mode in modes:
-                    fn = lambda: onnx_sample(sess, st, x, go, sig_np, g, mode)
+                    # The initial noise is drawn per call, as for eager and scoreflow.
+                    fn = lambda: onnx_sample(sess, st, (np.random.standard_normal(x.shape) * SIGMA_MAX)
+                                             .astype(np.float32), go, sig_np, g, mode)
                     la0 = loadavg()
                     times = time_calls(fn, lambda: None, args.min_reps, args.min_seconds, args.max_reps,
                                        args.warmup if batch < 256 else min(args.warmup, 1))

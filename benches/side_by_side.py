@@ -25,15 +25,19 @@ table then gives each side's median over the rounds and the median, min and
 max of the per-round ratios (each ratio from one scoreflow run and the peer
 run right after it).
 """
-import argparse, json, os, statistics, subprocess, sys, time
+import argparse, json, os, shlex, statistics, subprocess, sys, time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
 
 
 def run_lines(cmd, env=None):
-    out = subprocess.run(cmd, cwd=ROOT, check=True, capture_output=True, text=True, env=env).stdout
-    return [json.loads(l) for l in out.splitlines() if l.startswith("{")]
+    """The JSON lines of `cmd`'s stdout; None (with its stderr shown) if it fails."""
+    p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, env=env)
+    if p.returncode != 0:
+        print(f"# failed (exit {p.returncode}): {' '.join(cmd)}\n{p.stderr.strip()}", file=sys.stderr)
+        return None
+    return [json.loads(l) for l in p.stdout.splitlines() if l.startswith("{")]
 
 
 def load1():
@@ -66,21 +70,28 @@ def main():
     a = ap.parse_args()
     if a.rounds < 1 or a.threads < 1:
         ap.error("--rounds and --threads must be at least 1")
-    if not all(c.isalnum() or c in "-_." for c in a.tag):
+    if not a.tag.strip(".") or not all(c.isalnum() or c in "-_." for c in a.tag):
         ap.error("--tag: letters, digits, '-', '_' and '.' only")
     os.makedirs(a.results_dir, exist_ok=True)
     stem = os.path.join(a.results_dir, f"side_by_side_{a.tag}")
-    if os.path.exists(stem + ".jsonl") or os.path.exists(stem + ".md"):
-        ap.error(f"--tag {a.tag}: {stem}.jsonl or .md exists; pick another tag")
-    rows = []
+    base = os.path.basename(stem)
+    taken = sorted(f for f in os.listdir(a.results_dir) if f.startswith((base + ".", base + "_")))
+    if taken:
+        ap.error(f"--tag {a.tag}: {', '.join(taken)} exist in {a.results_dir}; pick another tag")
+    rows, failed = [], False
     peer_file = lambda model: f"{stem}_{a.device}_{model}.peer.jsonl"
     env = dict(os.environ, LP_NUM_THREADS=str(a.threads))
     for rnd in range(a.rounds):
+        if failed:
+            break
         for model in a.models.split(","):
             before = load1()
             ours = run_lines([os.path.join(ROOT, "target/release/scoreflow"), "bench", model,
                               "--batch", a.batches, "--guidance", a.guidances, "--seconds", a.seconds],
                              env)
+            if ours is None:
+                failed = True
+                break
             for r in ours:
                 r["lp_num_threads"] = a.threads
             cmd = [sys.executable, os.path.join(HERE, "pytorch_baseline.py"), "--device", a.device,
@@ -90,6 +101,9 @@ def main():
             if a.onnx:
                 cmd.append("--onnx")
             peers = run_lines(cmd)
+            if peers is None:
+                failed = True
+                break
             for r in ours + peers:
                 r["round"] = rnd
                 r["load1_round_start"] = before
@@ -105,10 +119,11 @@ def main():
     peer = next((r for r in rows if "framework" in r), {})
     out = []
     say = lambda line="": (print(line), out.append(line))
-    say(f"`python3 benches/side_by_side.py {' '.join(sys.argv[1:])}`")
+    say(f"`python3 benches/side_by_side.py {shlex.join(sys.argv[1:])}`")
     say()
-    say(f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; adapter: {adapter}; rounds: {a.rounds}; "
-        f"threads: {a.threads}; peer wait: {a.wait}; torch {peer.get('torch_version', '?')}; "
+    say(f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; adapter: {adapter}; rounds: {a.rounds}"
+        f"{' (stopped early: a run failed)' if failed else ''}; "
+        f"threads: {a.threads}; peer wait: {peer.get('wait', a.wait)}; torch {peer.get('torch_version', '?')}; "
         f"onnxruntime {next((r['onnxruntime_version'] for r in rows if 'onnxruntime_version' in r), '-')}; "
         f"raw lines: {os.path.basename(stem)}.jsonl")
     say()
@@ -134,6 +149,8 @@ def main():
             f"{statistics.median(ratios):.2f}x{extra} | {batch / pm:.1f} | {batch / sm:.1f} |")
     with open(stem + ".md", "w") as f:
         f.write("\n".join(out) + "\n")
+    if failed:
+        sys.exit(1)
 
 
 if __name__ == "__main__":

@@ -101,7 +101,7 @@ fn time_calls<T>(
     // /proc counts in 10 ms ticks: under 10 of them the mean would be off
     // by over 10% (or read 0), so there is no figure.
     let cpu = (cpu0.zip(process_cpu_seconds()))
-        .filter(|(a, b)| b - a >= CPU_RESOLUTION_S * 10.0)
+        .filter(|(a, b)| ((b - a) / CPU_RESOLUTION_S).round() >= 10.0)
         .map(|(a, b)| (b - a) / times.len() as f64);
     times.sort_by(|a, b| a.partial_cmp(b).unwrap());
     let p99 = times[((times.len() as f64 * 0.99).ceil() as usize).clamp(1, times.len()) - 1];
@@ -425,7 +425,7 @@ pub fn bench_cd(
         &times,
         &st,
         // A call split into parts reports one part's evaluations and all
-        // parts' dispatches (as BESO's chunks).
+        // parts' dispatches (as BESO's chunks): the mean over the parts.
         st.evals * st.chunks.max(1),
         // Residual blocks of IDQLMlp (0 for DQLMlp's plain MLP), DiT's
         // depth, ChiUNet's residual blocks (4 per level), PearceMlp's FCs.

@@ -273,3 +273,20 @@ fn bench_counts_dispatches_per_evaluation_across_parts() {
     );
     assert_eq!(a["evals_per_call"], b["evals_per_call"], "{a}\n{b}");
 }
+
+#[test]
+fn a_file_with_an_unknown_default_solver_is_the_files_fault() {
+    // Not an option the caller gave: the CLI must not blame --sampler.
+    let dir = fixtures().join("cleandiffuser").join("idql_small");
+    let (mut meta, tensors) =
+        scoreflow::convert::cd::convert_cleandiffuser(&dir, &Default::default()).unwrap();
+    meta.diffusion.sampler = "foo".into();
+    let bytes = model_bytes(&meta, &tensors).unwrap();
+    let f = ModelFile::from_bytes("bad.safetensors".into(), &bytes).unwrap();
+    let e = CleanDiffuser::from_file(gpu(), &f).unwrap_err();
+    assert!(
+        matches!(e, scoreflow::Error::BadMetadata { .. })
+            && e.to_string().contains("default sampler"),
+        "{e}"
+    );
+}

@@ -1174,16 +1174,16 @@ fn bench_runs_min_iters_refuses_repeats_and_names_its_flags() {
     // --min-iters past the 1000-call cap of --seconds is honoured.
     let rows = bench_rows(
         &tiny,
-        &["--batch", "1", "--min-iters", "1003", "--seconds", "0"],
+        &["--batch", "1", "--min-iters", "1001", "--seconds", "0"],
     );
-    assert_eq!(rows[0]["iters"], 1003, "{:?}", rows[0]);
+    assert_eq!(rows[0]["iters"], 1001, "{:?}", rows[0]);
     // So few calls use under 0.1 s of CPU: no cpu figure rather than 0.
     let rows = bench_rows(
         &tiny,
         &["--batch", "1", "--min-iters", "1", "--seconds", "0"],
     );
     let cpu = &rows[0]["cpu_s_per_call"];
-    assert!(cpu.is_null() || cpu.as_f64().unwrap() > 0.0, "{cpu}");
+    assert!(cpu.is_null(), "{cpu}");
     let bench = |extra: &[&str]| {
         let mut c = scoreflow();
         c.arg("bench").arg(&tiny).args(extra);
@@ -1198,6 +1198,8 @@ fn bench_runs_min_iters_refuses_repeats_and_names_its_flags() {
         e.contains("--sampler") && e.contains("unknown sampler"),
         "{e}"
     );
+    let e = bench(&["--min-iters", "1000001"]);
+    assert!(e.contains("--min-iters"), "{e}");
     // Decision Diffuser models have no kernel profile: refused by name.
     let dd = dir.join("dd.safetensors");
     convert_cli("dd", &fixtures().join("decision_diffuser/tiny"), &dd);

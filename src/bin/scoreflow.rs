@@ -338,8 +338,11 @@ fn run(cli: Cli) -> Result<()> {
         } => {
             // The library's option names, as the flags that set them.
             (|| -> Result<()> {
-                if min_iters == 0 {
-                    return Err(Error::option("--min-iters", "0: expected at least 1 call"));
+                if !(1..=1_000_000).contains(&min_iters) {
+                    return Err(Error::option(
+                        "--min-iters",
+                        format!("{min_iters}: expected 1 to 1000000 calls"),
+                    ));
                 }
                 if !(seconds.is_finite() && (0.0..=86400.0).contains(&seconds)) {
                     return Err(Error::option(
@@ -429,7 +432,8 @@ fn run(cli: Cli) -> Result<()> {
                     let solver = sampler
                         .as_deref()
                         .map(str::parse::<scoreflow::cd::sde::Solver>)
-                        .transpose()?;
+                        .transpose()
+                        .map_err(as_flags)?;
                     let run = scoreflow::bench::CdRun { solver, steps };
                     for (b, g) in settings() {
                         let mut row = scoreflow::bench::bench_cd(
@@ -444,6 +448,9 @@ fn run(cli: Cli) -> Result<()> {
                 }
                 let m = Model::from_file(gpu, &file)?;
                 apply_submits(m.submits(), dispatches_per_submit)?;
+                if let Some(name) = &sampler {
+                    (name.parse::<scoreflow::diffusion::samplers::Sampler>()).map_err(as_flags)?;
+                }
                 for (b, g) in settings() {
                     let s = scoreflow::bench::BenchSetting {
                         batch: b,
@@ -951,7 +958,8 @@ fn sample_cd(
         .sampler
         .as_deref()
         .map(str::parse::<scoreflow::cd::sde::Solver>)
-        .transpose()?;
+        .transpose()
+        .map_err(as_flags)?;
     // Upstream's legacy DDPM runs all T levels whatever the step count, and
     // its legacy EDM has no step schedule or Diffusion-X.
     let legacy = match cd.cfg.diffusion.class {
@@ -982,7 +990,8 @@ fn sample_cd(
         .schedule
         .as_deref()
         .map(|name| scoreflow::cd::sde::StepSchedule::parse_for(name, cd.cfg.diffusion.class))
-        .transpose()?;
+        .transpose()
+        .map_err(as_flags)?;
     let n = cond.shape[0];
     let backbone = &cd.cfg.backbone;
     let flat = vec![n, backbone.cond_dim()];
@@ -1395,7 +1404,6 @@ fn as_bench_flags(e: Error) -> Error {
         {
             as_flags(e)
         }
-        Error::UnknownSampler { .. } => as_flags(e),
         e => e,
     }
 }

@@ -767,7 +767,8 @@ impl CleanDiffuser {
             )));
         }
         let d = &file.meta.diffusion;
-        d.sampler.parse::<Solver>()?;
+        // The file's fault, not an option the caller gave.
+        (d.sampler.parse::<Solver>()).map_err(|e| bad(format!("default sampler: {e}")))?;
         // The defaults are checked as a call's values are.
         if d.steps == 0
             || d.steps > MAX_STEPS
