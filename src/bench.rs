@@ -284,24 +284,8 @@ pub fn bench_dd(
     max_iters: usize,
     min_seconds: f64,
 ) -> Result<serde_json::Value> {
-    let o = dd.cfg.obs_dim;
-    crate::engine::check_result_size(batch, o)?;
-    let (h, a) = (dd.cfg.horizon, dd.cfg.action_dim);
-    host_fits(batch, o + 1 + h * o + a)?;
-    let cond: Vec<f32> = (0..batch * o)
-        .map(|i| ((i % 97) as f32 / 48.5) - 1.0)
-        .collect();
-    let returns = vec![dd.cfg.test_ret; batch];
-    let req = crate::dd::DdRequest {
-        cond_obs: &cond,
-        returns: &returns,
-        batch,
-        guidance: Some(guidance),
-        x_noise: None,
-        step_noise: None,
-        seed: 0,
-        return_chain: false,
-    };
+    let (cond, returns) = dd_inputs(dd, batch)?;
+    let req = dd_request(&cond, &returns, batch, guidance);
     let (out, times) = time_calls(warmup, min_iters, max_iters, min_seconds, || {
         dd.sample(&req)
     })?;
@@ -320,6 +304,54 @@ pub fn bench_dd(
     // One (doubled-batch) network evaluation per DDPM step.
     row["evals_per_call"] = steps.into();
     Ok(row)
+}
+
+/// A Decision Diffuser bench call's deterministic observations and the
+/// file's test return, after the size checks.
+fn dd_inputs(dd: &crate::dd::DecisionDiffuser, batch: usize) -> Result<(Vec<f32>, Vec<f32>)> {
+    let o = dd.cfg.obs_dim;
+    crate::engine::check_result_size(batch, o)?;
+    let (h, a) = (dd.cfg.horizon, dd.cfg.action_dim);
+    host_fits(batch, o + 1 + h * o + a)?;
+    let cond: Vec<f32> = (0..batch * o)
+        .map(|i| ((i % 97) as f32 / 48.5) - 1.0)
+        .collect();
+    Ok((cond, vec![dd.cfg.test_ret; batch]))
+}
+
+fn dd_request<'a>(
+    cond: &'a [f32],
+    returns: &'a [f32],
+    batch: usize,
+    guidance: f32,
+) -> crate::dd::DdRequest<'a> {
+    crate::dd::DdRequest {
+        cond_obs: cond,
+        returns,
+        batch,
+        guidance: Some(guidance),
+        x_noise: None,
+        step_noise: None,
+        seed: 0,
+        return_chain: false,
+    }
+}
+
+/// [`profile`] for a Decision Diffuser model.
+pub fn profile_dd(
+    dd: &crate::dd::DecisionDiffuser,
+    batch: usize,
+    guidance: f32,
+    calls: usize,
+) -> Result<serde_json::Value> {
+    let (cond, returns) = dd_inputs(dd, batch)?;
+    let req = dd_request(&cond, &returns, batch, guidance);
+    profile_calls(
+        dd.gpu().timestamps,
+        calls,
+        |on| dd.set_profiling(on),
+        || Ok(dd.sample(&req)?.profile),
+    )
 }
 
 /// [`bench`] for a CleanDiffuser model: `batch` samples (states x

@@ -167,6 +167,9 @@ pub struct DdOutput {
     /// [B, N + 1, H, O] when asked: the inpainted start, then each step's state.
     pub chain: Option<Vec<f32>>,
     pub stats: CallStats,
+    /// With profiling on ([`DecisionDiffuser::set_profiling`]): (kernel,
+    /// variant, seconds) per dispatch, in order; empty otherwise.
+    pub profile: Vec<(Kernel, u32, f64)>,
 }
 
 /// Both network passes of one guided step, with every module's output.
@@ -250,6 +253,8 @@ pub struct DecisionDiffuser {
     plans: crate::gpu::PlanCache<PlanKey, Plan>,
     /// Bytes of the buffers created at load (weights and tables).
     weight_bytes: u64,
+    /// Time every dispatch of later calls (`DdOutput::profile`).
+    profiling: std::sync::atomic::AtomicBool,
     _turn_give: crate::gpu::DropTurn,
 }
 
@@ -358,6 +363,7 @@ impl DecisionDiffuser {
             sched,
             inv,
             plans: Default::default(),
+            profiling: Default::default(),
         })
     }
 
@@ -413,6 +419,13 @@ impl DecisionDiffuser {
     /// the calls in flight at their next submit boundary.
     pub fn submits(&self) -> &Arc<crate::gpu::Submits> {
         &self.plans.submits
+    }
+
+    /// Time every dispatch of later `sample` calls with timestamp queries
+    /// (where the adapter has them): `DdOutput::profile`.
+    pub fn set_profiling(&self, on: bool) {
+        self.profiling
+            .store(on, std::sync::atomic::Ordering::Relaxed);
     }
 
     pub fn gpu(&self) -> &Arc<Gpu> {
@@ -605,6 +618,7 @@ impl DecisionDiffuser {
             }
             sizes.push(regions.iter().map(|r| r.1).collect::<Vec<_>>());
         }
+        plan.recorder.profiling = self.profiling.load(std::sync::atomic::Ordering::Relaxed);
         let flat = plan
             .recorder
             .run(&plan.bind_groups, &plan.dispatches, &outputs)?;
@@ -854,6 +868,10 @@ impl DecisionDiffuser {
             }
             v
         })?;
+        let profile = (plan.dispatches.iter())
+            .zip(&plan.recorder.profile)
+            .map(|(d, secs)| (d.kernel, d.variant, *secs))
+            .collect();
         let mut stats = plan.recorder.stats;
         stats.evals = steps;
         stats.chunks = plan.chunks.len();
@@ -889,6 +907,7 @@ impl DecisionDiffuser {
             actions,
             chain: chain_out,
             stats,
+            profile,
         })
     }
 

@@ -1200,13 +1200,17 @@ fn bench_runs_min_iters_refuses_repeats_and_names_its_flags() {
     );
     let e = bench(&["--min-iters", "1000001"]);
     assert!(e.contains("--min-iters"), "{e}");
-    // Decision Diffuser models have no kernel profile: refused by name.
+    // Decision Diffuser models profile per kernel too, where the adapter
+    // has timestamps: the U-Net's kernels and the DDPM step.
     let dd = dir.join("dd.safetensors");
     convert_cli("dd", &fixtures().join("decision_diffuser/tiny"), &dd);
-    let mut c = scoreflow();
-    c.arg("bench")
-        .arg(&dd)
-        .args(["--profile", "--min-iters", "1", "--seconds", "0"]);
-    let e = run_err(&mut c);
-    assert!(e.contains("--profile"), "{e}");
+    let rows = bench_rows(&dd, &["--profile", "--min-iters", "1", "--seconds", "0"]);
+    if let Some(kernels) = rows[0]["kernel_ms"].as_object() {
+        assert!(kernels.len() >= 3, "{kernels:?}");
+        for (k, ms) in kernels {
+            let ms = ms.as_f64().unwrap_or(-1.0);
+            assert!(ms >= 0.0 && ms.is_finite(), "{k}: {ms}");
+        }
+        assert!(rows[0]["device_ms"].as_f64().unwrap() > 0.0);
+    }
 }

@@ -410,18 +410,14 @@ fn run(cli: Cli) -> Result<()> {
                              N-step DDPM chain: leave it out",
                         ));
                     }
-                    if profile {
-                        return Err(scoreflow::Error::option(
-                            "--profile",
-                            "per-kernel device times are not implemented for Decision Diffuser \
-                             models: leave it out",
-                        ));
-                    }
                     let dd = scoreflow::dd::DecisionDiffuser::from_file(gpu, &file)?;
                     apply_submits(dd.submits(), dispatches_per_submit)?;
                     for (b, g) in settings() {
-                        let row =
+                        let mut row =
                             scoreflow::bench::bench_dd(&dd, &model, b, g, 1, min_iters, 1000, seconds)?;
+                        if profile {
+                            add_profile(&mut row, scoreflow::bench::profile_dd(&dd, b, g, 5)?);
+                        }
                         say!("{row}");
                     }
                     return Ok(());
