@@ -868,10 +868,7 @@ impl DecisionDiffuser {
             }
             v
         })?;
-        let profile = (plan.dispatches.iter())
-            .zip(&plan.recorder.profile)
-            .map(|(d, secs)| (d.kernel, d.variant, *secs))
-            .collect();
+        let profile = plan.recorder.kernel_profile(&plan.dispatches);
         let mut stats = plan.recorder.stats;
         stats.evals = steps;
         stats.chunks = plan.chunks.len();

@@ -538,10 +538,7 @@ impl Model {
                 None => e,
             }
         })?;
-        let profile = (plan.dispatches.iter())
-            .zip(&plan.recorder.profile)
-            .map(|(d, s)| (d.kernel, d.variant, *s))
-            .collect();
+        let profile = plan.recorder.kernel_profile(&plan.dispatches);
         let actions = self.normalizer.actions(&x0, r.batch, t)?;
         let mut stats = plan.recorder.stats;
         stats.evals = program.evaluations();

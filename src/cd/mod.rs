@@ -2011,10 +2011,7 @@ impl CleanDiffuser {
         plan.recorder.profiling = self.profiling.load(std::sync::atomic::Ordering::Relaxed);
         plan.recorder.call = Some(call);
         let mut read = plan.recorder.run(&plan.bind_groups, &ds, &outputs)?;
-        let profile = (ds.iter())
-            .zip(&plan.recorder.profile)
-            .map(|(d, secs)| (d.kernel, d.variant, *secs))
-            .collect();
+        let profile = plan.recorder.kernel_profile(&ds);
         let action: Option<Vec<f32>> = inv.map(|i| {
             let (a, la) = (i.cfg.a_dim, dit1d::pad4(i.cfg.a_dim));
             let rows = read.split_off(n * per);

@@ -181,6 +181,15 @@ impl Recorder {
 
     /// Runs `dispatches`, then copies each `(buffer, offset, bytes)` region
     /// into one readback buffer and returns their concatenated contents.
+    /// The last run's device seconds per dispatch with each dispatch's
+    /// kernel and variant, in order (empty unless it ran profiled).
+    pub fn kernel_profile(&self, dispatches: &[Dispatch]) -> Vec<(Kernel, u32, f64)> {
+        (dispatches.iter())
+            .zip(&self.profile)
+            .map(|(d, secs)| (d.kernel, d.variant, *secs))
+            .collect()
+    }
+
     pub fn run(
         &mut self,
         bind_groups: &[wgpu::BindGroup],
