@@ -351,7 +351,6 @@ fn run(cli: Cli) -> Result<()> {
                     ));
                 }
                 let batches = parse_list::<usize>("--batch", &batch)?;
-                no_repeats("--batch", &batch, &batches)?;
                 if batches.contains(&0) {
                     return Err(Error::option(
                         "--batch",
@@ -385,11 +384,7 @@ fn run(cli: Cli) -> Result<()> {
                     None => scoreflow::weights::ModelFile::open(&model)?,
                 };
                 let guidances = match &guidance {
-                    Some(g) => {
-                        let values = parse_list::<f32>("--guidance", g)?;
-                        no_repeats("--guidance", g, &values)?;
-                        values
-                    }
+                    Some(g) => parse_list::<f32>("--guidance", g)?,
                     None => vec![file.meta.diffusion.guidance],
                 };
                 let settings =
@@ -1488,22 +1483,14 @@ fn refuse_stdout(p: &Path, flag: &str) -> Result<()> {
     Ok(())
 }
 
-/// Refuses a list that names one value twice (bench would time it twice,
-/// and scripts keyed by setting would keep one of the two lines).
-fn no_repeats<T: PartialEq + std::fmt::Display>(name: &str, s: &str, values: &[T]) -> Result<()> {
-    for (i, v) in values.iter().enumerate() {
-        if values[..i].contains(v) {
-            return Err(Error::option(
-                name,
-                format!("{s:?} lists {v} twice: expected each value once"),
-            ));
-        }
-    }
-    Ok(())
-}
-
-fn parse_list<T: std::str::FromStr>(name: &str, s: &str) -> Result<Vec<T>> {
-    s.split(',')
+/// `--batch`/`--guidance`'s comma-separated values, each named once (bench
+/// would time a repeat twice, and scripts keyed by setting would keep one
+/// of the two lines).
+fn parse_list<T: std::str::FromStr + PartialEq + std::fmt::Display>(
+    name: &str,
+    s: &str,
+) -> Result<Vec<T>> {
+    let values: Vec<T> = (s.split(','))
         .map(|v| {
             v.trim().parse().map_err(|_| {
                 Error::option(
@@ -1512,7 +1499,16 @@ fn parse_list<T: std::str::FromStr>(name: &str, s: &str) -> Result<Vec<T>> {
                 )
             })
         })
-        .collect()
+        .collect::<Result<_>>()?;
+    for (i, v) in values.iter().enumerate() {
+        if values[..i].contains(v) {
+            return Err(Error::option(
+                name,
+                format!("{s:?} lists {v} twice: expected each value once"),
+            ));
+        }
+    }
+    Ok(values)
 }
 
 /// Whether `bytes` is an SVG picture: its first element, after an optional
