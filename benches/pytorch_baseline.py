@@ -53,7 +53,9 @@ from pathlib import Path
 # kitchen, 2026-12-14). The default is each framework's own setting, what a
 # user gets. Read before torch loads, as OpenMP reads it once.
 _pre = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
-_pre.add_argument("--wait", choices=["default", "passive"], default="default")
+_pre.add_argument("--wait", choices=["default", "passive"], default="default",
+                  help="thread waiting between ops: the frameworks' own (default), or passive "
+                       "(OMP_WAIT_POLICY=PASSIVE, no ORT spinning) for a loaded host")
 WAIT = _pre.parse_known_args()[0].wait
 if WAIT == "passive":
     os.environ["OMP_WAIT_POLICY"] = "PASSIVE"
@@ -231,8 +233,9 @@ def table(paths):
 # --------------------------------------------------------------------------- main
 
 def main():
+    # --wait comes from _pre, the parser that read it before torch loaded.
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
-                                 allow_abbrev=False)
+                                 allow_abbrev=False, parents=[_pre])
     ap.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
     ap.add_argument("--threads", type=int, default=2, help="torch.set_num_threads while timing (CPU)")
     ap.add_argument("--models", default="kitchen,block_push")
@@ -248,9 +251,6 @@ def main():
     ap.add_argument("--out", default=None)
     ap.add_argument("--append", action="store_true")
     ap.add_argument("--table", nargs="+", metavar="JSONL", help="print a markdown table of result files and exit")
-    ap.add_argument("--wait", choices=["default", "passive"], default="default",
-                    help="thread waiting between ops: the frameworks' own (default), or passive "
-                         "(OMP_WAIT_POLICY=PASSIVE, no ORT spinning) for a loaded host")
     args = ap.parse_args()
     try:
         batches = [int(b) for b in args.batches.split(",")]
