@@ -108,6 +108,14 @@ def sample_ddim(model, states, x, goals, sigmas, guidance, cfg_mode):
     return x
 
 
+def passes(batch, guidance, cfg_mode):
+    """Network forwards per call and rows per forward (a doubled batch is one forward of 2B rows;
+    guidance 0 is one unconditional pass)."""
+    two = cfg_mode == "two_pass" and guidance != 0
+    return dict(net_passes_per_call=STEPS * (2 if two else 1),
+                rows_per_pass=batch * (2 if cfg_mode == "doubled_batch" else 1))
+
+
 def loadavg():
     try:
         return round(os.getloadavg()[0], 2)
@@ -335,12 +343,10 @@ def main():
                                        args.warmup if batch < 256 else min(args.warmup, 1))
                     la1 = loadavg()
                 med = statistics.median(times)
-                # Network forwards per call (a doubled batch is one of 2B rows).
-                passes = STEPS * (2 if mode == "two_pass" and g != 0 else 1)
                 emit(dict(framework=framework, model=name, batch=batch, guidance=g, cfg_mode=mode,
                           median_s=med, p99_s=p99(times), actions_per_s=batch / med, min_s=min(times),
                           cpu_s_median=statistics.median(time_calls.last_cpu), reps=len(times),
-                          net_passes_per_call=passes, rows_per_pass=batch * (2 if mode == "doubled_batch" else 1),
+                          **passes(batch, g, mode),
                           loadavg_1m_before=la0, loadavg_1m_after=la1, check_cfg_max_abs=check, **common))
 
         if args.onnx and device.type == "cpu":
@@ -368,8 +374,7 @@ def main():
                     emit(dict(framework="onnxruntime-cpu", model=name, batch=batch, guidance=g, cfg_mode=mode,
                               median_s=med, p99_s=p99(times), actions_per_s=batch / med, min_s=min(times),
                           cpu_s_median=statistics.median(time_calls.last_cpu), reps=len(times),
-                              net_passes_per_call=STEPS * (2 if mode == "two_pass" and g != 0 else 1),
-                              rows_per_pass=batch * (2 if mode == "doubled_batch" else 1),
+                              **passes(batch, g, mode),
                               loadavg_1m_before=la0, loadavg_1m_after=la1, onnxruntime_version=ort_version,
                               onnx_vs_eager_max_abs=err, **{**common, "torch_version": torch.__version__}))
 
