@@ -90,18 +90,18 @@ pub fn read_dd_state_dict(path: &Path) -> Result<BTreeMap<String, Tensor>> {
 fn typed<'k, T>(
     config: Option<&Value>,
     path: &Path,
-    keys: &[&'k str],
+    keys: &'k [impl AsRef<str>],
     parse: impl Fn(&Value) -> Option<T>,
     expected: &str,
 ) -> Result<Vec<(&'k str, T)>> {
     let Some(config) = config else {
         return Ok(Vec::new());
     };
-    let present = keys.iter().filter_map(|k| {
+    let present = keys.iter().map(AsRef::as_ref).filter_map(|k| {
         k.split('.')
             .try_fold(config, |v, part| v.get(part))
             .filter(|x| !x.is_null())
-            .map(|x| (*k, x))
+            .map(|x| (k, x))
     });
     present
         .map(|(k, v)| {
@@ -155,7 +155,7 @@ fn config_usize(config: Option<&Value>, path: &Path, keys: &[&str]) -> Result<Op
 fn config_f32<'k>(
     config: Option<&Value>,
     path: &Path,
-    keys: &[&'k str],
+    keys: &'k [&str],
 ) -> Result<Option<(&'k str, f32)>> {
     let values = typed(
         config,
@@ -373,7 +373,6 @@ pub fn convert_dd(
         .iter()
         .map(|section| format!("{section}.condition_dropout"))
         .collect();
-    let keys: Vec<&str> = keys.iter().map(String::as_str).collect();
     let dropouts = typed(
         config.as_ref(),
         &config_path,
@@ -405,7 +404,6 @@ pub fn convert_dd(
             .chain(&["diffusion_kwargs_train", "model_kwargs_train", "Config"])
             .map(|section| format!("{section}.{name}"))
             .collect();
-        let keys: Vec<&str> = keys.iter().map(String::as_str).collect();
         // Each key the config gives: a wrong value anywhere is named as such.
         let values = typed(
             config.as_ref(),
