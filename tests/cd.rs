@@ -372,6 +372,24 @@ fn critic_loading_names_every_missing_tensor() {
         c.select(&[0.0; 8], &[0.0; 6], 2, 1.0, &[0.5, 0.5]),
         Err(Error::BadInput { .. })
     ));
+    // Each wrong argument is named: NaN obs, a draw outside [0, 1), a NaN
+    // temperature (each once picked the last candidate with NaN weights).
+    let named = |r: scoreflow::Result<_>, want: &str| match r {
+        Err(Error::BadInput { name, .. } | Error::BadOption { name, .. }) => {
+            assert_eq!(name, want)
+        }
+        other => panic!("expected an error naming {want}, got {other:?}"),
+    };
+    let (obs, acts) = ([f32::NAN, 0.2, 0.3, 0.4], [0.1f32; 8]);
+    named(c.select(&obs, &acts, 4, 1.0, &[0.3]), "obs");
+    let obs = [0.1, 0.2, 0.3, 0.4];
+    named(c.select(&obs, &acts, 4, 1.0, &[1.5]), "uniform");
+    named(c.select(&obs, &acts, 4, 1.0, &[f32::NAN]), "uniform");
+    named(c.select(&obs, &acts, 4, f32::NAN, &[0.3]), "temperature");
+    named(c.select(&obs, &acts[..6], 4, 1.0, &[0.3]), "actions");
+    named(c.select(&obs[..3], &acts, 4, 1.0, &[0.3]), "obs");
+    let ok = c.select(&obs, &acts, 4, 1.0, &[0.3]).unwrap();
+    assert!(ok.weights.iter().all(|w| w.is_finite()), "{:?}", ok.weights);
 }
 
 #[test]

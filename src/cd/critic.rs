@@ -210,15 +210,43 @@ impl Critic {
     ) -> Result<Selection> {
         let (o, a) = (self.obs_dim, self.act_dim);
         let b = uniform.len();
-        if b == 0 || n == 0 || obs.len() != b * o || actions.len() != b * n * a {
+        let shape = |name: &str, expected: String, got: usize| {
+            Error::input(name, format!("expected {expected} values, got {got}"))
+        };
+        if b == 0 {
+            return Err(shape("uniform", "one per state (B >= 1)".into(), 0));
+        }
+        if n == 0 {
+            return Err(Error::option(
+                "n",
+                "is 0: expected at least 1 candidate per state",
+            ));
+        }
+        if obs.len() != b * o {
+            return Err(shape(
+                "obs",
+                format!("[B = {b}, {o}] = {}", b * o),
+                obs.len(),
+            ));
+        }
+        if actions.len() != b * n * a {
+            let want = format!("[B * n = {b} * {n}, {a}] = {}", b * n * a);
+            return Err(shape("actions", want, actions.len()));
+        }
+        crate::error::finite("obs", obs)?;
+        crate::error::finite("actions", actions)?;
+        if !temperature.is_finite() {
+            return Err(Error::option(
+                "temperature",
+                format!("is {temperature}: expected a finite number"),
+            ));
+        }
+        // torch.rand's draws: a value outside [0, 1) would pick the last
+        // candidate whatever the weights.
+        if let Some(i) = uniform.iter().position(|u| !(0.0..1.0).contains(u)) {
             return Err(Error::input(
-                "actions",
-                format!(
-                    "expected obs [B, {o}], actions [B * {n}, {a}] and uniform [B]; got {}, {} and {} values",
-                    obs.len(),
-                    actions.len(),
-                    b
-                ),
+                "uniform",
+                format!("value {i} is {}: expected a draw in [0, 1)", uniform[i]),
             ));
         }
         let mut s = Selection::default();
@@ -250,6 +278,8 @@ impl Critic {
             let e: Vec<f64> = z.iter().map(|&x| (x - m).exp()).collect();
             let sum: f64 = e.iter().sum();
             let w: Vec<f32> = e.iter().map(|&x| (x / sum) as f32).collect();
+            // Scores past float range (huge inputs, temperature) leave no weights.
+            crate::error::finite_output("the critic's candidate weights", &w)?;
             let (mut best, mut cdf, mut pick) = (0, 0.0f64, n - 1);
             let mut picked = false;
             for (k, &wk) in w.iter().enumerate() {
