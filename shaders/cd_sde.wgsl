@@ -146,10 +146,18 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
         var v: f32;
         if ((flags & 64u) != 0u) {
             // Legacy DDPM, in upstream's order: c_x (x - c_eps eps), or
-            // c_x (c_x0 x + c_prev x0).
+            // c_x (c_x0 x + c_prev x0). Its predict_function also masks the
+            // prediction (eps (1 - m), or x0 (1 - m) + x m): the same as the
+            // blend below for a 0/1 mask, not for a fractional one.
             if ((flags & 1u) != 0u) {
+                if (has_prior) {
+                    eps = eps * (1.0 - m);
+                }
                 v = p.c_x * (x - p.c_eps * eps);
             } else {
+                if (has_prior) {
+                    x0 = x0 * (1.0 - m) + x * m;
+                }
                 v = p.c_x * (p.c_x0 * x + p.c_prev * x0);
             }
         } else if ((flags & 128u) != 0u) {

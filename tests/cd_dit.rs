@@ -466,3 +466,42 @@ fn legacy_edm_diffusion_x_matches_upstream_sample_x() {
         assert!(err < 1e-5, "{name}: {err:.2e}");
     }
 }
+
+/// Legacy DDPM with a fractional fix_mask: upstream's predict_function masks
+/// the prediction too (eps (1 - m)), which a 0/1 mask's blend hides.
+/// Against upstream's own runs on dp_dit_small
+/// (`scripts/ddpm_fractional_mask_golden.py`).
+#[test]
+fn legacy_ddpm_fractional_fix_mask_matches_upstream() {
+    let m = CleanDiffuser::open(gpu(), converted("dp_dit_small", "fractional_mask")).unwrap();
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/ddpm_fractional_mask");
+    let cases: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("cases.json")).unwrap()).unwrap();
+    let cases = cases.as_array().unwrap();
+    assert_eq!(cases.len(), 2);
+    for case in cases {
+        let name = case["name"].as_str().unwrap();
+        let t = read(&dir.join(format!("{name}.safetensors")));
+        let mask = &t["fix_mask"].data;
+        assert!(
+            mask.iter().any(|&v| v > 0.0 && v < 1.0),
+            "{name}: no fraction"
+        );
+        let out = m
+            .sample(&CdRequest {
+                condition: &t["condition"].data,
+                n: t["x0"].shape[0],
+                temperature: Some(case["temperature"].as_f64().unwrap() as f32),
+                w_cfg: Some(case["w_cfg"].as_f64().unwrap() as f32),
+                prior: Some(&t["prior"].data),
+                fix_mask: Some(mask),
+                init_noise: Some(&t["init_noise"].data),
+                step_noise: Some(&t["step_noise"].data),
+                ..Default::default()
+            })
+            .unwrap();
+        let err = max_abs_diff(&out.x0, &t["x0"].data);
+        println!("{name}: x0 max abs {err:.2e}");
+        assert!(err < 1e-5, "{name}: {err:.2e}");
+    }
+}
