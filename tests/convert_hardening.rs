@@ -952,6 +952,26 @@ fn cd_untrainable_positional_is_positional() {
     }
 }
 
+/// Without config.json the loss weights still tell: upstream zeroes their
+/// row 0 only for a noise-predicting model.
+#[test]
+fn dd_checkpoint_trained_with_predict_epsilon_false_is_refused() {
+    let dir = dd_run("x0-pred", None, |sd| {
+        let w = sd.get_mut("loss_fn.weights").unwrap();
+        let o = w.shape[1];
+        assert!(
+            w.data[..o].iter().all(|&v| v == 0.0),
+            "the fixture predicts eps"
+        );
+        w.data[..o].fill(1.0);
+    });
+    let e = err_text(convert_dd(&dir, &DdOverrides::default()));
+    assert_has(
+        &e,
+        &["loss_fn.weights row 0 is not zero", "predict_epsilon=False"],
+    );
+}
+
 #[test]
 fn dd_unsupported_switches_are_errors() {
     let o = DdOverrides::default();
@@ -989,6 +1009,20 @@ fn dd_unsupported_switches_are_errors() {
             "/Config/predict_epsilon",
             json!("yes"),
             vec!["`Config.predict_epsilon`", "expected true or false"],
+        ),
+        // Upstream reads None as false: null is no "not set".
+        (
+            "/diffusion_kwargs_eval/clip_denoised",
+            json!(null),
+            vec![
+                "`diffusion_kwargs_eval.clip_denoised` is null",
+                "expected true or false",
+            ],
+        ),
+        (
+            "/diffusion_kwargs_eval/horizon",
+            json!(null),
+            vec!["`diffusion_kwargs_eval.horizon` is null"],
         ),
     ] {
         let mut c = dd_config();

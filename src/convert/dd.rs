@@ -84,9 +84,11 @@ pub fn read_dd_state_dict(path: &Path) -> Result<BTreeMap<String, Tensor>> {
     }
 }
 
-/// Every one of `keys` (paths like `a.b`) present (and not null) in
-/// config.json, in order, each parsed by `parse`; a present value of
-/// another type is an error naming its key and `expected`.
+/// Every one of `keys` (paths like `a.b`) present in config.json, in
+/// order, each parsed by `parse`; a present value of another type is an
+/// error naming its key and `expected`. So is null: upstream reads None as
+/// false (`predict_epsilon`, `clip_denoised`) or fails on it, so "not set"
+/// would be the wrong reading.
 fn typed<'k, T>(
     config: Option<&Value>,
     path: &Path,
@@ -100,7 +102,6 @@ fn typed<'k, T>(
     let present = keys.iter().map(AsRef::as_ref).filter_map(|k| {
         k.split('.')
             .try_fold(config, |v, part| v.get(part))
-            .filter(|x| !x.is_null())
             .map(|x| (k, x))
     });
     present
@@ -565,6 +566,22 @@ pub fn convert_dd(
             ));
         }
     };
+    // Upstream zeroes row 0 of the loss weights exactly when
+    // predict_epsilon is on: a checkpoint without config.json still says
+    // how it was trained.
+    if let Some(w) = tensors.get("loss_fn.weights") {
+        let o = w.shape.get(1).copied().unwrap_or(0);
+        if w.shape.len() == 2 && o > 0 && w.data.len() >= o && w.data[..o].iter().any(|&v| v != 0.0)
+        {
+            return Err(fail(
+                &ckpt,
+                "loss_fn.weights row 0 is not zero, so the model was trained with \
+                 predict_epsilon=False (upstream zeroes that row only when the network predicts \
+                 the noise): expected a noise-predicting model, the only kind scoreflow runs"
+                    .to_string(),
+            ));
+        }
+    }
     if let Some(lh) = loss_h {
         if lh != horizon {
             problems.push(format!(
