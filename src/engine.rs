@@ -647,8 +647,9 @@ impl Model {
     }
 
     /// [`Gpu::check_fits`] for a plan of `key` with `slots` state slots:
-    /// the slots, inputs, one chunk's activations, and the result twice
-    /// (readback buffer and host copy).
+    /// the slots, inputs twice (the buffer and write_buffer's staging copy),
+    /// one chunk's activations, and the result twice (readback buffer and
+    /// host copy).
     fn check_fits(&self, key: PlanKey, slots: u32) -> Result<()> {
         let c = self.net.dims();
         let per_chunk = self.chunk_rows(key.t, key.passes, slots);
@@ -657,7 +658,7 @@ impl Model {
         let act = (self.net).activation_bytes(per_chunk.min(key.batch) * key.passes, key.t);
         self.gpu.check_fits(
             &format!("a call of batch {}", key.batch),
-            slots.max(8) as u64 * result + inputs + act + 2 * result,
+            slots.max(8) as u64 * result + 2 * inputs + act + 2 * result,
         )
     }
 

@@ -982,6 +982,37 @@ fn step_noise_a_sampler_does_not_use_is_warned_about() {
     }
 }
 
+/// Under an address-space limit (`ulimit -v`, as batch schedulers set) the
+/// memory check counts the limit, not only the host's free memory: a batch
+/// past it is TooLarge, not an allocation abort (SIGABRT) in the middle.
+#[cfg(target_os = "linux")]
+#[test]
+fn an_address_space_limit_is_part_of_the_memory_check() {
+    let Some(free) = scoreflow::gpu::host_memory_available() else {
+        return;
+    };
+    // demo: about 470 bytes a row, so 8e6 rows need about 3.5 GiB; the
+    // process itself takes about 2.6 GiB of address space at start.
+    let limit_kib = 5_000_000u64;
+    if free < 2 * limit_kib * 1024 {
+        eprintln!("skipped: {free} bytes free leaves no room above the limit to test");
+        return;
+    }
+    let model = Path::new(env!("CARGO_MANIFEST_DIR")).join("weights/demo.safetensors");
+    let out = Command::new("sh")
+        .arg("-c")
+        .arg(format!(
+            "ulimit -v {limit_kib} && exec \"$0\" bench \"$1\" --batch 8000000 --min-iters 1 --seconds 0"
+        ))
+        .arg(env!("CARGO_BIN_EXE_scoreflow"))
+        .arg(&model)
+        .output()
+        .unwrap();
+    let e = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{e}");
+    assert!(e.contains("too large") && e.contains("needs about"), "{e}");
+}
+
 /// bench sizes its host inputs before building them (a huge batch aborted
 /// in the allocation), and a pipe of garbage is refused as such.
 #[test]

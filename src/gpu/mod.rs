@@ -146,8 +146,9 @@ pub struct Gpu {
 type Lazy = std::sync::OnceLock<wgpu::ComputePipeline>;
 type Compile<'a> = Box<dyn Fn() -> wgpu::ComputePipeline + 'a>;
 
-/// Bytes of host memory still available (Linux `MemAvailable`, or the
-/// cgroup v2 limit less its use where that is less); `None` elsewhere.
+/// Bytes of host memory still available (Linux `MemAvailable`, or less
+/// where the cgroup v2 limit less its use, or the process's address-space
+/// limit (`ulimit -v`) less its size, is less); `None` elsewhere.
 pub fn host_memory_available() -> Option<u64> {
     let info = std::fs::read_to_string("/proc/meminfo").ok()?;
     let kib: u64 = info
@@ -168,7 +169,39 @@ pub fn host_memory_available() -> Option<u64> {
     };
     let left =
         cgroup("memory.max").map(|max| max.saturating_sub(cgroup("memory.current").unwrap_or(0)));
-    Some(left.map_or(kib * 1024, |l| l.min(kib * 1024)))
+    // Under `ulimit -v` an allocation past the limit aborts the process
+    // whatever the host has free.
+    let address_space = address_space_left();
+    Some(
+        [left, address_space]
+            .into_iter()
+            .flatten()
+            .fold(kib * 1024, u64::min),
+    )
+}
+
+/// The soft address-space limit less the process's virtual size, where
+/// there is a limit (Linux: /proc/self/limits and /proc/self/status).
+fn address_space_left() -> Option<u64> {
+    let limits = std::fs::read_to_string("/proc/self/limits").ok()?;
+    // "Max address space   <soft>   <hard>   bytes"; "unlimited" parses as None.
+    let soft: u64 = limits
+        .lines()
+        .find_map(|l| l.strip_prefix("Max address space"))?
+        .split_whitespace()
+        .next()?
+        .parse()
+        .ok()?;
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let size_kib: u64 = status
+        .lines()
+        .find_map(|l| l.strip_prefix("VmSize:"))?
+        .trim()
+        .trim_end_matches("kB")
+        .trim()
+        .parse()
+        .ok()?;
+    Some(soft.saturating_sub(size_kib * 1024))
 }
 
 /// `TooLarge` when `bytes` of host memory (for `what`) pass
