@@ -942,7 +942,7 @@ fn warm_start_reaches_cleandiffuser_from_the_cli() {
 }
 
 /// step_noise given to a sampler that draws none (ddim, or euler without
-/// churn) is checked and then said to be ignored; a stochastic one uses it.
+/// churn) is shape-checked and then ignored, aloud; a stochastic one uses it.
 #[test]
 fn step_noise_a_sampler_does_not_use_is_warned_about() {
     let dir = scratch("cli-unused-noise");
@@ -973,6 +973,24 @@ fn step_noise_a_sampler_does_not_use_is_warned_about() {
     assert!(e.contains("step_noise is not used by sampler ddim"), "{e}");
     let e = stderr(&[&steps[..], &["--sampler", "euler"]].concat(), "euler");
     assert!(e.contains("sampler euler without --s-churn"), "{e}");
+    // Ignored means ignored: its values are not checked either (a NaN
+    // there was said to be ignored and then refused).
+    let mut noise = vec![0.5; 54];
+    noise[7] = f32::NAN;
+    let nan_input = dir.join("nan.safetensors");
+    write_input(
+        &nan_input,
+        &[
+            ("obs", vec![2, 3, 6], vec![0.1; 36]),
+            ("goal", vec![2, 1, 6], vec![0.2; 12]),
+            ("step_noise", vec![3, 2, 3, 3], noise),
+        ],
+    );
+    let out = sample_cmd(&model, &nan_input, &dir.join("nan-out.safetensors"), &steps)
+        .output()
+        .unwrap();
+    let e = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success() && e.contains("ignored"), "{e}");
     for extra in [
         &["--sampler", "euler", "--s-churn", "0.5"][..],
         &["--sampler", "euler_ancestral"],

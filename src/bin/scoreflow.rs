@@ -731,6 +731,7 @@ fn sample(model_path: &Path, input: &Path, output: &Path, args: &SamplingArgs) -
     }
     let settings = args.settings();
     let resolved = beso_options(&model, args)?;
+    let mut step_noise = tensors.get("step_noise").map(|t| t.data.as_slice());
     if let Some(z) = tensors.get("step_noise") {
         let info = resolved.sampler.info();
         let draws = resolved.steps * info.draws_per_step;
@@ -746,10 +747,12 @@ fn sample(model_path: &Path, input: &Path, output: &Path, args: &SamplingArgs) -
         let uses_noise = info.stochastic || (churns && settings.options.s_churn > 0.0);
         if !uses_noise {
             eprintln!(
-                "warning: step_noise is not used by sampler {}{}; ignored",
+                "warning: step_noise is not used by sampler {}{}; ignored (only its shape is \
+                 checked, so that one input file serves every sampler)",
                 info.name,
                 if churns { " without --s-churn" } else { "" }
             );
+            step_noise = None;
         }
     }
     let req = SampleRequest {
@@ -757,7 +760,7 @@ fn sample(model_path: &Path, input: &Path, output: &Path, args: &SamplingArgs) -
         goal: &goal.data,
         batch,
         x_init: tensors.get("x_init").map(|t| t.data.as_slice()),
-        step_noise: tensors.get("step_noise").map(|t| t.data.as_slice()),
+        step_noise,
         settings,
     };
     let out = model.sample(&req).map_err(as_flags)?;
