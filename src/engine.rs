@@ -842,8 +842,14 @@ pub fn resolve_settings(d: &crate::weights::DiffusionDefaults, s: &Settings) -> 
             format!("{}: expected at most {MAX_STEPS}", o.extra_steps),
         ));
     }
-    if o.s_tmin.is_nan() || o.s_tmax.is_nan() {
-        return Err(Error::option("s_tmin/s_tmax", "NaN"));
+    // The churn window's sigma bounds; +-inf are k-diffusion's "no bound".
+    for (name, v) in [("s_tmin", o.s_tmin), ("s_tmax", o.s_tmax)] {
+        if v.is_nan() {
+            return Err(Error::option(
+                name,
+                "NaN: expected a sigma (a number; inf for no upper bound)",
+            ));
+        }
     }
     let sigmas = schedule::sigmas(schedule, steps, sigma_min, sigma_max, rho)?;
     Ok(Resolved {

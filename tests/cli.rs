@@ -991,6 +991,26 @@ fn step_noise_a_sampler_does_not_use_is_warned_about() {
         .unwrap();
     let e = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success() && e.contains("ignored"), "{e}");
+    // --seed with every draw given (x_init, and ddim draws nothing else) is
+    // said to be without effect; without --seed nothing is said.
+    let x_input = dir.join("x.safetensors");
+    write_input(
+        &x_input,
+        &[
+            ("obs", vec![2, 3, 6], vec![0.1; 36]),
+            ("goal", vec![2, 1, 6], vec![0.2; 12]),
+            ("x_init", vec![2, 3, 3], vec![0.3; 18]),
+        ],
+    );
+    for (seed, said) in [(&["--seed", "3"][..], true), (&[][..], false)] {
+        let args = [&steps[..], &["--sampler", "ddim"], seed].concat();
+        let out = sample_cmd(&model, &x_input, &dir.join("x-out.safetensors"), &args)
+            .output()
+            .unwrap();
+        let e = String::from_utf8_lossy(&out.stderr);
+        assert!(out.status.success(), "{e}");
+        assert_eq!(e.contains("--seed is not used"), said, "{seed:?}: {e}");
+    }
     for extra in [
         &["--sampler", "euler", "--s-churn", "0.5"][..],
         &["--sampler", "euler_ancestral"],

@@ -59,9 +59,9 @@ struct SamplingArgs {
     /// Classifier-free guidance lambda (1: conditional only, 0: unconditional).
     #[arg(long, allow_negative_numbers = true)]
     guidance: Option<f32>,
-    /// Seed of the GPU noise generator (x_init and step noise when not given).
-    #[arg(long, default_value_t = 0, allow_negative_numbers = true)]
-    seed: u64,
+    /// Seed of the GPU noise generator (x_init and step noise when not given) [default: 0].
+    #[arg(long, allow_negative_numbers = true)]
+    seed: Option<u64>,
     /// Churn of euler, heun and dpm_2 [default: 0].
     #[arg(long, allow_negative_numbers = true)]
     s_churn: Option<f32>,
@@ -98,6 +98,14 @@ struct SamplingArgs {
 }
 
 impl SamplingArgs {
+    /// Says so when --seed was given but the input supplies every draw
+    /// (`what`): otherwise the flag would be silently without effect.
+    fn warn_unused_seed(&self, what: &str) {
+        if self.seed.is_some() {
+            eprintln!("warning: --seed is not used: {what} supply every noise draw");
+        }
+    }
+
     fn settings(&self) -> Settings {
         let d = SamplerOptions::default();
         Settings {
@@ -108,7 +116,7 @@ impl SamplingArgs {
             sigma_max: self.sigma_max,
             rho: self.rho,
             guidance: self.guidance,
-            seed: self.seed,
+            seed: self.seed.unwrap_or(0),
             options: SamplerOptions {
                 s_churn: self.s_churn.unwrap_or(d.s_churn),
                 s_tmin: self.s_tmin.unwrap_or(d.s_tmin),
@@ -732,8 +740,11 @@ fn sample(model_path: &Path, input: &Path, output: &Path, args: &SamplingArgs) -
     let settings = args.settings();
     let resolved = beso_options(&model, args)?;
     let mut step_noise = tensors.get("step_noise").map(|t| t.data.as_slice());
+    let info = resolved.sampler.info();
+    use scoreflow::diffusion::samplers::Sampler;
+    let churns = matches!(info.sampler, Sampler::Euler | Sampler::Heun | Sampler::Dpm2);
+    let uses_noise = info.stochastic || (churns && settings.options.s_churn > 0.0);
     if let Some(z) = tensors.get("step_noise") {
-        let info = resolved.sampler.info();
         let draws = resolved.steps * info.draws_per_step;
         expect_shape(
             "step_noise",
@@ -742,9 +753,6 @@ fn sample(model_path: &Path, input: &Path, output: &Path, args: &SamplingArgs) -
             "[steps x draws, B, t, A]",
         )?;
         // Checked all the same: one layout for every sampler.
-        use scoreflow::diffusion::samplers::Sampler;
-        let churns = matches!(info.sampler, Sampler::Euler | Sampler::Heun | Sampler::Dpm2);
-        let uses_noise = info.stochastic || (churns && settings.options.s_churn > 0.0);
         if !uses_noise {
             eprintln!(
                 "warning: step_noise is not used by sampler {}{}; ignored (only its shape is \
@@ -764,6 +772,13 @@ fn sample(model_path: &Path, input: &Path, output: &Path, args: &SamplingArgs) -
         settings,
     };
     let out = model.sample(&req).map_err(as_flags)?;
+    if req.x_init.is_some() && (step_noise.is_some() || !uses_noise) {
+        args.warn_unused_seed(if uses_noise {
+            "x_init and step_noise"
+        } else {
+            "x_init (the sampler draws nothing else)"
+        });
+    }
     let mut result = BTreeMap::new();
     result.insert(
         "x0".to_string(),
@@ -846,10 +861,14 @@ fn sample_dd(
             guidance: args.guidance,
             x_noise: tensors.get("x_noise").map(|t| t.data.as_slice()),
             step_noise: tensors.get("step_noise").map(|t| t.data.as_slice()),
-            seed: args.seed,
+            seed: args.seed.unwrap_or(0),
             return_chain: false,
         })
         .map_err(as_flags)?;
+    if tensors.contains_key("x_noise") {
+        // (The model refuses x_noise without step_noise.)
+        args.warn_unused_seed("x_noise and step_noise");
+    }
     let mut result = BTreeMap::new();
     result.insert(
         "samples".to_string(),
@@ -1056,13 +1075,17 @@ fn sample_cd(
             w_cfg: args.guidance,
             init_noise: tensors.get("init_noise").map(|t| t.data.as_slice()),
             step_noise: tensors.get("step_noise").map(|t| t.data.as_slice()),
-            seed: args.seed,
+            seed: args.seed.unwrap_or(0),
             // Diffusion-X; legacy DDPM's sample_x extra_sample_steps.
             diffusion_x: args.extra_steps.unwrap_or(0),
             temperature: args.temperature,
             warm_start,
         })
         .map_err(as_flags)?;
+    if tensors.contains_key("init_noise") {
+        // (The model refuses init_noise without the step_noise its solver draws.)
+        args.warn_unused_seed("init_noise and any step_noise");
+    }
     let mut result = BTreeMap::new();
     result.insert(
         "x0".to_string(),
@@ -1379,7 +1402,6 @@ fn flag(option: &str) -> &'static str {
         "s_churn" => "--s-churn",
         "s_tmin" => "--s-tmin",
         "s_tmax" => "--s-tmax",
-        "s_tmin/s_tmax" => "--s-tmin/--s-tmax",
         "s_noise" => "--s-noise",
         "eta" => "--eta",
         "extra_steps" | "diffusion_x" => "--extra-steps",
