@@ -1283,3 +1283,29 @@ fn bench_runs_min_iters_refuses_repeats_and_names_its_flags() {
         assert!(rows[0]["device_ms"].as_f64().unwrap() > 0.0);
     }
 }
+
+/// A NaN churn bound names its own flag and what it expects.
+#[test]
+fn a_nan_churn_bound_names_its_flag() {
+    let dir = scratch("cli-nan-tmax");
+    let model = convert(&dir, "tiny");
+    let input = dir.join("in.safetensors");
+    write_input(
+        &input,
+        &[
+            ("obs", vec![1, 3, 6], vec![0.1; 18]),
+            ("goal", vec![1, 1, 6], vec![0.2; 6]),
+        ],
+    );
+    for flag in ["--s-tmin", "--s-tmax"] {
+        let args = ["--sampler", "euler", "--s-churn", "0.5", flag, "nan"];
+        let e = run_err(&mut sample_cmd(
+            &model,
+            &input,
+            &dir.join("o.safetensors"),
+            &args,
+        ));
+        assert!(e.contains(flag) && e.contains("expected a sigma"), "{e}");
+        assert!(!e.contains("--s-tmin/--s-tmax"), "{e}");
+    }
+}
