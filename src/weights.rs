@@ -216,11 +216,34 @@ impl ModelFile {
     /// Parses a model file held in memory (`path` only names it in errors).
     pub fn from_bytes(path: PathBuf, bytes: &[u8]) -> Result<Self> {
         let (tensors, metadata) = read_safetensors(&path, bytes)?;
-        let meta_json = metadata.get(METADATA_KEY).ok_or_else(|| Error::BadMetadata {
-            path: path.clone(),
-            reason: format!(
-                "no `{METADATA_KEY}` entry in __metadata__ (is this a raw state_dict? convert its run folder with `scoreflow convert beso`, `dd` or `cleandiffuser`)"
-            ),
+        let meta_json = metadata.get(METADATA_KEY).ok_or_else(|| {
+            // Network weights have dotted module paths; a sample call's
+            // inputs and outputs have plain names (obs, goal, x0, ...).
+            let mut names: Vec<&str> = tensors.keys().map(String::as_str).collect();
+            names.sort_unstable();
+            let plain = !names.is_empty() && names.iter().all(|n| !n.contains('.'));
+            let what = if plain {
+                format!(
+                    "it holds only {} (a sample input or output file?)",
+                    names
+                        .iter()
+                        .take(6)
+                        .map(|n| format!("`{n}`"))
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                )
+            } else {
+                "is this a raw state_dict? convert its run folder with `scoreflow convert beso`, \
+                 `dd` or `cleandiffuser`"
+                    .to_string()
+            };
+            Error::BadMetadata {
+                path: path.clone(),
+                reason: format!(
+                    "no `{METADATA_KEY}` entry in __metadata__, so it is no scoreflow model file \
+                     ({what}); expected a model written by `scoreflow convert` or `scoreflow synth`"
+                ),
+            }
         })?;
         let meta: ModelMeta = serde_json::from_str(meta_json).map_err(|e| Error::BadMetadata {
             path: path.clone(),

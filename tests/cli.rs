@@ -1309,3 +1309,35 @@ fn a_nan_churn_bound_names_its_flag() {
         assert!(!e.contains("--s-tmin/--s-tmax"), "{e}");
     }
 }
+
+/// A file that is not a model says what it looks like: a sample input given
+/// as the model (arguments swapped), or an unconverted state_dict.
+#[test]
+fn a_file_that_is_no_model_says_what_it_looks_like() {
+    let dir = scratch("cli-not-a-model");
+    let input = dir.join("in.safetensors");
+    write_input(
+        &input,
+        &[
+            ("obs", vec![1, 3, 6], vec![0.1; 18]),
+            ("goal", vec![1, 1, 6], vec![0.2; 6]),
+        ],
+    );
+    let model = convert(&dir, "tiny");
+    let e = run_err(&mut sample_cmd(
+        &input,
+        &model,
+        &dir.join("o.safetensors"),
+        &[],
+    ));
+    assert!(
+        e.contains("`goal`, `obs` (a sample input or output file?)"),
+        "{e}"
+    );
+    let raw = fixtures().join("beso/tiny/state_dict.safetensors");
+    let e = run_err(scoreflow().arg("info").arg(&raw));
+    assert!(
+        e.contains("raw state_dict") && e.contains("scoreflow convert"),
+        "{e}"
+    );
+}
