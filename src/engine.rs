@@ -259,13 +259,14 @@ impl Model {
             return Err(Error::input("batch", "is 0: expected at least one row"));
         }
         // Sizes in checked arithmetic: a huge batch must not wrap around
-        // into a length that some small slice happens to match.
-        check_result_size(b, c.obs_seq_len * c.action_dim)?;
+        // into a length that some small slice happens to match. The obs
+        // check comes first: a batch that disagrees with its obs is that
+        // mistake, not a call too large.
         let times = |a: usize, k: usize| {
             a.checked_mul(k)
                 .ok_or_else(|| Error::TooLarge(format!("a batch of {b} rows")))
         };
-        let per_obs = times(b, c.obs_dim)?;
+        let per_obs = b.checked_mul(c.obs_dim);
         if c.obs_dim == 0 {
             // An unconditional model: x spans the whole window.
             if !r.obs.is_empty() || !r.goal.is_empty() {
@@ -274,7 +275,7 @@ impl Model {
                     "given, but this model takes no observations or goals",
                 ));
             }
-        } else if r.obs.is_empty() || !r.obs.len().is_multiple_of(per_obs) {
+        } else if per_obs.is_none_or(|p| r.obs.is_empty() || !r.obs.len().is_multiple_of(p)) {
             return Err(Error::input(
                 "obs",
                 format!(
@@ -285,10 +286,9 @@ impl Model {
                 ),
             ));
         }
-        let t = if c.obs_dim == 0 {
-            c.obs_seq_len
-        } else {
-            r.obs.len() / per_obs
+        let t = match per_obs {
+            Some(p) if c.obs_dim > 0 => r.obs.len() / p,
+            _ => c.obs_seq_len,
         };
         if t > c.obs_seq_len {
             return Err(Error::input(
@@ -299,6 +299,7 @@ impl Model {
                 ),
             ));
         }
+        check_result_size(b, c.obs_seq_len * c.action_dim)?;
         let goal_len = times(b, c.goal_seq_len * c.obs_dim)?;
         if r.goal.len() != goal_len {
             let why = if c.goal_seq_len == 0 {

@@ -453,10 +453,12 @@ fn schedules_that_underflow_or_overflow_are_refused() {
 }
 
 #[test]
-fn batches_whose_sizes_overflow_are_too_large_not_wrapped() {
+fn batches_whose_sizes_overflow_are_refused_not_wrapped() {
     let model = load_model("tiny");
     let c = model.dims();
-    // 2^62 + 1 rows: batch x S wraps to S in release builds.
+    // 2^62 + 1 rows: batch x S wraps to S in release builds, which one
+    // row of obs would match. Refused as what it is: obs that do not fit
+    // the batch (not "too large", which would send the user splitting).
     let batch = (1usize << 62) + 1;
     let (obs, goal) = (
         vec![0.1; c.obs_seq_len * c.obs_dim],
@@ -471,8 +473,21 @@ fn batches_whose_sizes_overflow_are_too_large_not_wrapped() {
         settings: Default::default(),
     };
     let (e, m) = msg(model.sample(&r));
-    assert!(matches!(e, Error::TooLarge(_)), "{m}");
-    assert_has(&m, &["split it into several calls"]);
+    assert!(
+        matches!(&e, Error::BadInput { name, .. } if name == "obs"),
+        "{m}"
+    );
+    assert_has(&m, &[&format!("expected [B={batch}, t, S={}]", c.obs_dim)]);
+    // 2^40 rows with one row's obs: the same (it was TooLarge).
+    let r = scoreflow::SampleRequest {
+        batch: 1 << 40,
+        ..r
+    };
+    let (e, m) = msg(model.sample(&r));
+    assert!(
+        matches!(&e, Error::BadInput { name, .. } if name == "obs"),
+        "{m}"
+    );
     let (e, _) = msg(model.memory_report(usize::MAX));
     assert!(matches!(e, Error::TooLarge(_)));
 }
