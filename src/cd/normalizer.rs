@@ -98,9 +98,24 @@ impl CdNormalizer {
         }
     }
 
-    /// `normalize`: `x` holds whole rows of [`Self::dim`] values.
-    pub fn normalize(&self, x: &[f32]) -> Vec<f32> {
-        match self {
+    /// `Ok` when `x` (input `name`) holds whole rows of [`Self::dim`] values.
+    fn check_rows(&self, name: &str, x: &[f32]) -> Result<()> {
+        match self.dim() {
+            Some(d) if !x.len().is_multiple_of(d) => Err(Error::input(
+                name,
+                format!(
+                    "has {} values: expected whole rows of the normaliser's {d}",
+                    x.len()
+                ),
+            )),
+            _ => Ok(()),
+        }
+    }
+
+    /// `normalize`: `x` must hold whole rows of [`Self::dim`] values.
+    pub fn normalize(&self, x: &[f32]) -> Result<Vec<f32>> {
+        self.check_rows("x", x)?;
+        Ok(match self {
             CdNormalizer::Empty => x.to_vec(),
             CdNormalizer::Gaussian { mean, std } => {
                 let d = mean.len();
@@ -117,13 +132,14 @@ impl CdNormalizer {
                     })
                     .collect()
             }
-        }
+        })
     }
 
     /// `unnormalize`, the inverse of [`Self::normalize`] (a masked
     /// dimension comes back as its min).
-    pub fn unnormalize(&self, x: &[f32]) -> Vec<f32> {
-        match self {
+    pub fn unnormalize(&self, x: &[f32]) -> Result<Vec<f32>> {
+        self.check_rows("x", x)?;
+        Ok(match self {
             CdNormalizer::Empty => x.to_vec(),
             CdNormalizer::Gaussian { mean, std } => {
                 let d = mean.len();
@@ -140,7 +156,7 @@ impl CdNormalizer {
                     })
                     .collect()
             }
-        }
+        })
     }
 }
 
@@ -358,7 +374,7 @@ mod tests {
             -0.8107540607452393,
             0.75,
         ];
-        assert_eq!(bits(&g.normalize(&X_TEST)), bits(&want));
+        assert_eq!(bits(&g.normalize(&X_TEST).unwrap()), bits(&want));
         let want = [
             2.193424701690674,
             -4.346330642700195,
@@ -367,7 +383,7 @@ mod tests {
             -4.546657562255859,
             1.25,
         ];
-        assert_eq!(bits(&g.unnormalize(&X_TEST)), bits(&want));
+        assert_eq!(bits(&g.unnormalize(&X_TEST).unwrap()), bits(&want));
         let m = CdNormalizer::min_max(MIN.to_vec(), MAX.to_vec()).unwrap();
         let want = [
             -0.25260382890701294,
@@ -377,7 +393,7 @@ mod tests {
             -0.49819064140319824,
             0.0,
         ];
-        assert_eq!(bits(&m.normalize(&X_TEST)), bits(&want));
+        assert_eq!(bits(&m.normalize(&X_TEST).unwrap()), bits(&want));
         let want = [
             2.7115304470062256,
             -5.344624996185303,
@@ -386,8 +402,12 @@ mod tests {
             -5.685138702392578,
             0.25,
         ];
-        assert_eq!(bits(&m.unnormalize(&X_TEST)), bits(&want));
-        assert_eq!(CdNormalizer::Empty.normalize(&X_TEST), X_TEST);
+        assert_eq!(bits(&m.unnormalize(&X_TEST).unwrap()), bits(&want));
+        assert_eq!(CdNormalizer::Empty.normalize(&X_TEST).unwrap(), X_TEST);
+        // Part of a row is an error, not values wrapped onto the wrong dims.
+        for e in [m.normalize(&X_TEST[..5]), m.unnormalize(&X_TEST[..4])] {
+            assert!(format!("{}", e.unwrap_err()).contains("whole rows"));
+        }
     }
 
     #[test]

@@ -421,7 +421,7 @@ impl ChunkPolicy {
     pub fn act(&mut self, obs: &[f32]) -> Result<Vec<f32>> {
         let (n, o, a) = (self.n_envs(), self.obs_dim, self.action_dim);
         super::check_len("obs", obs, n * o, &format!("[n_envs={n}, obs_dim={o}]"))?;
-        let scaled = self.obs_normalizer.normalize(obs);
+        let scaled = self.obs_normalizer.normalize(obs)?;
         if let Some(i) = (scaled.iter()).position(|v| !v.is_finite() || v.abs() > MAX_INPUT) {
             return Err(Error::input(
                 "obs",
@@ -490,7 +490,7 @@ impl ChunkPolicy {
             actions.extend_from_slice(&self.queues[at..at + a]);
             self.next[e] += 1;
         }
-        Ok(self.action_normalizer.unnormalize(&actions))
+        self.action_normalizer.unnormalize(&actions)
     }
 }
 
