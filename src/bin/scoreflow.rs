@@ -679,12 +679,13 @@ fn sample(model_path: &Path, input: &Path, output: &Path, args: &SamplingArgs) -
         return Err(scoreflow::engine::unknown_architecture(arch));
     }
     refuse_temperature(args)?;
-    let tensors = read_inputs(input)?;
-    only_inputs(&tensors, &["obs", "goal", "x_init", "step_noise"], "")?;
-    let obs = required(&tensors, input, "obs", "[B, t, S]")?;
+    // The model file first (as sample_cd).
     let gpu = Gpu::new()?;
     let model = Model::from_file(gpu, &file)?;
     args.apply_submits(model.submits())?;
+    let tensors = read_inputs(input)?;
+    only_inputs(&tensors, &["obs", "goal", "x_init", "step_noise"], "")?;
+    let obs = required(&tensors, input, "obs", "[B, t, S]")?;
     let c = model.dims();
     // The history length, as the engine reads it (a model without
     // observations always spans its whole window).
@@ -814,6 +815,10 @@ fn sample_dd(
         "does not apply to a Decision Diffuser model (a fixed DDPM chain over its \
          own schedule); only --guidance, --seed and --dispatches-per-submit do",
     )?;
+    // The model file first (as sample_cd).
+    let gpu = Gpu::new()?;
+    let dd = scoreflow::dd::DecisionDiffuser::from_file(gpu, file)?;
+    args.apply_submits(dd.submits())?;
     let tensors = read_inputs(input)?;
     only_inputs(
         &tensors,
@@ -821,9 +826,6 @@ fn sample_dd(
         " of a Decision Diffuser model",
     )?;
     let cond = required(&tensors, input, "cond_obs", "[B, O]")?;
-    let gpu = Gpu::new()?;
-    let dd = scoreflow::dd::DecisionDiffuser::from_file(gpu, file)?;
-    args.apply_submits(dd.submits())?;
     let batch = cond.shape[0];
     let c = &dd.cfg;
     expect_shape("cond_obs", cond, &[batch, c.obs_dim], "[B, O]")?;
@@ -913,6 +915,11 @@ fn sample_cd(
          --extra-steps (Diffusion-X), --temperature, --warm-start-level, --guidance and \
          --seed do",
     )?;
+    // The model file first: one that is not what its metadata claims is
+    // that error, not "input X is not an input of" the claimed family.
+    let gpu = Gpu::new()?;
+    let cd = scoreflow::cd::CleanDiffuser::from_file(gpu, file)?;
+    args.apply_submits(cd.submits())?;
     let tensors = read_inputs(input)?;
     only_inputs(
         &tensors,
@@ -927,9 +934,6 @@ fn sample_cd(
         ],
         " of a CleanDiffuser model",
     )?;
-    let gpu = Gpu::new()?;
-    let cd = scoreflow::cd::CleanDiffuser::from_file(gpu, file)?;
-    args.apply_submits(cd.submits())?;
     // [n, cond], or [n, To, obs] frames (ChiUNet1d, PearceMlp): n leads.
     // The model's config decides whether `condition` is needed: a
     // backbone with no condition net takes its n from the noise or prior.
