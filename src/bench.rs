@@ -244,6 +244,9 @@ fn inputs(model: &Model, batch: usize) -> Result<(Vec<f32>, Vec<f32>)> {
     let t = c.obs_seq_len;
     let row_values = (t + c.goal_seq_len) * c.obs_dim + t * c.action_dim;
     host_fits(batch, row_values)?;
+    // The call's own buffers too (at one pass: a guided setting adds its
+    // second when it runs), before minutes of building inputs for it.
+    model.check_call_fits(batch, 1.0)?;
     let obs: Vec<f32> = (0..batch * t * c.obs_dim)
         .map(|i| ((i % 97) as f32 / 48.5) - 1.0)
         .collect();

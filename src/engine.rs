@@ -647,6 +647,19 @@ impl Model {
         Ok(plan)
     }
 
+    /// `TooLarge` when a full-window call of `batch` rows at `guidance`
+    /// would pass the device memory left ([`Gpu::check_fits`]): what a
+    /// caller that builds large inputs (bench) asks first.
+    pub fn check_call_fits(&self, batch: usize, guidance: f32) -> Result<()> {
+        check_result_size(
+            batch,
+            self.net.dims().obs_seq_len * self.net.dims().action_dim,
+        )?;
+        let (passes, _) = guidance_passes(guidance);
+        let t = self.net.dims().obs_seq_len;
+        self.check_fits(PlanKey { batch, t, passes }, 8)
+    }
+
     /// [`Gpu::check_fits`] for a plan of `key` with `slots` state slots:
     /// the slots, inputs twice (the buffer and write_buffer's staging copy),
     /// one chunk's activations, and the result twice (readback buffer and
