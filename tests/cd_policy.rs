@@ -324,8 +324,9 @@ fn normalisers_map_environment_units_bitwise() {
                 (v - mean[i % o]) / s
             })
             .collect();
+        // Clipped to [-1, 1] first: the default with a min-max action side.
         let want: Vec<f32> = (plain.act(&model_space).unwrap().iter().enumerate())
-            .map(|(i, &y)| (y + 1.0) / 2.0 * (hi[i % a] - lo[i % a]) + lo[i % a])
+            .map(|(i, &y)| (y.clamp(-1.0, 1.0) + 1.0) / 2.0 * (hi[i % a] - lo[i % a]) + lo[i % a])
             .collect();
         assert_eq!(scaled.act(&env).unwrap(), want, "tick {tick}");
     }
@@ -358,6 +359,46 @@ fn normalisers_map_environment_units_bitwise() {
     assert_has(&e, &["`obs`", "flat index 0", "once normalised"]);
     assert_eq!((p.calls(), p.queued(0).unwrap()), (0, 0));
     assert_eq!(p.act(&mean).unwrap().len(), a);
+}
+
+/// DiffusionBC's pipelines clip the sampled actions to [-1, 1] before
+/// unnormalising (their DDPM has no bounds): so does a policy with a
+/// min-max action normaliser, unless told not to.
+#[test]
+fn min_max_actions_are_clipped_to_the_data_range_as_upstream() {
+    let m = preset("dbc_kitchen_pearce");
+    let chunking = Chunking::diffusion_policy(&m, 2, 1);
+    let policy = |clip: Option<bool>| {
+        let p = ChunkPolicy::new(m.clone(), 6, chunking, ChunkSettings::default())
+            .unwrap()
+            .with_normalizers(
+                CdNormalizer::Empty,
+                CdNormalizer::min_max(vec![0.0; 9], vec![10.0; 9]).unwrap(),
+            )
+            .unwrap();
+        match clip {
+            Some(c) => p.with_action_clip(c),
+            None => p,
+        }
+    };
+    let o = policy(None).obs_dim();
+    // Observations far outside the training range push samples past +-1.
+    let obs: Vec<f32> = (0..6)
+        .flat_map(|e| obs_at(3, e, o))
+        .map(|v| v * 200.0)
+        .collect();
+    let (mut clipped, mut raw) = (policy(None), policy(Some(false)));
+    assert!(clipped.clips_actions() && !raw.clips_actions());
+    assert!(policy(Some(true)).clips_actions());
+    let (c, r) = (clipped.act(&obs).unwrap(), raw.act(&obs).unwrap());
+    assert!(c.iter().all(|v| (0.0..=10.0).contains(v)), "{c:?}");
+    assert!(
+        r.iter().any(|v| !(0.0..=10.0).contains(v)),
+        "nothing to clip: {r:?}"
+    );
+    for (c, r) in c.iter().zip(&r) {
+        assert_eq!(*c, r.clamp(0.0, 10.0));
+    }
 }
 
 /// IDQL's pipeline in the loop: each due environment's condition repeated

@@ -610,6 +610,9 @@ fn info(path: &Path, memory: bool) -> Result<()> {
             match n {
                 N::Gaussian { mean, .. } => format!("gaussian ({} dims)", mean.len()).into(),
                 N::MinMax { min, .. } => format!("min_max ({} dims)", min.len()).into(),
+                N::MinMaxUnmasked { min, .. } => {
+                    format!("min_max, zero range as 1 ({} dims)", min.len()).into()
+                }
                 N::Empty => "none".into(),
             }
         };

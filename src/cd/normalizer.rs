@@ -16,9 +16,14 @@ pub enum CdNormalizer {
     Empty,
     /// `GaussianNormalizer`: `(x - mean) / std`, a std of 0 taken as 1.
     Gaussian { mean: Vec<f32>, std: Vec<f32> },
-    /// `MinMaxNormalizer`: `2 (x - min) / range - 1` to [-1, 1], times a
-    /// mask that zeroes dimensions whose max equals their min.
+    /// `utils/normalizers.MinMaxNormalizer`: `2 (x - min) / range - 1` to
+    /// [-1, 1], times a mask that zeroes dimensions whose max equals their
+    /// min (the D4RL kitchen dataset's).
     MinMax { min: Vec<f32>, max: Vec<f32> },
+    /// `dataset/dataset_utils.MinMaxNormalizer` (the PushT, block push and
+    /// robomimic datasets'): the same, but a zero range is taken as 1 with
+    /// no mask, so a constant dimension maps to `2 (x - min) - 1`.
+    MinMaxUnmasked { min: Vec<f32>, max: Vec<f32> },
 }
 
 /// `Err` unless `v` (statistic `name`) is all finite.
@@ -70,7 +75,8 @@ impl CdNormalizer {
         Ok(CdNormalizer::Gaussian { mean, std })
     }
 
-    /// A `MinMaxNormalizer` from the per-dimension `min` and `max`.
+    /// [`Self::MinMax`] (utils' masked `MinMaxNormalizer`) from the
+    /// per-dimension `min` and `max`.
     pub fn min_max(min: Vec<f32>, max: Vec<f32>) -> Result<Self> {
         same_len(("min", &min), ("max", &max))?;
         finite_stat("min", &min)?;
@@ -89,12 +95,23 @@ impl CdNormalizer {
         Ok(CdNormalizer::MinMax { min, max })
     }
 
+    /// [`Self::MinMaxUnmasked`] (dataset_utils' `MinMaxNormalizer`) from the
+    /// per-dimension `min` and `max`.
+    pub fn min_max_unmasked(min: Vec<f32>, max: Vec<f32>) -> Result<Self> {
+        match Self::min_max(min, max)? {
+            CdNormalizer::MinMax { min, max } => Ok(CdNormalizer::MinMaxUnmasked { min, max }),
+            _ => unreachable!("min_max returns MinMax"),
+        }
+    }
+
     /// Values per dimension group (the last axis), or None for `Empty`.
     pub fn dim(&self) -> Option<usize> {
         match self {
             CdNormalizer::Empty => None,
             CdNormalizer::Gaussian { mean, .. } => Some(mean.len()),
-            CdNormalizer::MinMax { min, .. } => Some(min.len()),
+            CdNormalizer::MinMax { min, .. } | CdNormalizer::MinMaxUnmasked { min, .. } => {
+                Some(min.len())
+            }
         }
     }
 
@@ -132,6 +149,15 @@ impl CdNormalizer {
                     })
                     .collect()
             }
+            CdNormalizer::MinMaxUnmasked { min, max } => {
+                let d = min.len();
+                (x.iter().enumerate())
+                    .map(|(i, &v)| {
+                        let (range, _) = range_mask(min[i % d], max[i % d]);
+                        (v - min[i % d]) / range * 2.0 - 1.0
+                    })
+                    .collect()
+            }
         })
     }
 
@@ -153,6 +179,15 @@ impl CdNormalizer {
                     .map(|(i, &v)| {
                         let (range, mask) = range_mask(min[i % d], max[i % d]);
                         (v + 1.0) / 2.0 * mask * range + min[i % d]
+                    })
+                    .collect()
+            }
+            CdNormalizer::MinMaxUnmasked { min, max } => {
+                let d = min.len();
+                (x.iter().enumerate())
+                    .map(|(i, &v)| {
+                        let (range, _) = range_mask(min[i % d], max[i % d]);
+                        (v + 1.0) / 2.0 * range + min[i % d]
                     })
                     .collect()
             }
@@ -254,6 +289,27 @@ impl CdNormalizer {
                 .cloned()
         };
         let [mean, std, min, max] = Self::names(side).map(|n| get(&n));
+        // Which MinMaxNormalizer: [0] utils' (masked), [1] dataset_utils'.
+        let zero_range = get(&format!("{side}_zero_range"));
+        let unmasked = match zero_range.as_deref() {
+            None | Some([0.0]) => false,
+            Some([1.0]) => true,
+            Some(v) => {
+                return Err(Error::option(
+                    &format!("{side}_zero_range"),
+                    format!(
+                        "is {v:?}: expected [0] (utils' MinMaxNormalizer: a constant dimension \
+                         maps to 0) or [1] (dataset_utils': it maps to 2 (x - min) - 1)"
+                    ),
+                ))
+            }
+        };
+        if zero_range.is_some() && min.is_none() {
+            return Err(Error::option(
+                &format!("{side}_zero_range"),
+                format!("is given without {side}_min and {side}_max: it picks a min-max kind"),
+            ));
+        }
         let both = |a: &Option<Vec<f32>>, b: &Option<Vec<f32>>| a.is_some() && b.is_some();
         let named = |n: &str| format!("{side}_{n}");
         match (both(&mean, &std), both(&min, &max)) {
@@ -264,6 +320,8 @@ impl CdNormalizer {
             (true, false) => {
                 CdNormalizer::gaussian(mean.unwrap(), std.unwrap()).map_err(|e| sided(side, e))
             }
+            (false, true) if unmasked => CdNormalizer::min_max_unmasked(min.unwrap(), max.unwrap())
+                .map_err(|e| sided(side, e)),
             (false, true) => {
                 CdNormalizer::min_max(min.unwrap(), max.unwrap()).map_err(|e| sided(side, e))
             }
@@ -294,12 +352,18 @@ impl CdNormalizer {
         let (a, b, x, y) = match self {
             CdNormalizer::Empty => return Vec::new(),
             CdNormalizer::Gaussian { mean, std } => ("mean", "std", mean, std),
-            CdNormalizer::MinMax { min, max } => ("min", "max", min, max),
+            CdNormalizer::MinMax { min, max } | CdNormalizer::MinMaxUnmasked { min, max } => {
+                ("min", "max", min, max)
+            }
         };
-        vec![
+        let mut t = vec![
             (format!("normalizer.{side}_{a}"), x.clone()),
             (format!("normalizer.{side}_{b}"), y.clone()),
-        ]
+        ];
+        if matches!(self, CdNormalizer::MinMaxUnmasked { .. }) {
+            t.push((format!("normalizer.{side}_zero_range"), vec![1.0]));
+        }
+        t
     }
 
     /// Whether `name` is one of the tensors [`Self::tensors`] writes.
@@ -311,9 +375,9 @@ impl CdNormalizer {
     /// Whether `short` (no `normalizer.` prefix) is a statistic of one of
     /// [`SIDES`].
     fn is_known_stat(short: &str) -> bool {
-        SIDES
-            .iter()
-            .any(|side| Self::names(side).iter().any(|n| n == short))
+        SIDES.iter().any(|side| {
+            Self::names(side).iter().any(|n| n == short) || short == format!("{side}_zero_range")
+        })
     }
 }
 
@@ -404,6 +468,44 @@ mod tests {
         ];
         assert_eq!(bits(&m.unnormalize(&X_TEST).unwrap()), bits(&want));
         assert_eq!(CdNormalizer::Empty.normalize(&X_TEST).unwrap(), X_TEST);
+        // dataset_utils' MinMaxNormalizer (upstream's class on the same data,
+        // MIN and MAX stacked): the constant dimension is not masked.
+        let u = CdNormalizer::min_max_unmasked(MIN.to_vec(), MAX.to_vec()).unwrap();
+        let want = [
+            -0.25260382890701294,
+            -0.028313040733337402,
+            -1.0,
+            0.06820714473724365,
+            -0.49819064140319824,
+            0.5,
+        ];
+        assert_eq!(bits(&u.normalize(&X_TEST).unwrap()), bits(&want));
+        let want = [
+            2.7115304470062256,
+            -5.344624996185303,
+            0.875,
+            8.821048736572266,
+            -5.685138702392578,
+            1.25,
+        ];
+        assert_eq!(bits(&u.unnormalize(&X_TEST).unwrap()), bits(&want));
+        // It survives a model file's tensors; a bad kind is named.
+        let stats: std::collections::BTreeMap<String, Vec<f32>> = u
+            .tensors("action")
+            .into_iter()
+            .chain(m.tensors("obs"))
+            .collect();
+        assert_eq!(CdNormalizer::from_stats("action", &stats).unwrap(), u);
+        assert_eq!(CdNormalizer::from_stats("obs", &stats).unwrap(), m);
+        let mut bad = stats.clone();
+        bad.insert("normalizer.obs_zero_range".into(), vec![2.0]);
+        let e = CdNormalizer::from_stats("obs", &bad)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("obs_zero_range") && e.contains("expected [0]"),
+            "{e}"
+        );
         // Part of a row is an error, not values wrapped onto the wrong dims.
         for e in [m.normalize(&X_TEST[..5]), m.unnormalize(&X_TEST[..4])] {
             assert!(format!("{}", e.unwrap_err()).contains("whole rows"));

@@ -104,6 +104,9 @@ pub struct ChunkPolicy {
     /// Environment units to model space and back (default: none).
     obs_normalizer: CdNormalizer,
     action_normalizer: CdNormalizer,
+    /// [`ChunkPolicy::with_action_clip`]'s choice; None: clip where the
+    /// action normaliser is min-max.
+    action_clip: Option<bool>,
     ranking: Option<Ranking>,
 }
 
@@ -245,6 +248,7 @@ impl ChunkPolicy {
             calls: 0,
             obs_normalizer,
             action_normalizer,
+            action_clip: None,
             ranking: None,
         })
     }
@@ -327,6 +331,26 @@ impl ChunkPolicy {
         self.obs_normalizer = obs;
         self.action_normalizer = action;
         Ok(self)
+    }
+
+    /// Whether sampled actions are clipped to [-1, 1] (model space) before
+    /// they are unnormalised, as upstream's DiffusionBC pipelines and
+    /// dp_kitchen do (`naction.clip(-1, 1)`): a sampler without bounds
+    /// (DiffusionBC's DDPM, any EDM) can leave the data's range. The
+    /// default clips where the action normaliser is min-max (whose [-1, 1]
+    /// is the data's range); `false` gives dp_pusht's and dp_robomimic's
+    /// unclipped actions (the same with their bounded DDPM, not with EDM).
+    pub fn with_action_clip(mut self, clip: bool) -> Self {
+        self.action_clip = Some(clip);
+        self
+    }
+
+    /// Whether [`ChunkPolicy::act`] clips (see [`ChunkPolicy::with_action_clip`]).
+    pub fn clips_actions(&self) -> bool {
+        (self.action_clip).unwrap_or(matches!(
+            self.action_normalizer,
+            CdNormalizer::MinMax { .. } | CdNormalizer::MinMaxUnmasked { .. }
+        ))
     }
 
     pub fn model(&self) -> &Arc<CleanDiffuser> {
@@ -489,6 +513,9 @@ impl ChunkPolicy {
             let at = (e * ta + self.next[e]) * a;
             actions.extend_from_slice(&self.queues[at..at + a]);
             self.next[e] += 1;
+        }
+        if self.clips_actions() {
+            actions.iter_mut().for_each(|v| *v = v.clamp(-1.0, 1.0));
         }
         self.action_normalizer.unnormalize(&actions)
     }
