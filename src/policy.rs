@@ -279,7 +279,6 @@ pub struct Policy {
     model: std::sync::Arc<crate::engine::Model>,
     pub settings: crate::engine::Settings,
     envs: Vec<History>,
-    noise: NoiseStream,
     /// Sample calls made so far. Each call keys its GPU step noise by its
     /// own seed, so the stochastic samplers draw fresh noise every tick, as
     /// upstream's `randn_like` inside the sampler loop does.
@@ -317,12 +316,10 @@ impl Policy {
         }
         // Bad settings fail here, not at the first step.
         model.resolve(&settings)?;
-        let noise = NoiseStream::new(settings.seed);
         Ok(Policy {
             model,
             settings,
             envs: vec![History::default(); n_envs],
-            noise,
             calls: 0,
         })
     }
@@ -352,16 +349,12 @@ impl Policy {
     /// [n_envs, S] and `goal` [n_envs, G, S], both in environment units.
     pub fn act(&mut self, obs: &[f32], goal: &[f32]) -> Result<Vec<f32>> {
         let a = self.model.dims().action_dim;
-        let before = self.noise.clone();
-        let x_new: Vec<f32> = (0..self.envs.len() * a)
-            .map(|_| self.noise.normal())
-            .collect();
-        let out = self.act_with_noise(obs, goal, &x_new);
-        if out.is_err() {
-            // A failed step leaves the policy as it was, noise stream included.
-            self.noise = before;
-        }
-        out
+        // Keyed by the seed and the call count, as the GPU step noise is: a
+        // changed `settings.seed` takes effect at once, and a failed step
+        // (which makes no call) draws the same again.
+        let mut noise = NoiseStream::new(call_seed(self.settings.seed, self.calls) ^ HOST_NOISE);
+        let x_new: Vec<f32> = (0..self.envs.len() * a).map(|_| noise.normal()).collect();
+        self.act_with_noise(obs, goal, &x_new)
     }
 
     /// As [`act`](Self::act), with the fresh standard-normal draw for each
@@ -497,6 +490,10 @@ impl Policy {
         Ok(out)
     }
 }
+
+/// Keeps [`Policy::act`]'s host draws apart from the GPU stream of the
+/// same call seed.
+const HOST_NOISE: u64 = 0x0A5C_1F7E_5EED_0001;
 
 /// The GPU-noise seed of a policy's `call`-th sample call (SplitMix64 of
 /// the two): distinct per call, reproducible from the policy's seed.

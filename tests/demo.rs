@@ -107,6 +107,17 @@ fn a_failed_step_leaves_the_policy_unchanged() {
         p1.act(&obs(1), &goal).unwrap(),
         p2.act(&obs(1), &goal).unwrap()
     );
+    // A seed changed on a policy takes effect for every draw: its next
+    // action is a fresh policy's of that seed (with ddim, whose only noise
+    // is the new action's start), and differs from the old seed's.
+    let seeded = |seed| Settings { seed, ..ddim3() };
+    let mut edited = Policy::new(model.clone(), 1, seeded(1)).unwrap();
+    edited.settings.seed = 2;
+    let mut fresh = Policy::new(model.clone(), 1, seeded(2)).unwrap();
+    let mut old = Policy::new(model.clone(), 1, seeded(1)).unwrap();
+    let got = edited.act(&obs(0), &goal).unwrap();
+    assert_eq!(got, fresh.act(&obs(0), &goal).unwrap());
+    assert_ne!(got, old.act(&obs(0), &goal).unwrap());
     // Bad settings and indices are errors, not panics.
     let bad = Settings {
         steps: Some(0),
