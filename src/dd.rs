@@ -316,6 +316,16 @@ impl DecisionDiffuser {
                 "default guidance {g}: expected a finite number within +-{MAX_GUIDANCE}"
             )));
         }
+        // The chain is always upstream's full DDPM: metadata that says
+        // otherwise (hand-edited) would be shown by `info` and not run.
+        let d = &file.meta.diffusion;
+        if d.sampler != "ddpm" || d.steps != cfg.n_timesteps {
+            return Err(bad(format!(
+                "sampler {:?} with {} steps: a Decision Diffuser model runs its full DDPM chain \
+                 (expected sampler \"ddpm\" and steps = n_timesteps = {})",
+                d.sampler, d.steps, cfg.n_timesteps
+            )));
+        }
         file.check(&cfg.expected_tensors())?;
         Ok(cfg)
     }

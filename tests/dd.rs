@@ -176,6 +176,14 @@ fn bad_configs_are_typed_errors() {
         c.as_object_mut().unwrap().remove("horizon");
     }));
     assert!(r.contains("missing field `horizon`"), "{r}");
+    // Sampling metadata the chain would not follow (hand-edited) is refused.
+    for (sampler, steps) in [("ddim", meta.diffusion.steps), ("ddpm", 3)] {
+        let mut m = meta.clone();
+        m.diffusion.sampler = sampler.into();
+        m.diffusion.steps = steps;
+        let r = reason(load(&m, &tensors));
+        assert!(r.contains("runs its full DDPM chain"), "{r}");
+    }
     // GroupNorm's 8 groups must divide every width.
     let cfg = scoreflow::model::temporal_unet::TemporalUnetConfig {
         obs_dim: 3,
