@@ -1029,8 +1029,9 @@ fn an_address_space_limit_is_part_of_the_memory_check() {
     let Some(free) = scoreflow::gpu::host_memory_available() else {
         return;
     };
-    // demo: about 470 bytes a row, so 8e6 rows need about 3.5 GiB; the
-    // process itself takes about 2.6 GiB of address space at start.
+    // demo: about 470 bytes a row, so 1.3e7 rows need about 5.7 GiB, past
+    // the limit itself whatever the process's own size (about 2.6 GiB of
+    // address space here at start).
     let limit_kib = 5_000_000u64;
     if free < 2 * limit_kib * 1024 {
         eprintln!("skipped: {free} bytes free leaves no room above the limit to test");
@@ -1040,7 +1041,7 @@ fn an_address_space_limit_is_part_of_the_memory_check() {
     let out = Command::new("sh")
         .arg("-c")
         .arg(format!(
-            "ulimit -v {limit_kib} && exec \"$0\" bench \"$1\" --batch 8000000 --min-iters 1 --seconds 0"
+            "ulimit -v {limit_kib} && exec \"$0\" bench \"$1\" --batch 13000000 --min-iters 1 --seconds 0"
         ))
         .arg(env!("CARGO_BIN_EXE_scoreflow"))
         .arg(&model)
