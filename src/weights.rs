@@ -223,14 +223,14 @@ impl ModelFile {
             names.sort_unstable();
             let plain = !names.is_empty() && names.iter().all(|n| !n.contains('.'));
             let what = if plain {
+                let shown: Vec<String> = names.iter().take(6).map(|n| format!("`{n}`")).collect();
+                let more = match names.len().saturating_sub(6) {
+                    0 => String::new(),
+                    n => format!(" and {n} more"),
+                };
                 format!(
-                    "it holds only {} (a sample input or output file?)",
-                    names
-                        .iter()
-                        .take(6)
-                        .map(|n| format!("`{n}`"))
-                        .collect::<Vec<_>>()
-                        .join(", ")
+                    "it holds only {}{more} (a sample input or output file?)",
+                    shown.join(", ")
                 )
             } else {
                 "is this a raw state_dict? convert its run folder with `scoreflow convert beso`, \

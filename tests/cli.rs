@@ -1029,7 +1029,7 @@ fn an_address_space_limit_is_part_of_the_memory_check() {
     let Some(free) = scoreflow::gpu::host_memory_available() else {
         return;
     };
-    // demo: about 470 bytes a row, so 1.3e7 rows need about 5.7 GiB, past
+    // demo: about 500 bytes a row, so 1.3e7 rows need about 6.1 GiB, past
     // the limit itself whatever the process's own size (about 2.6 GiB of
     // address space here at start).
     let limit_kib = 5_000_000u64;

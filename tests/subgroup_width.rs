@@ -3,10 +3,11 @@
 //! `LP_NATIVE_VECTOR_WIDTH=512` makes llvmpipe's subgroups 16 lanes wide
 //! and `=128` 4 lanes, so this test runs itself again both ways in child
 //! processes and checks every BESO case and every CleanDiffuser case
-//! against upstream there. (`=1024` is no 32-lane check: llvmpipe then
-//! reports 32 lanes but runs 16; README, "Subgroup width".) At those widths the adapter gets the portable
-//! GEMM and LayerNorm's subgroup kernel (its `i += subgroup_size` strides
-//! and row-per-subgroup split), not the 8-lane-only variants. A width
+//! against upstream there. (`=1024` is no 32-lane check: llvmpipe
+//! then reports 32 lanes but runs 16; README, "Subgroup width".) At
+//! those widths the adapter gets the portable GEMM and LayerNorm's
+//! subgroup kernel (its `i += subgroup_size` strides and
+//! row-per-subgroup split), not the 8-lane-only variants. A width
 //! equal to the native one is left out. Elsewhere (another adapter, or GL
 //! via `SCOREFLOW_ADAPTER`) it says why on stderr and passes, unless
 //! `SCOREFLOW_REQUIRE_SUBGROUP_WIDTHS` is set (`.ci/run` sets it).

@@ -102,7 +102,7 @@ impl SamplingArgs {
     /// (`what`): otherwise the flag would be silently without effect.
     fn warn_unused_seed(&self, what: &str) {
         if self.seed.is_some() {
-            eprintln!("warning: --seed is not used: {what} supply every noise draw");
+            eprintln!("warning: --seed is not used: the input's {what} give every noise draw");
         }
     }
 

@@ -214,7 +214,10 @@ impl Critic {
             Error::input(name, format!("expected {expected} values, got {got}"))
         };
         if b == 0 {
-            return Err(shape("uniform", "one per state (B >= 1)".into(), 0));
+            return Err(Error::input(
+                "uniform",
+                "is empty: expected one draw per state (B >= 1)",
+            ));
         }
         if n == 0 {
             return Err(Error::option(

@@ -37,6 +37,24 @@ fn finite_stat(name: &str, v: &[f32]) -> Result<()> {
     }
 }
 
+/// What both min-max kinds need of their statistics.
+fn check_min_max(min: &[f32], max: &[f32]) -> Result<()> {
+    same_len(("min", min), ("max", max))?;
+    finite_stat("min", min)?;
+    finite_stat("max", max)?;
+    if let Some(i) = (0..min.len()).find(|&i| min[i] > max[i] || !(max[i] - min[i]).is_finite()) {
+        return Err(Error::option(
+            "min",
+            format!(
+                "[{i}] is {} against max {}: expected min <= max with a finite range",
+                show(min[i]),
+                show(max[i])
+            ),
+        ));
+    }
+    Ok(())
+}
+
 fn same_len(a: (&str, &[f32]), b: (&str, &[f32])) -> Result<()> {
     if a.1.len() != b.1.len() || a.1.is_empty() {
         return Err(Error::option(
@@ -78,30 +96,15 @@ impl CdNormalizer {
     /// [`Self::MinMax`] (utils' masked `MinMaxNormalizer`) from the
     /// per-dimension `min` and `max`.
     pub fn min_max(min: Vec<f32>, max: Vec<f32>) -> Result<Self> {
-        same_len(("min", &min), ("max", &max))?;
-        finite_stat("min", &min)?;
-        finite_stat("max", &max)?;
-        if let Some(i) = (0..min.len()).find(|&i| min[i] > max[i] || !(max[i] - min[i]).is_finite())
-        {
-            return Err(Error::option(
-                "min",
-                format!(
-                    "[{i}] is {} against max {}: expected min <= max with a finite range",
-                    show(min[i]),
-                    show(max[i])
-                ),
-            ));
-        }
+        check_min_max(&min, &max)?;
         Ok(CdNormalizer::MinMax { min, max })
     }
 
     /// [`Self::MinMaxUnmasked`] (dataset_utils' `MinMaxNormalizer`) from the
     /// per-dimension `min` and `max`.
     pub fn min_max_unmasked(min: Vec<f32>, max: Vec<f32>) -> Result<Self> {
-        match Self::min_max(min, max)? {
-            CdNormalizer::MinMax { min, max } => Ok(CdNormalizer::MinMaxUnmasked { min, max }),
-            _ => unreachable!("min_max returns MinMax"),
-        }
+        check_min_max(&min, &max)?;
+        Ok(CdNormalizer::MinMaxUnmasked { min, max })
     }
 
     /// Values per dimension group (the last axis), or None for `Empty`.
@@ -129,6 +132,11 @@ impl CdNormalizer {
         }
     }
 
+    /// Whether a constant dimension maps to 0 ([`Self::MinMax`]).
+    fn masks_zero_range(&self) -> bool {
+        matches!(self, CdNormalizer::MinMax { .. })
+    }
+
     /// `normalize`: `x` must hold whole rows of [`Self::dim`] values.
     pub fn normalize(&self, x: &[f32]) -> Result<Vec<f32>> {
         self.check_rows("x", x)?;
@@ -140,21 +148,12 @@ impl CdNormalizer {
                     .map(|(i, &v)| (v - mean[i % d]) / std[i % d])
                     .collect()
             }
-            CdNormalizer::MinMax { min, max } => {
-                let d = min.len();
+            CdNormalizer::MinMax { min, max } | CdNormalizer::MinMaxUnmasked { min, max } => {
+                let (d, masked) = (min.len(), self.masks_zero_range());
                 (x.iter().enumerate())
                     .map(|(i, &v)| {
-                        let (range, mask) = range_mask(min[i % d], max[i % d]);
+                        let (range, mask) = range_mask(min[i % d], max[i % d], masked);
                         ((v - min[i % d]) / range * 2.0 - 1.0) * mask
-                    })
-                    .collect()
-            }
-            CdNormalizer::MinMaxUnmasked { min, max } => {
-                let d = min.len();
-                (x.iter().enumerate())
-                    .map(|(i, &v)| {
-                        let (range, _) = range_mask(min[i % d], max[i % d]);
-                        (v - min[i % d]) / range * 2.0 - 1.0
                     })
                     .collect()
             }
@@ -173,21 +172,12 @@ impl CdNormalizer {
                     .map(|(i, &v)| v * std[i % d] + mean[i % d])
                     .collect()
             }
-            CdNormalizer::MinMax { min, max } => {
-                let d = min.len();
+            CdNormalizer::MinMax { min, max } | CdNormalizer::MinMaxUnmasked { min, max } => {
+                let (d, masked) = (min.len(), self.masks_zero_range());
                 (x.iter().enumerate())
                     .map(|(i, &v)| {
-                        let (range, mask) = range_mask(min[i % d], max[i % d]);
+                        let (range, mask) = range_mask(min[i % d], max[i % d], masked);
                         (v + 1.0) / 2.0 * mask * range + min[i % d]
-                    })
-                    .collect()
-            }
-            CdNormalizer::MinMaxUnmasked { min, max } => {
-                let d = min.len();
-                (x.iter().enumerate())
-                    .map(|(i, &v)| {
-                        let (range, _) = range_mask(min[i % d], max[i % d]);
-                        (v + 1.0) / 2.0 * range + min[i % d]
                     })
                     .collect()
             }
@@ -265,7 +255,8 @@ impl CdNormalizer {
             .find(|k| is_stat_name(k) && !Self::is_known_stat(k))
         {
             return Err(bad(format!(
-                "`{k}`: expected statistics named obs_ or action_ + mean, std, min or max"
+                "`{k}`: expected statistics named obs_ or action_ + mean, std, min, max or \
+                 zero_range"
             )));
         }
         Self::from_stats(side, &stats).map_err(|e| match e {
@@ -381,10 +372,12 @@ impl CdNormalizer {
     }
 }
 
-/// Whether `name` reads as a statistic (`*_mean`, `_std`, `_min`, `_max`).
+/// Whether `name` reads as a statistic (`*_mean`, `_std`, `_min`, `_max`,
+/// `_zero_range`): a misspelt side or a non-list value is then an error,
+/// not a silently different normaliser.
 fn is_stat_name(name: &str) -> bool {
     let short = name.trim_start_matches("normalizer.");
-    ["_mean", "_std", "_min", "_max"]
+    ["_mean", "_std", "_min", "_max", "_zero_range"]
         .iter()
         .any(|s| short.ends_with(s) && short.len() > s.len())
 }
@@ -397,11 +390,12 @@ fn sided(side: &str, e: Error) -> Error {
     }
 }
 
-/// `MinMaxNormalizer`'s range (0 taken as 1) and mask (0 where max == min).
-fn range_mask(min: f32, max: f32) -> (f32, f32) {
+/// `MinMaxNormalizer`'s range (0 taken as 1) and mask: 0 where max == min
+/// for utils' (`masked`), else 1 (times 1 is exact: dataset_utils' bits).
+fn range_mask(min: f32, max: f32, masked: bool) -> (f32, f32) {
     let range = max - min;
     if range == 0.0 {
-        (1.0, 0.0)
+        (1.0, if masked { 0.0 } else { 1.0 })
     } else {
         (range, 1.0)
     }
@@ -579,6 +573,20 @@ mod tests {
                 "`obs_min` is given twice",
             ),
             (r#"{"obs_min": [0], "obs_max": [1e39]}"#, "holds 1e39"),
+            // A min-max kind that is not a one-element list, or misspelt,
+            // would silently give the other normaliser.
+            (
+                r#"{"obs_min": [0], "obs_max": [1], "obs_zero_range": 1}"#,
+                "`obs_zero_range` is 1: expected a list of numbers",
+            ),
+            (
+                r#"{"obs_min": [0], "obs_max": [1], "observations_zero_range": [1]}"#,
+                "`observations_zero_range`: expected statistics named",
+            ),
+            (
+                r#"{"obs_min": [0], "obs_max": [1], "obs_zero_range": [0.5]}"#,
+                "expected [0]",
+            ),
         ] {
             std::fs::write(&path, text).unwrap();
             let e = CdNormalizer::from_file(&path, "obs")

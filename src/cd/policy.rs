@@ -337,9 +337,12 @@ impl ChunkPolicy {
     /// they are unnormalised, as upstream's DiffusionBC pipelines and
     /// dp_kitchen do (`naction.clip(-1, 1)`): a sampler without bounds
     /// (DiffusionBC's DDPM, any EDM) can leave the data's range. The
-    /// default clips where the action normaliser is min-max (whose [-1, 1]
-    /// is the data's range); `false` gives dp_pusht's and dp_robomimic's
-    /// unclipped actions (the same with their bounded DDPM, not with EDM).
+    /// default clips where the action normaliser is min-max of either kind
+    /// (whose [-1, 1] is the data's range): the kind does not tell the
+    /// pipeline (dbc_pusht clips, dp_pusht does not, both with
+    /// dataset_utils' normaliser). `false` gives dp_pusht's and
+    /// dp_robomimic's unclipped actions, which differ only where the
+    /// sampler has no bounds (their EDM; their DDPM clamps to +-1).
     pub fn with_action_clip(mut self, clip: bool) -> Self {
         self.action_clip = Some(clip);
         self
