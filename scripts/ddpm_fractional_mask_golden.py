@@ -8,7 +8,9 @@ Why: upstream's `DDPM.predict_function` also masks the prediction (eps
 0/1 mask the blend hides that; for a fractional one it does not.
 
 Writes tests/fixtures/ddpm_fractional_mask/<case>.safetensors (condition,
-prior, fix_mask, init_noise, step_noise, x0) and cases.json. Needs torch and
+prior, fix_mask, init_noise, step_noise, x0) and cases.json. The `x0_*`
+cases read the same weights as a data-predicting model (predict_noise
+False: an odd model, but the x0 branch's masking is what is checked). Needs torch and
 a CleanDiffuser checkout (its `cleandiffuser` package; optional imports such
 as torchvision may need stubbing). Run from the repository root:
 
@@ -31,20 +33,27 @@ OUT = "tests/fixtures/ddpm_fractional_mask"
 
 mj = json.load(open(f"{FIXTURE}/model.json"))
 horizon, act = mj["horizon"], mj["act_dim"]
-net = nd.DiT1d(**mj["net"]["kwargs"])
-ck = dict(mj["cond"]["kwargs"], act=torch.nn.ReLU())
 bound = mj["bounds"]["value"]
-diff = DDPM(
-    net,
-    nc.MLPCondition(**ck),
-    device="cpu",
-    x_min=torch.full([1, horizon, act], -bound),
-    x_max=torch.full([1, horizon, act], bound),
-    **mj["diffusion"]["kwargs"],
-)
 weights = load_file(f"{FIXTURE}/state_dict.safetensors")
-diff.model.load_state_dict(weights)
-diff.model_ema.load_state_dict(weights)
+
+
+def ddpm(predict_noise):
+    torch.manual_seed(0)
+    net = nd.DiT1d(**mj["net"]["kwargs"])
+    ck = dict(mj["cond"]["kwargs"], act=torch.nn.ReLU())
+    d = DDPM(
+        net,
+        nc.MLPCondition(**ck),
+        device="cpu",
+        x_min=torch.full([1, horizon, act], -bound),
+        x_max=torch.full([1, horizon, act], bound),
+        predict_noise=predict_noise,
+        **mj["diffusion"]["kwargs"],
+    )
+    d.model.load_state_dict(weights)
+    d.model_ema.load_state_dict(weights)
+    return d
+
 
 torch.manual_seed(5)
 n = 3
@@ -55,11 +64,16 @@ mask = torch.zeros(horizon, act)
 mask[0] = 1.0
 mask[1] = torch.tensor([0.5, 0.25, 0.75])
 mask[3, 2] = 0.9
-diff.fix_mask = mask[None]
-
 os.makedirs(OUT, exist_ok=True)
 cases = []
-for name, temperature, w_cfg in [("eps_t1", 1.0, 0.0), ("eps_t05", 0.5, 0.0)]:
+for name, temperature, w_cfg in [
+    ("eps_t1", 1.0, 0.0),
+    ("eps_t05", 0.5, 0.0),
+    ("x0_t1", 1.0, 0.0),
+]:
+    predict_noise = name.startswith("eps")
+    diff = ddpm(predict_noise)
+    diff.fix_mask = mask[None]
     steps = diff.diffusion_steps
     draws = [torch.randn(n, horizon, act) for _ in range(steps)]
     it = iter(draws)
@@ -88,6 +102,13 @@ for name, temperature, w_cfg in [("eps_t1", 1.0, 0.0), ("eps_t05", 0.5, 0.0)]:
         },
         f"{OUT}/{name}.safetensors",
     )
-    cases.append({"name": name, "temperature": temperature, "w_cfg": w_cfg})
+    cases.append(
+        {
+            "name": name,
+            "predict_noise": predict_noise,
+            "temperature": temperature,
+            "w_cfg": w_cfg,
+        }
+    )
 json.dump(cases, open(f"{OUT}/cases.json", "w"), indent=1)
 print(f"wrote {len(cases)} cases to {OUT}")

@@ -468,19 +468,46 @@ fn legacy_edm_diffusion_x_matches_upstream_sample_x() {
 }
 
 /// Legacy DDPM with a fractional fix_mask: upstream's predict_function masks
-/// the prediction too (eps (1 - m)), which a 0/1 mask's blend hides.
-/// Against upstream's own runs on dp_dit_small
-/// (`scripts/ddpm_fractional_mask_golden.py`).
+/// the prediction too (eps (1 - m), or x0 (1 - m) + x m), which a 0/1
+/// mask's blend hides. Against upstream's own runs on dp_dit_small
+/// (`scripts/ddpm_fractional_mask_golden.py`; its x0 case reads the same
+/// weights as a data-predicting model).
 #[test]
 fn legacy_ddpm_fractional_fix_mask_matches_upstream() {
-    let m = CleanDiffuser::open(gpu(), converted("dp_dit_small", "fractional_mask")).unwrap();
+    let eps = CleanDiffuser::open(gpu(), converted("dp_dit_small", "fractional_mask")).unwrap();
+    // The fixture with predict_noise false, converted as a user would.
+    let dir = scratch("cd-dit-fractional-x0");
+    let src = fixtures().join("cleandiffuser/dp_dit_small");
+    std::fs::copy(
+        src.join("state_dict.safetensors"),
+        dir.join("state_dict.safetensors"),
+    )
+    .unwrap();
+    let mut mj: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(src.join("model.json")).unwrap()).unwrap();
+    mj["diffusion"]["kwargs"]["predict_noise"] = false.into();
+    std::fs::write(dir.join("model.json"), mj.to_string()).unwrap();
+    let x0_model = dir.join("model.safetensors");
+    run_ok(
+        scoreflow()
+            .args(["convert", "cleandiffuser"])
+            .arg(&dir)
+            .arg("-o")
+            .arg(&x0_model),
+    );
+    let x0 = CleanDiffuser::open(gpu(), x0_model).unwrap();
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/ddpm_fractional_mask");
     let cases: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("cases.json")).unwrap()).unwrap();
     let cases = cases.as_array().unwrap();
-    assert_eq!(cases.len(), 2);
+    assert_eq!(cases.len(), 3);
     for case in cases {
         let name = case["name"].as_str().unwrap();
+        let m = if case["predict_noise"].as_bool().unwrap() {
+            &eps
+        } else {
+            &x0
+        };
         let t = read(&dir.join(format!("{name}.safetensors")));
         let mask = &t["fix_mask"].data;
         assert!(
