@@ -406,6 +406,16 @@ impl Model {
             }
         }
 
+        // Given noise is staged in host memory by write_buffer until the
+        // submit: checked now the plan's own buffers exist (the plan's
+        // check counts obs and goal's staging, not these).
+        let given = r.x_init.map_or(0, <[f32]>::len) + r.step_noise.map_or(0, <[f32]>::len);
+        if given > 0 {
+            crate::gpu::check_host_fits(
+                &format!("the given x_init/step_noise of a call of batch {}", r.batch),
+                given as u64 * 4,
+            )?;
+        }
         // Uploads: queue writes land before the one submit below.
         let q = &self.gpu.queue;
         let (s_dim, g_len) = (c.obs_dim, c.goal_seq_len * c.obs_dim);
