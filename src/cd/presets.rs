@@ -78,8 +78,8 @@ fn preset(name: &str) -> Option<(CdConfig, &'static str, usize, f32)> {
         )),
         // dp_pusht.py with nn=dit: DiT1d(2, 128, 320, 10 heads, depth 2),
         // horizon 10, obs condition MLP(2 x 5 -> 256 -> 128, ReLU); the
-        // DDPM-trained net sampled by DiscreteDiffusionSDE-style DDIM is
-        // not a pipeline default, so this uses the continuous SDE with DDIM.
+        // pipeline's default process (configs/dp/pusht/dit: `diffusion:
+        // ddpm`, `sample_steps: 5`): legacy DDPM T = 5 with bounds +-1.
         "dp_pusht_dit" => Some((
             CdConfig {
                 backbone: BackboneConfig::Dit(dit(
@@ -96,11 +96,14 @@ fn preset(name: &str) -> Option<(CdConfig, &'static str, usize, f32)> {
                     },
                 )),
                 invdyn: None,
-                diffusion: sde(SdeClass::ContinuousDiffusionSDE, "linear", Some(20)),
+                diffusion: SdeConfig {
+                    diffusion_steps: 5,
+                    ..sde(SdeClass::Ddpm, "cosine", Some(20))
+                },
                 temperature: 1.0,
             },
-            "ddim",
-            20,
+            "ddpm",
+            5,
             1.0,
         )),
         // dp_pusht.py with nn=chi_unet: ChiUNet1d(2, 5, To 2, model_dim 256,
@@ -135,8 +138,9 @@ fn preset(name: &str) -> Option<(CdConfig, &'static str, usize, f32)> {
         )),
         // dbc_kitchen.py with nn=pearce_mlp: PearceMlp(9 actions, To 2,
         // emb 128, hidden 512) behind PearceObsCondition(60 -> 128), legacy
-        // DDPM T = 50 (cosine), bounds +-1; the pipeline's sample_x adds 8
-        // noise-free t = 0 steps (`--extra-steps 8`).
+        // DDPM T = 50 (cosine) without bounds, as dbc_kitchen.py builds it
+        // (the pipeline clips the actions instead: ChunkPolicy's default);
+        // its sample_x adds 8 noise-free t = 0 steps (`--extra-steps 8`).
         "dbc_kitchen_pearce" => Some((
             CdConfig {
                 backbone: BackboneConfig::Pearce(PearceMlpConfig {
@@ -151,7 +155,7 @@ fn preset(name: &str) -> Option<(CdConfig, &'static str, usize, f32)> {
                 invdyn: None,
                 diffusion: SdeConfig {
                     diffusion_steps: 50,
-                    ..sde(SdeClass::Ddpm, "cosine", Some(9))
+                    ..sde(SdeClass::Ddpm, "cosine", None)
                 },
                 temperature: 1.0,
             },
