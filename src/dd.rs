@@ -812,16 +812,12 @@ impl DecisionDiffuser {
         // Given noise is staged in host memory by write_buffer until the
         // submit, after a channels-first copy per chunk: at most twice its
         // size, checked now the plan's own buffers exist.
-        let given = r.x_noise.map_or(0, <[f32]>::len) + r.step_noise.map_or(0, <[f32]>::len);
-        if given > 0 {
-            crate::gpu::check_host_fits(
-                &format!(
-                    "the given x_noise/step_noise of a call of batch {}",
-                    r.batch
-                ),
-                2 * given as u64 * 4,
-            )?;
-        }
+        crate::gpu::check_given_noise(r.x_noise, r.step_noise, 2, || {
+            format!(
+                "the given x_noise/step_noise of a call of batch {}",
+                r.batch
+            )
+        })?;
         self.upload(plan, r.returns, r.cond_obs, noise);
 
         let mut ds = std::mem::take(&mut plan.dispatches);

@@ -409,13 +409,9 @@ impl Model {
         // Given noise is staged in host memory by write_buffer until the
         // submit: checked now the plan's own buffers exist (the plan's
         // check counts obs and goal's staging, not these).
-        let given = r.x_init.map_or(0, <[f32]>::len) + r.step_noise.map_or(0, <[f32]>::len);
-        if given > 0 {
-            crate::gpu::check_host_fits(
-                &format!("the given x_init/step_noise of a call of batch {}", r.batch),
-                given as u64 * 4,
-            )?;
-        }
+        crate::gpu::check_given_noise(r.x_init, r.step_noise, 1, || {
+            format!("the given x_init/step_noise of a call of batch {}", r.batch)
+        })?;
         // Uploads: queue writes land before the one submit below.
         let q = &self.gpu.queue;
         let (s_dim, g_len) = (c.obs_dim, c.goal_seq_len * c.obs_dim);
@@ -661,12 +657,9 @@ impl Model {
     /// would pass the device memory left ([`Gpu::check_fits`]): what a
     /// caller that builds large inputs (bench) asks first.
     pub fn check_call_fits(&self, batch: usize, guidance: f32) -> Result<()> {
-        check_result_size(
-            batch,
-            self.net.dims().obs_seq_len * self.net.dims().action_dim,
-        )?;
-        let (passes, _) = guidance_passes(guidance);
         let t = self.net.dims().obs_seq_len;
+        check_result_size(batch, t * self.net.dims().action_dim)?;
+        let (passes, _) = guidance_passes(guidance);
         self.check_fits(PlanKey { batch, t, passes }, 8)
     }
 

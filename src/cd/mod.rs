@@ -1773,13 +1773,9 @@ impl CleanDiffuser {
         let l = plan.layout;
         // Given noise is staged in host memory by write_buffer until the
         // submit (as BESO's and DD's calls check it).
-        let given = r.init_noise.map_or(0, <[f32]>::len) + r.step_noise.map_or(0, <[f32]>::len);
-        if given > 0 {
-            crate::gpu::check_host_fits(
-                &format!("the given init_noise/step_noise of a call of {n} samples"),
-                given as u64 * 4,
-            )?;
-        }
+        crate::gpu::check_given_noise(r.init_noise, r.step_noise, 1, || {
+            format!("the given init_noise/step_noise of a call of {n} samples")
+        })?;
         let q = &self.gpu.queue;
         let write = |off: u32, v: &[f32]| {
             q.write_buffer(&plan.state, off as u64 * 4, bytemuck::cast_slice(v))

@@ -150,15 +150,10 @@ type Compile<'a> = Box<dyn Fn() -> wgpu::ComputePipeline + 'a>;
 /// where the cgroup v2 limit less its use, or the process's address-space
 /// limit (`ulimit -v`) less its size, is less); `None` elsewhere.
 pub fn host_memory_available() -> Option<u64> {
-    let info = std::fs::read_to_string("/proc/meminfo").ok()?;
-    let kib: u64 = info
-        .lines()
-        .find_map(|l| l.strip_prefix("MemAvailable:"))?
-        .trim()
-        .trim_end_matches("kB")
-        .trim()
-        .parse()
-        .ok()?;
+    let kib = kib_field(
+        &std::fs::read_to_string("/proc/meminfo").ok()?,
+        "MemAvailable:",
+    )?;
     // In a container the cgroup's limit may be far below the host's.
     let cgroup = |name: &str| -> Option<u64> {
         std::fs::read_to_string(format!("/sys/fs/cgroup/{name}"))
@@ -192,16 +187,22 @@ fn address_space_left() -> Option<u64> {
         .next()?
         .parse()
         .ok()?;
-    let status = std::fs::read_to_string("/proc/self/status").ok()?;
-    let size_kib: u64 = status
-        .lines()
-        .find_map(|l| l.strip_prefix("VmSize:"))?
+    let size_kib = kib_field(
+        &std::fs::read_to_string("/proc/self/status").ok()?,
+        "VmSize:",
+    )?;
+    Some(soft.saturating_sub(size_kib * 1024))
+}
+
+/// The value of a `key   N kB` line of a /proc file (meminfo, status), in KiB.
+fn kib_field(text: &str, key: &str) -> Option<u64> {
+    text.lines()
+        .find_map(|l| l.strip_prefix(key))?
         .trim()
         .trim_end_matches("kB")
         .trim()
         .parse()
-        .ok()?;
-    Some(soft.saturating_sub(size_kib * 1024))
+        .ok()
 }
 
 /// `TooLarge` when `bytes` of host memory (for `what`) pass
@@ -210,6 +211,23 @@ pub fn check_host_fits(what: &str, bytes: u64) -> Result<()> {
     within(host_memory_available(), what, bytes, |need, left| {
         format!("{need} of host memory, and {left} is available")
     })
+}
+
+/// [`check_host_fits`] for the host staging of a call's given noise
+/// (`first` and `rest`, f32s, `copies` times over): write_buffer holds it
+/// until the submit. Nothing is read when no noise is given (the per-call
+/// path), and `what` is only built for an error.
+pub fn check_given_noise(
+    first: Option<&[f32]>,
+    rest: Option<&[f32]>,
+    copies: u64,
+    what: impl FnOnce() -> String,
+) -> Result<()> {
+    let floats = first.map_or(0, <[f32]>::len) + rest.map_or(0, <[f32]>::len);
+    if floats == 0 {
+        return Ok(());
+    }
+    check_host_fits(&what(), copies * floats as u64 * 4)
 }
 
 /// `Ok` unless `bytes` pass `left` (where known); else `TooLarge` for
