@@ -179,8 +179,6 @@ impl Recorder {
         false
     }
 
-    /// Runs `dispatches`, then copies each `(buffer, offset, bytes)` region
-    /// into one readback buffer and returns their concatenated contents.
     /// The last run's device seconds per dispatch with each dispatch's
     /// kernel and variant, in order (empty unless it ran profiled).
     pub fn kernel_profile(&self, dispatches: &[Dispatch]) -> Vec<(Kernel, u32, f64)> {
@@ -190,6 +188,8 @@ impl Recorder {
             .collect()
     }
 
+    /// Runs `dispatches`, then copies each `(buffer, offset, bytes)` region
+    /// into one readback buffer and returns their concatenated contents.
     pub fn run(
         &mut self,
         bind_groups: &[wgpu::BindGroup],
