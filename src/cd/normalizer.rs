@@ -269,6 +269,11 @@ impl CdNormalizer {
         ["mean", "std", "min", "max"].map(|s| format!("{side}_{s}"))
     }
 
+    /// The statistic that picks a min-max kind ([`Self::from_stats`]).
+    fn zero_range_name(side: &str) -> String {
+        format!("{side}_zero_range")
+    }
+
     /// [`Self::from_file`]'s rule on statistics already read (names as there).
     pub fn from_stats(
         side: &str,
@@ -281,13 +286,14 @@ impl CdNormalizer {
         };
         let [mean, std, min, max] = Self::names(side).map(|n| get(&n));
         // Which MinMaxNormalizer: [0] utils' (masked), [1] dataset_utils'.
-        let zero_range = get(&format!("{side}_zero_range"));
+        let zero_name = Self::zero_range_name(side);
+        let zero_range = get(&zero_name);
         let unmasked = match zero_range.as_deref() {
             None | Some([0.0]) => false,
             Some([1.0]) => true,
             Some(v) => {
                 return Err(Error::option(
-                    &format!("{side}_zero_range"),
+                    &zero_name,
                     format!(
                         "is {v:?}: expected [0] (utils' MinMaxNormalizer: a constant dimension \
                          maps to 0) or [1] (dataset_utils': it maps to 2 (x - min) - 1)"
@@ -297,7 +303,7 @@ impl CdNormalizer {
         };
         if zero_range.is_some() && min.is_none() {
             return Err(Error::option(
-                &format!("{side}_zero_range"),
+                &zero_name,
                 format!("is given without {side}_min and {side}_max: it picks a min-max kind"),
             ));
         }
@@ -352,7 +358,10 @@ impl CdNormalizer {
             (format!("normalizer.{side}_{b}"), y.clone()),
         ];
         if matches!(self, CdNormalizer::MinMaxUnmasked { .. }) {
-            t.push((format!("normalizer.{side}_zero_range"), vec![1.0]));
+            t.push((
+                format!("normalizer.{}", Self::zero_range_name(side)),
+                vec![1.0],
+            ));
         }
         t
     }
@@ -367,7 +376,7 @@ impl CdNormalizer {
     /// [`SIDES`].
     fn is_known_stat(short: &str) -> bool {
         SIDES.iter().any(|side| {
-            Self::names(side).iter().any(|n| n == short) || short == format!("{side}_zero_range")
+            Self::names(side).iter().any(|n| n == short) || short == Self::zero_range_name(side)
         })
     }
 }
