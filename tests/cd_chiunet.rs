@@ -81,18 +81,7 @@ fn cli_samples_a_diffusion_policy_chiunet() {
 
 /// The fixture folder with `model.json` edited by `edit`.
 fn edited(name: &str, edit: impl Fn(&mut serde_json::Value)) -> std::path::PathBuf {
-    let src = fixtures().join("cleandiffuser/dp_chiunet_small");
-    let dir = scratch(&format!("cd-chiunet-{name}"));
-    std::fs::copy(
-        src.join("state_dict.safetensors"),
-        dir.join("state_dict.safetensors"),
-    )
-    .unwrap();
-    let mut mj: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(src.join("model.json")).unwrap()).unwrap();
-    edit(&mut mj);
-    std::fs::write(dir.join("model.json"), mj.to_string()).unwrap();
-    dir
+    common::cd::edited_fixture("dp_chiunet_small", &format!("cd-chiunet-{name}"), edit)
 }
 
 #[test]

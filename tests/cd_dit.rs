@@ -16,15 +16,32 @@ use std::path::Path;
 /// run in parallel, and a scratch folder is emptied when made).
 fn converted(name: &str, user: &str) -> std::path::PathBuf {
     let dir = scratch(&format!("cd-dit-{name}-{user}"));
+    convert_into(&fixtures().join("cleandiffuser").join(name), &dir)
+}
+
+/// `scoreflow convert cleandiffuser SRC -o DIR/model.safetensors`.
+fn convert_into(src: &Path, dir: &Path) -> std::path::PathBuf {
     let out = dir.join("model.safetensors");
     run_ok(
         scoreflow()
             .args(["convert", "cleandiffuser"])
-            .arg(fixtures().join("cleandiffuser").join(name))
+            .arg(src)
             .arg("-o")
             .arg(&out),
     );
     out
+}
+
+/// The folder of upstream golden runs `name` under tests/fixtures and its
+/// cases.json (`count` cases).
+fn golden_runs(name: &str, count: usize) -> (std::path::PathBuf, Vec<serde_json::Value>) {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures")
+        .join(name);
+    let cases: Vec<serde_json::Value> =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("cases.json")).unwrap()).unwrap();
+    assert_eq!(cases.len(), count);
+    (dir, cases)
 }
 
 #[test]
@@ -440,12 +457,8 @@ fn legacy_pipelines_refuse_what_they_would_ignore() {
 #[test]
 fn legacy_edm_diffusion_x_matches_upstream_sample_x() {
     let m = CleanDiffuser::open(gpu(), converted("edm_dit_small", "sample_x")).unwrap();
-    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/edm_sample_x");
-    let cases: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(dir.join("cases.json")).unwrap()).unwrap();
-    let cases = cases.as_array().unwrap();
-    assert_eq!(cases.len(), 3);
-    for case in cases {
+    let (dir, cases) = golden_runs("edm_sample_x", 3);
+    for case in &cases {
         let name = case["name"].as_str().unwrap();
         let t = read(&dir.join(format!("{name}.safetensors")));
         let n = t["x0"].shape[0];
@@ -476,32 +489,12 @@ fn legacy_edm_diffusion_x_matches_upstream_sample_x() {
 fn legacy_ddpm_fractional_fix_mask_matches_upstream() {
     let eps = CleanDiffuser::open(gpu(), converted("dp_dit_small", "fractional_mask")).unwrap();
     // The fixture with predict_noise false, converted as a user would.
-    let dir = scratch("cd-dit-fractional-x0");
-    let src = fixtures().join("cleandiffuser/dp_dit_small");
-    std::fs::copy(
-        src.join("state_dict.safetensors"),
-        dir.join("state_dict.safetensors"),
-    )
-    .unwrap();
-    let mut mj: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(src.join("model.json")).unwrap()).unwrap();
-    mj["diffusion"]["kwargs"]["predict_noise"] = false.into();
-    std::fs::write(dir.join("model.json"), mj.to_string()).unwrap();
-    let x0_model = dir.join("model.safetensors");
-    run_ok(
-        scoreflow()
-            .args(["convert", "cleandiffuser"])
-            .arg(&dir)
-            .arg("-o")
-            .arg(&x0_model),
-    );
-    let x0 = CleanDiffuser::open(gpu(), x0_model).unwrap();
-    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/ddpm_fractional_mask");
-    let cases: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(dir.join("cases.json")).unwrap()).unwrap();
-    let cases = cases.as_array().unwrap();
-    assert_eq!(cases.len(), 3);
-    for case in cases {
+    let dir = common::cd::edited_fixture("dp_dit_small", "cd-dit-fractional-x0", |mj| {
+        mj["diffusion"]["kwargs"]["predict_noise"] = false.into()
+    });
+    let x0 = CleanDiffuser::open(gpu(), convert_into(&dir, &dir)).unwrap();
+    let (dir, cases) = golden_runs("ddpm_fractional_mask", 3);
+    for case in &cases {
         let name = case["name"].as_str().unwrap();
         let m = if case["predict_noise"].as_bool().unwrap() {
             &eps

@@ -13,6 +13,23 @@ pub fn cd_dir() -> PathBuf {
     fixtures().join("cleandiffuser")
 }
 
+/// Scratch folder `tag` holding fixture `name`'s state dict and its
+/// model.json as `edit` leaves it: a run folder a user would convert.
+pub fn edited_fixture(name: &str, tag: &str, edit: impl FnOnce(&mut serde_json::Value)) -> PathBuf {
+    let src = cd_dir().join(name);
+    let dir = super::scratch(tag);
+    std::fs::copy(
+        src.join("state_dict.safetensors"),
+        dir.join("state_dict.safetensors"),
+    )
+    .unwrap();
+    let mut mj: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(src.join("model.json")).unwrap()).unwrap();
+    edit(&mut mj);
+    std::fs::write(dir.join("model.json"), mj.to_string()).unwrap();
+    dir
+}
+
 pub type CdCase = GoldenCase;
 
 /// The CleanDiffuser case `name`.
